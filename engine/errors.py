@@ -1,0 +1,121 @@
+"""Typed errors raised by the engine.
+
+Every error carries the context a user needs to act on it (the file, the scan, the edge or the stage), so
+the command line and the GUI can each present it in their own way. The engine never turns an error into a
+dialog, a ``print`` or ``sys.exit``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+
+class WednesdayError(Exception):
+    """Base class of every error the engine raises on purpose."""
+
+    #: a short suggestion of what the user can do about it (shown by the CLI and the GUI)
+    hint: str = ""
+
+
+class ScanReadError(WednesdayError):
+    """A scan file could not be read (missing, corrupt, truncated, unsupported content)."""
+
+    def __init__(self, path: str | Path, reason: str):
+        self.path = Path(path)
+        self.reason = reason
+        self.hint = "Check the file, re-export it from the scanner software, or remove it from the folder."
+        super().__init__(f"cannot read scan {self.path}: {reason}")
+
+
+class UnsupportedFormatError(ScanReadError):
+    """No reader is registered for the file's extension."""
+
+
+class InvalidScanError(WednesdayError):
+    """A scan's content fails validation (shape, finiteness, emptiness, units)."""
+
+    def __init__(self, scan: str, reason: str):
+        self.scan = scan
+        self.reason = reason
+        self.hint = "Inspect the scan; empty or degenerate scans can be removed from the folder."
+        super().__init__(f"scan {scan!r}: {reason}")
+
+
+class InvalidTransformError(WednesdayError):
+    """A 4x4 transform is not a finite rigid transform (orthonormal rotation, det +1, last row 0 0 0 1)."""
+
+    def __init__(self, name: str, reason: str):
+        self.name = name
+        self.reason = reason
+        super().__init__(f"{name}: not a valid rigid transform: {reason}")
+
+
+class DisconnectedGraphError(WednesdayError):
+    """The enabled edges of the pose graph do not connect all scans."""
+
+    def __init__(self, components: Sequence[Sequence[str]], context: str = ""):
+        self.components = [sorted(c) for c in sorted(components, key=lambda c: (-len(c), sorted(c)))]
+        self.context = context
+        self.hint = (
+            "Re-enable an edge between the groups, add a scan that bridges them, or set "
+            "`disconnected: largest_component` to continue with the largest group."
+        )
+        parts = "; ".join("{" + ", ".join(c) + "}" for c in self.components)
+        prefix = f"{context}: " if context else ""
+        super().__init__(f"{prefix}pose graph is disconnected into {len(self.components)} components: {parts}")
+
+
+class EdgeError(WednesdayError):
+    """An operation on an edge that does not exist or is invalid."""
+
+    def __init__(self, source: str, target: str, reason: str):
+        self.source = source
+        self.target = target
+        self.reason = reason
+        super().__init__(f"edge {source} -> {target}: {reason}")
+
+
+class ConfigError(WednesdayError):
+    """A configuration file or value is invalid."""
+
+    def __init__(self, reason: str, path: str | Path | None = None):
+        self.path = Path(path) if path is not None else None
+        self.reason = reason
+        where = f" in {self.path}" if self.path else ""
+        super().__init__(f"invalid configuration{where}: {reason}")
+
+
+class StageError(WednesdayError):
+    """A pipeline stage failed; wraps the underlying cause."""
+
+    def __init__(self, stage: str, reason: str):
+        self.stage = stage
+        self.reason = reason
+        super().__init__(f"stage {stage!r} failed: {reason}")
+
+
+class Cancelled(WednesdayError):
+    """The user cancelled a long-running operation. Completed work is kept."""
+
+    def __init__(self, what: str = "operation"):
+        self.what = what
+        super().__init__(f"{what} cancelled")
+
+
+class ExportError(WednesdayError):
+    """Writing an export file failed; no partial file is left behind."""
+
+    def __init__(self, path: str | Path, reason: str):
+        self.path = Path(path)
+        self.reason = reason
+        super().__init__(f"cannot export {self.path}: {reason}")
+
+
+class ProjectError(WednesdayError):
+    """A project file cannot be opened, migrated or written."""
+
+    def __init__(self, path: str | Path, reason: str):
+        self.path = Path(path)
+        self.reason = reason
+        super().__init__(f"project {self.path}: {reason}")

@@ -1,0 +1,318 @@
+"""The pose graph: scans are nodes with a current ``world_from_scan``; pairwise results are edges.
+
+Edges carry ``target_from_source`` (``p_target = target_from_source @ p_source``), the point
+correspondences the pairwise stage used (``source_points[k]`` in the source frame matches
+``target_points[k]`` in the target frame), metrics, an ``accepted`` decision from the pairwise stage, an
+``enabled`` flag and a ``weight``. Edges are disabled by a flag and never deleted; the graph's
+connectivity over the enabled edges is checked after every change.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from engine.errors import DisconnectedGraphError, EdgeError
+from engine.geometry import invert, validate_transform
+
+log = logging.getLogger(__name__)
+
+EdgeKey = tuple[str, str]
+DisconnectedPolicy = Literal["error", "largest_component"]
+
+
+@dataclass
+class Node:
+    """A scan in the graph and its current global pose."""
+
+    name: str
+    world_from_scan: np.ndarray = field(default_factory=lambda: np.eye(4))
+    #: False for scans left out because they are not connected to the main component
+    included: bool = True
+    num_points: int = 0
+
+
+@dataclass
+class Edge:
+    """A pairwise registration result between two scans."""
+
+    source: str
+    target: str
+    target_from_source: np.ndarray
+    method: str = "unknown"
+    source_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    target_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    metrics: dict[str, Any] = field(default_factory=dict)
+    #: the pairwise stage's decision: True when the pair was judged overlapping and registered
+    accepted: bool = True
+    reason: str = ""
+    enabled: bool = True
+    #: trust weight in [0, 1] (set by rotation averaging's robust reweighting)
+    weight: float = 1.0
+    #: per-stage consistency of the edge with the global poses: {stage: {metric: value}}
+    residuals: dict[str, dict[str, float]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.source == self.target:
+            raise EdgeError(self.source, self.target, "an edge must join two different scans")
+        self.target_from_source = validate_transform(
+            self.target_from_source, name=f"edge {self.source} -> {self.target}"
+        )
+        self.source_points = np.asarray(self.source_points, dtype=np.float64).reshape(-1, 3)
+        self.target_points = np.asarray(self.target_points, dtype=np.float64).reshape(-1, 3)
+        if self.source_points.shape != self.target_points.shape:
+            raise EdgeError(
+                self.source,
+                self.target,
+                f"correspondence arrays differ in shape: {self.source_points.shape} vs {self.target_points.shape}",
+            )
+        if not (np.isfinite(self.source_points).all() and np.isfinite(self.target_points).all()):
+            raise EdgeError(self.source, self.target, "correspondences contain NaN or inf")
+        if not self.accepted:
+            self.enabled = False
+
+    @property
+    def key(self) -> EdgeKey:
+        return (self.source, self.target)
+
+    @property
+    def num_correspondences(self) -> int:
+        return int(self.source_points.shape[0])
+
+    def other(self, name: str) -> str:
+        return self.target if name == self.source else self.source
+
+    def transform_from(self, name: str) -> np.ndarray:
+        """The edge transform mapping scan ``name`` into the other scan of the edge."""
+        if name == self.source:
+            return self.target_from_source
+        if name == self.target:
+            return invert(self.target_from_source)
+        raise EdgeError(self.source, self.target, f"scan {name!r} is not an end of this edge")
+
+
+GraphListener = Callable[[str, dict[str, Any]], None]
+
+
+class PoseGraph:
+    """Nodes (scans) and edges (pairwise results) with connectivity checks.
+
+    Events ``"node_pose"``, ``"edge_enabled"``, ``"edge_added"``, ``"edges_changed"`` are sent to
+    listeners registered with :meth:`subscribe` (the session model and the GUI use them).
+    """
+
+    def __init__(self, names: Iterable[str] = (), disconnected: DisconnectedPolicy = "error"):
+        self.nodes: dict[str, Node] = {}
+        self._edges: dict[EdgeKey, Edge] = {}
+        self.disconnected: DisconnectedPolicy = disconnected
+        self._listeners: list[GraphListener] = []
+        for n in names:
+            self.add_node(n)
+
+    # ----------------------------------------------------------------- events
+    def subscribe(self, fn: GraphListener) -> None:
+        self._listeners.append(fn)
+
+    def unsubscribe(self, fn: GraphListener) -> None:
+        self._listeners = [f for f in self._listeners if f is not fn]
+
+    def _emit(self, event: str, **info: Any) -> None:
+        for fn in list(self._listeners):
+            fn(event, info)
+
+    # ------------------------------------------------------------------ nodes
+    def add_node(self, name: str, world_from_scan: np.ndarray | None = None, num_points: int = 0) -> Node:
+        if name in self.nodes:
+            raise EdgeError(name, name, f"duplicate scan name {name!r}")
+        pose = np.eye(4) if world_from_scan is None else validate_transform(world_from_scan, f"pose of {name!r}")
+        node = Node(name=name, world_from_scan=pose, num_points=num_points)
+        self.nodes[name] = node
+        return node
+
+    @property
+    def names(self) -> list[str]:
+        return list(self.nodes)
+
+    def pose(self, name: str) -> np.ndarray:
+        return self.nodes[name].world_from_scan
+
+    def set_poses(self, poses: dict[str, np.ndarray]) -> None:
+        for name, T in poses.items():
+            if name not in self.nodes:
+                raise EdgeError(name, name, f"unknown scan {name!r}")
+            self.nodes[name].world_from_scan = validate_transform(T, f"pose of {name!r}")
+        self._emit("node_pose", names=list(poses))
+
+    def poses(self) -> dict[str, np.ndarray]:
+        return {n: node.world_from_scan.copy() for n, node in self.nodes.items()}
+
+    # ------------------------------------------------------------------ edges
+    def add_edge(self, edge: Edge, replace: bool = False) -> Edge:
+        for end in (edge.source, edge.target):
+            if end not in self.nodes:
+                raise EdgeError(edge.source, edge.target, f"unknown scan {end!r}")
+        key = edge.key
+        rev = (edge.target, edge.source)
+        if rev in self._edges:
+            raise EdgeError(edge.source, edge.target, "the reverse edge already exists")
+        if key in self._edges and not replace:
+            raise EdgeError(edge.source, edge.target, "edge already exists")
+        self._edges[key] = edge
+        self._emit("edge_added", key=key)
+        return edge
+
+    def edge(self, source: str, target: str) -> Edge:
+        e = self._edges.get((source, target)) or self._edges.get((target, source))
+        if e is None:
+            raise EdgeError(source, target, "no such edge")
+        return e
+
+    def has_edge(self, a: str, b: str) -> bool:
+        return (a, b) in self._edges or (b, a) in self._edges
+
+    @property
+    def edges(self) -> list[Edge]:
+        """All edges, including rejected and disabled ones, in insertion order."""
+        return list(self._edges.values())
+
+    def enabled_edges(self) -> list[Edge]:
+        """Edges used by the global stages: enabled, with both ends included."""
+        return [
+            e
+            for e in self._edges.values()
+            if e.enabled and self.nodes[e.source].included and self.nodes[e.target].included
+        ]
+
+    def __iter__(self) -> Iterator[Edge]:
+        return iter(self._edges.values())
+
+    def set_enabled(self, source: str, target: str, enabled: bool) -> list[str]:
+        """Enable or disable an edge, then recheck connectivity.
+
+        With the ``"error"`` policy a change that disconnects the graph is undone and raises
+        ``DisconnectedGraphError``. With ``"largest_component"`` it is kept and the scans outside the
+        largest component are marked as not included; their names are returned.
+        """
+        return self.set_enabled_many([(source, target)], enabled)
+
+    def set_enabled_many(self, keys: Iterable[EdgeKey], enabled: bool) -> list[str]:
+        edges = [self.edge(a, b) for a, b in keys]
+        if enabled:
+            for e in edges:
+                if not e.accepted:
+                    log.info("enabling edge %s -> %s that pairwise registration rejected (%s)",
+                             e.source, e.target, e.reason)
+        previous = [e.enabled for e in edges]
+        for e in edges:
+            e.enabled = enabled
+        try:
+            left_out = self.check_connectivity(context="after changing edges")
+        except DisconnectedGraphError:
+            for e, p in zip(edges, previous, strict=True):
+                e.enabled = p
+            raise
+        self._emit("edge_enabled", keys=[e.key for e in edges], enabled=enabled)
+        return left_out
+
+    # ----------------------------------------------------------- connectivity
+    def components(self, edges: Iterable[Edge] | None = None) -> list[list[str]]:
+        """Connected components over the given edges (default: enabled edges), largest first."""
+        parent = {n: n for n in self.nodes}
+
+        def find(x: str) -> str:
+            while parent[x] != x:
+                parent[x] = parent[parent[x]]
+                x = parent[x]
+            return x
+
+        use = [e for e in self._edges.values() if e.enabled] if edges is None else list(edges)
+        for e in use:
+            ra, rb = find(e.source), find(e.target)
+            if ra != rb:
+                parent[ra] = rb
+        groups: dict[str, list[str]] = {}
+        for n in self.nodes:
+            groups.setdefault(find(n), []).append(n)
+        order = {n: i for i, n in enumerate(self.nodes)}
+        comps = [sorted(g, key=order.__getitem__) for g in groups.values()]
+        comps.sort(key=lambda c: (-len(c), order[c[0]]))
+        return comps
+
+    def is_connected(self) -> bool:
+        return len(self.components()) <= 1
+
+    def check_connectivity(self, context: str = "") -> list[str]:
+        """Apply the disconnected-graph policy; return the names of scans left out (possibly none)."""
+        comps = self.components()
+        for node in self.nodes.values():
+            node.included = True
+        if len(comps) <= 1:
+            return []
+        if self.disconnected == "error":
+            raise DisconnectedGraphError(comps, context=context)
+        left = [n for c in comps[1:] for n in c]
+        for n in left:
+            self.nodes[n].included = False
+        log.warning(
+            "pose graph is disconnected into %d components; keeping the largest (%d scans), leaving out: %s",
+            len(comps), len(comps[0]), ", ".join(left),
+        )
+        return left
+
+    def included_names(self) -> list[str]:
+        return [n for n, node in self.nodes.items() if node.included]
+
+    # -------------------------------------------------------------- residuals
+    def edge_consistency(self, edge: Edge) -> dict[str, float]:
+        """How well an edge agrees with the current global poses.
+
+        ``rotation_deg``: angle of ``inv(edge) @ relative(global)``; ``translation``: distance between
+        the edge's and the global relative translation; ``rmse``: RMS distance of the edge's
+        correspondences mapped with the global poses (in the target frame); ``inlier_rmse`` is the
+        same over the correspondences that the edge itself fits (its own inliers).
+        """
+        from engine.geometry import pose_errors, transform_points
+
+        T_glob = invert(self.pose(edge.target)) @ self.pose(edge.source)
+        rot, trans = pose_errors(T_glob, edge.target_from_source)
+        out = {"rotation_deg": rot, "translation": trans}
+        if edge.num_correspondences:
+            d = np.linalg.norm(transform_points(T_glob, edge.source_points) - edge.target_points, axis=1)
+            out["rmse"] = float(np.sqrt(np.mean(d**2)))
+            own = np.linalg.norm(
+                transform_points(edge.target_from_source, edge.source_points) - edge.target_points, axis=1
+            )
+            thr = edge.metrics.get("inlier_threshold")
+            mask = own < thr if thr else np.ones(own.shape, bool)
+            if mask.any():
+                out["inlier_rmse"] = float(np.sqrt(np.mean(d[mask] ** 2)))
+        return out
+
+    def record_residuals(self, stage: str) -> None:
+        """Store every edge's consistency with the current poses under ``stage``."""
+        for e in self._edges.values():
+            if e.accepted:
+                e.residuals[stage] = self.edge_consistency(e)
+        self._emit("edges_changed", stage=stage)
+
+    # ------------------------------------------------------------------ misc
+    def copy(self) -> PoseGraph:
+        g = PoseGraph(disconnected=self.disconnected)
+        for n, node in self.nodes.items():
+            g.nodes[n] = Node(n, node.world_from_scan.copy(), node.included, node.num_points)
+        for k, e in self._edges.items():
+            g._edges[k] = Edge(
+                e.source, e.target, e.target_from_source.copy(), e.method, e.source_points, e.target_points,
+                dict(e.metrics), e.accepted, e.reason, e.enabled, e.weight,
+                {s: dict(r) for s, r in e.residuals.items()},
+            )
+        return g
+
+    def validate(self) -> None:
+        """Raise ``InvalidTransformError`` naming the first node whose pose is not a rigid transform."""
+        for node in self.nodes.values():
+            validate_transform(node.world_from_scan, f"pose of {node.name!r}")

@@ -1,0 +1,24 @@
+"""Scan readers (a registry keyed by file extension) and folder loading.
+
+>>> from engine.io import read_scan_file, read_folder
+>>> scans = read_scan_file("scan.ply")            # list[Scan] (several for a multi-scan E57)
+>>> result = read_folder("scans/")                 # FolderReadResult(scans, skipped, errors)
+"""
+
+from engine.io.registry import (
+    FolderReadResult,
+    ReaderFn,
+    read_folder,
+    read_scan_file,
+    register_reader,
+    registered_extensions,
+)
+
+__all__ = [
+    "FolderReadResult",
+    "ReaderFn",
+    "read_folder",
+    "read_scan_file",
+    "register_reader",
+    "registered_extensions",
+]

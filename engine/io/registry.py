@@ -1,0 +1,134 @@
+"""Reader registry keyed by extension, and reading a whole scan folder."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from engine.errors import ScanReadError, UnsupportedFormatError
+from engine.scan import Scan
+
+log = logging.getLogger(__name__)
+
+#: A reader takes the file path and the scan name to use (the path relative to the scan folder) and
+#: returns one or more scans. It raises ScanReadError for anything it cannot read.
+ReaderFn = Callable[[Path, str], list[Scan]]
+
+_READERS: dict[str, ReaderFn] = {}
+
+
+def register_reader(*extensions: str) -> Callable[[ReaderFn], ReaderFn]:
+    """Decorator registering a reader for the given extensions (lower case, with the dot)."""
+
+    def deco(fn: ReaderFn) -> ReaderFn:
+        for ext in extensions:
+            _READERS[ext.lower()] = fn
+        return fn
+
+    return deco
+
+
+def _ensure_builtin_readers() -> None:
+    # Importing the modules registers their readers.
+    from engine.io import e57, las, pcd, ply, xyz  # noqa: F401
+
+
+def registered_extensions() -> list[str]:
+    _ensure_builtin_readers()
+    return sorted(_READERS)
+
+
+def read_scan_file(path: str | Path, name: str | None = None) -> list[Scan]:
+    """Read every scan in one file.
+
+    Raises ``UnsupportedFormatError`` for an unknown extension and ``ScanReadError`` for a file that
+    cannot be read. Points with NaN/inf coordinates are dropped and counted in
+    ``scan.metadata['dropped_invalid_points']``; a file with no valid point raises ``ScanReadError``.
+    """
+    _ensure_builtin_readers()
+    path = Path(path)
+    ext = path.suffix.lower()
+    reader = _READERS.get(ext)
+    if reader is None:
+        raise UnsupportedFormatError(path, f"no reader for extension {ext!r}")
+    if not path.is_file():
+        raise ScanReadError(path, "file does not exist")
+    try:
+        scans = reader(path, name if name is not None else path.name)
+    except ScanReadError:
+        raise
+    except MemoryError:
+        raise ScanReadError(path, "not enough memory to read the file (header counts may be corrupt)") from None
+    except Exception as exc:  # a third-party parser failing on corrupt input
+        raise ScanReadError(path, f"{type(exc).__name__}: {exc}") from exc
+    if not scans:
+        raise ScanReadError(path, "file contains no scan")
+    for s in scans:
+        if s.num_points == 0:
+            raise ScanReadError(path, f"scan {s.name!r} has no valid points")
+    return scans
+
+
+@dataclass
+class FolderReadResult:
+    """What reading a folder gave: the scans, the files skipped as unsupported, and the read errors."""
+
+    folder: Path
+    scans: list[Scan] = field(default_factory=list)
+    skipped: list[Path] = field(default_factory=list)
+    errors: list[ScanReadError] = field(default_factory=list)
+
+
+# Files that commonly sit next to scans and are never scans themselves.
+_IGNORED_SUFFIXES = {".txt.info", ".json", ".yaml", ".yml", ".md", ".log", ".conf", ".sha256", ".db", ".png"}
+
+
+def _is_ignorable(path: Path) -> bool:
+    name = path.name.lower()
+    return (
+        name.startswith(".")
+        or path.suffix.lower() in _IGNORED_SUFFIXES
+        or name.endswith(".info.txt")
+        or name in {"readme", "license", "sha256sums", "manifest.tsv"}
+    )
+
+
+def list_scan_files(folder: str | Path, recursive: bool = False) -> tuple[list[Path], list[Path]]:
+    """Files in ``folder`` with a registered reader, and the other (unsupported) files, both sorted."""
+    _ensure_builtin_readers()
+    folder = Path(folder)
+    it = folder.rglob("*") if recursive else folder.iterdir()
+    supported, unsupported = [], []
+    for p in sorted(it):
+        if not p.is_file() or _is_ignorable(p):
+            continue
+        (supported if p.suffix.lower() in _READERS else unsupported).append(p)
+    return supported, unsupported
+
+
+def read_folder(folder: str | Path, recursive: bool = False, strict: bool = False) -> FolderReadResult:
+    """Read every scan file in a folder.
+
+    Unsupported files are listed in ``skipped`` (with a warning). Unreadable files are collected in
+    ``errors`` and the other scans still load, unless ``strict`` is set, in which case the first
+    error is raised. Scan names are paths relative to ``folder``.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ScanReadError(folder, "not a folder")
+    supported, unsupported = list_scan_files(folder, recursive)
+    result = FolderReadResult(folder=folder, skipped=unsupported)
+    for p in unsupported:
+        log.warning("skipping %s: no reader for %r files", p, p.suffix or p.name)
+    for p in supported:
+        rel = p.relative_to(folder).as_posix()
+        try:
+            result.scans.extend(read_scan_file(p, rel))
+        except ScanReadError as exc:
+            if strict:
+                raise
+            log.error("%s", exc)
+            result.errors.append(exc)
+    return result
