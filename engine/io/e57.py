@@ -1,0 +1,343 @@
+"""E57 (ASTM E2807) reader and writer, via ``pye57`` / libE57.
+
+Every ``data3D`` entry becomes one scan, named ``name`` for the first and ``name#i`` for the others.
+Points are returned in the scan's own frame (the raw ``cartesianX/Y/Z`` or spherical coordinates,
+never transformed); the stored ``pose`` (quaternion ``w x y z`` plus translation) becomes
+``world_from_scan_prior``. Points flagged by ``cartesianInvalidState`` / ``sphericalInvalidState`` are
+dropped and counted with the NaN ones. Before anything is allocated the declared record count is
+checked against the smallest number of bits a record can occupy, so a corrupt count fails fast.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from engine.errors import ExportError, ScanReadError
+from engine.io._common import (
+    as_attribute,
+    as_points,
+    atomic_write,
+    build_scan,
+    file_size,
+    matrix_to_quaternion_wxyz,
+    pose_from_quaternion,
+    scan_reader,
+)
+from engine.io.registry import register_reader
+from engine.scan import Scan
+
+log = logging.getLogger(__name__)
+
+_CARTESIAN = ("cartesianX", "cartesianY", "cartesianZ")
+_SPHERICAL = ("sphericalRange", "sphericalAzimuth", "sphericalElevation")
+_COLORS = ("colorRed", "colorGreen", "colorBlue")
+#: numpy buffer type of every field read.
+_BUFFER_TYPES = {
+    **dict.fromkeys(_CARTESIAN, "d"),
+    **dict.fromkeys(_SPHERICAL, "d"),
+    "intensity": "f",
+    **dict.fromkeys(_COLORS, "d"),  # integer (8/16-bit) or float (0..1) nodes alike
+    "cartesianInvalidState": "b",
+    "sphericalInvalidState": "b",
+}
+
+
+def _pye57() -> tuple[Any, Any]:
+    import pye57
+    from pye57 import libe57
+
+    return pye57, libe57
+
+
+def _min_record_bits(prototype: Any, libe57: Any) -> int:
+    """A lower bound of the bits one point record occupies in the binary section."""
+    from pye57.utils import get_node
+
+    proto = libe57.StructureNode(prototype)
+    bits = 0
+    for i in range(proto.childCount()):
+        child_name = proto.get(i).elementName()
+        try:
+            node = get_node(proto, child_name)
+        except Exception:  # an unusual node type: count nothing for it
+            continue
+        if isinstance(node, libe57.FloatNode):
+            bits += 32 if node.precision() == libe57.E57_SINGLE else 64
+        elif isinstance(node, libe57.IntegerNode | libe57.ScaledIntegerNode):
+            span = int(node.maximum()) - int(node.minimum())
+            bits += max(span, 0).bit_length()
+    return bits
+
+
+def _scalar(node: Any, key: str) -> float | None:
+    try:
+        if not node.isDefined(key):
+            return None
+        return float(node[key].value())
+    except Exception:
+        return None
+
+
+def _read_pose(header_node: Any, what: str) -> tuple[np.ndarray | None, dict[str, Any]]:
+    if not header_node.isDefined("pose"):
+        return None, {}
+    pose = header_node["pose"]
+    q = [1.0, 0.0, 0.0, 0.0]
+    t = [0.0, 0.0, 0.0]
+    if pose.isDefined("rotation"):
+        rot = pose["rotation"]
+        q = [_scalar(rot, k) for k in ("w", "x", "y", "z")]  # type: ignore[misc]
+    if pose.isDefined("translation"):
+        tr = pose["translation"]
+        t = [_scalar(tr, k) for k in ("x", "y", "z")]  # type: ignore[misc]
+    if any(v is None for v in (*q, *t)):
+        log.warning("%s: incomplete pose ignored", what)
+        return None, {"pose_ignored": "incomplete"}
+    T = pose_from_quaternion(q, t, what=what)
+    md: dict[str, Any] = {"e57_pose_quaternion_wxyz": q, "e57_pose_translation": t}
+    if T is None:
+        md["pose_ignored"] = "invalid"
+    return T, md
+
+
+def _color_max(header_node: Any) -> float | None:
+    if not header_node.isDefined("colorLimits"):
+        return None
+    lim = header_node["colorLimits"]
+    vals = [_scalar(lim, k) for k in ("colorRedMaximum", "colorGreenMaximum", "colorBlueMaximum")]
+    finite = [v for v in vals if v is not None and math.isfinite(v)]
+    return max(finite) if finite else None
+
+
+@register_reader(".e57")
+@scan_reader
+def read_e57(path: Path, name: str) -> list[Scan]:
+    """Read every scan of an E57 file.
+
+    Parameters
+    ----------
+    path:
+        The ``.e57`` file.
+    name:
+        Base name: the first scan gets it, scan ``i > 0`` gets ``f"{name}#{i}"``.
+
+    Returns
+    -------
+    list of Scan
+        One scan per ``data3D`` entry that has valid points (empty ones are skipped with a warning),
+        with scan-local points and the stored pose as ``world_from_scan_prior``.
+
+    Raises
+    ------
+    ScanReadError
+        For a file libE57 rejects (bad signature, checksum, XML), no scans, a scan without cartesian or
+        spherical coordinates, a corrupt record count or no valid points at all.
+    """
+    pye57, libe57 = _pye57()
+    fsize = file_size(path)
+    if fsize == 0:
+        raise ScanReadError(path, "empty file")
+    with open(path, "rb") as f:
+        if f.read(8) != b"ASTM-E57":
+            raise ScanReadError(path, "not an E57 file (missing 'ASTM-E57' signature)")
+    try:
+        e57 = pye57.E57(str(path))
+    except Exception as exc:
+        raise ScanReadError(path, f"libE57 cannot open the file ({exc})") from exc
+    scans: list[Scan] = []
+    try:
+        count = e57.scan_count
+        if count == 0:
+            raise ScanReadError(path, "file holds no data3D scans")
+        for i in range(count):
+            scan_name = name if i == 0 else f"{name}#{i}"
+            scan = _read_one(path, scan_name, i, e57, libe57, fsize)
+            if scan.num_points == 0:
+                log.warning("%s: scan %d (%s) has no valid points; skipped", path, i, scan_name)
+                continue
+            scans.append(scan)
+    finally:
+        e57.close()
+    if not scans:
+        raise ScanReadError(path, f"none of the {count} scans has valid points")
+    return scans
+
+
+def _read_one(path: Path, scan_name: str, index: int, e57: Any, libe57: Any, fsize: int) -> Scan:
+    header = e57.get_header(index)
+    node = header.node
+    fields = set(header.point_fields)
+    n = int(header.point_count)
+    if n < 0:
+        raise ScanReadError(path, f"scan {index}: negative point count")
+    if set(_CARTESIAN) <= fields:
+        coords, invalid_field = _CARTESIAN, "cartesianInvalidState"
+    elif set(_SPHERICAL) <= fields:
+        coords, invalid_field = _SPHERICAL, "sphericalInvalidState"
+    else:
+        raise ScanReadError(
+            path, f"scan {index}: no cartesian or spherical coordinates (fields {sorted(fields)})"
+        )
+    bits = _min_record_bits(header.points.prototype(), libe57)
+    limit = fsize * 8 // bits if bits else fsize * 64
+    if n > limit:
+        raise ScanReadError(path, f"scan {index}: declares {n} points, more than the file can hold (corrupt)")
+    wanted = [*coords]
+    if "intensity" in fields:
+        wanted.append("intensity")
+    has_colors = set(_COLORS) <= fields
+    if has_colors:
+        wanted += list(_COLORS)
+    if invalid_field in fields:
+        wanted.append(invalid_field)
+    data: dict[str, np.ndarray] = {}
+    if n:
+        buffers = libe57.VectorSourceDestBuffer()
+        for fld in wanted:
+            arr = np.empty(n, dtype=_BUFFER_TYPES[fld])
+            data[fld] = arr
+            buffers.append(libe57.SourceDestBuffer(e57.image_file, fld, arr, n, True, True))
+        reader = header.points.reader(buffers)
+        try:
+            got = int(reader.read())
+        finally:
+            reader.close()
+        if got != n:
+            raise ScanReadError(path, f"truncated: scan {index} declares {n} points, file holds {got}")
+    else:
+        data = {fld: np.empty(0, dtype=_BUFFER_TYPES[fld]) for fld in wanted}
+    if coords is _CARTESIAN:
+        points = np.stack([data[c] for c in _CARTESIAN], axis=1)
+    else:
+        from pye57.utils import convert_spherical_to_cartesian
+
+        points = convert_spherical_to_cartesian(np.stack([data[c] for c in _SPHERICAL], axis=1))
+    invalid_count = 0
+    if invalid_field in data:
+        valid = data[invalid_field] == 0
+        invalid_count = int(valid.size - int(valid.sum()))
+        if invalid_count:
+            points = np.where(valid[:, None], points, np.nan)  # dropped (and counted) by build_scan
+    colors = None
+    if has_colors:
+        c = np.nan_to_num(np.stack([data[k] for k in _COLORS], axis=1), nan=0.0, posinf=0.0, neginf=0.0)
+        cmax = _color_max(node)
+        if cmax is None or cmax <= 0:  # no colorLimits: guess the range from the values
+            vmax = float(c.max()) if c.size else 0.0
+            cmax = 1.0 if vmax <= 1.0 else (255.0 if vmax <= 255.0 else 65535.0)
+        colors = np.clip(np.rint(c * (255.0 / cmax)), 0, 255).astype(np.uint8)
+    prior, pose_md = _read_pose(node, f"{path} scan {index} pose")
+    metadata: dict[str, Any] = {
+        "format": "e57",
+        "header_point_count": n,
+        "e57_fields": sorted(fields),
+        "coordinates": "cartesian" if coords is _CARTESIAN else "spherical",
+        "e57_invalid_state_points": invalid_count,
+        **pose_md,
+    }
+    for key in ("name", "guid", "description"):
+        try:
+            if node.isDefined(key):
+                metadata[f"e57_{key}"] = str(node[key].value())
+        except Exception:
+            pass
+    scan = build_scan(
+        path,
+        scan_name,
+        points,
+        colors=colors,
+        intensity=data.get("intensity"),
+        world_from_scan_prior=prior,
+        index_in_file=index,
+        metadata=metadata,
+    )
+    # build_scan counted the invalid-state points among the NaN ones.
+    log.debug("read %s scan %d: %d of %d points", path, index, scan.num_points, n)
+    return scan
+
+
+def write_e57(path: str | Path, scans: Sequence[Sequence[Any]]) -> Path:
+    """Write several scans with their poses into one E57 file, atomically.
+
+    pye57 stores coordinates as float32, so pass scan-local coordinates (small numbers) and the pose.
+
+    Parameters
+    ----------
+    path:
+        Output file.
+    scans:
+        One entry per scan: ``(points_local, world_from_scan, colors, intensity, name)``; trailing items
+        may be omitted and any of the last four may be ``None`` (identity pose, no colours, no intensity,
+        ``"scan <i>"``). An optional sixth item, a boolean ``(N,)`` mask, marks invalid points (written
+        with ``cartesianInvalidState = 2``).
+
+    Returns
+    -------
+    pathlib.Path
+        The written path.
+
+    Raises
+    ------
+    ExportError
+        For invalid input or a failed write.
+    """
+    pye57, _ = _pye57()
+    path = Path(path)
+    if not scans:
+        raise ExportError(path, "no scans to write")
+    prepared = []
+    for i, entry in enumerate(scans):
+        items = list(entry) + [None] * (6 - len(entry))
+        pts_in, pose, colors, intensity, scan_name, invalid = items[:6]
+        pts = as_points(pts_in, path)
+        n = pts.shape[0]
+        if n == 0:
+            raise ExportError(path, f"scan {i} has no points")
+        mask = None if invalid is None else np.asarray(invalid, dtype=bool).reshape(n)
+        good = np.ones(n, dtype=bool) if mask is None else ~mask
+        if not good.any():
+            raise ExportError(path, f"scan {i} has no valid point")
+        if not np.isfinite(pts[good]).all():
+            raise ExportError(path, f"scan {i} has NaN/inf coordinates not flagged invalid")
+        if mask is not None and mask.any():
+            pts = pts.copy()
+            pts[mask] = pts[good][0]  # keep invalid records inside the valid bounds
+        data: dict[str, np.ndarray] = {
+            "cartesianX": pts[:, 0].copy(),
+            "cartesianY": pts[:, 1].copy(),
+            "cartesianZ": pts[:, 2].copy(),
+        }
+        col = as_attribute(colors, n, 3, path, "colors", np.uint8)
+        if col is not None:
+            data["colorRed"], data["colorGreen"], data["colorBlue"] = (col[:, j].copy() for j in range(3))
+        inten = as_attribute(intensity, n, 1, path, "intensity", np.float64)
+        if inten is not None:
+            data["intensity"] = inten
+        if mask is not None:
+            data["cartesianInvalidState"] = np.where(mask, 2, 0).astype(np.int8)
+        if pose is None:
+            q, t = np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3)
+        else:
+            try:
+                q, t = matrix_to_quaternion_wxyz(np.asarray(pose, dtype=np.float64))
+            except Exception as exc:
+                raise ExportError(path, f"scan {i}: invalid pose ({exc})") from None
+        prepared.append((data, q, t, str(scan_name) if scan_name is not None else f"scan {i}"))
+    with atomic_write(path) as tmp:
+        tmp.unlink()  # libE57 creates the file itself
+        writer = pye57.E57(str(tmp), mode="w")
+        try:
+            for data, q, t, scan_name in prepared:
+                writer.write_scan_raw(data, name=scan_name, rotation=q, translation=t)
+        except Exception as exc:
+            raise ExportError(path, f"pye57 failed: {exc}") from exc
+        finally:
+            writer.close()
+    log.debug("wrote %s: %d scans", path, len(prepared))
+    return path
