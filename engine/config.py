@@ -1,0 +1,184 @@
+"""Pipeline configuration: one pydantic model per stage, composed into :class:`PipelineConfig`.
+
+The config actually used is written next to every result (``OUT_DIR/config.yaml``);
+``wednesday dump-config`` prints the defaults. Unknown keys are errors, so a typo never passes silently.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from engine.errors import ConfigError
+
+#: Stage names, in pipeline order. Used by ``--skip`` and in every file and message.
+STAGE_NAMES: tuple[str, ...] = (
+    "pairwise",
+    "spanning_tree",
+    "rotation_averaging",
+    "translation_reestimation",
+    "translation_averaging",
+    "diffusion_refinement",
+)
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class ResolutionConfig(_Section):
+    """Working resolution. ``voxel_size`` null means automatic from the data (point spacing and extent)."""
+
+    voxel_size: float | None = Field(None, gt=0, description="registration voxel size in scan units; null = auto")
+    extent_fraction: float = Field(
+        1.0 / 50.0, gt=0, description="auto voxel = this fraction of the median scan extent ..."
+    )
+    min_spacing_factor: float = Field(2.0, gt=0, description="... but at least this many point spacings")
+    min_points: int = Field(2500, ge=100, description="auto voxel shrinks until a median scan keeps this many points")
+    max_points: int = Field(25000, ge=1000, description="auto voxel grows until a median scan keeps at most this many")
+    fine_factor: float = Field(0.5, gt=0, le=1, description="fine (ICP / verification) voxel as a fraction of voxel")
+
+
+class CandidatePairsConfig(_Section):
+    """Which pairs to register."""
+
+    strategy: Literal["all", "auto", "knn"] = Field(
+        "auto", description="all pairs; knn by a global shape descriptor; auto = all up to all_pairs_max_scans"
+    )
+    all_pairs_max_scans: int = Field(40, ge=2)
+    neighbours: int = Field(10, ge=1, description="knn: candidate partners per scan (registered pairs ~ n*k)")
+    use_priors: bool = Field(True, description="knn: also pair scans whose prior poses put them close together")
+
+
+class VerificationConfig(_Section):
+    """The decision whether a registered pair really overlaps (true edge) or is a confident mistake."""
+
+    min_overlap: float = Field(0.10, ge=0, le=1, description="min fraction of the smaller scan within inlier distance")
+    max_free_space_violation: float = Field(
+        0.15, ge=0, le=1, description="max fraction of overlapping points seen through the other scan's surface"
+    )
+    min_inliers: int = Field(30, ge=3, description="min feature correspondences consistent with the transform")
+    max_layering: float = Field(
+        0.3, ge=0, le=1, description="visibility checks need scans that are range images from their origin"
+    )
+    min_score: float = Field(0.0, description="min combined confidence score to accept an edge")
+
+
+class ClassicalMatcherConfig(_Section):
+    """FPFH features + RANSAC global registration + point-to-plane ICP."""
+
+    normal_radius_factor: float = Field(2.0, gt=0, description="normal estimation radius / voxel")
+    feature_radius_factor: float = Field(5.0, gt=0, description="FPFH radius / voxel")
+    ransac_iterations: int = Field(100_000, ge=100)
+    ransac_confidence: float = Field(0.999, gt=0, lt=1)
+    ransac_distance_factor: float = Field(1.5, gt=0, description="RANSAC inlier distance / voxel")
+    hypotheses: int = Field(8, ge=1, description="distinct RANSAC hypotheses verified per pair")
+    icp_distance_factor: float = Field(2.0, gt=0, description="coarse ICP max correspondence distance / voxel")
+    icp_fine_distance_factor: float = Field(1.0, gt=0, description="fine ICP distance / voxel (on the fine cloud)")
+    icp_iterations: int = Field(40, ge=1)
+    max_correspondences: int = Field(4000, ge=10, description="correspondences stored per edge")
+
+
+class PairwiseConfig(_Section):
+    matcher: Literal["classical", "odin"] = "classical"
+    candidates: CandidatePairsConfig = Field(default_factory=CandidatePairsConfig)
+    classical: ClassicalMatcherConfig = Field(default_factory=ClassicalMatcherConfig)
+    verification: VerificationConfig = Field(default_factory=VerificationConfig)
+    workers: int = Field(0, ge=0, description="worker processes; 0 = number of CPU cores")
+    cache: bool = Field(True, description="reuse pair results cached under the output folder")
+
+
+class SpanningTreeConfig(_Section):
+    weight: Literal["score", "inliers", "overlap"] = Field("score", description="edge weight maximised by the tree")
+
+
+class RotationAveragingConfig(_Section):
+    l1_iterations: int = Field(20, ge=0)
+    irls_iterations: int = Field(40, ge=0)
+    kernel: Literal["cauchy", "geman_mcclure", "huber"] = "cauchy"
+    kernel_scale_deg: float = Field(5.0, gt=0, description="robust kernel scale on the rotation residual")
+    tolerance: float = Field(1e-9, gt=0)
+
+
+class TranslationReestimationConfig(_Section):
+    method: Literal["bnb", "exhaustive_ransac"] = "bnb"
+    epsilon_factor: float = Field(2.0, gt=0, description="inlier radius epsilon / voxel")
+    max_zoom_levels: int = Field(30, ge=1)
+
+
+class TranslationAveragingConfig(_Section):
+    loss_scale_factor: float = Field(2.0, gt=0, description="soft-L1 scale / voxel")
+    truncation_factor: float = Field(20.0, gt=0, description="residuals beyond this many voxels add a constant")
+    max_iterations: int = Field(200, ge=1)
+
+
+class DiffusionRefinementConfig(_Section):
+    gamma_factor: float = Field(3.0, gt=0, description="edge loss truncation gamma / voxel")
+    guidance_scale: float = Field(1.0, ge=0)
+    start_step: int = Field(20, ge=1)
+
+
+class PipelineConfig(_Section):
+    """Everything that determines a result. Same inputs + same config = same poses."""
+
+    seed: int = 0
+    reference_scan: str | None = Field(None, description="scan whose pose fixes the gauge; null = the first")
+    disconnected: Literal["error", "largest_component"] = "error"
+    skip: list[str] = Field(default_factory=list, description="stages to skip (their input passes through)")
+    stages: list[str] = Field(
+        default_factory=lambda: [
+            "pairwise", "spanning_tree", "rotation_averaging", "translation_reestimation", "translation_averaging",
+        ],
+        description="stages to run, in order",
+    )
+    resolution: ResolutionConfig = Field(default_factory=ResolutionConfig)
+    pairwise: PairwiseConfig = Field(default_factory=PairwiseConfig)
+    spanning_tree: SpanningTreeConfig = Field(default_factory=SpanningTreeConfig)
+    rotation_averaging: RotationAveragingConfig = Field(default_factory=RotationAveragingConfig)
+    translation_reestimation: TranslationReestimationConfig = Field(default_factory=TranslationReestimationConfig)
+    translation_averaging: TranslationAveragingConfig = Field(default_factory=TranslationAveragingConfig)
+    diffusion_refinement: DiffusionRefinementConfig = Field(default_factory=DiffusionRefinementConfig)
+
+    @field_validator("skip", "stages")
+    @classmethod
+    def _known_stages(cls, v: list[str]) -> list[str]:
+        bad = [s for s in v if s not in STAGE_NAMES]
+        if bad:
+            raise ValueError(f"unknown stage(s) {bad}; known: {list(STAGE_NAMES)}")
+        return v
+
+    # ------------------------------------------------------------------ YAML
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+
+    def save(self, path: str | Path) -> None:
+        from engine.fileio import atomic_write_text
+
+        atomic_write_text(path, self.to_yaml())
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], path: str | Path | None = None) -> PipelineConfig:
+        try:
+            return cls.model_validate(data)
+        except ValidationError as exc:
+            msgs = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
+            raise ConfigError(msgs, path) from None
+
+    @classmethod
+    def load(cls, path: str | Path) -> PipelineConfig:
+        path = Path(path)
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except OSError as exc:
+            raise ConfigError(f"cannot read: {exc}", path) from None
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"not valid YAML: {exc}", path) from None
+        if not isinstance(data, dict):
+            raise ConfigError("top level must be a mapping", path)
+        return cls.from_dict(data, path)
+
+    def section(self, stage: str) -> _Section:
+        return getattr(self, stage)

@@ -1,0 +1,157 @@
+"""Per-scan preparation for registration: downsampled working copies, normals, FPFH features and the
+visibility model. Full-resolution points are not kept here (they stay with the source file for export).
+
+A scan is a *range image from its origin* when its points, seen from the origin of its own frame, form a
+single layer (few points hidden behind others). That holds for terrestrial laser setups, RGB-D frames and
+fused RGB-D fragments, whose local frame is the sensor frame, and not for scans already transformed into a
+shared frame (e.g. object scans whose origin lies inside the object). Only range-image scans get the
+free-space check in verification, and their normals are oriented towards the sensor.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from engine.config import ClassicalMatcherConfig
+from engine.resolution import Resolution, voxel_downsample
+from engine.scan import Scan
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class DepthMap:
+    """Spherical min-range map of a scan around its origin (its visible surface)."""
+
+    resolution: float  # radians per bin
+    width: int
+    ranges: np.ndarray  # (H*W,) min range per bin, inf where empty
+
+    def bins(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        r = np.linalg.norm(p, axis=1)
+        az = np.arctan2(p[:, 0], p[:, 2])
+        el = np.arcsin(np.clip(p[:, 1] / np.maximum(r, 1e-12), -1.0, 1.0))
+        ia = np.floor((az + np.pi) / self.resolution).astype(np.int64)
+        ie = np.floor((el + np.pi / 2) / self.resolution).astype(np.int64)
+        ia = np.clip(ia, 0, self.width - 1)
+        h = len(self.ranges) // self.width
+        ie = np.clip(ie, 0, h - 1)
+        return ie * self.width + ia, r
+
+    @classmethod
+    def build(cls, points: np.ndarray, resolution: float) -> DepthMap:
+        w = int(np.ceil(2 * np.pi / resolution)) + 1
+        h = int(np.ceil(np.pi / resolution)) + 1
+        dm = cls(resolution, w, np.full(w * h, np.inf))
+        idx, r = dm.bins(points)
+        np.minimum.at(dm.ranges, idx, r)
+        return dm
+
+    def layering(self, points: np.ndarray, margin: float) -> float:
+        """Fraction of points lying more than ``margin`` behind the first surface of their bin."""
+        idx, r = self.bins(points)
+        return float(np.mean(r > self.ranges[idx] + margin)) if len(points) else 0.0
+
+
+@dataclass
+class WorkingScan:
+    """What registration works on for one scan."""
+
+    name: str
+    num_points: int  # full resolution
+    coarse: np.ndarray  # (n, 3) at the registration voxel
+    coarse_normals: np.ndarray
+    features: np.ndarray  # (n, 33) FPFH
+    fine: np.ndarray  # (m, 3) at the fine voxel
+    fine_normals: np.ndarray
+    range_image: bool
+    layering: float
+    depth_map: DepthMap | None
+    prior: np.ndarray | None = None
+    _trees: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    def tree(self, which: str) -> cKDTree:
+        """KD-tree over ``coarse``, ``fine`` or ``features`` (built on first use, not pickled)."""
+        t = self._trees.get(which)
+        if t is None:
+            t = cKDTree(getattr(self, which))
+            self._trees[which] = t
+        return t
+
+    def __getstate__(self) -> dict[str, Any]:
+        d = dict(self.__dict__)
+        d["_trees"] = {}
+        return d
+
+
+def _normals(points: np.ndarray, radius: float, max_nn: int = 30) -> Any:
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
+    return pc
+
+
+def _orient(pc: Any, range_image: bool, centre: np.ndarray) -> np.ndarray:
+    n = np.asarray(pc.normals).copy()
+    p = np.asarray(pc.points)
+    if range_image:
+        flip = ((-p) * n).sum(axis=1) < 0  # towards the sensor at the origin
+    else:
+        flip = ((p - centre) * n).sum(axis=1) < 0  # away from the centroid (object scans)
+    n[flip] *= -1.0
+    return n
+
+
+def prepare_scan(
+    scan: Scan, resolution: Resolution, config: ClassicalMatcherConfig, *, max_layering: float = 0.3,
+    with_features: bool = True,
+) -> WorkingScan:
+    """Downsample, estimate normals and FPFH features, and build the visibility model of one scan."""
+    import open3d as o3d
+
+    v, fv = resolution.voxel, resolution.fine_voxel
+    pts = scan.points
+    (fine,) = voxel_downsample(pts, fv)
+    (coarse,) = voxel_downsample(fine, v)
+    # visibility model: angular bins half a voxel wide at the median range
+    rng_med = float(np.median(np.linalg.norm(fine, axis=1))) if len(fine) else 1.0
+    ang = float(np.clip(0.5 * v / max(rng_med, 1e-12), np.radians(0.05), np.radians(3.0)))
+    dm = DepthMap.build(fine, ang)
+    lay = dm.layering(fine, margin=2.0 * v)
+    range_image = lay <= max_layering
+    centre = coarse.mean(axis=0)
+    pc_c = _normals(coarse, config.normal_radius_factor * v)
+    n_c = _orient(pc_c, range_image, centre)
+    pc_c.normals = o3d.utility.Vector3dVector(n_c)
+    pc_f = _normals(fine, config.normal_radius_factor * fv)
+    n_f = _orient(pc_f, range_image, centre)
+    if with_features:
+        feat = o3d.pipelines.registration.compute_fpfh_feature(
+            pc_c, o3d.geometry.KDTreeSearchParamHybrid(radius=config.feature_radius_factor * v, max_nn=100)
+        )
+        features = np.asarray(feat.data).T.astype(np.float32).copy()
+    else:
+        features = np.zeros((len(coarse), 33), np.float32)
+    log.debug(
+        "prepared %s: %d -> %d coarse / %d fine points, layering %.3f (%s)",
+        scan.name, scan.num_points, len(coarse), len(fine), lay, "range image" if range_image else "no viewpoint",
+    )
+    return WorkingScan(
+        name=scan.name,
+        num_points=scan.num_points,
+        coarse=coarse,
+        coarse_normals=n_c,
+        features=features,
+        fine=fine,
+        fine_normals=n_f,
+        range_image=range_image,
+        layering=lay,
+        depth_map=dm if range_image else None,
+        prior=scan.world_from_scan_prior,
+    )
