@@ -856,7 +856,10 @@ def test_read_folder_keeps_good_files_and_lists_errors(tmp_path: Path, cloud: di
     write_e57(tmp_path / "e.e57", [(pts, None), (pts[:10], None)])
     (tmp_path / "bad.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\n")
     (tmp_path / "bad.pcd").write_bytes(b"garbage")
-    (tmp_path / "bad.csv").write_bytes(b"a,b\n1,2\n")
+    (tmp_path / "bad.csv").write_bytes(b"x,y,z\n1,2,3\n1,2,oops\n")
+    (tmp_path / "notes.txt").write_text("Scanned on site B, station order 1-4.\n")
+    eye = "1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n"
+    (tmp_path / "poses.txt").write_text(f"s1.ply\n{eye}s2.ply\n{eye}")
     (tmp_path / "bad.las").write_bytes(b"LASF" + bytes(10))
     (tmp_path / "bad.e57").write_bytes(b"ASTM-E57" + bytes(100))
     (tmp_path / "nan.xyz").write_text("nan nan nan\n")
@@ -873,7 +876,8 @@ def test_read_folder_keeps_good_files_and_lists_errors(tmp_path: Path, cloud: di
         "nan.xyz",
     ]
     assert all(isinstance(e, ScanReadError) and e.reason for e in res.errors)
-    assert [p.name for p in res.skipped] == ["notes.obj"]
+    # text files that hold no point list (notes, pose tables) are skipped, not reported as broken scans
+    assert [p.name for p in res.skipped] == ["notes.obj", "notes.txt", "poses.txt"]
     for s in res.scans:
         assert s.metadata["format"] and "dropped_invalid_points" in s.metadata
 

@@ -95,6 +95,40 @@ def _is_ignorable(path: Path) -> bool:
     )
 
 
+# generic text extensions that also hold non-scan files (.xyz/.pts are always treated as scans)
+_TEXT_EXTENSIONS = {".txt", ".csv"}
+
+
+def looks_like_point_text(path: Path, probe_bytes: int = 65536) -> bool:
+    """Whether a text file's first lines (after an optional header) are rows of the same count, at least
+    three, of numbers: a point list.
+
+    Lets a scan folder hold READMEs, licences, pose tables and logs next to ``.txt``/``.csv`` scans
+    without reporting them as unreadable scans.
+    """
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(probe_bytes)
+    except OSError:
+        return True  # let the reader report the real error
+    if b"\x00" in head[:4096]:
+        return True  # binary content under a text extension: the reader will say what is wrong
+    lines = [ln.strip() for ln in head.decode("utf-8", "replace").splitlines()[:60]]
+    lines = [ln for ln in lines if ln and not ln.startswith(("#", "//", "%"))]
+    if len(lines) > 1 and len(head) == probe_bytes:
+        lines = lines[:-1]  # the last line may be cut by the probe
+    rows = []
+    for ln in lines[:40]:
+        toks = ln.replace(",", " ").replace(";", " ").split()
+        try:
+            rows.append(len([float(t) for t in toks]))
+        except ValueError:
+            rows.append(-1)
+    if rows and rows[0] == -1:
+        rows = rows[1:]  # a header line with column names
+    return bool(rows) and all(n >= 3 for n in rows) and len(set(rows)) == 1
+
+
 def list_scan_files(folder: str | Path, recursive: bool = False) -> tuple[list[Path], list[Path]]:
     """Files in ``folder`` with a registered reader, and the other (unsupported) files, both sorted."""
     _ensure_builtin_readers()
@@ -104,7 +138,11 @@ def list_scan_files(folder: str | Path, recursive: bool = False) -> tuple[list[P
     for p in sorted(it):
         if not p.is_file() or _is_ignorable(p):
             continue
-        (supported if p.suffix.lower() in _READERS else unsupported).append(p)
+        ext = p.suffix.lower()
+        if ext in _READERS and (ext not in _TEXT_EXTENSIONS or looks_like_point_text(p)):
+            supported.append(p)
+        else:
+            unsupported.append(p)
     return supported, unsupported
 
 
@@ -121,7 +159,10 @@ def read_folder(folder: str | Path, recursive: bool = False, strict: bool = Fals
     supported, unsupported = list_scan_files(folder, recursive)
     result = FolderReadResult(folder=folder, skipped=unsupported)
     for p in unsupported:
-        log.warning("skipping %s: no reader for %r files", p, p.suffix or p.name)
+        if p.suffix.lower() in _TEXT_EXTENSIONS:
+            log.info("skipping %s: a text file that holds no point list", p)
+        else:
+            log.warning("skipping %s: no reader for %r files", p, p.suffix or p.name)
     for p in supported:
         rel = p.relative_to(folder).as_posix()
         try:
