@@ -856,7 +856,7 @@ def test_read_folder_keeps_good_files_and_lists_errors(tmp_path: Path, cloud: di
     write_e57(tmp_path / "e.e57", [(pts, None), (pts[:10], None)])
     (tmp_path / "bad.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\n")
     (tmp_path / "bad.pcd").write_bytes(b"garbage")
-    (tmp_path / "bad.csv").write_bytes(b"x,y,z\n1,2,3\n1,2,oops\n")
+    (tmp_path / "bad.csv").write_text("x,y,z\n" + "1,2,3\n" * 20 + "1,2,oops\n" + "1,2,3\n" * 20)
     (tmp_path / "notes.txt").write_text("Scanned on site B, station order 1-4.\n")
     eye = "1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n"
     (tmp_path / "poses.txt").write_text(f"s1.ply\n{eye}s2.ply\n{eye}")

@@ -126,7 +126,9 @@ def looks_like_point_text(path: Path, probe_bytes: int = 65536) -> bool:
             rows.append(-1)
     if rows and rows[0] == -1:
         rows = rows[1:]  # a header line with column names
-    return bool(rows) and all(n >= 3 for n in rows) and len(set(rows)) == 1
+    numeric = [n for n in rows if n >= 3]
+    # a few bad lines make a corrupt scan (the reader reports them); many make a different kind of file
+    return bool(numeric) and len(set(numeric)) == 1 and len(numeric) >= 0.9 * len(rows)
 
 
 def list_scan_files(folder: str | Path, recursive: bool = False) -> tuple[list[Path], list[Path]]:
