@@ -60,7 +60,13 @@ class VerificationConfig(_Section):
     max_free_space_violation: float = Field(
         0.15, ge=0, le=1, description="max fraction of overlapping points seen through the other scan's surface"
     )
-    min_inliers: int = Field(30, ge=3, description="min feature correspondences consistent with the transform")
+    min_inliers: int = Field(
+        30, ge=3, description="min feature matches explained by the transform (weaker direction)"
+    )
+    free_space: Literal["auto", "on", "off"] = Field(
+        "auto",
+        description="use the free-space check; auto = only if the cycle-consistent edges confirm the data fit it",
+    )
     max_layering: float = Field(
         0.3, ge=0, le=1, description="visibility checks need scans that are range images from their origin"
     )
@@ -78,6 +84,9 @@ class ClassicalMatcherConfig(_Section):
     hypotheses: int = Field(8, ge=1, description="distinct RANSAC hypotheses verified per pair")
     icp_distance_factor: float = Field(2.0, gt=0, description="coarse ICP max correspondence distance / voxel")
     icp_fine_distance_factor: float = Field(1.0, gt=0, description="fine ICP distance / voxel (on the fine cloud)")
+    icp_final_distance_factor: float = Field(
+        0.5, gt=0, description="last, robust (Tukey) ICP pass distance / voxel (on the fine cloud)"
+    )
     icp_iterations: int = Field(40, ge=1)
     max_correspondences: int = Field(4000, ge=10, description="correspondences stored per edge")
 
@@ -99,7 +108,11 @@ class RotationAveragingConfig(_Section):
     l1_iterations: int = Field(20, ge=0)
     irls_iterations: int = Field(40, ge=0)
     kernel: Literal["cauchy", "geman_mcclure", "huber"] = "cauchy"
-    kernel_scale_deg: float = Field(5.0, gt=0, description="robust kernel scale on the rotation residual")
+    kernel_scale_deg: float = Field(5.0, gt=0, description="robust kernel scale on the rotation residual (max)")
+    adaptive_scale: bool = Field(
+        True, description="shrink the scale to 3 robust sigmas of the residuals (not below min_kernel_scale_deg)"
+    )
+    min_kernel_scale_deg: float = Field(0.3, gt=0)
     tolerance: float = Field(1e-9, gt=0)
 
 

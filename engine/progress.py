@@ -64,7 +64,7 @@ class _Base:
         self.done += n
 
     def message(self, text: str) -> None:
-        log.info("%s: %s", self.task or "progress", text)
+        log.debug("%s: %s", self.task or "progress", text)
 
     def finish(self) -> None:
         pass

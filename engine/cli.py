@@ -1,0 +1,252 @@
+"""``wednesday`` command line: align a scan folder, evaluate poses against ground truth, print the config.
+
+Heavy libraries are imported inside the commands, so ``wednesday --help`` is instant.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from engine import __version__
+
+app = typer.Typer(
+    name="wednesday",
+    help="Multiway point cloud registration: align a folder of overlapping scans into one frame.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+log = logging.getLogger("engine.cli")
+
+
+def _library_status() -> str:
+    parts = []
+    for mod in ("open3d", "torch", "gtsam"):
+        try:
+            from importlib.metadata import PackageNotFoundError, version
+
+            m = __import__(mod)
+            ver = getattr(m, "__version__", "")
+            if not ver:
+                try:
+                    ver = version(mod)
+                except PackageNotFoundError:
+                    ver = "?"
+            parts.append(f"{mod} {ver}: ok")
+        except Exception as exc:  # report, never crash, on a broken native library
+            parts.append(f"{mod}: not loadable ({type(exc).__name__}: {exc})")
+    return ", ".join(parts)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"wednesday {__version__} ({_library_status()})")
+        raise typer.Exit()
+
+
+@app.callback()
+def main_callback(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Show versions and exit.")
+    ] = False,
+) -> None:
+    """Wednesday: multiway point cloud mosaicking."""
+
+
+def _setup_logging(verbose: bool, log_file: Path | None = None) -> None:
+    root = logging.getLogger()
+    root.setLevel(logging.DEBUG)
+    for h in list(root.handlers):
+        root.removeHandler(h)
+    try:
+        from rich.logging import RichHandler
+
+        console: logging.Handler = RichHandler(show_path=False, show_time=False, markup=False)
+    except ImportError:  # pragma: no cover
+        console = logging.StreamHandler(sys.stderr)
+    console.setLevel(logging.DEBUG if verbose else logging.INFO)
+    root.addHandler(console)
+    if log_file is not None:
+        log_file.parent.mkdir(parents=True, exist_ok=True)
+        fh = logging.FileHandler(log_file, mode="a")
+        fh.setLevel(logging.DEBUG)
+        fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        root.addHandler(fh)
+    for noisy in ("matplotlib", "PIL", "numba"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+
+
+def _fail(exc: Exception, code: int = 1) -> None:
+    from engine.errors import WednesdayError
+
+    typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+    hint = getattr(exc, "hint", "") if isinstance(exc, WednesdayError) else ""
+    if hint:
+        typer.secho(f"hint: {hint}", fg=typer.colors.YELLOW, err=True)
+    raise typer.Exit(code)
+
+
+def _load_config(config: Path | None):  # type: ignore[no-untyped-def]
+    from engine.config import PipelineConfig
+
+    return PipelineConfig.load(config) if config is not None else PipelineConfig()
+
+
+@app.command()
+def align(
+    scan_folder: Annotated[Path, typer.Argument(help="Folder of scans (PLY, PCD, XYZ/TXT/CSV/PTS, LAS/LAZ, E57).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Results folder (created).")],
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="YAML config (see dump-config).")] = None,
+    skip: Annotated[list[str] | None, typer.Option("--skip", help="Stage to skip (repeatable).")] = None,
+    pairwise: Annotated[str | None, typer.Option("--pairwise", help="Pairwise matcher: classical or odin.")] = None,
+    workers: Annotated[int | None, typer.Option("--workers", help="Worker processes (0 = all cores).")] = None,
+    reference: Annotated[str | None, typer.Option("--reference", help="Scan that fixes the frame.")] = None,
+    largest_component: Annotated[
+        bool, typer.Option("--largest-component", help="Continue with the largest connected group of scans.")
+    ] = False,
+    recursive: Annotated[bool, typer.Option("--recursive", help="Also read scans in sub-folders.")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
+) -> None:
+    """Register all scans of SCAN_FOLDER into one frame; write poses.json, graph.json, config.yaml."""
+    _setup_logging(verbose, out / "wednesday.log")
+    from engine.errors import Cancelled, WednesdayError
+    from engine.io import read_folder
+    from engine.outputs import write_results
+    from engine.pipeline import Pipeline
+    from engine.progress import TqdmProgress
+
+    try:
+        cfg = _load_config(config)
+        updates: dict = {}
+        if skip:
+            updates["skip"] = sorted(set(cfg.skip) | set(skip))
+        if reference is not None:
+            updates["reference_scan"] = reference
+        if largest_component:
+            updates["disconnected"] = "largest_component"
+        if updates:
+            cfg = cfg.from_dict({**cfg.model_dump(), **updates})
+        if pairwise is not None or workers is not None:
+            pw = cfg.pairwise.model_dump()
+            if pairwise is not None:
+                pw["matcher"] = pairwise
+            if workers is not None:
+                pw["workers"] = workers
+            cfg = cfg.from_dict({**cfg.model_dump(), "pairwise": pw})
+        folder = read_folder(scan_folder, recursive=recursive)
+        for p in folder.skipped:
+            log.info("not a scan (skipped): %s", p)
+        for err in folder.errors:
+            typer.secho(f"warning: {err} -- continuing without it", fg=typer.colors.YELLOW, err=True)
+        if len(folder.scans) < 2:
+            raise WednesdayError(f"{scan_folder}: need at least two readable scans, found {len(folder.scans)}")
+        log.info("read %d scans from %s", len(folder.scans), scan_folder)
+        pipe = Pipeline(folder.scans, cfg, work_dir=out)
+    except WednesdayError as exc:
+        _fail(exc)
+        return
+    progress = TqdmProgress(disable=quiet)
+    code = 0
+    try:
+        pipe.run(progress)
+    except KeyboardInterrupt:
+        progress.finish()
+        typer.secho("cancelled: results of the finished stages are kept", fg=typer.colors.YELLOW, err=True)
+        code = 130
+    except Cancelled:
+        code = 130
+    except WednesdayError as exc:
+        progress.finish()
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        if getattr(exc, "hint", ""):
+            typer.secho(f"hint: {exc.hint}", fg=typer.colors.YELLOW, err=True)
+        code = 1
+    finally:
+        progress.finish()
+    paths = write_results(pipe, out)
+    for s in pipe.stages:
+        res = pipe.results.get(s)
+        secs = f"{res.seconds:8.2f} s" if res is not None else " " * 10
+        log.info("  %-26s %-8s %s", s, pipe.status[s].value, secs)
+    typer.echo(f"poses: {paths['poses']}")
+    typer.echo(f"graph: {paths['graph']}")
+    typer.echo(f"config: {paths['config']}")
+    raise typer.Exit(code)
+
+
+@app.command("eval")
+def eval_cmd(
+    poses: Annotated[Path, typer.Argument(help="poses.json written by `wednesday align`.")],
+    gt: Annotated[Path, typer.Option("--gt", help="Ground truth (gt_world_from_scan.json layout).")],
+    scans: Annotated[
+        Path | None, typer.Option("--scans", help="Scan folder: scene size from the scans under the GT poses.")
+    ] = None,
+    scene_size: Annotated[float | None, typer.Option("--scene-size", help="Scene size for relative thresholds.")] = None,
+    rot: Annotated[list[float] | None, typer.Option("--rot", help="Rotation threshold(s), degrees.")] = None,
+    trans: Annotated[
+        list[str] | None, typer.Option("--trans", help="Translation threshold(s): absolute, or '2%' of scene size.")
+    ] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Where to write eval.json (default: next to POSES).")] = None,
+) -> None:
+    """Relative-pose errors over all scan pairs and registration recall."""
+    _setup_logging(False)
+    import json
+
+    from engine.errors import WednesdayError
+    from engine.evaluation import evaluate, load_poses, scene_size_of
+    from engine.fileio import atomic_write_json
+    from engine.geometry import transform_points
+
+    try:
+        est, units = load_poses(poses)
+        ref, _ = load_poses(gt)
+        size = scene_size
+        if size is None and scans is not None:
+            from engine.io import read_folder
+
+            folder = read_folder(scans)
+            pts = [transform_points(ref[s.name], s.points) for s in folder.scans if s.name in ref]
+            size = scene_size_of(pts) if pts else None
+        if size is None:
+            summary = poses.parent / "summary.json"
+            if summary.is_file():
+                size = json.loads(summary.read_text()).get("scene_size")
+                if size:
+                    log.info("scene size %.4g from %s (the estimate); pass --scans for the GT one", size, summary)
+        report = evaluate(est, ref, rot or [5.0], trans, size, units)
+    except WednesdayError as exc:
+        _fail(exc)
+        return
+    for line in report.lines():
+        typer.echo(line)
+    dest = out or poses.parent / "eval.json"
+    atomic_write_json(dest, report.to_dict())
+    typer.echo(f"written: {dest}")
+
+
+@app.command("dump-config")
+def dump_config(
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="Print this config merged with defaults.")] = None,
+) -> None:
+    """Print the default (or the given, completed) pipeline configuration as YAML."""
+    from engine.errors import WednesdayError
+
+    try:
+        typer.echo(_load_config(config).to_yaml(), nl=False)
+    except WednesdayError as exc:
+        _fail(exc)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,115 @@
+"""A small executor interface for independent tasks (pair registrations), so a distributed engine can
+replace the local process pool later.
+
+``map_unordered(fn, items, progress)`` yields ``(item, result)`` as tasks finish; ``fn`` must be a
+module-level function (picklable). Cancellation (``progress.check()`` raising ``Cancelled``) stops
+submitting, cancels what has not started, and re-raises; results already yielded stay with the caller.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import os
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from typing import Any, Protocol, TypeVar
+
+from engine.progress import NullProgress, Progress
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+class Executor(Protocol):
+    def map_unordered(
+        self, fn: Callable[[T], R], items: Iterable[T], progress: Progress | None = None
+    ) -> Iterator[tuple[T, R]]: ...
+
+
+class SerialExecutor:
+    """Runs tasks one by one in this process (tests, debugging, one-core machines)."""
+
+    def map_unordered(
+        self, fn: Callable[[T], R], items: Iterable[T], progress: Progress | None = None
+    ) -> Iterator[tuple[T, R]]:
+        progress = progress or NullProgress()
+        for it in items:
+            progress.check()
+            yield it, fn(it)
+
+
+def _worker_init(env: dict[str, str], initializer: Callable[..., Any] | None, initargs: tuple) -> None:
+    os.environ.update(env)
+    if initializer is not None:
+        initializer(*initargs)
+
+
+class ProcessExecutor:
+    """A pool of worker processes (spawned, so it is safe from threaded hosts such as the GUI).
+
+    Each worker runs single-threaded native code (``OMP_NUM_THREADS=1``): with one process per core this
+    is fastest, and it makes floating-point reductions, hence results, independent of scheduling.
+    """
+
+    def __init__(
+        self,
+        workers: int = 0,
+        initializer: Callable[..., Any] | None = None,
+        initargs: tuple = (),
+        max_pending: int | None = None,
+    ):
+        self.workers = workers or (os.cpu_count() or 1)
+        self.initializer = initializer
+        self.initargs = initargs
+        self.max_pending = max_pending or 4 * self.workers
+
+    def map_unordered(
+        self, fn: Callable[[T], R], items: Iterable[T], progress: Progress | None = None
+    ) -> Iterator[tuple[T, R]]:
+        progress = progress or NullProgress()
+        env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        pool = ProcessPoolExecutor(
+            max_workers=self.workers,
+            mp_context=mp.get_context("spawn"),
+            initializer=_worker_init,
+            initargs=(env, self.initializer, self.initargs),
+        )
+        it = iter(items)
+        pending: dict[Future[R], T] = {}
+        clean = False
+        try:
+            exhausted = False
+            while True:
+                while not exhausted and len(pending) < self.max_pending:
+                    progress.check()
+                    try:
+                        item = next(it)
+                    except StopIteration:
+                        exhausted = True
+                        break
+                    pending[pool.submit(fn, item)] = item
+                if not pending:
+                    break
+                done, _ = wait(list(pending), timeout=0.2, return_when=FIRST_COMPLETED)
+                progress.check()
+                for f in done:
+                    item = pending.pop(f)
+                    yield item, f.result()
+            clean = True
+        finally:
+            for f in pending:
+                f.cancel()
+            pool.shutdown(wait=clean, cancel_futures=True)
+
+
+def make_executor(workers: int, initializer: Callable[..., Any] | None = None, initargs: tuple = ()) -> Executor:
+    """Serial for one worker, else a process pool (``workers=0``: one per CPU core)."""
+    n = workers or (os.cpu_count() or 1)
+    if n <= 1:
+        if initializer is not None:
+            initializer(*initargs)
+        return SerialExecutor()
+    return ProcessExecutor(n, initializer, initargs)

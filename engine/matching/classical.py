@@ -1,0 +1,306 @@
+"""Classical pairwise matcher: FPFH features, robust global registration, point-to-plane ICP, verification.
+
+Global registration draws its hypotheses from the feature correspondences with second-order spatial
+compatibility (SC^2; Chen et al., CVPR 2022) instead of random sampling: two correspondences are compatible
+when they preserve their distance; the SC^2 score of a pair is the number of correspondences compatible
+with both. Seeds with the highest SC^2 support each give a hypothesis from their most compatible
+neighbours (weighted Kabsch). It is deterministic, which RANSAC is not.
+
+Indoors, the hypothesis with the most feature inliers is often a confident mistake (a wall on a wall).
+So the best few *distinct* hypotheses are each refined by point-to-plane ICP and scored by
+:mod:`engine.verification` (overlap and free-space consistency), and the best-scoring one is kept; the
+others are reported as alternatives.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.distance import cdist
+
+from engine.config import ClassicalMatcherConfig, VerificationConfig
+from engine.geometry import invert, pose_errors, transform_points
+from engine.matching.result import PairResult
+from engine.preprocess import WorkingScan
+from engine.resolution import Resolution
+from engine.verification import Verdict, verify
+
+log = logging.getLogger(__name__)
+
+METHOD = "classical-fpfh-sc2-icp"
+
+
+def kabsch(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted least-squares rigid fit ``R A + t ~ B``, batched over leading axes (``(..., k, 3)``)."""
+    if w is None:
+        w = np.ones(A.shape[:-1])
+    w = w / np.maximum(w.sum(axis=-1, keepdims=True), 1e-300)
+    ca = (w[..., None] * A).sum(axis=-2)
+    cb = (w[..., None] * B).sum(axis=-2)
+    H = np.einsum("...ki,...kj->...ij", (A - ca[..., None, :]) * w[..., None], B - cb[..., None, :])
+    U, _, Vt = np.linalg.svd(H)
+    V = np.swapaxes(Vt, -1, -2)
+    Ut = np.swapaxes(U, -1, -2)
+    d = np.sign(np.linalg.det(V @ Ut))
+    d = np.where(d == 0, 1.0, d)
+    D = np.ones(U.shape[:-2] + (3,))
+    D[..., 2] = d
+    R = V @ (D[..., :, None] * Ut)
+    t = cb - np.einsum("...ij,...j->...i", R, ca)
+    return R, t
+
+
+@dataclass
+class FeatureMatches:
+    """Nearest neighbours in FPFH space, both ways, over all points of the two working copies."""
+
+    source_to_target: np.ndarray  # (n_source,) index of each source point's feature NN in the target
+    target_to_source: np.ndarray  # (n_target,)
+    ranked_source: np.ndarray  # candidate correspondences for hypothesis generation, best first
+    ranked_target: np.ndarray
+
+    def support(self, source: WorkingScan, target: WorkingScan, T: np.ndarray, radius: float) -> int:
+        """How many feature matches ``T`` explains, in the weaker direction: the number of points whose
+        feature nearest neighbour lies within ``radius`` of them after the transform. Planar regions have
+        near-identical features everywhere, so a wall-on-wall mistake explains few matches."""
+        ps = transform_points(T, source.coarse)
+        a = int((np.linalg.norm(ps - target.coarse[self.source_to_target], axis=1) < radius).sum())
+        pt = transform_points(invert(T), target.coarse)
+        b = int((np.linalg.norm(pt - source.coarse[self.target_to_source], axis=1) < radius).sum())
+        return min(a, b)
+
+
+def feature_matches(source: WorkingScan, target: WorkingScan, k_max: int) -> FeatureMatches:
+    """Feature nearest neighbours both ways; candidates ranked mutual first, then by Lowe's ratio
+    (distinctive matches first: planar regions have near-identical FPFH everywhere)."""
+    d_st, i_st = target.tree("features").query(source.features, k=2)
+    _, i_ts = source.tree("features").query(target.features, k=1)
+    src = np.arange(len(source.features))
+    mutual = i_ts[i_st[:, 0]] == src
+    ratio = d_st[:, 0] / np.maximum(d_st[:, 1], 1e-12)
+    order = np.lexsort((ratio, ~mutual))[:k_max]
+    return FeatureMatches(i_st[:, 0], i_ts, src[order], i_st[order, 0])
+
+
+def sc2_hypotheses(
+    S: np.ndarray, T: np.ndarray, thr: float, n_seeds: int = 100, k: int = 30, inlier_thr: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Hypotheses ``(h, 4, 4)`` (target_from_source) and their inlier counts, from correspondences S->T."""
+    inlier_thr = inlier_thr or thr
+    n = len(S)
+    if n < 3:
+        return np.zeros((0, 4, 4)), np.zeros(0, np.int64)
+    C = (np.abs(cdist(S, S) - cdist(T, T)) < thr).astype(np.float32)
+    np.fill_diagonal(C, 0.0)
+    SC2 = C * (C @ C)
+    score = SC2.sum(axis=1)
+    seeds = np.argsort(-score, kind="stable")[: min(n_seeds, n)]
+    k = min(k, n - 1)
+    nb = np.argsort(-SC2[seeds], axis=1, kind="stable")[:, :k]
+    nb = np.concatenate([seeds[:, None], nb], axis=1)
+    w = np.concatenate([np.ones((len(seeds), 1)), SC2[seeds[:, None], nb[:, 1:]]], axis=1)
+    w = np.maximum(w, 1e-6)
+    R, t = kabsch(S[nb], T[nb], w)
+    # refine each hypothesis once on its inliers among all correspondences
+    res = np.linalg.norm(np.einsum("hij,kj->hki", R, S) + t[:, None, :] - T[None], axis=2)
+    inl = res < inlier_thr
+    ok = inl.sum(axis=1) >= 3
+    if ok.any():
+        wi = inl[ok].astype(np.float64) + 1e-9
+        R2, t2 = kabsch(np.broadcast_to(S, (int(ok.sum()),) + S.shape), np.broadcast_to(T, (int(ok.sum()),) + T.shape), wi)
+        R[ok], t[ok] = R2, t2
+        res = np.linalg.norm(np.einsum("hij,kj->hki", R, S) + t[:, None, :] - T[None], axis=2)
+    counts = (res < inlier_thr).sum(axis=1)
+    Hs = np.tile(np.eye(4), (len(R), 1, 1))
+    Hs[:, :3, :3] = R
+    Hs[:, :3, 3] = t
+    return Hs, counts
+
+
+def _distinct(Hs: np.ndarray, counts: np.ndarray, limit: int, rot_deg: float, trans: float) -> list[int]:
+    keep: list[int] = []
+    for h in np.argsort(-counts, kind="stable"):
+        if counts[h] < 3:
+            break
+        if all(
+            (lambda e: e[0] > rot_deg or e[1] > trans)(pose_errors(Hs[h], Hs[j])) for j in keep
+        ):
+            keep.append(int(h))
+            if len(keep) >= limit:
+                break
+    return keep
+
+
+def _icp(source_pts: np.ndarray, target_pts: np.ndarray, target_normals: np.ndarray, init: np.ndarray,
+         max_dist: float, iterations: int, robust: bool = False) -> np.ndarray:
+    """Point-to-plane ICP (open3d); ``robust`` adds a Tukey kernel at half the distance threshold."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    s = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source_pts))
+    t = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target_pts))
+    t.normals = o3d.utility.Vector3dVector(target_normals)
+    est = (
+        reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=0.5 * max_dist))
+        if robust
+        else reg.TransformationEstimationPointToPlane()
+    )
+    r = reg.registration_icp(
+        s, t, max_dist, init, est,
+        reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations),
+    )
+    return np.asarray(r.transformation).copy()
+
+
+def edge_correspondences(
+    source: WorkingScan, target: WorkingScan, T: np.ndarray, max_dist: float, limit: int, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest-neighbour point pairs on the fine clouds under ``T`` (source frame, target frame)."""
+    ps = transform_points(T, source.fine)
+    d, j = target.tree("fine").query(ps, distance_upper_bound=max_dist)
+    ok = np.nonzero(d < max_dist)[0]
+    if len(ok) > limit:
+        ok = np.sort(np.random.default_rng(seed).choice(ok, size=limit, replace=False))
+    return source.fine[ok].copy(), target.fine[j[ok]].copy()
+
+
+@dataclass
+class _Candidate:
+    T: np.ndarray
+    verdict: Verdict
+    support: int
+    level: str
+
+    def score(self, use_visibility: bool) -> float:
+        return self.verdict.score if use_visibility else self.verdict.overlap
+
+
+def _decide(c: _Candidate, verification: VerificationConfig, use_visibility: bool) -> tuple[bool, str]:
+    vd = c.verdict
+    if vd.overlap < verification.min_overlap:
+        return False, f"overlap {vd.overlap:.3f} < {verification.min_overlap}"
+    if use_visibility and vd.violation is not None and vd.violation > verification.max_free_space_violation:
+        return False, f"free-space violation {vd.violation:.3f} > {verification.max_free_space_violation}"
+    if c.support < verification.min_inliers:
+        return False, f"feature support {c.support} < {verification.min_inliers}"
+    if c.score(use_visibility) < verification.min_score:
+        return False, f"score {c.score(use_visibility):.3f} < {verification.min_score}"
+    return True, "verified"
+
+
+def register_pair(
+    source: WorkingScan,
+    target: WorkingScan,
+    resolution: Resolution,
+    config: ClassicalMatcherConfig,
+    verification: VerificationConfig,
+    seed: int = 0,
+) -> PairResult:
+    """Register ``source`` into ``target``; returns the verified best hypothesis as a PairResult.
+
+    Two choices are kept: the best hypothesis scored *with* the free-space check (the result) and, if it
+    differs, the best scored by overlap alone (``alternatives[0]`` with ``"selection": "overlap"``), so the
+    pairwise stage can fall back when the free-space model does not fit the data.
+    """
+    t0 = time.perf_counter()
+    v, fv = resolution.voxel, resolution.fine_voxel
+    if len(source.coarse) < 10 or len(target.coarse) < 10:
+        return PairResult(
+            source.name, target.name, METHOD, np.eye(4), False,
+            f"too few points to register ({len(source.coarse)} / {len(target.coarse)} at voxel {v:.4g})",
+            seconds=time.perf_counter() - t0,
+        )
+    fm = feature_matches(source, target, config.max_correspondences // 4)
+    S, T = source.coarse[fm.ranked_source], target.coarse[fm.ranked_target]
+    radius = config.ransac_distance_factor * v
+    Hs, counts = sc2_hypotheses(S, T, thr=2.0 * v, inlier_thr=radius)
+    cand = _distinct(Hs, counts, config.hypotheses, rot_deg=10.0, trans=3.0 * v)
+    coarse: list[_Candidate] = []
+    for h in cand:
+        Tc = _icp(source.coarse, target.coarse, target.coarse_normals, Hs[h],
+                  config.icp_distance_factor * v, max(5, config.icp_iterations // 3))
+        vd = verify(source, target, Tc, v, fv, verification, level="coarse")
+        coarse.append(_Candidate(Tc, vd, fm.support(source, target, Tc, radius), "coarse"))
+    base_metrics = {"feature_correspondences": len(S), "hypotheses": len(cand)}
+    if not coarse:
+        return PairResult(
+            source.name, target.name, METHOD, np.eye(4), False, "no consistent feature correspondences",
+            metrics=base_metrics, seconds=time.perf_counter() - t0,
+        )
+    best_ov = max(coarse, key=lambda c: c.verdict.overlap)
+    if best_ov.verdict.overlap < 0.5 * verification.min_overlap:
+        # not even the lenient coarse overlap is there: no fine stage
+        return PairResult(
+            source.name, target.name, METHOD, best_ov.T, False,
+            f"coarse overlap {best_ov.verdict.overlap:.3f} too low",
+            metrics={**best_ov.verdict.as_metrics(), **base_metrics, "feature_support": best_ov.support},
+            seconds=time.perf_counter() - t0,
+        )
+    # fine ICP + fine verification: the best two with the free-space check and the best by overlap alone
+    by_vis = sorted(range(len(coarse)), key=lambda i: -coarse[i].score(True))[:2]
+    by_ov = sorted(range(len(coarse)), key=lambda i: -coarse[i].score(False))[:1]
+    finals: dict[int, _Candidate] = {}
+    for i in dict.fromkeys(by_vis + by_ov):
+        Tf = _icp(source.fine, target.fine, target.fine_normals, coarse[i].T,
+                  config.icp_fine_distance_factor * v, config.icp_iterations)
+        Tf = _icp(source.fine, target.fine, target.fine_normals, Tf,
+                  config.icp_final_distance_factor * v, config.icp_iterations, robust=True)
+        vd = verify(source, target, Tf, v, fv, verification, level="fine")
+        finals[i] = _Candidate(Tf, vd, fm.support(source, target, Tf, radius), "fine")
+    primary = max(finals.values(), key=lambda c: (c.score(True), c.support))
+    fallback = max(finals.values(), key=lambda c: (c.score(False), c.support))
+    accepted, reason = _decide(primary, verification, use_visibility=True)
+    src_pts, tgt_pts = edge_correspondences(source, target, primary.T, 2.0 * fv, config.max_correspondences, seed)
+    metrics = {
+        **primary.verdict.as_metrics(),
+        **base_metrics,
+        "feature_support": primary.support,
+        "inlier_count": len(src_pts),
+        "inlier_threshold": 2.0 * fv,
+    }
+    alternatives = []
+    if fallback is not primary:
+        ok_b, reason_b = _decide(fallback, verification, use_visibility=False)
+        alternatives.append(
+            {"selection": "overlap", "target_from_source": fallback.T.tolist(), **fallback.verdict.as_metrics(),
+             "feature_support": fallback.support, "accepted": ok_b, "reason": reason_b}
+        )
+    else:
+        ok_b, reason_b = _decide(primary, verification, use_visibility=False)
+        metrics["accepted_without_free_space"] = ok_b
+        metrics["reason_without_free_space"] = reason_b
+    for c in list(finals.values()) + [c for i, c in enumerate(coarse) if i not in finals]:
+        if c is primary or c is fallback:
+            continue
+        alternatives.append(
+            {"selection": "other", "level": c.level, "target_from_source": c.T.tolist(),
+             **c.verdict.as_metrics(), "feature_support": c.support}
+        )
+    return PairResult(
+        source=source.name,
+        target=target.name,
+        method=METHOD,
+        target_from_source=primary.T,
+        accepted=accepted,
+        reason=reason,
+        source_points=src_pts,
+        target_points=tgt_pts,
+        metrics=metrics,
+        alternatives=alternatives,
+        seconds=time.perf_counter() - t0,
+    )
+
+
+def reverse(result: PairResult) -> PairResult:
+    """The same result seen from the other scan."""
+    return PairResult(
+        result.target, result.source, result.method, invert(result.target_from_source), result.accepted,
+        result.reason, result.target_points, result.source_points, dict(result.metrics),
+        result.alternatives, result.seconds,
+    )
+
+
+__all__ = ["METHOD", "register_pair", "kabsch", "sc2_hypotheses", "feature_matches"]

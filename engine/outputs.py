@@ -1,0 +1,141 @@
+"""Result files of an alignment, all written atomically into ``OUT_DIR``.
+
+* ``poses.json``: ``{"convention", "units", "scans": [{"name", "world_from_scan"}]}``, one entry per scan,
+  names as in the scan folder (comparable with ground truth files);
+* ``graph.json``: every candidate pair with its transform, state, method, metrics and per-stage residuals;
+* ``config.yaml``: the configuration actually used;
+* ``stages/<stage>.json``: each stage's status, wall time and summary numbers;
+* ``summary.json``: the whole run at a glance (scene size, resolution, stage table, left-out scans).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from engine import __version__
+from engine.fileio import atomic_write_json
+from engine.graph import Edge, PoseGraph
+
+POSE_CONVENTION = "p_world = world_from_scan @ [x, y, z, 1]^T (4x4, row-major; maps scan coordinates into the world)"
+EDGE_CONVENTION = "p_target = target_from_source @ [x, y, z, 1]^T (4x4, row-major)"
+
+
+def _clean(v: Any) -> Any:
+    """JSON-safe values (numpy scalars, NaN/inf as null)."""
+    if isinstance(v, dict):
+        return {str(k): _clean(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_clean(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _clean(v.tolist())
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def poses_document(graph: PoseGraph, units: str = "m") -> dict[str, Any]:
+    return {
+        "convention": POSE_CONVENTION,
+        "units": units,
+        "scans": [{"name": n, "world_from_scan": node.world_from_scan.tolist()} for n, node in graph.nodes.items()],
+    }
+
+
+def edge_document(e: Edge) -> dict[str, Any]:
+    state = "enabled" if e.enabled else ("rejected" if not e.accepted else "disabled")
+    return _clean(
+        {
+            "source": e.source,
+            "target": e.target,
+            "target_from_source": e.target_from_source.tolist(),
+            "enabled": e.enabled,
+            "accepted": e.accepted,
+            "state": state,
+            "reason": e.reason,
+            "method": e.method,
+            "weight": e.weight,
+            "correspondences": e.num_correspondences,
+            "metrics": e.metrics,
+            "residuals": e.residuals,
+        }
+    )
+
+
+def graph_document(graph: PoseGraph) -> dict[str, Any]:
+    return {
+        "convention": EDGE_CONVENTION,
+        "scans": [
+            {"name": n, "included": node.included, "num_points": node.num_points} for n, node in graph.nodes.items()
+        ],
+        "edges": [edge_document(e) for e in graph.edges],
+    }
+
+
+def write_results(pipeline: Any, out_dir: str | Path) -> dict[str, Path]:
+    """Write every result file of a pipeline into ``out_dir``; returns their paths by kind."""
+    from engine.stages.base import StageStatus
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    units = next(iter(pipeline.info.values())).units if pipeline.info else "m"
+    paths = {
+        "poses": out / "poses.json",
+        "graph": out / "graph.json",
+        "config": out / "config.yaml",
+        "summary": out / "summary.json",
+    }
+    atomic_write_json(paths["poses"], poses_document(pipeline.graph, units))
+    atomic_write_json(paths["graph"], graph_document(pipeline.graph))
+    pipeline.config.save(paths["config"])
+    stage_rows = []
+    (out / "stages").mkdir(exist_ok=True)
+    for s in pipeline.stages:
+        res = pipeline.results.get(s)
+        row = {
+            "stage": s,
+            "status": pipeline.status[s].value,
+            "seconds": res.seconds if res is not None else None,
+            "summary": res.summary if res is not None else {},
+            "error": str(pipeline.errors[s]) if s in pipeline.errors else None,
+        }
+        stage_rows.append(row)
+        if res is not None or s in pipeline.errors or pipeline.status[s] == StageStatus.SKIPPED:
+            atomic_write_json(out / "stages" / f"{s}.json", _clean(row))
+    summary = {
+        "engine_version": __version__,
+        "scans": len(pipeline.info),
+        "units": units,
+        "resolution": pipeline.resolution.to_dict() if pipeline.resolution else None,
+        "scene_size": scene_size(pipeline),
+        "final_stage": pipeline.final_stage(),
+        "left_out_scans": pipeline.left_out,
+        "edges": {
+            "candidates": len(pipeline.graph.edges),
+            "accepted": sum(e.accepted for e in pipeline.graph.edges),
+            "enabled": sum(e.enabled for e in pipeline.graph.edges),
+        },
+        "stages": stage_rows,
+    }
+    atomic_write_json(paths["summary"], _clean(summary))
+    return paths
+
+
+def scene_size(pipeline: Any) -> float | None:
+    """Diagonal of the aligned scans' robust bounding box (working copies under the current poses)."""
+    from engine.evaluation import scene_size_of
+    from engine.geometry import transform_points
+
+    if not pipeline.working:
+        return None
+    pts = [
+        transform_points(pipeline.graph.pose(n), ws.coarse)
+        for n, ws in pipeline.working.items()
+        if pipeline.graph.nodes[n].included
+    ]
+    return scene_size_of(pts) if pts else None

@@ -1,0 +1,424 @@
+"""The stage runner: ordered stages with status, config and result; the pipeline reads like a list.
+
+    1. pairwise                 register candidate pairs -> edges (accepted / rejected)
+    2. spanning_tree            initial poses from a maximum-weight spanning tree
+    3. rotation_averaging       L1 + IRLS rotation averaging -> global rotations, edge weights
+    4. translation_reestimation max-consensus edge translations with the rotations fixed
+    5. translation_averaging    robust (truncated soft-L1) LM over positions -> global poses
+    6. diffusion_refinement     learned pose-graph refinement guided by the edge loss
+
+A skipped stage passes its input through. Changing an edge (enable/disable) or a stage's config marks the
+stages after it stale; running again recomputes only what is stale (pairwise results are also cached on
+disk per pair). Every stage records its wall time, summary numbers and the edges' residuals against the
+poses it produced.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from engine.cache import save_working_scan, scan_fingerprint
+from engine.config import STAGE_NAMES, PipelineConfig
+from engine.errors import Cancelled, ConfigError, StageError, WednesdayError
+from engine.geometry import make_transform
+from engine.graph import PoseGraph
+from engine.pairs import select_pairs
+from engine.preprocess import WorkingScan, prepare_scan
+from engine.progress import NullProgress, Progress
+from engine.resolution import Resolution, choose_resolution
+from engine.scan import Scan
+from engine.stages.base import GlobalState, StageResult, StageStatus, reference_name
+
+log = logging.getLogger(__name__)
+
+Listener = Callable[[str, dict[str, Any]], None]
+
+
+@dataclass
+class ScanInfo:
+    """What the pipeline keeps of a scan once its working copy exists."""
+
+    name: str
+    source_path: Path
+    index_in_file: int
+    num_points: int
+    fingerprint: str
+    prior: np.ndarray | None
+    units: str = "m"
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+
+class Pipeline:
+    """Holds the scans, the pose graph and the state of every stage of one alignment."""
+
+    def __init__(
+        self,
+        scans: list[Scan],
+        config: PipelineConfig | None = None,
+        work_dir: str | Path | None = None,
+        keep_scans: bool = True,
+    ):
+        if not scans:
+            raise WednesdayError("no scans to align")
+        names = [s.name for s in scans]
+        if len(set(names)) != len(names):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise WednesdayError(f"duplicate scan names: {dup}")
+        self.config = config or PipelineConfig()
+        self.scans: dict[str, Scan] = {s.name: s for s in scans} if keep_scans else {}
+        self.info: dict[str, ScanInfo] = {}
+        for s in scans:
+            s.check_finite()
+            self.info[s.name] = ScanInfo(
+                s.name, s.source_path, s.index_in_file, s.num_points, scan_fingerprint(s),
+                s.world_from_scan_prior, str(s.metadata.get("units", "m")), dict(s.metadata),
+            )
+        self._pending_scans: list[Scan] | None = list(scans)
+        self.work_dir = Path(work_dir) if work_dir is not None else Path(tempfile.mkdtemp(prefix="wednesday-"))
+        self.graph = PoseGraph(names, disconnected=self.config.disconnected)
+        for s in scans:
+            if s.world_from_scan_prior is not None:
+                self.graph.nodes[s.name].world_from_scan = s.world_from_scan_prior.copy()
+            self.graph.nodes[s.name].num_points = s.num_points
+        self.working: dict[str, WorkingScan] = {}
+        self.resolution: Resolution | None = None
+        self.gstate = GlobalState()
+        self.status: dict[str, StageStatus] = {n: StageStatus.PENDING for n in STAGE_NAMES}
+        self.results: dict[str, StageResult] = {}
+        self.errors: dict[str, WednesdayError] = {}
+        self.left_out: list[str] = []
+        self._listeners: list[Listener] = []
+        self._apply_skips()
+
+    # ------------------------------------------------------------------ events
+    def subscribe(self, fn: Listener) -> None:
+        self._listeners.append(fn)
+
+    def _emit(self, event: str, **info: Any) -> None:
+        for fn in list(self._listeners):
+            fn(event, info)
+
+    def _set_status(self, stage: str, status: StageStatus) -> None:
+        self.status[stage] = status
+        self._emit("stage_status", stage=stage, status=status)
+
+    def _apply_skips(self) -> None:
+        for s in STAGE_NAMES:
+            if s not in self.config.stages:
+                continue
+            if s in self.config.skip:
+                self.status[s] = StageStatus.SKIPPED
+            elif self.status[s] == StageStatus.SKIPPED:
+                self.status[s] = StageStatus.PENDING
+
+    @property
+    def stages(self) -> list[str]:
+        return [s for s in STAGE_NAMES if s in self.config.stages]
+
+    # --------------------------------------------------------------- changes
+    def set_config(self, config: PipelineConfig) -> None:
+        """Replace the config; stages whose section (or an earlier one) changed become stale."""
+        old = self.config
+        self.config = config
+        self.graph.disconnected = config.disconnected
+        first: str | None = None
+        global_changed = (old.seed, old.reference_scan, old.disconnected) != (
+            config.seed, config.reference_scan, config.disconnected,
+        ) or old.resolution != config.resolution
+        for s in self.stages:
+            if global_changed or getattr(old, s) != getattr(config, s):
+                first = s
+                break
+        if old.resolution != config.resolution:
+            self.working, self.resolution = {}, None
+        self._apply_skips()
+        if first is not None:
+            self.mark_stale(first)
+
+    def mark_stale(self, first: str) -> None:
+        """Mark ``first`` and every later stage that had run as stale."""
+        hit = False
+        for s in self.stages:
+            hit = hit or s == first
+            if hit and self.status[s] in (StageStatus.DONE, StageStatus.FAILED):
+                self._set_status(s, StageStatus.STALE)
+
+    def set_edge_enabled(self, source: str, target: str, enabled: bool) -> list[str]:
+        """Enable/disable an edge (connectivity rechecked); the global stages become stale."""
+        left = self.graph.set_enabled(source, target, enabled)
+        self.left_out = left
+        self.mark_stale("spanning_tree")
+        self._emit("edges", keys=[(source, target)])
+        return left
+
+    def set_stage_skipped(self, stage: str, skipped: bool) -> None:
+        skip = [s for s in self.config.skip if s != stage] + ([stage] if skipped else [])
+        self.set_config(self.config.model_copy(update={"skip": skip}))
+        self.mark_stale(stage)
+        self._set_status(stage, StageStatus.SKIPPED if skipped else StageStatus.STALE)
+
+    # -------------------------------------------------------------- preparing
+    def prepare(self, progress: Progress | None = None) -> None:
+        """Choose the working resolution and prepare every scan (idempotent)."""
+        if self.resolution is not None and len(self.working) == len(self.info):
+            return
+        progress = progress or NullProgress()
+        scans = self._pending_scans or list(self.scans.values())
+        if not scans:
+            raise WednesdayError("scan data was released before preparation; reload the scans")
+        self.resolution = choose_resolution([s.points for s in scans], self.config.resolution, self.config.seed)
+        progress.start("preparing scans", len(scans))
+        scan_dir = self.work_dir / "scans"
+        scan_dir.mkdir(parents=True, exist_ok=True)
+        index = {n: i for i, n in enumerate(self.info)}
+        for s in scans:
+            progress.check()
+            ws = prepare_scan(
+                s, self.resolution, self.config.pairwise.classical,
+                max_layering=self.config.pairwise.verification.max_layering,
+            )
+            self.working[s.name] = ws
+            save_working_scan(ws, scan_dir / f"{index[s.name]}.npz")
+            progress.advance()
+        progress.finish()
+        self._pending_scans = None
+
+    # ---------------------------------------------------------------- running
+    def run(
+        self,
+        progress: Progress | None = None,
+        only: list[str] | None = None,
+        from_stage: str | None = None,
+        force: bool = False,
+    ) -> None:
+        """Run the stages in order: all that are pending or stale (``force``: all), or those in ``only``,
+        or everything from ``from_stage``. A skipped stage passes its input through."""
+        progress = progress or NullProgress()
+        started = from_stage is None
+        for stage in self.stages:
+            started = started or stage == from_stage
+            if not started or (only is not None and stage not in only):
+                continue
+            if stage in self.config.skip:
+                self._set_status(stage, StageStatus.SKIPPED)
+                continue
+            if not force and only is None and from_stage is None and self.status[stage] == StageStatus.DONE:
+                continue
+            self.run_stage(stage, progress)
+
+    def run_stage(self, stage: str, progress: Progress | None = None) -> StageResult:
+        progress = progress or NullProgress()
+        if stage not in STAGE_NAMES:
+            raise ConfigError(f"unknown stage {stage!r}")
+        # 1. pairwise registration
+        # 2. spanning tree
+        # 3. rotation averaging
+        # 4. translation re-estimation
+        # 5. translation averaging
+        # 6. diffusion refinement
+        runner = getattr(self, f"_run_{stage}")
+        self._set_status(stage, StageStatus.RUNNING)
+        self.errors.pop(stage, None)
+        t0 = time.perf_counter()
+        try:
+            result = runner(progress)
+        except Cancelled:
+            self._set_status(stage, StageStatus.STALE if stage in self.results else StageStatus.PENDING)
+            raise
+        except WednesdayError as exc:
+            self.errors[stage] = exc
+            self._set_status(stage, StageStatus.FAILED)
+            raise
+        except Exception as exc:
+            log.exception("stage %s failed", stage)
+            err = StageError(stage, f"{type(exc).__name__}: {exc}")
+            self.errors[stage] = err
+            self._set_status(stage, StageStatus.FAILED)
+            raise err from exc
+        result.seconds = result.seconds or (time.perf_counter() - t0)
+        self.results[stage] = result
+        self._set_status(stage, StageStatus.DONE)
+        # later stages that already ran are now out of date
+        later = self.stages[self.stages.index(stage) + 1 :]
+        for s in later:
+            if self.status[s] in (StageStatus.DONE, StageStatus.FAILED):
+                self._set_status(s, StageStatus.STALE)
+        return result
+
+    # ------------------------------------------------------------ the stages
+    def _reference(self) -> str:
+        return reference_name(self.graph, self.config.reference_scan)
+
+    def _reference_pose(self, ref: str) -> np.ndarray:
+        prior = self.info[ref].prior
+        return prior.copy() if prior is not None else np.eye(4)
+
+    def _run_pairwise(self, progress: Progress) -> StageResult:
+        from engine.stages import pairwise
+
+        self.prepare(progress)
+        assert self.resolution is not None
+        ordered = [self.working[n] for n in self.info]
+        pairs, desc = select_pairs(ordered, self.config.pairwise.candidates)
+        log.info("candidate pairs: %s", desc)
+        inputs = pairwise.PairwiseInputs(
+            scans=self.working,
+            pairs=pairs,
+            resolution=self.resolution,
+            fingerprints={n: i.fingerprint for n, i in self.info.items()},
+            seed=self.config.seed,
+            cache_dir=self.work_dir / "cache" / "pairwise",
+            scan_dir=self.work_dir / "scans",
+            pair_description=desc,
+        )
+        result = pairwise.run(inputs, self.config.pairwise, progress)
+        # keep the user's edge decisions across re-runs
+        previous = {e.key: e.enabled for e in self.graph.edges if e.accepted}
+        user_off = {k for k, en in previous.items() if not en}
+        graph = PoseGraph(self.info, disconnected=self.config.disconnected)
+        for n, node in self.graph.nodes.items():
+            graph.nodes[n].world_from_scan = node.world_from_scan
+            graph.nodes[n].num_points = node.num_points
+        for r in result.results:
+            e = r.to_edge()
+            if e.key in user_off:
+                e.enabled = False
+            graph.add_edge(e)
+        graph._listeners = self.graph._listeners
+        self.graph = graph
+        self.gstate = GlobalState()
+        self._emit("graph", graph=graph)
+        return result
+
+    def _check_connected(self) -> None:
+        self.left_out = self.graph.check_connectivity(context="after pairwise registration")
+
+    def _run_spanning_tree(self, progress: Progress) -> StageResult:
+        from engine.stages import spanning_tree as st
+
+        self._check_connected()
+        ref = self._reference()
+        assert self.resolution is not None or not self.graph.enabled_edges()
+        v = self.resolution.voxel if self.resolution else 1.0
+        edges = [
+            st.TreeEdge(e.source, e.target, e.target_from_source, self._edge_base_weight(e))
+            for e in self.graph.enabled_edges()
+        ]
+        inputs = st.TreeInputs(
+            names=self.graph.included_names(), edges=edges, reference=ref,
+            reference_pose=self._reference_pose(ref),
+            cycle_rotation_deg=5.0, cycle_translation=3.0 * v,
+        )
+        result = st.run(inputs, self.config.spanning_tree, progress)
+        for key, (c, b) in result.cycles.items():
+            e = self.graph.edge(*key)
+            e.metrics["consistent_triangles"] = c
+            e.metrics["inconsistent_triangles"] = b
+        self.graph.set_poses(result.poses)
+        self.gstate = GlobalState()
+        self.graph.record_residuals("spanning_tree")
+        return result
+
+    def _edge_base_weight(self, e: Any) -> float:
+        w = self.config.spanning_tree.weight
+        if w == "inliers":
+            return float(e.metrics.get("inlier_count", e.num_correspondences))
+        if w == "overlap":
+            return float(e.metrics.get("overlap", 0.0))
+        return float(e.metrics.get("score", e.metrics.get("overlap", 0.0))) + 1e-6
+
+    def _run_rotation_averaging(self, progress: Progress) -> StageResult:
+        from engine.stages import rotation_averaging as ra
+
+        self._check_connected()
+        ref = self._reference()
+        edges = self.graph.enabled_edges()
+        inputs = ra.RotationInputs(
+            names=self.graph.included_names(),
+            edges=[(e.source, e.target, e.target_from_source[:3, :3]) for e in edges],
+            initial=self.graph.poses(),
+            reference=ref,
+            prior_weights=[float(np.clip(e.metrics.get("overlap", 1.0), 0.05, 1.0)) for e in edges],
+        )
+        result = ra.run(inputs, self.config.rotation_averaging, progress)
+        for e in edges:
+            e.weight = result.weights[e.key]
+        poses = {n: make_transform(R, self.graph.pose(n)[:3, 3]) for n, R in result.rotations.items()}
+        self.graph.set_poses(poses)
+        self.gstate = GlobalState(rotations=dict(result.rotations))
+        self.graph.record_residuals("rotation_averaging")
+        return result
+
+    def _rotations(self) -> dict[str, np.ndarray]:
+        if self.gstate.rotations is not None:
+            return self.gstate.rotations
+        return {n: self.graph.pose(n)[:3, :3] for n in self.graph.included_names()}
+
+    def _run_translation_reestimation(self, progress: Progress) -> StageResult:
+        from engine.stages import translation_reestimation as tr
+
+        self._check_connected()
+        assert self.resolution is not None
+        edges = self.graph.enabled_edges()
+        inputs = tr.TranslationInputs(
+            edges=[(e.source, e.target, e.source_points, e.target_points) for e in edges],
+            rotations=self._rotations(),
+            eps=self.config.translation_reestimation.epsilon_factor * self.resolution.voxel,
+        )
+        result = tr.run(inputs, self.config.translation_reestimation, progress)
+        self.gstate.edge_translations = dict(result.displacements)
+        self.gstate.edge_translation_inliers = dict(result.inliers)
+        for e in edges:
+            if e.key in result.inliers:
+                e.metrics["reestimated_inliers"] = result.inliers[e.key]
+        return result
+
+    def _run_translation_averaging(self, progress: Progress) -> StageResult:
+        from engine.stages import translation_averaging as ta
+
+        self._check_connected()
+        ref = self._reference()
+        v = self.resolution.voxel if self.resolution else 1.0
+        R = self._rotations()
+        edges = self.graph.enabled_edges()
+        obs = []
+        for e in edges:
+            d = self.gstate.edge_translations.get(e.key)
+            if d is None:  # no re-estimation: the edge's own translation, rotated into the world
+                d = R[e.target] @ e.target_from_source[:3, 3]
+            obs.append((e.source, e.target, d))
+        names = self.graph.included_names()
+        inputs = ta.PositionInputs(
+            names=names, edges=obs,
+            initial={n: self.graph.pose(n)[:3, 3] for n in names},
+            reference=ref,
+            scale=self.config.translation_averaging.loss_scale_factor * v,
+            truncation=self.config.translation_averaging.truncation_factor * v,
+            prior_weights=[max(e.weight, 1e-3) for e in edges],
+        )
+        result = ta.run(inputs, self.config.translation_averaging, progress)
+        poses = {n: make_transform(R[n], result.positions[n]) for n in names}
+        self.graph.set_poses(poses)
+        self.graph.record_residuals("translation_averaging")
+        return result
+
+    def _run_diffusion_refinement(self, progress: Progress) -> StageResult:
+        from engine.stages import diffusion_refinement as dr
+
+        return dr.run_in_pipeline(self, progress)
+
+    # ---------------------------------------------------------------- results
+    def poses(self) -> dict[str, np.ndarray]:
+        return self.graph.poses()
+
+    def final_stage(self) -> str | None:
+        done = [s for s in self.stages if self.status[s] == StageStatus.DONE]
+        return done[-1] if done else None

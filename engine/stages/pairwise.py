@@ -1,0 +1,255 @@
+"""Stage 1: pairwise registration of the candidate pairs.
+
+Each pair is registered by the selected matcher in a worker process; results are cached per pair under the
+results folder (keyed by both scans' contents and every relevant config value), so a re-run only
+registers new or changed pairs. Pairs judged not overlapping are returned too, marked rejected with the
+reason, so every candidate appears in ``graph.json``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from engine.cache import PairCache, config_key, load_working_scan
+from engine.config import PairwiseConfig
+from engine.errors import ConfigError
+from engine.executor import make_executor
+from engine.matching.result import PairResult
+from engine.preprocess import WorkingScan
+from engine.progress import NullProgress, Progress
+from engine.resolution import Resolution
+from engine.stages.base import StageResult, timed
+
+log = logging.getLogger(__name__)
+
+NAME = "pairwise"
+
+
+@dataclass
+class PairwiseInputs:
+    scans: dict[str, WorkingScan]
+    pairs: list[tuple[str, str]]  # (source, target)
+    resolution: Resolution
+    fingerprints: dict[str, str]
+    seed: int = 0
+    cache_dir: Path | None = None
+    #: folder holding the prepared scans as ``<index>.npz`` for worker processes (None: pass in memory)
+    scan_dir: Path | None = None
+    pair_description: str = ""
+
+
+@dataclass
+class PairwiseResult(StageResult):
+    results: list[PairResult] = field(default_factory=list)
+    from_cache: int = 0
+
+
+# --------------------------------------------------------------------------- worker side
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(
+    scans: dict[str, WorkingScan] | None,
+    scan_files: dict[str, str] | None,
+    resolution: Resolution,
+    config: PairwiseConfig,
+    seed: int,
+) -> None:
+    import open3d as o3d
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    _WORKER.clear()
+    _WORKER.update(
+        scans=scans, files=scan_files, resolution=resolution, config=config, seed=seed, lru=OrderedDict()
+    )
+
+
+def _get_scan(name: str) -> WorkingScan:
+    if _WORKER["scans"] is not None:
+        return _WORKER["scans"][name]
+    lru: OrderedDict[str, WorkingScan] = _WORKER["lru"]
+    ws = lru.get(name)
+    if ws is None:
+        ws = load_working_scan(_WORKER["files"][name])
+        lru[name] = ws
+        while len(lru) > 48:
+            lru.popitem(last=False)
+    else:
+        lru.move_to_end(name)
+    return ws
+
+
+def _pair_seed(seed: int, source: str, target: str) -> int:
+    import zlib
+
+    return (seed * 1_000_003 + zlib.crc32(f"{source}\0{target}".encode())) % (2**31)
+
+
+def _register_task(pair: tuple[str, str]) -> PairResult:
+    source, target = pair
+    cfg: PairwiseConfig = _WORKER["config"]
+    src, tgt = _get_scan(source), _get_scan(target)
+    seed = _pair_seed(_WORKER["seed"], source, target)
+    if cfg.matcher == "classical":
+        from engine.matching.classical import register_pair
+
+        return register_pair(src, tgt, _WORKER["resolution"], cfg.classical, cfg.verification, seed)
+    from engine.matching.odin_matcher import register_pair as odin_register
+
+    return odin_register(src, tgt, _WORKER["resolution"], cfg, seed)
+
+
+# --------------------------------------------------------------------------- free-space decision
+def _overlap_only_choice(r: PairResult) -> tuple[np.ndarray, dict[str, Any], bool, str]:
+    """The result as it would be without the free-space check: transform, metrics, accepted, reason."""
+    for alt in r.alternatives:
+        if alt.get("selection") == "overlap":
+            return np.asarray(alt["target_from_source"]), alt, bool(alt["accepted"]), str(alt["reason"])
+    acc = r.metrics.get("accepted_without_free_space", r.accepted)
+    return r.target_from_source, r.metrics, bool(acc), str(r.metrics.get("reason_without_free_space", r.reason))
+
+
+def decide_free_space(results: list[PairResult], config: PairwiseConfig, voxel: float) -> tuple[bool, str]:
+    """Whether the free-space check fits this data set.
+
+    The check assumes each scan's origin is its sensor position. That holds for laser stations and RGB-D
+    data and fails for scans stored in some other frame (e.g. object scans whose origin is inside the
+    object), where it would reject true edges. Evidence that does not depend on the check decides:
+    the edges accepted without it that have large overlap and close a consistent triangle are almost
+    surely true; if their median violation is low, the model fits.
+    """
+    from engine.stages.spanning_tree import TreeEdge, triangle_consistency
+
+    mode = config.verification.free_space
+    if mode != "auto":
+        return mode == "on", f"{mode} (config)"
+    edges, viol = [], {}
+    for r in results:
+        T, m, acc, _ = _overlap_only_choice(r)
+        if acc and float(m.get("overlap", 0.0)) >= 0.3:
+            edges.append(TreeEdge(r.source, r.target, T, 1.0))
+            viol[(r.source, r.target)] = m.get("free_space_violation")
+    cyc = triangle_consistency(edges, 5.0, 3.0 * voxel)
+    vals = [viol[k] for k, (c, _) in cyc.items() if c > 0 and viol.get(k) is not None]
+    if not any(v is not None for v in viol.values()) and not vals:
+        return False, "off (no scan is a range image from its origin)"
+    if len(vals) < 3:
+        return True, f"on (only {len(vals)} cycle-consistent edges to test it; scans look like range images)"
+    med = float(np.median(vals))
+    limit = 0.5 * config.verification.max_free_space_violation
+    if med <= limit:
+        return True, f"on (median violation {med:.3f} of {len(vals)} cycle-consistent edges <= {limit:.3f})"
+    return False, (
+        f"off (median violation {med:.3f} of {len(vals)} cycle-consistent edges > {limit:.3f}: "
+        "scan origins are not sensor positions)"
+    )
+
+
+def without_free_space(
+    r: PairResult, scans: dict[str, WorkingScan], resolution: Resolution, config: PairwiseConfig, seed: int
+) -> PairResult:
+    """The pair result re-decided without the free-space check (transform and correspondences too)."""
+    from engine.matching.classical import edge_correspondences
+
+    T, m, acc, reason = _overlap_only_choice(r)
+    out = PairResult(
+        r.source, r.target, r.method, T, acc, reason, r.source_points, r.target_points,
+        {**r.metrics, **{k: v for k, v in m.items() if k not in ("target_from_source", "selection")}},
+        r.alternatives, r.seconds,
+    )
+    if T is not r.target_from_source and r.source in scans and r.target in scans:
+        fv = resolution.fine_voxel
+        out.source_points, out.target_points = edge_correspondences(
+            scans[r.source], scans[r.target], T, 2.0 * fv, config.classical.max_correspondences, seed
+        )
+        out.metrics["inlier_count"] = len(out.source_points)
+    out.metrics["free_space_check"] = False
+    return out
+
+
+# --------------------------------------------------------------------------- stage
+def pair_key(inputs: PairwiseInputs, config: PairwiseConfig, source: str, target: str) -> str:
+    matcher_cfg = config.classical.model_dump() if config.matcher == "classical" else {}
+    return config_key(
+        source=inputs.fingerprints[source],
+        target=inputs.fingerprints[target],
+        matcher=config.matcher,
+        matcher_config=matcher_cfg,
+        verification=config.verification.model_dump(),
+        resolution=inputs.resolution.to_dict(),
+        seed=inputs.seed,
+    )
+
+
+def run(inputs: PairwiseInputs, config: PairwiseConfig, progress: Progress | None = None) -> PairwiseResult:
+    """Register every candidate pair (cached ones are read back)."""
+    progress = progress or NullProgress()
+    if config.matcher == "odin":
+        try:
+            import engine.matching.odin_matcher  # noqa: F401
+        except ImportError as exc:
+            raise ConfigError(f"matcher 'odin' is not available: {exc}") from None
+    cache = PairCache(inputs.cache_dir if config.cache else None)
+    out: dict[tuple[str, str], PairResult] = {}
+    keys = {p: pair_key(inputs, config, *p) for p in inputs.pairs}
+    with timed() as t:
+        progress.start(NAME, len(inputs.pairs))
+        todo = []
+        for p in inputs.pairs:
+            hit = cache.get(keys[p])
+            if hit is not None:
+                out[p] = hit
+                progress.advance()
+            else:
+                todo.append(p)
+        from_cache = len(out)
+        if todo:
+            if inputs.scan_dir is not None:
+                files = {n: str(inputs.scan_dir / f"{i}.npz") for i, n in enumerate(inputs.scans)}
+                initargs: tuple = (None, files, inputs.resolution, config, inputs.seed)
+            else:
+                initargs = (inputs.scans, None, inputs.resolution, config, inputs.seed)
+            workers = 1 if len(todo) < 4 else config.workers
+            executor = make_executor(workers, _init_worker, initargs)
+            n_acc = 0
+            for p, res in executor.map_unordered(_register_task, todo, progress):
+                out[p] = res
+                cache.put(keys[p], res)  # kept even if the run is cancelled later
+                n_acc += res.accepted
+                progress.advance()
+                progress.message(f"{n_acc} accepted")
+        progress.finish()
+        results = [out[p] for p in inputs.pairs]
+        use_fs, fs_reason = decide_free_space(results, config, inputs.resolution.voxel)
+        log.info("free-space check: %s", fs_reason)
+        if not use_fs:
+            results = [
+                without_free_space(r, inputs.scans, inputs.resolution, config, _pair_seed(inputs.seed, *p))
+                for r, p in zip(results, inputs.pairs, strict=True)
+            ]
+        else:
+            for r in results:
+                r.metrics["free_space_check"] = True
+    res = PairwiseResult(stage=NAME, seconds=t["seconds"], results=results, from_cache=from_cache)
+    times = [r.seconds for r in results if r.seconds]
+    res.summary = {
+        "candidate_pairs": len(results),
+        "candidates": inputs.pair_description,
+        "accepted": sum(r.accepted for r in results),
+        "rejected": sum(not r.accepted for r in results),
+        "from_cache": from_cache,
+        "mean_seconds_per_pair": float(sum(times) / len(times)) if times else 0.0,
+        "matcher": config.matcher,
+        "free_space_check": fs_reason,
+    }
+    log.info(
+        "pairwise: %d pairs (%d from cache), %d accepted (%.1f s)",
+        len(results), from_cache, res.summary["accepted"], res.seconds,
+    )
+    return res

@@ -1,0 +1,177 @@
+"""Stage 5: global positions from the edges' world-frame displacements and the global rotations.
+
+Each enabled edge ``s -> t`` gives a displacement ``d_e ~ t_s - t_t`` between the two scan origins in the
+world frame: the re-estimated one from translation re-estimation, or, when that stage is skipped,
+``R_t @ t_ts`` from the edge's own transform with the global rotation ``R_t``. Positions minimise
+
+    F(t) = sum_e  w_e * rho(||t_s - t_t - d_e||)
+
+with the truncated soft-L1 loss ``rho(r) = min(2 s^2 (sqrt(1 + r^2/s^2) - 1), rho(tau))``, by
+Levenberg-Marquardt. The solver is our own sparse LM rather than ``scipy.optimize.least_squares`` or gtsam:
+the residuals are linear in the positions with one scalar robust weight per edge, so the normal equations
+are a weighted graph Laplacian shared by the x, y and z coordinates -- one sparse LU factorisation per
+iteration solves all three, which keeps 10,000 edges well under a second. scipy's ``lm`` method has no robust
+losses or sparse Jacobians, its ``trf`` method cannot truncate a loss, and gtsam has no soft-L1 kernel
+except through slow Python callbacks.
+
+The problem without truncation is convex, so it is solved first from the spanning-tree positions (its
+optimum does not depend on the start); the truncated loss then refines from there, so edges whose residual
+stays beyond ``tau`` stop pulling. The reference scan's position is fixed (gauge).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from engine.config import TranslationAveragingConfig
+from engine.graph import EdgeKey
+from engine.progress import NullProgress, Progress
+from engine.stages.base import StageResult, timed
+
+log = logging.getLogger(__name__)
+
+NAME = "translation_averaging"
+
+
+@dataclass
+class PositionInputs:
+    names: list[str]
+    #: edges as (source, target, d = t_source - t_target in the world frame)
+    edges: list[tuple[str, str, np.ndarray]]
+    initial: dict[str, np.ndarray]  # (3,) positions
+    reference: str
+    scale: float  # soft-L1 scale s (scan units)
+    truncation: float  # tau
+    prior_weights: list[float] | None = None
+
+
+@dataclass
+class PositionResult(StageResult):
+    positions: dict[str, np.ndarray] = field(default_factory=dict)
+    residuals: dict[EdgeKey, float] = field(default_factory=dict)
+    truncated: list[EdgeKey] = field(default_factory=list)
+    iterations: int = 0
+
+
+def soft_l1(r: np.ndarray, s: float) -> np.ndarray:
+    return 2.0 * s * s * (np.sqrt(1.0 + (r / s) ** 2) - 1.0)
+
+
+def _cost(r: np.ndarray, w: np.ndarray, s: float, tau: float | None) -> float:
+    rho = soft_l1(r, s)
+    if tau is not None:
+        rho = np.minimum(rho, soft_l1(np.asarray(tau), s))
+    return float((w * rho).sum())
+
+
+class _LM:
+    def __init__(self, inputs: PositionInputs):
+        self.idx = {n: i for i, n in enumerate(inputs.names)}
+        self.n = len(inputs.names)
+        self.ref = self.idx[inputs.reference]
+        self.src = np.array([self.idx[s] for s, _, _ in inputs.edges], dtype=np.int64)
+        self.dst = np.array([self.idx[t] for _, t, _ in inputs.edges], dtype=np.int64)
+        self.d = np.array([d for _, _, d in inputs.edges], dtype=np.float64).reshape(-1, 3)
+        m = len(inputs.edges)
+        self.prior = np.ones(m) if inputs.prior_weights is None else np.asarray(inputs.prior_weights, float)
+        free = np.ones(self.n, bool)
+        free[self.ref] = False
+        self.col = np.cumsum(free) - 1
+        self.col[~free] = -1
+        rows, cols, vals = [], [], []
+        for sign, nodes in ((1.0, self.src), (-1.0, self.dst)):
+            keep = nodes != self.ref
+            rows.append(np.nonzero(keep)[0])
+            cols.append(self.col[nodes[keep]])
+            vals.append(np.full(int(keep.sum()), sign))
+        self.A = sp.csr_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(m, self.n - 1)
+        )
+
+    def residual(self, X: np.ndarray) -> np.ndarray:
+        return X[self.src] - X[self.dst] - self.d
+
+    def solve(self, X0: np.ndarray, s: float, tau: float | None, iters: int, progress: Progress) -> tuple[np.ndarray, int]:
+        X = X0.copy()
+        lam = 1e-4
+        r = self.residual(X)
+        rn = np.linalg.norm(r, axis=1)
+        cost = _cost(rn, self.prior, s, tau)
+        it = 0
+        for it in range(1, iters + 1):  # noqa: B007
+            progress.check()
+            w = self.prior / np.sqrt(1.0 + (rn / s) ** 2)
+            if tau is not None:
+                w = np.where(rn < tau, w, 0.0)
+            W = sp.diags(w)
+            H = (self.A.T @ W @ self.A).tocsc()
+            g = self.A.T @ (w[:, None] * r)
+            diag = H.diagonal()
+            floor = 1e-9 * max(float(diag.max(initial=0.0)), 1.0)
+            improved = False
+            for _ in range(10):
+                M = H + sp.diags(lam * diag + floor, format="csc")
+                step = spla.splu(M.tocsc()).solve(-np.ascontiguousarray(g))
+                Xn = X.copy()
+                mask = self.col >= 0
+                Xn[mask] += step[self.col[mask]]
+                rn_new = np.linalg.norm(self.residual(Xn), axis=1)
+                c_new = _cost(rn_new, self.prior, s, tau)
+                if c_new <= cost:
+                    improved = c_new < cost - 1e-12 * max(cost, 1.0)
+                    X, rn, cost = Xn, rn_new, c_new
+                    r = self.residual(X)
+                    lam = max(lam / 3.0, 1e-12)
+                    break
+                lam *= 4.0
+            if not improved:
+                break
+        return X, it
+
+
+def run(inputs: PositionInputs, config: TranslationAveragingConfig, progress: Progress | None = None) -> PositionResult:
+    """Solve for global positions with the reference scan's position fixed."""
+    progress = progress or NullProgress()
+    with timed() as t:
+        progress.start(NAME, 2)
+        X0 = np.stack([np.asarray(inputs.initial[n], dtype=np.float64).reshape(3) for n in inputs.names])
+        iters = 0
+        if inputs.edges:
+            lm = _LM(inputs)
+            # 1. convex soft-L1 problem (global optimum), 2. truncated loss from there
+            X1, i1 = lm.solve(X0, inputs.scale, None, config.max_iterations, progress)
+            progress.advance()
+            X, i2 = lm.solve(X1, inputs.scale, inputs.truncation, config.max_iterations, progress)
+            progress.advance()
+            iters = i1 + i2
+            rn = np.linalg.norm(lm.residual(X), axis=1)
+        else:
+            X, rn = X0, np.zeros(0)
+        progress.finish()
+    keys = [(s, tt) for s, tt, _ in inputs.edges]
+    res = PositionResult(
+        stage=NAME,
+        seconds=t["seconds"],
+        positions={n: X[i] for i, n in enumerate(inputs.names)},
+        residuals={k: float(v) for k, v in zip(keys, rn, strict=True)},
+        truncated=[k for k, v in zip(keys, rn, strict=True) if v >= inputs.truncation],
+        iterations=iters,
+    )
+    res.summary = {
+        "edges": len(keys),
+        "median_residual": float(np.median(rn)) if len(rn) else 0.0,
+        "truncated_edges": len(res.truncated),
+        "iterations": iters,
+        "loss_scale": inputs.scale,
+        "truncation": inputs.truncation,
+    }
+    log.info(
+        "translation averaging: %d edges, median residual %.4g, %d truncated, %d LM iterations (%.3f s)",
+        len(keys), res.summary["median_residual"], len(res.truncated), iters, res.seconds,
+    )
+    return res
