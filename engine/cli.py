@@ -141,8 +141,6 @@ def align(
                 pw["workers"] = workers
             cfg = cfg.from_dict({**cfg.model_dump(), "pairwise": pw})
         folder = read_folder(scan_folder, recursive=recursive)
-        for p in folder.skipped:
-            log.info("not a scan (skipped): %s", p)
         for err in folder.errors:
             typer.secho(f"warning: {err} -- continuing without it", fg=typer.colors.YELLOW, err=True)
         if len(folder.scans) < 2:

@@ -105,6 +105,9 @@ class SpanningTreeConfig(_Section):
 
 
 class RotationAveragingConfig(_Section):
+    method: Literal["l1_irls", "shonan"] = Field(
+        "l1_irls", description="L1 + IRLS (robust); shonan = gtsam Shonan averaging (Gaussian, not robust)"
+    )
     l1_iterations: int = Field(20, ge=0)
     irls_iterations: int = Field(40, ge=0)
     kernel: Literal["cauchy", "geman_mcclure", "huber"] = "cauchy"

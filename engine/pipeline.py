@@ -415,6 +415,28 @@ class Pipeline:
 
         return dr.run_in_pipeline(self, progress)
 
+    def branch(self, config: PipelineConfig | None = None) -> Pipeline:
+        """A copy sharing the prepared scans and the pairwise results, with its own graph and stage state
+        (to try another configuration of the global stages without re-registering pairs)."""
+        import copy
+
+        other = copy.copy(self)
+        other.graph = self.graph.copy()
+        other.gstate = GlobalState()
+        other.status = dict(self.status)
+        other.results = dict(self.results)
+        other.errors = dict(self.errors)
+        other._listeners = []
+        if config is not None:
+            other.config = config
+            other.graph.disconnected = config.disconnected
+            other._apply_skips()
+        for s in other.stages[1:]:
+            if other.status[s] != StageStatus.SKIPPED:
+                other.status[s] = StageStatus.PENDING
+            other.results.pop(s, None)
+        return other
+
     # ---------------------------------------------------------------- results
     def poses(self) -> dict[str, np.ndarray]:
         return self.graph.poses()

@@ -121,6 +121,40 @@ class _System:
         return out
 
 
+def _shonan(inputs: RotationInputs) -> np.ndarray:
+    """gtsam Shonan averaging (certifiably optimal for Gaussian noise, not robust to outliers)."""
+    import gtsam
+
+    idx = {n: i for i, n in enumerate(inputs.names)}
+    ms = gtsam.BinaryMeasurementsRot3()
+    noise = gtsam.noiseModel.Isotropic.Sigma(3, np.radians(1.0))  # Shonan accepts Gaussian models only
+    for s, t, M in inputs.edges:
+        # gtsam: measured = R_key1^T R_key2; ours: M = R_t^T R_s
+        ms.append(gtsam.BinaryMeasurementRot3(idx[t], idx[s], gtsam.Rot3(M), noise))
+    params = gtsam.ShonanAveragingParameters3(gtsam.LevenbergMarquardtParams.CeresDefaults())
+    sa = gtsam.ShonanAveraging3(ms, params)
+    values = gtsam.Values()
+    for n, i in idx.items():
+        values.insert(i, gtsam.Rot3(inputs.initial[n][:3, :3]))
+    try:
+        result, _ = sa.run(values, 3, 10)
+    except RuntimeError:
+        try:
+            result, _ = sa.run(sa.initializeRandomly(), 3, 20)
+        except RuntimeError as exc:
+            from engine.errors import StageError
+
+            raise StageError(
+                NAME, f"Shonan averaging did not converge ({exc}); it is not robust to outlier edges, "
+                "use rotation_averaging.method: l1_irls",
+            ) from None
+    R = np.stack([result.atRot3(idx[n]).matrix() for n in inputs.names])
+    # gauge: the reference keeps its initial rotation
+    ref = idx[inputs.reference]
+    G = inputs.initial[inputs.reference][:3, :3] @ R[ref].T
+    return G[None] @ R
+
+
 def run(
     inputs: RotationInputs,
     config: RotationAveragingConfig,
@@ -135,7 +169,9 @@ def run(
         prior = np.ones(len(inputs.edges)) if inputs.prior_weights is None else np.asarray(inputs.prior_weights)
         progress.start(NAME, config.l1_iterations + config.irls_iterations)
         l1_done = irls_done = 0
-        if inputs.edges:
+        if inputs.edges and config.method == "shonan":
+            R = _shonan(inputs)
+        elif inputs.edges:
             # 1. L1 rotation averaging (IRLS approximation of the L1 cost)
             delta = 1e-4
             for _ in range(config.l1_iterations):

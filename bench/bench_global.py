@@ -1,0 +1,196 @@
+"""Global stages benchmark: Wednesday's multiway stages against baselines on the same pairwise input.
+
+For every dataset with ground truth in ../shared/data and for synthetic sets, pairwise registration runs
+once (cached under bench/results/<dataset>/), then each multiway method runs on the same edges:
+
+* spanning tree only (initialisation baseline)
+* R+TA: rotation averaging + translation averaging (translation re-estimation skipped)
+* R+TR+TA: Wednesday (rotation averaging, translation re-estimation, translation averaging)
+* Shonan+TR+TA: gtsam Shonan averaging instead of L1+IRLS rotation averaging
+* Open3D multiway: pose graph + global_optimization (LM, line process) from the spanning-tree poses
+
+Metrics: mean/median rotation and translation errors over all pairs derived from the absolute poses,
+registration recall (5 deg / 2 % of the scene size), and wall time per stage. A micro-benchmark compares
+translation re-estimation (grid branch-and-bound) with exhaustive RANSAC on the real edges.
+
+    python bench/bench_global.py [--only NAME] [--no-synthetic] [--out bench/results/global.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.baselines import open3d_multiway  # noqa: E402
+from bench.common import RESULTS, Dataset, log, real_datasets, setup_logging, stopwatch, synthetic_datasets, table  # noqa: E402
+from engine.config import PipelineConfig  # noqa: E402
+from engine.errors import WednesdayError  # noqa: E402
+from engine.evaluation import evaluate, load_poses, scene_size_of  # noqa: E402
+from engine.geometry import transform_points  # noqa: E402
+from engine.io import read_folder  # noqa: E402
+from engine.pipeline import Pipeline  # noqa: E402
+from engine.stages.translation_reestimation import exhaustive_ransac, implied_displacements, max_consensus_translation  # noqa: E402
+
+GLOBAL = ["rotation_averaging", "translation_reestimation", "translation_averaging"]
+
+
+def variants(base: PipelineConfig) -> dict[str, PipelineConfig]:
+    d = base.model_dump()
+
+    def cfg(**upd: object) -> PipelineConfig:
+        return PipelineConfig.from_dict({**d, **upd})
+
+    ra = dict(d["rotation_averaging"])
+    return {
+        "spanning tree": cfg(stages=["pairwise", "spanning_tree"]),
+        "R+TA": cfg(skip=["translation_reestimation"]),
+        "R+TR+TA (Wednesday)": cfg(),
+        "Shonan+TR+TA": cfg(rotation_averaging={**ra, "method": "shonan"}),
+    }
+
+
+def run_dataset(ds: Dataset, workers: int) -> tuple[list[dict], list[dict]]:
+    folder = read_folder(ds.folder)
+    gt, units = load_poses(ds.gt_path)
+    scans = [s for s in folder.scans if s.name in gt]
+    size = scene_size_of([transform_points(gt[s.name], s.points) for s in scans])
+    base = PipelineConfig()
+    base.pairwise.workers = workers
+    work = RESULTS / ds.name
+    pipe = Pipeline(scans, base, work_dir=work)
+    with stopwatch() as tp:
+        pipe.run(only=["pairwise"])
+    pw = pipe.results["pairwise"]
+    log.info("%s: pairwise %.1f s (%s)", ds.name, tp["s"], pw.summary)
+    rows = []
+
+    def record(method: str, poses: dict, stage_times: dict[str, float], note: str = "") -> None:
+        rep = evaluate(poses, gt, [5.0], ["2%"], size, units)
+        rows.append({
+            "dataset": ds.name, "method": method,
+            "re_mean": rep.rotation_mean_deg, "re_med": rep.rotation_median_deg,
+            "te_mean": rep.translation_mean, "te_med": rep.translation_median,
+            "recall": next(iter(rep.recall.values())),
+            "t_global": sum(stage_times.get(s, 0.0) for s in stage_times if s not in ("pairwise",)),
+            "t_pairwise": pw.seconds, "times": stage_times, "note": note,
+        })
+
+    for method, cfg in variants(base).items():
+        q = pipe.branch(cfg)
+        try:
+            q.run()
+        except WednesdayError as exc:
+            rows.append({"dataset": ds.name, "method": method, "note": f"failed: {exc}"[:120]})
+            continue
+        times = {s: q.results[s].seconds for s in q.stages if s in q.results}
+        record(method, q.poses(), times)
+        if method == "spanning tree":
+            tree_pipe = q
+    # Open3D multiway recipe from the same spanning-tree poses
+    try:
+        ref = tree_pipe._reference()
+        poses, secs = open3d_multiway(tree_pipe, tree_pipe.poses(), ref)
+        times = {"spanning_tree": tree_pipe.results["spanning_tree"].seconds, "open3d_global_optimization": secs}
+        record("Open3D multiway (LM + line process)", poses, times)
+    except Exception as exc:  # a baseline failing is a result, not a crash
+        rows.append({"dataset": ds.name, "method": "Open3D multiway (LM + line process)", "note": f"failed: {exc}"})
+    # translation re-estimation micro-benchmark on the real edges (rotations from rotation averaging)
+    q = pipe.branch(base)
+    q.run(only=["spanning_tree", "rotation_averaging"])
+    R = q.gstate.rotations
+    eps = base.translation_reestimation.epsilon_factor * pipe.resolution.voxel
+    t_bnb = t_rs = 0.0
+    n_bnb = n_rs = 0
+    n_edges = 0
+    worse = 0
+    for e in q.graph.enabled_edges():
+        if e.num_correspondences == 0:
+            continue
+        d = implied_displacements(e.source_points, e.target_points, R[e.source], R[e.target])
+        t0 = time.perf_counter()
+        a = max_consensus_translation(d, eps)
+        t1 = time.perf_counter()
+        b = exhaustive_ransac(d, eps)
+        t2 = time.perf_counter()
+        t_bnb += t1 - t0
+        t_rs += t2 - t1
+        n_bnb += a.count
+        n_rs += b.count
+        worse += a.count < b.count
+        n_edges += 1
+    micro = {
+        "dataset": ds.name, "edges": n_edges, "bnb_s": t_bnb, "ransac_s": t_rs,
+        "speedup": t_rs / t_bnb if t_bnb > 0 else float("nan"),
+        "bnb_inliers": n_bnb / max(n_edges, 1), "ransac_inliers": n_rs / max(n_edges, 1),
+        "edges_fewer_inliers": worse,
+    }
+    return rows, [micro]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--only", help="run only datasets whose name contains this")
+    ap.add_argument("--no-synthetic", action="store_true")
+    ap.add_argument("--workers", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=RESULTS / "global.md")
+    args = ap.parse_args()
+    setup_logging()
+    datasets = real_datasets() + ([] if args.no_synthetic else synthetic_datasets())
+    if args.only:
+        datasets = [d for d in datasets if args.only in d.name]
+    if not datasets:
+        log.error("no dataset to run")
+        return 1
+    rows, micro = [], []
+    for ds in datasets:
+        r, m = run_dataset(ds, args.workers)
+        rows += r
+        micro += m
+    # ratios against the Open3D recipe on the same dataset
+    for r in rows:
+        o3d = next((x for x in rows if x["dataset"] == r["dataset"] and x["method"].startswith("Open3D")), None)
+        if o3d and "re_mean" in o3d and "re_mean" in r:
+            r["re_ratio"] = r["re_mean"] / max(o3d["re_mean"], 1e-12)
+            r["te_ratio"] = r["te_mean"] / max(o3d["te_mean"], 1e-12)
+        if "t_global" in r and r.get("t_pairwise"):
+            r["global_share"] = r["t_global"] / r["t_pairwise"]
+    cols = [
+        ("dataset", "dataset", ""), ("method", "method", ""),
+        ("re_mean", "RE mean deg", ".3f"), ("re_med", "RE med", ".3f"),
+        ("te_mean", "TE mean", ".4f"), ("te_med", "TE med", ".4f"), ("recall", "recall", ".3f"),
+        ("re_ratio", "RE/O3D", ".2f"), ("te_ratio", "TE/O3D", ".2f"),
+        ("t_global", "global s", ".2f"), ("global_share", "global/pairwise", ".3f"), ("note", "note", ""),
+    ]
+    text = table(rows, cols)
+    mcols = [
+        ("dataset", "dataset", ""), ("edges", "edges", "d"), ("bnb_s", "BnB s", ".4f"), ("ransac_s", "RANSAC s", ".4f"),
+        ("speedup", "speed-up", ".1f"), ("bnb_inliers", "BnB inliers/edge", ".1f"),
+        ("ransac_inliers", "RANSAC inliers/edge", ".1f"), ("edges_fewer_inliers", "edges BnB<RANSAC", "d"),
+    ]
+    mtext = table(micro, mcols)
+    stage_lines = []
+    for r in rows:
+        if "times" in r:
+            stage_lines.append(f"{r['dataset']:<40} {r['method']:<38} " + ", ".join(f"{k} {v:.3f}s" for k, v in r["times"].items()))
+    report = (
+        "# Global stages benchmark\n\nErrors over all pairs of scans (relative poses from absolute poses); recall at "
+        "5 deg / 2% of the scene size; translation errors in scene units (m).\n\n```\n" + text + "\n```\n\n"
+        "## Translation re-estimation vs exhaustive RANSAC (real edges, global rotations)\n\n```\n" + mtext + "\n```\n\n"
+        "## Stage times\n\n```\n" + "\n".join(stage_lines) + "\n```\n"
+    )
+    print(report)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(report)
+    (args.out.with_suffix(".json")).write_text(json.dumps({"rows": rows, "micro": micro}, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

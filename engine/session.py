@@ -1,0 +1,1172 @@
+"""The session model behind the desktop application: one scan folder, its pipeline and what the user does
+with it, without Qt.
+
+A :class:`Session` holds the loaded folder (with the files that could not be read), the
+:class:`~engine.pipeline.Pipeline`, the selection (an edge and/or a scan), and an undo/redo history of the
+user's edits (edges enabled or disabled, the reference scan, stage parameters, skipped stages). Every change
+is announced to subscribers as ``fn(event, info)``; the GUI subscribes and redraws, tests subscribe and
+assert, and a script can drive the same workflow with no display at all::
+
+    >>> s = Session()
+    >>> s.open_folder("assets/sample")                  # doctest: +SKIP
+    >>> s.run_all().ok                                    # doctest: +SKIP
+    True
+    >>> worst = s.worst_edges(1)[0]                       # doctest: +SKIP
+    >>> s.set_edge_enabled(worst.key, False)              # global stages become stale
+    >>> s.run_all()                                       # re-optimises; pairwise is not re-run
+    >>> s.undo()                                          # the edge is enabled again
+
+Threads: the long operations (:meth:`Session.open_folder`, the ``run_*`` methods, :meth:`Session.export`)
+block and are meant to be called from one worker thread; while one runs the session is *busy* and every
+editing method raises :class:`SessionBusyError`. :meth:`Session.cancel` may be called from any thread.
+Events are sent from the thread that made the change, so their payloads carry snapshots (immutable rows,
+copied poses) that a subscriber on another thread can use without reading the live pipeline.
+
+Events (``info`` keys in brackets):
+
+* ``opened`` [folder, scans, unreadable, skipped], ``closed``
+* ``busy`` [busy, kind]
+* ``run_started`` [kind, stage], ``run_finished`` [outcome], ``progress`` [task, done, total, message]
+* ``stage_status`` [stage, status, row]
+* ``graph`` [rows, poses] (a new pose graph, after pairwise registration)
+* ``edges`` [rows, keys, left_out] (edges enabled/disabled, residuals or weights updated)
+* ``poses`` [poses]
+* ``selection`` [edge, scan]
+* ``reference`` [reference]
+* ``config`` [config]
+* ``history`` [can_undo, can_redo, undo_text, redo_text]
+* ``export_finished`` [outcome]
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import threading
+import time
+import zlib
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from engine.config import PipelineConfig
+from engine.errors import Cancelled, ConfigError, EdgeError, WednesdayError
+from engine.graph import Edge, EdgeKey
+from engine.io.registry import FolderReadResult
+from engine.progress import CallbackProgress, CancelToken
+from engine.stages.base import StageStatus
+
+log = logging.getLogger(__name__)
+
+Listener = Callable[[str, dict[str, Any]], None]
+ProgressCallback = Callable[[str, int, int | None, str], None]
+
+#: the residual metrics recorded per stage on every edge (see ``PoseGraph.edge_consistency``)
+RESIDUAL_METRICS: tuple[str, ...] = ("inlier_rmse", "rmse", "rotation_deg", "translation")
+
+
+# ---------------------------------------------------------------------------------------------- errors
+class SessionError(WednesdayError):
+    """Base class of the errors the session raises itself."""
+
+    hint = ""
+
+
+class NoProjectError(SessionError):
+    """An operation needs a loaded scan folder."""
+
+    def __init__(self, what: str = "this"):
+        self.hint = "Open a scan folder first (File > Open folder, or drop a folder on the window)."
+        super().__init__(f"no scan folder is open: cannot do {what}")
+
+
+class SessionBusyError(SessionError):
+    """An edit was attempted while a run, a load or an export is in progress."""
+
+    def __init__(self, what: str, busy_with: str):
+        self.what = what
+        self.busy_with = busy_with
+        self.hint = "Wait for it to finish, or press Cancel (finished work is kept)."
+        super().__init__(f"cannot {what} while {busy_with} is in progress")
+
+
+class NotEnoughScansError(SessionError):
+    """A folder holds fewer than two readable scans."""
+
+    def __init__(self, folder: Path, found: int, result: FolderReadResult | None = None):
+        self.folder = Path(folder)
+        self.found = found
+        self.result = result
+        unreadable = len(result.errors) if result is not None else 0
+        extra = f" ({unreadable} file(s) could not be read)" if unreadable else ""
+        self.hint = (
+            "Choose a folder with at least two overlapping scans (PLY, PCD, XYZ/TXT/CSV/PTS, LAS/LAZ, E57)"
+            + (", or fix the unreadable files listed." if unreadable else ".")
+        )
+        super().__init__(f"{self.folder}: need at least two readable scans, found {found}{extra}")
+
+
+class StageOrderError(SessionError):
+    """A stage was asked to run before the stages it depends on have results."""
+
+    def __init__(self, stage: str, missing: Sequence[str]):
+        self.stage = stage
+        self.missing = list(missing)
+        self.hint = f"Run from {self.missing[0]!r} instead (Run from here on that stage), or Run all."
+        super().__init__(f"stage {stage!r} needs the results of {', '.join(self.missing)} first")
+
+
+class ExportUnavailableError(SessionError):
+    """The exporters (``engine.export``) are not part of this installation."""
+
+    def __init__(self, reason: str):
+        self.reason = reason
+        self.hint = (
+            "Point cloud export needs the engine.export module; update Wednesday. The poses and the analysis "
+            "files (poses.json, graph.json, summary.json) can still be written."
+        )
+        super().__init__(f"point cloud export is not available: {reason}")
+
+
+# ------------------------------------------------------------------------------------------- snapshots
+@dataclass(frozen=True)
+class EdgeRow:
+    """One edge of the pose graph as the user sees it (a snapshot: safe to keep and pass across threads)."""
+
+    source: str
+    target: str
+    method: str
+    accepted: bool
+    enabled: bool
+    reason: str
+    weight: float
+    correspondences: int
+    metrics: dict[str, Any]
+    #: {stage: {metric: value}}, in pipeline stage order
+    residuals: dict[str, dict[str, float]]
+
+    @property
+    def key(self) -> EdgeKey:
+        return (self.source, self.target)
+
+    @property
+    def state(self) -> str:
+        """``enabled``, ``disabled`` (by the user) or ``rejected`` (by pairwise verification)."""
+        if self.enabled:
+            return "enabled"
+        return "disabled" if self.accepted else "rejected"
+
+    def metric(self, name: str) -> float | None:
+        v = self.metrics.get(name)
+        return float(v) if isinstance(v, int | float | np.number) and np.isfinite(v) else None
+
+    @property
+    def overlap(self) -> float | None:
+        return self.metric("overlap")
+
+    @property
+    def inliers(self) -> int | None:
+        v = self.metric("inlier_count")
+        return int(v) if v is not None else None
+
+    @property
+    def fit_rmse(self) -> float | None:
+        """RMSE of the edge's own inliers under its own transform (the pairwise fit)."""
+        return self.metric("inlier_rmse")
+
+    @property
+    def latest_stage(self) -> str | None:
+        """The last stage that recorded this edge's consistency with the global poses."""
+        return next(reversed(self.residuals), None) if self.residuals else None
+
+    def residual(self, metric: str = "inlier_rmse", stage: str | None = None) -> float | None:
+        """The edge's consistency with the global poses after ``stage`` (default: the latest stage)."""
+        stage = stage or self.latest_stage
+        if stage is None:
+            return None
+        r = self.residuals.get(stage, {})
+        v = r.get(metric)
+        if v is None and metric == "inlier_rmse":
+            v = r.get("rmse")
+        return float(v) if v is not None and np.isfinite(v) else None
+
+    @property
+    def global_rmse(self) -> float | None:
+        """RMSE of the edge's inlier correspondences under the current global poses."""
+        return self.residual("inlier_rmse")
+
+
+@dataclass(frozen=True)
+class StageRow:
+    name: str
+    status: StageStatus
+    seconds: float | None
+    summary: dict[str, Any]
+    error: str | None
+    hint: str
+    skipped: bool
+
+
+@dataclass(frozen=True)
+class ScanRow:
+    name: str
+    index: int
+    num_points: int
+    source_path: Path
+    included: bool
+    is_reference: bool
+    has_colors: bool
+    has_intensity: bool
+    units: str
+
+
+@dataclass(frozen=True)
+class GlobalNumbers:
+    """The numbers in the status bar: how good the alignment is and how the graph stands."""
+
+    mean_rmse: float | None
+    max_rmse: float | None
+    #: the stage the RMSE numbers come from (``pairwise`` means the edges' own fit: no global poses yet)
+    rmse_stage: str | None
+    enabled_edges: int
+    accepted_edges: int
+    candidate_edges: int
+    components: int
+    left_out: tuple[str, ...]
+    reference: str | None
+    final_stage: str | None
+    stale_stages: tuple[str, ...]
+    units: str
+
+    @property
+    def connected(self) -> bool:
+        return self.components <= 1
+
+
+@dataclass
+class RunOutcome:
+    """What a run did. ``error`` is the engine error that stopped it (the session never raises those)."""
+
+    kind: str
+    requested: str | None
+    stages_run: list[str] = field(default_factory=list)
+    cancelled: bool = False
+    error: WednesdayError | None = None
+    seconds: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return not self.cancelled and self.error is None
+
+    def raise_for_error(self) -> None:
+        if self.error is not None:
+            raise self.error
+        if self.cancelled:
+            raise Cancelled(self.kind)
+
+
+@dataclass(frozen=True)
+class ExportOptions:
+    """What to export. ``formats``: point cloud formats for :func:`engine.export.export_alignment`."""
+
+    out_dir: Path
+    formats: tuple[str, ...] = ("ply", "e57")
+    merged: bool = True
+    per_scan: bool = False
+    voxel: float | None = None
+    pose_tables: bool = True
+    analysis_files: bool = True
+
+
+@dataclass
+class ExportOutcome:
+    paths: list[Path] = field(default_factory=list)
+    cancelled: bool = False
+    error: WednesdayError | None = None
+    seconds: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return not self.cancelled and self.error is None
+
+
+@dataclass(frozen=True)
+class DisplayCloud:
+    """A decimated copy of a scan for display, in the scan's own frame."""
+
+    name: str
+    points: np.ndarray  # (n, 3) float32
+    colors: np.ndarray | None  # (n, 3) uint8
+    intensity: np.ndarray | None  # (n,) float32
+    total_points: int
+
+
+@dataclass(frozen=True)
+class EdgeOverlay:
+    """The two scans of an edge in the target's frame, under the edge's own transform or the global poses,
+    with each point's distance to the nearest point of the other scan (NaN beyond ``cap``)."""
+
+    key: EdgeKey
+    frame: str  # "edge" or "global"
+    source_points: np.ndarray  # (n, 3) in the target frame
+    target_points: np.ndarray  # (m, 3)
+    source_distances: np.ndarray  # (n,)
+    target_distances: np.ndarray  # (m,)
+    cap: float
+    target_from_source: np.ndarray
+
+    @property
+    def overlap_rmse(self) -> float | None:
+        d = np.concatenate([self.source_distances, self.target_distances])
+        d = d[np.isfinite(d)]
+        return float(np.sqrt(np.mean(d**2))) if len(d) else None
+
+    @property
+    def overlap_median(self) -> float | None:
+        d = np.concatenate([self.source_distances, self.target_distances])
+        d = d[np.isfinite(d)]
+        return float(np.median(d)) if len(d) else None
+
+
+@dataclass
+class _Command:
+    text: str
+    redo: Callable[[], None]
+    undo: Callable[[], None]
+
+
+# ------------------------------------------------------------------------------------------- exports
+def export_available() -> tuple[bool, str]:
+    """Whether ``engine.export`` can be imported, and why not."""
+    try:
+        import engine.export as _  # noqa: F401
+    except ImportError as exc:
+        return False, str(exc)
+    return True, ""
+
+
+def _export_module() -> Any:
+    try:
+        import engine.export as mod
+    except ImportError as exc:
+        raise ExportUnavailableError(str(exc)) from exc
+    return mod
+
+
+def default_cache_dir(folder: Path) -> Path:
+    """Where the session keeps the working copies and the pairwise cache of a folder (one per folder, so
+    re-opening a folder reuses its pair results). ``WEDNESDAY_CACHE_DIR`` overrides the root."""
+    root = os.environ.get("WEDNESDAY_CACHE_DIR")
+    if root:
+        base = Path(root)
+    else:
+        xdg = os.environ.get("XDG_CACHE_HOME")
+        base = (Path(xdg) if xdg else Path.home() / ".cache") / "wednesday"
+    digest = hashlib.sha1(str(Path(folder).resolve()).encode()).hexdigest()[:16]
+    return base / "sessions" / f"{Path(folder).name}-{digest}"
+
+
+def _edge_row(e: Edge, stage_order: Sequence[str]) -> EdgeRow:
+    res = {s: dict(e.residuals[s]) for s in stage_order if s in e.residuals}
+    res.update({s: dict(r) for s, r in e.residuals.items() if s not in res})
+    return EdgeRow(
+        source=e.source, target=e.target, method=e.method, accepted=e.accepted, enabled=e.enabled,
+        reason=e.reason, weight=float(e.weight), correspondences=e.num_correspondences,
+        metrics=dict(e.metrics), residuals=res,
+    )
+
+
+# ------------------------------------------------------------------------------------------- session
+class Session:
+    """One scan folder being aligned and inspected. See the module docstring."""
+
+    def __init__(
+        self,
+        config: PipelineConfig | None = None,
+        cache_dir: Path | Callable[[Path], Path] | None = None,
+    ):
+        """``config``: the configuration new folders start with (default: the engine defaults).
+        ``cache_dir``: a folder, or ``folder -> folder``, for the pipeline's work files
+        (default :func:`default_cache_dir`)."""
+        self.base_config = config or PipelineConfig()
+        self._cache_dir = cache_dir
+        self.folder: Path | None = None
+        self.read_result: FolderReadResult | None = None
+        self.pipeline: Any = None  # engine.pipeline.Pipeline (imported lazily: it pulls in open3d)
+        self.selected_edge: EdgeKey | None = None
+        self.selected_scan: str | None = None
+        self._listeners: list[Listener] = []
+        self._undo: list[_Command] = []
+        self._redo: list[_Command] = []
+        self._lock = threading.Lock()
+        self._busy: str | None = None
+        self._token: CancelToken | None = None
+        self._stages_running: list[str] = []
+        self._display_cache: dict[tuple[str, int], DisplayCloud] = {}
+        self._tree_cache: dict[tuple[str, int], Any] = {}
+        self._pose_version = 0
+        self._residual_cache: tuple[tuple[int, int, float], dict[str, np.ndarray]] | None = None
+        self._scale_estimate: float | None = None
+
+    # ------------------------------------------------------------------------------------------- events
+    def subscribe(self, fn: Listener) -> None:
+        self._listeners.append(fn)
+
+    def unsubscribe(self, fn: Listener) -> None:
+        self._listeners = [f for f in self._listeners if f is not fn]
+
+    def _emit(self, event: str, **info: Any) -> None:
+        for fn in list(self._listeners):
+            try:
+                fn(event, info)
+            except Exception:  # a broken subscriber must not break the model
+                log.exception("session listener failed on %r", event)
+
+    # ----------------------------------------------------------------------------------------- state
+    @property
+    def has_project(self) -> bool:
+        return self.pipeline is not None
+
+    @property
+    def busy(self) -> bool:
+        return self._busy is not None
+
+    @property
+    def busy_with(self) -> str | None:
+        return self._busy
+
+    def _require(self, what: str) -> Any:
+        if self.pipeline is None:
+            raise NoProjectError(what)
+        return self.pipeline
+
+    def _require_idle(self, what: str) -> Any:
+        if self._busy is not None:
+            raise SessionBusyError(what, self._busy)
+        return self._require(what)
+
+    @contextmanager
+    def _claim(self, kind: str) -> Iterator[None]:
+        with self._lock:
+            if self._busy is not None:
+                raise SessionBusyError(kind, self._busy)
+            self._busy = kind
+        self._emit("busy", busy=True, kind=kind)
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._busy = None
+            self._emit("busy", busy=False, kind=kind)
+
+    @property
+    def config(self) -> PipelineConfig:
+        return self.pipeline.config if self.pipeline is not None else self.base_config
+
+    @property
+    def stages(self) -> list[str]:
+        return list(self.pipeline.stages) if self.pipeline is not None else list(self.base_config.stages)
+
+    @property
+    def scan_names(self) -> list[str]:
+        return list(self.pipeline.info) if self.pipeline is not None else []
+
+    @property
+    def unreadable(self) -> list[WednesdayError]:
+        """The files of the folder that could not be read (``ScanReadError`` with ``path``, ``reason``)."""
+        return list(self.read_result.errors) if self.read_result is not None else []
+
+    @property
+    def units(self) -> str:
+        if self.pipeline is None or not self.pipeline.info:
+            return "m"
+        return next(iter(self.pipeline.info.values())).units
+
+    # --------------------------------------------------------------------------------------- loading
+    def open_folder(
+        self, folder: str | Path, config: PipelineConfig | None = None, recursive: bool = False
+    ) -> FolderReadResult:
+        """Read every scan of ``folder`` and set up a new pipeline (the previous one is dropped).
+
+        Files that cannot be read are kept in :attr:`unreadable` and the others load; fewer than two
+        readable scans raise :class:`NotEnoughScansError`, a path that is not a folder ``ScanReadError``.
+        """
+        from engine.io import read_folder
+        from engine.pipeline import Pipeline
+
+        folder = Path(folder)
+        with self._claim("loading"):
+            t0 = time.perf_counter()
+            result = read_folder(folder, recursive=recursive)
+            if len(result.scans) < 2:
+                raise NotEnoughScansError(folder, len(result.scans), result)
+            cfg = config or self.base_config
+            work = self._work_dir_for(folder)
+            pipeline = Pipeline(result.scans, cfg, work_dir=work)
+            self._drop_pipeline()
+            self.folder, self.read_result, self.pipeline = folder, result, pipeline
+            pipeline.subscribe(self._on_pipeline_event)
+            pipeline.graph.subscribe(self._on_graph_event)
+            log.info(
+                "opened %s: %d scans, %d unreadable, %d other files (%.2f s); work files in %s",
+                folder, len(result.scans), len(result.errors), len(result.skipped), time.perf_counter() - t0, work,
+            )
+        self._emit(
+            "opened", folder=folder, scans=[s.name for s in result.scans], unreadable=list(result.errors),
+            skipped=list(result.skipped),
+        )
+        self._emit_history()
+        return result
+
+    def _work_dir_for(self, folder: Path) -> Path:
+        if self._cache_dir is None:
+            return default_cache_dir(folder)
+        if callable(self._cache_dir):
+            return Path(self._cache_dir(folder))
+        digest = hashlib.sha1(str(folder.resolve()).encode()).hexdigest()[:16]
+        return Path(self._cache_dir) / f"{folder.name}-{digest}"
+
+    def _drop_pipeline(self) -> None:
+        if self.pipeline is not None:
+            self.pipeline.graph.unsubscribe(self._on_graph_event)
+        self.pipeline = None
+        self.folder = None
+        self.read_result = None
+        self.selected_edge = self.selected_scan = None
+        self._undo.clear()
+        self._redo.clear()
+        self._display_cache.clear()
+        self._tree_cache.clear()
+        self._residual_cache = None
+        self._scale_estimate = None
+        self._pose_version += 1
+
+    def close(self) -> None:
+        """Drop the loaded folder."""
+        if self._busy is not None:
+            raise SessionBusyError("close the folder", self._busy)
+        if self.pipeline is None:
+            return
+        self._drop_pipeline()
+        self._emit("closed")
+        self._emit_history()
+
+    # ----------------------------------------------------------------------------- engine -> session
+    def _on_pipeline_event(self, event: str, info: dict[str, Any]) -> None:
+        if event == "stage_status":
+            stage = info["stage"]
+            if info["status"] == StageStatus.RUNNING and stage not in self._stages_running:
+                self._stages_running.append(stage)
+            self._emit("stage_status", stage=stage, status=info["status"], row=self.stage_row(stage))
+        elif event == "graph":
+            graph = self.pipeline.graph
+            graph.unsubscribe(self._on_graph_event)  # the pipeline hands its listeners to the new graph
+            graph.subscribe(self._on_graph_event)
+            if self.selected_edge is not None and not graph.has_edge(*self.selected_edge):
+                self.selected_edge = None
+                self._emit("selection", edge=None, scan=self.selected_scan)
+            self._pose_changed()
+            self._emit("graph", rows=self.edge_rows(), poses=self.poses())
+        # "edges" duplicates the graph's own "edge_enabled"
+
+    def _on_graph_event(self, event: str, info: dict[str, Any]) -> None:
+        if event == "node_pose":
+            self._pose_changed()
+            self._emit("poses", poses=self.poses())
+        elif event in ("edge_enabled", "edges_changed"):
+            keys = info.get("keys")
+            self._emit("edges", rows=self.edge_rows(), keys=list(keys) if keys else None,
+                       left_out=list(self.pipeline.left_out))
+
+    def _pose_changed(self) -> None:
+        self._pose_version += 1
+        self._residual_cache = None
+
+    # ------------------------------------------------------------------------------------ snapshots
+    def poses(self) -> dict[str, np.ndarray]:
+        return self.pipeline.graph.poses() if self.pipeline is not None else {}
+
+    def edge_rows(self) -> list[EdgeRow]:
+        if self.pipeline is None:
+            return []
+        order = self.pipeline.stages
+        return [_edge_row(e, order) for e in self.pipeline.graph.edges]
+
+    def edge_row(self, key: EdgeKey) -> EdgeRow:
+        p = self._require("look at an edge")
+        return _edge_row(p.graph.edge(*key), p.stages)
+
+    def stage_row(self, stage: str) -> StageRow:
+        p = self._require("look at a stage")
+        res = p.results.get(stage)
+        err = p.errors.get(stage)
+        return StageRow(
+            name=stage, status=p.status[stage], seconds=res.seconds if res is not None else None,
+            summary=dict(res.summary) if res is not None else {}, error=str(err) if err is not None else None,
+            hint=str(getattr(err, "hint", "") or "") if err is not None else "", skipped=stage in p.config.skip,
+        )
+
+    def stage_rows(self) -> list[StageRow]:
+        return [self.stage_row(s) for s in self.stages] if self.pipeline is not None else []
+
+    def scan_rows(self) -> list[ScanRow]:
+        if self.pipeline is None:
+            return []
+        p = self.pipeline
+        ref = self.reference
+        rows = []
+        for i, (n, info) in enumerate(p.info.items()):
+            scan = p.scans.get(n)
+            rows.append(ScanRow(
+                name=n, index=i, num_points=info.num_points, source_path=info.source_path,
+                included=p.graph.nodes[n].included, is_reference=n == ref,
+                has_colors=scan is not None and scan.colors is not None,
+                has_intensity=scan is not None and scan.intensity is not None, units=info.units,
+            ))
+        return rows
+
+    @property
+    def reference(self) -> str | None:
+        """The scan whose pose fixes the frame (the requested one if included, else the first included)."""
+        if self.pipeline is None:
+            return None
+        from engine.stages.base import reference_name
+
+        try:
+            return reference_name(self.pipeline.graph, self.pipeline.config.reference_scan)
+        except (ValueError, ConfigError):
+            return None
+
+    @property
+    def voxel(self) -> float | None:
+        """The registration voxel (known once scans are prepared)."""
+        if self.pipeline is None or self.pipeline.resolution is None:
+            return None
+        return float(self.pipeline.resolution.voxel)
+
+    def length_scale(self) -> float:
+        """A length for colour scales and thresholds: the registration voxel, or before preparation the
+        same automatic estimate (1/50 of the median scan extent)."""
+        v = self.voxel
+        if v is not None:
+            return v
+        if self._scale_estimate is None:
+            from engine.resolution import robust_extent
+
+            p = self._require("estimate the scan size")
+            ext = [robust_extent(self.display_cloud(n, 20000).points.astype(np.float64)) for n in p.info]
+            self._scale_estimate = max(float(np.median(ext)) * p.config.resolution.extent_fraction, 1e-9)
+        return self._scale_estimate
+
+    def global_numbers(self) -> GlobalNumbers:
+        if self.pipeline is None:
+            return GlobalNumbers(None, None, None, 0, 0, 0, 0, (), None, None, (), "m")
+        p = self.pipeline
+        rows = self.edge_rows()
+        used = [r for r in rows if r.enabled]
+        stage = None
+        for s in reversed(p.stages):
+            if any(s in r.residuals for r in used):
+                stage = s
+                break
+        if stage is not None:
+            vals = [r.residual("inlier_rmse", stage) for r in used]
+        else:
+            vals = [r.fit_rmse for r in used]
+            stage = "pairwise" if any(v is not None for v in vals) else None
+        vals_f = [v for v in vals if v is not None]
+        comps = p.graph.components()
+        return GlobalNumbers(
+            mean_rmse=float(np.mean(vals_f)) if vals_f else None,
+            max_rmse=float(np.max(vals_f)) if vals_f else None,
+            rmse_stage=stage,
+            enabled_edges=len(used),
+            accepted_edges=sum(r.accepted for r in rows),
+            candidate_edges=len(rows),
+            components=len(comps),
+            left_out=tuple(p.left_out),
+            reference=self.reference,
+            final_stage=p.final_stage(),
+            stale_stages=tuple(s for s in p.stages if p.status[s] == StageStatus.STALE),
+            units=self.units,
+        )
+
+    def worst_edges(self, n: int = 5, metric: str = "inlier_rmse", enabled_only: bool = True) -> list[EdgeRow]:
+        """The ``n`` edges that agree least with the global poses (largest ``metric`` at the latest stage that
+        recorded residuals; before the global stages, the largest pairwise fit RMSE)."""
+        rows = [r for r in self.edge_rows() if r.accepted and (r.enabled or not enabled_only)]
+
+        def value(r: EdgeRow) -> float:
+            v = r.residual(metric)
+            if v is None and metric in ("inlier_rmse", "rmse"):
+                v = r.fit_rmse
+            return -np.inf if v is None else v
+
+        rows.sort(key=value, reverse=True)
+        return rows[:n]
+
+    # -------------------------------------------------------------------------------------- history
+    @property
+    def can_undo(self) -> bool:
+        return bool(self._undo) and self._busy is None
+
+    @property
+    def can_redo(self) -> bool:
+        return bool(self._redo) and self._busy is None
+
+    @property
+    def undo_text(self) -> str:
+        return self._undo[-1].text if self._undo else ""
+
+    @property
+    def redo_text(self) -> str:
+        return self._redo[-1].text if self._redo else ""
+
+    @property
+    def history(self) -> list[str]:
+        return [c.text for c in self._undo]
+
+    def _emit_history(self) -> None:
+        self._emit("history", can_undo=bool(self._undo), can_redo=bool(self._redo),
+                   undo_text=self.undo_text, redo_text=self.redo_text)
+
+    def _push(self, cmd: _Command) -> None:
+        cmd.redo()  # raises before anything is recorded
+        self._undo.append(cmd)
+        self._redo.clear()
+        log.info("edit: %s", cmd.text)
+        self._emit_history()
+
+    def undo(self) -> str | None:
+        """Undo the last edit; returns its description (None if there was nothing to undo)."""
+        self._require_idle("undo")
+        if not self._undo:
+            return None
+        cmd = self._undo.pop()
+        try:
+            cmd.undo()
+        except WednesdayError:
+            self._emit_history()  # the command no longer applies (e.g. its edge is gone): drop it
+            raise
+        self._redo.append(cmd)
+        log.info("undo: %s", cmd.text)
+        self._emit_history()
+        return cmd.text
+
+    def redo(self) -> str | None:
+        self._require_idle("redo")
+        if not self._redo:
+            return None
+        cmd = self._redo.pop()
+        try:
+            cmd.redo()
+        except WednesdayError:
+            self._emit_history()
+            raise
+        self._undo.append(cmd)
+        log.info("redo: %s", cmd.text)
+        self._emit_history()
+        return cmd.text
+
+    # ---------------------------------------------------------------------------------------- edges
+    def _edge(self, key: EdgeKey) -> Edge:
+        return self._require("change an edge").graph.edge(*key)
+
+    def set_edge_enabled(self, key: EdgeKey, enabled: bool) -> list[str]:
+        """Enable or disable one edge (undoable). The global stages become stale; pairwise stays done.
+
+        Raises ``DisconnectedGraphError`` (edge unchanged) when disabling would split the graph under the
+        ``error`` policy; returns the scans left out under ``largest_component``.
+        """
+        return self.set_edges_enabled([key], enabled)
+
+    def set_edges_enabled(self, keys: Iterable[EdgeKey], enabled: bool) -> list[str]:
+        """Enable or disable several edges as one undoable edit (all or nothing)."""
+        p = self._require_idle("change edges")
+        edges = [self._edge(k) for k in keys]
+        before = {e.key: e.enabled for e in edges}
+        change = [k for k, was in before.items() if was != enabled]
+        if not change:
+            return list(p.left_out)
+        verb = "Enable" if enabled else "Disable"
+        text = f"{verb} edge {change[0][0]} – {change[0][1]}" if len(change) == 1 else f"{verb} {len(change)} edges"
+
+        def apply(value: bool) -> None:
+            self._set_enabled_many(change, value)
+
+        self._push(_Command(text, lambda: apply(enabled), lambda: apply(not enabled)))
+        return list(p.left_out)
+
+    def _set_enabled_many(self, keys: list[EdgeKey], enabled: bool) -> None:
+        p = self._require_idle("change edges")
+        if len(keys) == 1:
+            p.set_edge_enabled(keys[0][0], keys[0][1], enabled)
+            return
+        # Adapter: Pipeline.set_edge_enabled takes one edge; the graph changes several at once (all or
+        # nothing, connectivity checked once), then the same bookkeeping as the pipeline does for one.
+        p.left_out = p.graph.set_enabled_many(keys, enabled)
+        first = next((s for s in p.stages if s != "pairwise"), None)
+        if first is not None:
+            p.mark_stale(first)
+
+    def toggle_edge(self, key: EdgeKey) -> bool:
+        """Flip an edge; returns its new state."""
+        e = self._edge(key)
+        self.set_edge_enabled(e.key, not e.enabled)
+        return e.enabled
+
+    # ------------------------------------------------------------------------ reference and globals
+    def set_reference(self, name: str | None) -> None:
+        """Fix the frame to ``name``'s pose (None: the first scan). Undoable; global stages become stale."""
+        p = self._require_idle("change the reference scan")
+        if name is not None and name not in p.info:
+            raise ConfigError(f"reference_scan {name!r} is not a scan of this folder")
+        old = p.config.reference_scan
+        if old == name:
+            return
+
+        def apply(value: str | None) -> None:
+            self._set_global_fields(reference_scan=value)
+            self._emit("reference", reference=self.reference)
+
+        self._push(_Command(f"Reference scan {name or '(first scan)'}", lambda: apply(name), lambda: apply(old)))
+
+    def set_disconnected_policy(self, policy: str) -> None:
+        """``error`` (stop when the graph splits) or ``largest_component`` (continue, leave the rest out)."""
+        p = self._require_idle("change the disconnected-graph policy")
+        old = p.config.disconnected
+        if old == policy:
+            return
+        self._push(_Command(
+            "Continue with the largest group" if policy == "largest_component" else "Stop on a disconnected graph",
+            lambda: self._set_global_fields(disconnected=policy),
+            lambda: self._set_global_fields(disconnected=old),
+        ))
+
+    def _set_global_fields(self, **update: Any) -> None:
+        # Adapter: Pipeline.set_config treats reference_scan/disconnected as global changes and would mark
+        # pairwise stale too, although only the global stages read them. Apply them here and mark from the
+        # first global stage on, so pairwise registration is not repeated.
+        p = self._require_idle("change the configuration")
+        cfg = PipelineConfig.from_dict({**p.config.model_dump(), **update})
+        p.config = cfg
+        p.graph.disconnected = cfg.disconnected
+        first = next((s for s in p.stages if s != "pairwise"), None)
+        if first is not None:
+            p.mark_stale(first)
+        self._emit("config", config=cfg)
+
+    # ------------------------------------------------------------------------------------- config
+    def set_config(self, config: PipelineConfig, text: str = "Change parameters") -> None:
+        """Replace the whole configuration (undoable); the stages whose section changed become stale."""
+        p = self._require_idle("change parameters")
+        old = p.config
+        if config == old:
+            return
+
+        def apply(cfg: PipelineConfig) -> None:
+            self._require_idle("change parameters").set_config(cfg)
+            self._emit("config", config=cfg)
+
+        self._push(_Command(text, lambda: apply(config), lambda: apply(old)))
+
+    def update_config(self, sections: dict[str, dict[str, Any]], text: str | None = None) -> PipelineConfig:
+        """Change some config sections, e.g. ``{"rotation_averaging": {"kernel": "huber"}}`` (validated;
+        ``ConfigError`` names the bad field). Nested sections merge."""
+        p = self._require_idle("change parameters")
+        data = p.config.model_dump()
+
+        def merge(dst: dict[str, Any], src: dict[str, Any]) -> None:
+            for k, v in src.items():
+                if isinstance(v, dict) and isinstance(dst.get(k), dict):
+                    merge(dst[k], v)
+                else:
+                    dst[k] = v
+
+        merge(data, sections)
+        cfg = PipelineConfig.from_dict(data)
+        self.set_config(cfg, text or f"Change {', '.join(sections)} parameters")
+        return cfg
+
+    def reset_section(self, section: str) -> None:
+        """Put one config section back to its default values (undoable)."""
+        default = getattr(PipelineConfig(), section).model_dump()
+        self.update_config({section: default}, f"Reset {section} parameters")
+
+    def set_skipped(self, stage: str, skipped: bool) -> None:
+        """Skip a stage (its input passes through) or bring it back (undoable)."""
+        p = self._require_idle("skip a stage")
+        if stage not in p.stages:
+            raise ConfigError(f"unknown stage {stage!r}; stages: {p.stages}")
+        if (stage in p.config.skip) == skipped:
+            return
+        if stage == "pairwise" and skipped:
+            raise ConfigError("pairwise registration cannot be skipped: every later stage needs its edges")
+
+        def apply(value: bool) -> None:
+            self._require_idle("skip a stage").set_stage_skipped(stage, value)
+            self._emit("config", config=self.pipeline.config)
+
+        self._push(_Command(f"{'Skip' if skipped else 'Unskip'} {stage}", lambda: apply(skipped),
+                            lambda: apply(not skipped)))
+
+    # ----------------------------------------------------------------------------------- selection
+    def select_edge(self, key: EdgeKey | None) -> None:
+        if key is not None:
+            key = self._edge(key).key
+        if key == self.selected_edge:
+            return
+        self.selected_edge = key
+        self._emit("selection", edge=key, scan=self.selected_scan)
+
+    def select_scan(self, name: str | None) -> None:
+        if name is not None and name not in self._require("select a scan").info:
+            raise EdgeError(name, name, f"unknown scan {name!r}")
+        if name == self.selected_scan:
+            return
+        self.selected_scan = name
+        self._emit("selection", edge=self.selected_edge, scan=name)
+
+    # ----------------------------------------------------------------------------------------- runs
+    def check_can_run(self, kind: str = "run_all", stage: str | None = None) -> None:
+        """Raise the error a run would fail with before doing any work (no folder, busy, unknown stage,
+        earlier stages without results)."""
+        p = self._require_idle(kind.replace("_", " "))
+        if stage is None:
+            return
+        if stage not in p.stages:
+            raise ConfigError(f"unknown stage {stage!r}; stages: {p.stages}")
+        if kind == "run_one":
+            before = p.stages[: p.stages.index(stage)]
+            missing = [
+                s for s in before
+                if s not in p.config.skip and s not in p.results and p.status[s] != StageStatus.SKIPPED
+            ]
+            if missing:
+                raise StageOrderError(stage, missing)
+        elif kind == "run_from":
+            before = p.stages[: p.stages.index(stage)]
+            missing = [s for s in before if s not in p.config.skip and s not in p.results]
+            if missing:
+                raise StageOrderError(stage, missing)
+
+    def run_all(self, progress: ProgressCallback | None = None, force: bool = False) -> RunOutcome:
+        """Run every stage that is pending or stale (``force``: all). After edge edits this re-optimises:
+        pairwise is done, only the global stages run."""
+        self.check_can_run("run_all")
+        return self._run("run_all", None, progress, lambda pr: self.pipeline.run(pr, force=force))
+
+    def run_from(self, stage: str, progress: ProgressCallback | None = None) -> RunOutcome:
+        """Run ``stage`` and every stage after it."""
+        self.check_can_run("run_from", stage)
+        return self._run("run_from", stage, progress, lambda pr: self.pipeline.run(pr, from_stage=stage))
+
+    def run_one(self, stage: str, progress: ProgressCallback | None = None) -> RunOutcome:
+        """Run only ``stage`` (the later stages that had run become stale)."""
+        self.check_can_run("run_one", stage)
+        return self._run("run_one", stage, progress, lambda pr: self.pipeline.run(pr, only=[stage]))
+
+    def cancel(self) -> bool:
+        """Ask the running operation to stop at its next check (any thread). Finished work is kept."""
+        token = self._token
+        if token is None or self._busy is None:
+            return False
+        log.info("cancel requested (%s)", self._busy)
+        token.cancel()
+        return True
+
+    def _progress_callback(self, extra: ProgressCallback | None) -> ProgressCallback:
+        def cb(task: str, done: int, total: int | None, message: str) -> None:
+            self._emit("progress", task=task, done=done, total=total, message=message)
+            if extra is not None:
+                extra(task, done, total, message)
+
+        return cb
+
+    def _run(
+        self, kind: str, stage: str | None, progress: ProgressCallback | None, fn: Callable[[Any], None]
+    ) -> RunOutcome:
+        outcome = RunOutcome(kind=kind, requested=stage)
+        with self._claim(kind):
+            token = CancelToken()
+            self._token = token
+            self._stages_running = []
+            pr = CallbackProgress(self._progress_callback(progress), token=token)
+            self._emit("run_started", kind=kind, stage=stage)
+            t0 = time.perf_counter()
+            try:
+                fn(pr)
+            except Cancelled:
+                outcome.cancelled = True
+                log.info("%s cancelled; finished stages are kept", kind)
+            except WednesdayError as exc:
+                outcome.error = exc
+                log.error("%s stopped: %s", kind, exc)
+            finally:
+                outcome.seconds = time.perf_counter() - t0
+                outcome.stages_run = list(self._stages_running)
+                self._token = None
+        self._emit("run_finished", outcome=outcome)
+        return outcome
+
+    # --------------------------------------------------------------------------------------- export
+    def export(self, options: ExportOptions, progress: ProgressCallback | None = None) -> ExportOutcome:
+        """Write the aligned clouds (``engine.export``), the pose tables and the analysis files."""
+        p = self._require_idle("export")
+        out = ExportOutcome()
+        with self._claim("export"):
+            token = CancelToken()
+            self._token = token
+            pr = CallbackProgress(self._progress_callback(progress), token=token)
+            t0 = time.perf_counter()
+            try:
+                out_dir = Path(options.out_dir)
+                out_dir.mkdir(parents=True, exist_ok=True)
+                if options.analysis_files:
+                    from engine.outputs import write_results
+
+                    out.paths.extend(write_results(p, out_dir).values())
+                if options.pose_tables or options.formats:
+                    mod = _export_module()
+                    if options.pose_tables:
+                        out.paths.extend(mod.write_pose_tables(p.graph, out_dir))
+                    if options.formats:
+                        req = mod.ExportRequest(
+                            formats=list(options.formats), out_dir=out_dir, merged=options.merged,
+                            per_scan=options.per_scan, voxel=options.voxel,
+                        )
+                        out.paths.extend(mod.export_alignment(p, req, pr))
+            except Cancelled:
+                out.cancelled = True
+            except WednesdayError as exc:
+                out.error = exc
+                log.error("export stopped: %s", exc)
+            except OSError as exc:
+                from engine.errors import ExportError
+
+                out.error = ExportError(getattr(exc, "filename", None) or options.out_dir, str(exc))
+                log.error("export stopped: %s", exc)
+            finally:
+                out.seconds = time.perf_counter() - t0
+                self._token = None
+        self._emit("export_finished", outcome=out)
+        return out
+
+    def write_results(self, out_dir: str | Path) -> dict[str, Path]:
+        """poses.json, graph.json, config.yaml, summary.json and stages/ (see ``engine.outputs``)."""
+        from engine.outputs import write_results
+
+        return write_results(self._require_idle("write results"), out_dir)
+
+    # ------------------------------------------------------------------------------ display helpers
+    def display_cloud(self, name: str, max_points: int) -> DisplayCloud:
+        """Up to ``max_points`` points of a scan (a fixed random subset, the same every time)."""
+        key = (name, int(max_points))
+        hit = self._display_cache.get(key)
+        if hit is not None:
+            return hit
+        p = self._require("display a scan")
+        scan = p.scans.get(name)
+        if scan is None:
+            ws = p.working[name]
+            pts, colors, inten, total = ws.fine, None, None, ws.num_points
+        else:
+            pts, colors, inten, total = scan.points, scan.colors, scan.intensity, scan.num_points
+        if len(pts) > max_points:
+            rng = np.random.default_rng(zlib.crc32(name.encode()))
+            idx = np.sort(rng.choice(len(pts), size=max_points, replace=False))
+            pts = pts[idx]
+            colors = colors[idx] if colors is not None else None
+            inten = inten[idx] if inten is not None else None
+        cloud = DisplayCloud(name, np.ascontiguousarray(pts, np.float32),
+                             None if colors is None else np.ascontiguousarray(colors),
+                             None if inten is None else np.asarray(inten, np.float32), total)
+        self._display_cache[key] = cloud
+        return cloud
+
+    def display_budget(self, total_points: int = 2_000_000, per_scan: int = 250_000) -> int:
+        """Points per scan so that all scans together stay within ``total_points``."""
+        n = max(len(self.scan_names), 1)
+        return int(max(1000, min(per_scan, total_points // n)))
+
+    def scan_residuals(self, max_points: int, cap: float | None = None) -> dict[str, np.ndarray]:
+        """For each scan's display points: the distance to the nearest point of any other included scan
+        under the current poses (NaN where no other scan is within ``cap``, default 2 voxels)."""
+        from scipy.spatial import cKDTree
+
+        from engine.geometry import transform_points
+
+        p = self._require("compute residuals")
+        cap = float(cap if cap is not None else 2.0 * self.length_scale())
+        ckey = (self._pose_version, int(max_points), cap)
+        if self._residual_cache is not None and self._residual_cache[0] == ckey:
+            return self._residual_cache[1]
+        poses = p.graph.poses()
+        names = [n for n in p.info if p.graph.nodes[n].included]
+        world = {n: transform_points(poses[n], self.display_cloud(n, max_points).points.astype(np.float64))
+                 for n in names}
+        boxes = {n: (w.min(axis=0) - cap, w.max(axis=0) + cap) for n, w in world.items()}
+        trees = {n: cKDTree(w) for n, w in world.items()}
+        out: dict[str, np.ndarray] = {}
+        for n in p.info:
+            if n not in world:
+                out[n] = np.full(len(self.display_cloud(n, max_points).points), np.nan)
+                continue
+            pts = world[n]
+            best = np.full(len(pts), np.inf)
+            for m in names:
+                if m == n:
+                    continue
+                lo, hi = boxes[m]
+                inside = np.all((pts >= lo) & (pts <= hi), axis=1)
+                if not inside.any():
+                    continue
+                d, _ = trees[m].query(pts[inside], distance_upper_bound=cap)
+                best[inside] = np.minimum(best[inside], d)
+            best[~np.isfinite(best)] = np.nan
+            out[n] = best
+        self._residual_cache = (ckey, out)
+        return out
+
+    def _dense_tree(self, name: str, max_points: int = 200_000) -> tuple[np.ndarray, Any]:
+        from scipy.spatial import cKDTree
+
+        key = (name, max_points)
+        hit = self._tree_cache.get(key)
+        if hit is None:
+            pts = self.display_cloud(name, max_points).points.astype(np.float64)
+            hit = (pts, cKDTree(pts))
+            self._tree_cache[key] = hit
+        return hit
+
+    def edge_overlay(self, key: EdgeKey, frame: str = "edge", max_points: int = 30000,
+                     cap: float | None = None) -> EdgeOverlay:
+        """The two scans of an edge overlaid in the target's frame, by the edge's own transform
+        (``frame="edge"``) or by the global poses (``"global"``), with point-to-point distances."""
+        from engine.geometry import invert, transform_points
+
+        p = self._require("look at an edge")
+        e = p.graph.edge(*key)
+        if frame == "edge":
+            T = e.target_from_source
+        elif frame == "global":
+            T = invert(p.graph.pose(e.target)) @ p.graph.pose(e.source)
+        else:
+            raise ValueError(f"frame must be 'edge' or 'global', not {frame!r}")
+        cap = float(cap if cap is not None else 2.0 * self.length_scale())
+        src = transform_points(T, self.display_cloud(e.source, max_points).points.astype(np.float64))
+        tgt = self.display_cloud(e.target, max_points).points.astype(np.float64)
+        _, tgt_tree = self._dense_tree(e.target)
+        src_dense, _ = self._dense_tree(e.source)
+        from scipy.spatial import cKDTree
+
+        ds, _ = tgt_tree.query(src, distance_upper_bound=cap)
+        dt, _ = cKDTree(transform_points(T, src_dense)).query(tgt, distance_upper_bound=cap)
+        ds[~np.isfinite(ds)] = np.nan
+        dt[~np.isfinite(dt)] = np.nan
+        return EdgeOverlay(e.key, frame, src, tgt, ds, dt, cap, T.copy())
