@@ -102,6 +102,14 @@ class PairwiseConfig(_Section):
 
 class SpanningTreeConfig(_Section):
     weight: Literal["score", "inliers", "overlap"] = Field("score", description="edge weight maximised by the tree")
+    verify_merges: bool = Field(
+        True, description="choose between conflicting bridges by the evidence of all scan pairs they align"
+    )
+    disable_inconsistent: bool = Field(True, description="disable (flag) edges that contradict the tree")
+    inconsistent_rotation_deg: float = Field(
+        25.0, gt=0, description="an edge contradicts the tree beyond this (loop drift stays below it)"
+    )
+    inconsistent_translation_factor: float = Field(25.0, gt=0, description="translation tolerance / voxel")
 
 
 class RotationAveragingConfig(_Section):
@@ -116,6 +124,10 @@ class RotationAveragingConfig(_Section):
         True, description="shrink the scale to 3 robust sigmas of the residuals (not below min_kernel_scale_deg)"
     )
     min_kernel_scale_deg: float = Field(0.3, gt=0)
+    gnc_start_scale_deg: float = Field(
+        30.0, gt=0, description="graduated non-convexity: IRLS starts at this scale and shrinks to the target"
+    )
+    gnc_decay: float = Field(0.7, gt=0, le=1, description="scale factor per IRLS iteration until the target")
     tolerance: float = Field(1e-9, gt=0)
 
 

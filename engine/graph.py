@@ -55,6 +55,11 @@ class Edge:
     weight: float = 1.0
     #: per-stage consistency of the edge with the global poses: {stage: {metric: value}}
     residuals: dict[str, dict[str, float]] = field(default_factory=dict)
+    #: the user set ``enabled`` explicitly (automatic checks leave such edges alone)
+    user_set: bool = False
+    #: disabled by an automatic global check (re-decided whenever that check runs again)
+    auto_disabled: bool = False
+    disabled_reason: str = ""
 
     def __post_init__(self) -> None:
         if self.source == self.target:
@@ -199,21 +204,26 @@ class PoseGraph:
         """
         return self.set_enabled_many([(source, target)], enabled)
 
-    def set_enabled_many(self, keys: Iterable[EdgeKey], enabled: bool) -> list[str]:
+    def set_enabled_many(self, keys: Iterable[EdgeKey], enabled: bool, user: bool = True) -> list[str]:
+        """Enable or disable several edges at once (one connectivity check). ``user`` marks the decision as
+        the user's, which automatic checks then respect."""
         edges = [self.edge(a, b) for a, b in keys]
         if enabled:
             for e in edges:
                 if not e.accepted:
                     log.info("enabling edge %s -> %s that pairwise registration rejected (%s)",
                              e.source, e.target, e.reason)
-        previous = [e.enabled for e in edges]
+        previous = [(e.enabled, e.user_set, e.auto_disabled, e.disabled_reason) for e in edges]
         for e in edges:
             e.enabled = enabled
+            if user:
+                e.user_set, e.auto_disabled = True, False
+                e.disabled_reason = "" if enabled else "disabled by the user"
         try:
             left_out = self.check_connectivity(context="after changing edges")
         except DisconnectedGraphError:
             for e, p in zip(edges, previous, strict=True):
-                e.enabled = p
+                e.enabled, e.user_set, e.auto_disabled, e.disabled_reason = p
             raise
         self._emit("edge_enabled", keys=[e.key for e in edges], enabled=enabled)
         return left_out
@@ -308,7 +318,7 @@ class PoseGraph:
             g._edges[k] = Edge(
                 e.source, e.target, e.target_from_source.copy(), e.method, e.source_points, e.target_points,
                 dict(e.metrics), e.accepted, e.reason, e.enabled, e.weight,
-                {s: dict(r) for s, r in e.residuals.items()},
+                {s: dict(r) for s, r in e.residuals.items()}, e.user_set, e.auto_disabled, e.disabled_reason,
             )
         return g
 

@@ -48,7 +48,14 @@ def poses_document(graph: PoseGraph, units: str = "m") -> dict[str, Any]:
 
 
 def edge_document(e: Edge) -> dict[str, Any]:
-    state = "enabled" if e.enabled else ("rejected" if not e.accepted else "disabled")
+    if e.enabled:
+        state = "enabled"
+    elif not e.accepted:
+        state = "rejected"
+    elif e.auto_disabled:
+        state = "auto-disabled"
+    else:
+        state = "disabled"
     return _clean(
         {
             "source": e.source,
@@ -58,6 +65,8 @@ def edge_document(e: Edge) -> dict[str, Any]:
             "accepted": e.accepted,
             "state": state,
             "reason": e.reason,
+            "disabled_reason": e.disabled_reason,
+            "user_set": e.user_set,
             "method": e.method,
             "weight": e.weight,
             "correspondences": e.num_correspondences,

@@ -152,7 +152,8 @@ class Pipeline:
                 self._set_status(s, StageStatus.STALE)
 
     def set_edge_enabled(self, source: str, target: str, enabled: bool) -> list[str]:
-        """Enable/disable an edge (connectivity rechecked); the global stages become stale."""
+        """Enable/disable an edge as the user's decision (connectivity rechecked); the global stages become
+        stale. Automatic checks never override the user's decision."""
         left = self.graph.set_enabled(source, target, enabled)
         self.left_out = left
         self.mark_stale("spanning_tree")
@@ -304,28 +305,72 @@ class Pipeline:
     def _run_spanning_tree(self, progress: Progress) -> StageResult:
         from engine.stages import spanning_tree as st
 
+        # the previous automatic decisions are taken again from scratch
+        for e in self.graph.edges:
+            if e.auto_disabled and not e.user_set:
+                e.enabled, e.auto_disabled, e.disabled_reason = True, False, ""
         self._check_connected()
         ref = self._reference()
-        assert self.resolution is not None or not self.graph.enabled_edges()
         v = self.resolution.voxel if self.resolution else 1.0
         edges = [
-            st.TreeEdge(e.source, e.target, e.target_from_source, self._edge_base_weight(e))
+            st.TreeEdge(e.source, e.target, e.target_from_source, self._edge_base_weight(e), forced=e.user_set)
             for e in self.graph.enabled_edges()
         ]
         inputs = st.TreeInputs(
             names=self.graph.included_names(), edges=edges, reference=ref,
             reference_pose=self._reference_pose(ref),
             cycle_rotation_deg=5.0, cycle_translation=3.0 * v,
+            inconsistent_rotation_deg=self.config.spanning_tree.inconsistent_rotation_deg,
+            inconsistent_translation=self.config.spanning_tree.inconsistent_translation_factor * v,
+            pair_evidence=self._pair_evidence() if self.config.spanning_tree.verify_merges else None,
         )
         result = st.run(inputs, self.config.spanning_tree, progress)
         for key, (c, b) in result.cycles.items():
             e = self.graph.edge(*key)
             e.metrics["consistent_triangles"] = c
             e.metrics["inconsistent_triangles"] = b
+        if self.config.spanning_tree.disable_inconsistent:
+            for key, why in result.inconsistent.items():
+                e = self.graph.edge(*key)
+                e.enabled, e.auto_disabled, e.disabled_reason = False, True, why
+            self._check_connected()
         self.graph.set_poses(result.poses)
         self.gstate = GlobalState()
         self.graph.record_residuals("spanning_tree")
+        self._emit("edges", keys=list(result.inconsistent))
         return result
+
+    def _pair_evidence(self) -> Callable[[str, str, np.ndarray], float] | None:
+        """Evidence for an implied alignment of two scans (used to choose between group merges):
+        +overlap when it verifies, -overlap when the free-space check contradicts it, 0 without overlap."""
+        from engine.verification import verify
+
+        if self.resolution is None or not self.working:
+            return None
+        pw = self.results.get("pairwise")
+        fs = pw.summary.get("free_space_check", "") if pw is not None else ""
+        if not str(fs).startswith("on"):
+            return None
+        vcfg = self.config.pairwise.verification
+        v, fv = self.resolution.voxel, self.resolution.fine_voxel
+        W = self.working
+        boxes = {n: (w.coarse.min(axis=0), w.coarse.max(axis=0)) for n, w in W.items()}
+
+        def evidence(a: str, b: str, a_from_b: np.ndarray) -> float:
+            lo, hi = boxes[b]
+            corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+            c = corners @ a_from_b[:3, :3].T + a_from_b[:3, 3]
+            alo, ahi = boxes[a]
+            if np.any(c.max(axis=0) < alo - v) or np.any(c.min(axis=0) > ahi + v):
+                return 0.0
+            vd = verify(W[b], W[a], a_from_b, v, fv, vcfg, level="coarse")
+            if vd.overlap < vcfg.min_overlap:
+                return 0.0
+            if vd.violation is not None and vd.violation > vcfg.max_free_space_violation:
+                return -vd.overlap
+            return vd.overlap
+
+        return evidence
 
     def _edge_base_weight(self, e: Any) -> float:
         w = self.config.spanning_tree.weight
@@ -347,6 +392,7 @@ class Pipeline:
             initial=self.graph.poses(),
             reference=ref,
             prior_weights=[float(np.clip(e.metrics.get("overlap", 1.0), 0.05, 1.0)) for e in edges],
+            noise_deg=self._triangle_noise(),
         )
         result = ra.run(inputs, self.config.rotation_averaging, progress)
         for e in edges:
@@ -356,6 +402,10 @@ class Pipeline:
         self.gstate = GlobalState(rotations=dict(result.rotations))
         self.graph.record_residuals("rotation_averaging")
         return result
+
+    def _triangle_noise(self) -> float | None:
+        tree = self.results.get("spanning_tree")
+        return getattr(tree, "triangle_closure_deg", None) if tree is not None else None
 
     def _rotations(self) -> dict[str, np.ndarray]:
         if self.gstate.rotations is not None:

@@ -46,6 +46,9 @@ class RotationInputs:
     reference: str
     #: optional prior weight of each edge (e.g. pairwise confidence); defaults to 1
     prior_weights: list[float] | None = None
+    #: measured noise level of the edges (e.g. the median closure error of consistent triangles, degrees);
+    #: sets the adaptive kernel scale when given
+    noise_deg: float | None = None
 
 
 @dataclass
@@ -68,12 +71,19 @@ def _kernel_weights(r: np.ndarray, kernel: str, c: float) -> np.ndarray:
     raise ValueError(f"unknown kernel {kernel!r}")
 
 
-def _scale(r: np.ndarray, config: RotationAveragingConfig) -> float:
-    """Kernel scale (radians): three robust standard deviations of the residuals, within the bounds."""
+def _scale(r: np.ndarray, config: RotationAveragingConfig, noise_deg: float | None = None) -> float:
+    """Kernel scale (radians) within the configured bounds: three times the measured edge noise (triangle
+    closure errors) when known, else three robust standard deviations of the residuals.
+
+    Residuals after averaging understate the edge noise (averaging absorbs part of it, and loops spread
+    their drift), so a scale from the residuals alone would treat a loop's drift as an outlier edge.
+    """
     hi = np.radians(config.kernel_scale_deg)
     if not config.adaptive_scale or len(r) == 0:
         return float(hi)
     lo = np.radians(config.min_kernel_scale_deg)
+    if noise_deg is not None:
+        return float(np.clip(3.0 * np.radians(noise_deg), lo, hi))
     return float(np.clip(3.0 * 1.4826 * np.median(r), lo, hi))
 
 
@@ -188,21 +198,27 @@ def run(
                 progress.advance()
                 if np.abs(x).max() < config.tolerance:
                     break
-            # 2. IRLS refinement with a robust kernel on the exact residual angles
-            for _ in range(config.irls_iterations):
+            # 2. IRLS refinement with a robust kernel on the exact residual angles, with graduated
+            #    non-convexity: the scale starts wide (close to least squares, which spreads the drift of a
+            #    loop over its edges instead of blaming one edge) and shrinks to its target, down-weighting
+            #    the edges that stay inconsistent
+            c_wide = np.radians(config.gnc_start_scale_deg)
+            for k in range(config.irls_iterations):
                 progress.check()
                 r = sys_.residuals(R)
                 rn = np.linalg.norm(r, axis=1)
-                c = _scale(rn, config)
+                c = max(_scale(rn, config, inputs.noise_deg), c_wide * config.gnc_decay**k)
                 w = prior * _kernel_weights(rn, config.kernel, c)
                 x = sys_.solve(r, np.maximum(w, 1e-12))
                 R = so3_exp(x) @ R
                 irls_done += 1
                 progress.advance()
-                if np.abs(x).max() < config.tolerance:
+                at_target = c <= _scale(rn, config, inputs.noise_deg) * (1 + 1e-9)
+                if np.abs(x).max() < config.tolerance and at_target:
                     break
         r_final = np.linalg.norm(sys_.residuals(R), axis=1) if inputs.edges else np.zeros(0)
-        w_final = _kernel_weights(r_final, config.kernel, _scale(r_final, config)) if len(r_final) else r_final
+        c_final = _scale(r_final, config, inputs.noise_deg)
+        w_final = _kernel_weights(r_final, config.kernel, c_final) if len(r_final) else r_final
         progress.finish()
     keys = [(s, tt) for s, tt, _ in inputs.edges]
     result = RotationResult(
