@@ -113,6 +113,10 @@ def align(
     recursive: Annotated[bool, typer.Option("--recursive", help="Also read scans in sub-folders.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
+    export: Annotated[
+        str | None, typer.Option("--export", help="Also export OUT/merged.<ext>, e.g. ply,e57,laz (or las).")
+    ] = None,
+    per_scan: Annotated[bool, typer.Option("--per-scan", help="With --export: also one file per scan.")] = False,
 ) -> None:
     """Register all scans of SCAN_FOLDER into one frame; write poses.json, graph.json, config.yaml."""
     _setup_logging(verbose, out / "wednesday.log")
@@ -124,6 +128,7 @@ def align(
 
     try:
         cfg = _load_config(config)
+        export_formats = _export_formats(export)  # checked before aligning
         updates: dict = {}
         if skip:
             updates["skip"] = sorted(set(cfg.skip) | set(skip))
@@ -169,6 +174,7 @@ def align(
     finally:
         progress.finish()
     paths = write_results(pipe, out)
+    code = _export_and_report(pipe, out, code, export_formats, per_scan, quiet)
     for s in pipe.stages:
         res = pipe.results.get(s)
         secs = f"{res.seconds:8.2f} s" if res is not None else " " * 10
@@ -240,6 +246,145 @@ def dump_config(
         typer.echo(_load_config(config).to_yaml(), nl=False)
     except WednesdayError as exc:
         _fail(exc)
+
+
+# ==========================================================================================================
+# Exports and the registration report (engine.export, engine.report): `align --export/--per-scan`, the
+# report written after every align, `wednesday export` and `wednesday report`.
+# ==========================================================================================================
+def _export_formats(text: str | None) -> list[str]:
+    """``--export ply,e57,laz`` -> validated format names (``ConfigError`` for an unknown one)."""
+    from engine.errors import ConfigError
+    from engine.export import FORMATS, parse_formats
+
+    if text is None:
+        return []
+    formats = parse_formats(text)
+    bad = [f for f in formats if f not in FORMATS]
+    if bad or not formats:
+        raise ConfigError(f"unknown export format(s) {bad or [text]}; known: {', '.join(FORMATS)}")
+    return formats
+
+
+def _export_and_report(  # type: ignore[no-untyped-def]
+    pipe, out: Path, code: int, formats: list[str], per_scan: bool, quiet: bool
+) -> int:
+    """After `align`: the pose tables, the requested exports (only when the alignment finished) and the
+    report (always). Returns the exit code."""
+    from engine.errors import Cancelled, WednesdayError
+    from engine.export import ExportRequest, export_alignment, write_pose_tables
+    from engine.progress import TqdmProgress
+    from engine.report import write_report
+
+    units = next(iter(pipe.info.values())).units if pipe.info else "m"
+    try:
+        write_pose_tables(pipe.graph, out, units)
+    except WednesdayError as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        code = code or 1
+    if formats and code != 0:
+        typer.secho("export skipped: the alignment did not finish", fg=typer.colors.YELLOW, err=True)
+    elif formats:
+        progress = TqdmProgress(disable=quiet)
+        try:
+            req = ExportRequest.create(formats=formats, out_dir=out, per_scan=per_scan)
+            for p in export_alignment(pipe, req, progress):
+                typer.echo(f"export: {p}")
+        except (KeyboardInterrupt, Cancelled):
+            typer.secho("export cancelled: no export file was written", fg=typer.colors.YELLOW, err=True)
+            code = 130
+        except WednesdayError as exc:
+            typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+            code = 1
+        finally:
+            progress.finish()
+    try:
+        for p in write_report(pipe, out):
+            typer.echo(f"report: {p}")
+    except WednesdayError as exc:
+        typer.secho(f"error: report not written: {exc}", fg=typer.colors.RED, err=True)
+        code = code or 1
+    return code
+
+
+@app.command("export")
+def export_cmd(
+    results: Annotated[Path, typer.Argument(help="Results folder of `wednesday align` (its poses.json).")],
+    scans: Annotated[Path, typer.Option("--scans", help="The scan folder that was aligned.")],
+    fmt: Annotated[str, typer.Option("--format", "-f", help="Formats, e.g. ply,las,laz,e57.")],
+    dest: Annotated[Path, typer.Option("--out", "-o", help="Destination folder (created).")],
+    per_scan: Annotated[bool, typer.Option("--per-scan", help="Also one transformed file per scan.")] = False,
+    no_merged: Annotated[bool, typer.Option("--no-merged", help="Only the per-scan files.")] = False,
+    only: Annotated[list[str] | None, typer.Option("--scan", help="Export only this scan (repeatable).")] = None,
+    voxel: Annotated[float | None, typer.Option("--voxel", help="Decimate: first point per voxel.")] = None,
+    spacing: Annotated[float | None, typer.Option("--spacing", help="Decimate: minimum point spacing.")] = None,
+    float32: Annotated[bool, typer.Option("--ply-float32", help="PLY float coordinates + offset.")] = False,
+    e57_merged: Annotated[
+        bool, typer.Option("--e57-merged", help="E57: also a single merged data3D after the per-scan ones.")
+    ] = False,
+    e57_merged_only: Annotated[bool, typer.Option("--e57-merged-only", help="E57: only a merged data3D.")] = False,
+    las_scale: Annotated[float, typer.Option("--las-scale", help="LAS/LAZ resolution (<= 0.001).")] = 0.001,
+    stem: Annotated[str, typer.Option("--stem", help="Base name of the merged files.")] = "merged",
+    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Export a finished alignment (RESULTS + its scan folder) as merged / per-scan clouds and pose tables."""
+    _setup_logging(verbose)
+    from engine.errors import Cancelled, ConfigError, WednesdayError
+    from engine.export import ExportRequest, export_results, write_pose_tables
+    from engine.export.results import load_results_graph
+    from engine.progress import TqdmProgress
+
+    progress = TqdmProgress(disable=quiet)
+    try:
+        if voxel is not None and spacing is not None:
+            raise ConfigError("use either --voxel or --spacing")
+        req = ExportRequest.create(
+            formats=_export_formats(fmt), out_dir=dest, merged=not no_merged, per_scan=per_scan or no_merged,
+            scans=only or None, voxel=voxel if voxel is not None else spacing,
+            decimation="spacing" if spacing is not None else "voxel",
+            ply_dtype="float32" if float32 else "float64", las_scale=las_scale, stem=stem,
+            e57_merged_data3d=e57_merged or e57_merged_only, e57_scan_data3d=not e57_merged_only,
+        )
+        files = export_results(results, scans, req, progress)
+        files += write_pose_tables(load_results_graph(results), dest)
+    except (KeyboardInterrupt, Cancelled):
+        progress.finish()
+        typer.secho("export cancelled: no export file was written", fg=typer.colors.YELLOW, err=True)
+        raise typer.Exit(130) from None
+    except WednesdayError as exc:
+        progress.finish()
+        _fail(exc)
+        return
+    for p in files:
+        typer.echo(f"written: {p}")
+
+
+@app.command("report")
+def report_cmd(
+    results: Annotated[Path, typer.Argument(help="Results folder of `wednesday align`.")],
+    scans: Annotated[Path, typer.Option("--scans", help="The scan folder that was aligned.")],
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Where to write (default: RESULTS).")] = None,
+    pdf: Annotated[bool, typer.Option("--pdf/--no-pdf", help="Also write report.pdf.")] = True,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+) -> None:
+    """(Re)write the registration report (report.html, report.pdf) of a finished alignment."""
+    _setup_logging(verbose)
+    from engine.errors import WednesdayError
+    from engine.export.results import load_results_pipeline
+    from engine.report import write_report
+
+    try:
+        pipe = load_results_pipeline(results, scans)
+        paths = write_report(pipe, out or results, pdf=pdf)
+    except WednesdayError as exc:
+        _fail(exc)
+        return
+    for p in paths:
+        typer.echo(f"report: {p}")
+
+
+# ============================================================================ end of exports and report
 
 
 def main() -> None:

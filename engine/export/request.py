@@ -54,7 +54,9 @@ class ExportRequest(BaseModel):
     merged:
         Write one merged cloud per format (world coordinates).
     per_scan:
-        Also write one transformed (world coordinates) file per scan and format.
+        Also write one transformed (world coordinates) file per scan and format; a per-scan E57 holds the
+        scan's single ``data3D`` (scan-local coordinates + pose; world coordinates when only merged
+        ``data3D`` are requested).
     e57_scan_data3d:
         E57: one ``data3D`` per scan with scan-local coordinates and the scan's pose (structured export).
     e57_merged_data3d:
@@ -64,8 +66,9 @@ class ExportRequest(BaseModel):
         Decimation size in scene units (``None``: every point). ``decimation="voxel"`` keeps the first point
         of every occupied voxel of that size (original coordinates, never averaged);
         ``decimation="spacing"`` keeps points so that no two kept points are closer than ``voxel``
-        (minimum spacing). Merged outputs are decimated across scans (overlaps are not doubled), per-scan
-        files each on their own.
+        (minimum spacing). Merged outputs are decimated across scans (overlaps are not doubled; the per-scan
+        ``data3D`` of the E57 file hold each scan's share of that decimation), per-scan files each on their
+        own.
     decimation:
         ``"voxel"`` or ``"spacing"`` (see ``voxel``).
     ply_dtype:
@@ -81,7 +84,8 @@ class ExportRequest(BaseModel):
     stem:
         Base name of the merged files.
     colors, intensity:
-        Write the attribute (``None``: when the scans have it; a scan without it gets zeros).
+        Write the attribute (``None``: when a scan kept in memory, or else the first scan, has it; a scan
+        without it gets zeros).
     chunk_points:
         Points transformed and written per step (bounds the working memory besides the scan being read).
     verify_sources:
@@ -130,16 +134,21 @@ class ExportRequest(BaseModel):
             raise ValueError("E57: set e57_scan_data3d and/or e57_merged_data3d")
         return self
 
-    @classmethod
-    def create(cls, **values: Any) -> ExportRequest:
-        """Build a request, raising :class:`~engine.errors.ConfigError` (not pydantic's error) on bad values."""
+    def __init__(self, **values: Any) -> None:
+        """Validate the values; a bad one raises :class:`~engine.errors.ConfigError` (not pydantic's error),
+        so callers handle it like every other engine error."""
         try:
-            return cls(**values)
+            super().__init__(**values)
         except ValidationError as exc:
             msgs = "; ".join(
                 f"{'.'.join(str(p) for p in e['loc']) or 'request'}: {e['msg']}" for e in exc.errors()
             )
             raise ConfigError(f"export request: {msgs}") from None
+
+    @classmethod
+    def create(cls, **values: Any) -> ExportRequest:
+        """Same as ``ExportRequest(**values)`` (kept for readability at call sites that build from options)."""
+        return cls(**values)
 
     def ordered_formats(self) -> list[str]:
         """The requested formats in the canonical order ``ply, las, laz, e57``."""

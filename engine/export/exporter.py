@@ -1,0 +1,346 @@
+"""The export run: one pass over the scans, each loaded once (from memory or re-read from its file),
+transformed chunk by chunk and fed to every open writer; nothing becomes visible under a final name until
+every file is complete.
+
+Memory: the scan being exported, one chunk of transformed points per writer, and the decimator's
+bookkeeping (8 bytes per kept point for voxel decimation); never all the points at once.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import time
+from collections.abc import Sequence
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+import numpy as np
+
+from engine import __version__
+from engine.errors import ExportError
+from engine.export.decimate import make_decimator
+from engine.export.request import ExportRequest
+from engine.export.sources import ExportItem, ScanLoader, _split_name, items_from_pipeline, items_from_results
+from engine.export.writers import Chunk, E57Writer, LasWriter, PlyWriter, ScanStart, Staging, Writer
+from engine.progress import NullProgress, Progress
+from engine.scan import Scan
+
+log = logging.getLogger(__name__)
+
+#: per-scan files go into this sub-folder of the export folder
+PER_SCAN_DIR = "per_scan"
+
+
+def choose_offset(items: Sequence[ExportItem], unit: float = 1.0) -> np.ndarray:
+    """The coordinate offset of an export: the centre of the scans' world bounding box, rounded to ``unit``.
+
+    Keeps float32 PLY coordinates and LAS integers small for survey coordinates (UTM eastings of 500 000,
+    northings of 5 000 000). Scans without known bounds contribute their origin.
+    """
+    boxes = [it.world_bounds() for it in items]
+    lo = np.min([b[0] for b in boxes], axis=0)
+    hi = np.max([b[1] for b in boxes], axis=0)
+    return np.round((lo + hi) / 2.0 / unit) * unit
+
+
+def per_scan_filename(name: str, used: set[str]) -> str:
+    """A file stem for a scan's own export file: ``"site/st3.e57#2"`` -> ``"site__st3_2"`` (unique in ``used``)."""
+    base, idx = _split_name(name)
+    stem = str(PurePosixPath(base).with_suffix("")) if PurePosixPath(base).suffix else base
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", stem.replace("/", "__").replace("\\", "__")).strip("._") or "scan"
+    if idx:
+        safe += f"_{idx}"
+    candidate, k = safe, 2
+    while candidate.lower() in used:
+        candidate, k = f"{safe}_{k}", k + 1
+    used.add(candidate.lower())
+    return candidate
+
+
+def transform_chunk(T: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """``local @ R.T + t`` (as :func:`engine.geometry.transform_points`) computed column by column: a
+    BLAS matrix product with an inner dimension of 3 is several times slower than these nine multiply-adds.
+    The rotated coordinates are formed first and the translation added last, so the result is the exact
+    value rounded once at survey magnitudes, like ``transform_points`` (the two agree to an ulp)."""
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.empty((len(local), 3), dtype=np.float64)
+    x, y, z = local[:, 0], local[:, 1], local[:, 2]
+    for j in range(3):
+        col = out[:, j]
+        np.multiply(x, R[j, 0], out=col)
+        col += y * R[j, 1]
+        col += z * R[j, 2]
+        col += t[j]
+    return out
+
+
+def _intensity_factor(scan: Scan) -> float:
+    """LAS stores 16-bit intensity: values in 0..1 (E57, normalised readers) are scaled to 0..65535."""
+    i = scan.intensity
+    if i is None or i.size == 0:
+        return 1.0
+    lo, hi = float(np.min(i)), float(np.max(i))
+    return 65535.0 if lo >= 0.0 and hi <= 1.0 else 1.0
+
+
+def _make_writer(
+    fmt: str,
+    final: Path,
+    request: ExportRequest,
+    staging: Staging,
+    offset: np.ndarray,
+    colors: bool,
+    intensity: bool,
+    scan_name: str | None = None,
+) -> Writer:
+    """A writer for ``final``; ``scan_name`` marks a per-scan file (its E57 holds that scan's single
+    ``data3D``: scan-local + pose, or world coordinates when only merged ``data3D`` were requested)."""
+    tmp = staging.temp_for(final)
+    if fmt == "ply":
+        return PlyWriter(tmp, final, request.ply_dtype, offset, colors, intensity)
+    if fmt in ("las", "laz"):
+        return LasWriter(tmp, final, request.las_scale, offset, request.las_version, colors, compress=fmt == "laz")
+    if fmt == "e57" and scan_name is not None:
+        return E57Writer(
+            tmp, final, request.e57_scan_data3d, not request.e57_scan_data3d, colors, intensity, None,
+            merged_name=scan_name,
+        )
+    if fmt == "e57":
+        spool = None
+        if request.e57_scan_data3d and request.e57_merged_data3d:
+            spool = staging.temp_for(final.with_name(final.name + ".spool"), scratch=True)
+        return E57Writer(
+            tmp, final, request.e57_scan_data3d, request.e57_merged_data3d, colors, intensity, spool,
+            merged_name=request.stem,
+        )
+    raise ExportError(final, f"unknown format {fmt!r}")
+
+
+def export_alignment(pipeline: Any, request: ExportRequest, progress: Progress | None = None) -> list[Path]:
+    """Export the aligned scans of a pipeline (merged and/or per-scan files in every requested format).
+
+    Scans are taken from ``pipeline.scans`` when kept in memory, else re-read one at a time from their
+    source files (checked against the aligned content unless ``request.verify_sources`` is off).
+
+    Parameters
+    ----------
+    pipeline:
+        An :class:`engine.pipeline.Pipeline` (poses from ``pipeline.graph``).
+    request:
+        What to write.
+    progress:
+        Progress and cancellation (``progress.check()`` raising :class:`~engine.errors.Cancelled` stops the
+        export and removes every temporary file).
+
+    Returns
+    -------
+    list of pathlib.Path
+        The files written: merged files, per-scan files, then the manifest ``<stem>.export.json``.
+
+    Raises
+    ------
+    ExportError
+        For a failed write (naming the file; no partial file is left) or a source that changed.
+    Cancelled
+        When cancelled (nothing is left under any final name by this export).
+    """
+    items = items_from_pipeline(pipeline, request.scans, request.out_dir)
+    loader = ScanLoader(pipeline.scans, verify=request.verify_sources)
+    units = next(iter(pipeline.info.values())).units if pipeline.info else "m"
+    return run_export(items, loader, request, progress, units=units)
+
+
+def export_results(
+    results_dir: str | Path, scan_folder: str | Path, request: ExportRequest, progress: Progress | None = None
+) -> list[Path]:
+    """Export from a finished results folder (its ``poses.json``/``graph.json``) and the scan folder.
+
+    Scans are read one at a time from ``scan_folder``; see :func:`export_alignment` for the rest.
+    """
+    items = items_from_results(results_dir, scan_folder, request.scans)
+    units = "m"
+    try:
+        units = str(json.loads((Path(results_dir) / "poses.json").read_text()).get("units", "m"))
+    except (OSError, ValueError, AttributeError):
+        pass
+    return run_export(items, ScanLoader({}, verify=request.verify_sources), request, progress, units=units)
+
+
+def run_export(
+    items: Sequence[ExportItem],
+    loader: ScanLoader,
+    request: ExportRequest,
+    progress: Progress | None = None,
+    units: str = "m",
+) -> list[Path]:
+    """Export ``items`` as described by ``request`` (the engine behind :func:`export_alignment`)."""
+    progress = progress or NullProgress()
+    if not items:
+        raise ExportError(request.out_dir, "no scans to export")
+    out = Path(request.out_dir)
+    formats = request.ordered_formats()
+    ext = {"ply": "ply", "las": "las", "laz": "laz", "e57": "e57"}
+    merged_paths = {f: out / f"{request.stem}.{ext[f]}" for f in formats} if request.merged else {}
+    dest0 = next(iter(merged_paths.values()), out)
+    t0 = time.perf_counter()
+    offset = choose_offset(items)
+    staging = Staging()
+    open_writers: list[Writer] = []
+    done_writers: list[Writer] = []
+    scan_rows: list[dict[str, Any]] = []
+    total = sum(it.num_points or 0 for it in items) if all(it.num_points for it in items) else None
+    progress.start("exporting", total)
+    try:
+        first = loader.load(items[0], dest0)
+        mem = [s for s in (loader.in_memory(it.name) for it in items) if s is not None]
+        colors = request.colors
+        if colors is None:
+            colors = any(s.colors is not None for s in [first, *mem])
+        intensity = request.intensity
+        if intensity is None:
+            intensity = any(s.intensity is not None for s in [first, *mem])
+        merged = [
+            _make_writer(f, p, request, staging, offset, colors, intensity) for f, p in merged_paths.items()
+        ]
+        open_writers += merged
+        merged_dec = make_decimator(request.decimation, request.voxel, offset) if merged else None
+        used: set[str] = set()
+        step = int(request.chunk_points)
+        for k, item in enumerate(items):
+            progress.check()
+            scan = first if k == 0 else loader.load(item, dest0)
+            first = None  # type: ignore[assignment]  # the loop owns the scan now
+            start = ScanStart(item.name, item.scan_id, item.world_from_scan, _intensity_factor(scan))
+            own: list[Writer] = []
+            if request.per_scan:
+                stem = per_scan_filename(item.name, used)
+                for f in formats:
+                    own.append(
+                        _make_writer(f, out / PER_SCAN_DIR / f"{stem}.{ext[f]}", request, staging, offset, colors,
+                                     intensity, scan_name=item.name)
+                    )
+                open_writers += own
+            own_dec = make_decimator(request.decimation, request.voxel, offset) if own else None
+            for w in merged + own:
+                w.begin_scan(start, scan.num_points)
+            kept_merged = kept_own = 0
+            T = item.world_from_scan
+            n = scan.num_points
+            for s in range(0, n, step):
+                progress.check()
+                e = min(s + step, n)
+                local = scan.points[s:e]
+                world = transform_chunk(T, local)
+                col = scan.colors[s:e] if colors and scan.colors is not None else None
+                inten = scan.intensity[s:e] if intensity and scan.intensity is not None else None
+                full = Chunk(item.scan_id, world, local, col, inten)
+                if merged:
+                    part = _subset(full, merged_dec.select(world) if merged_dec is not None else None)
+                    for w in merged:
+                        w.write(part)
+                    kept_merged += len(part)
+                if own:
+                    part = _subset(full, own_dec.select(world) if own_dec is not None else None)
+                    for w in own:
+                        w.write(part)
+                    kept_own += len(part)
+                progress.advance(e - s)
+            for w in merged + own:
+                w.end_scan()
+            for w in own:
+                w.close()
+                open_writers.remove(w)
+                done_writers.append(w)
+            row: dict[str, Any] = {
+                "name": item.name,
+                "scan_id": item.scan_id,
+                "source": str(item.source_path),
+                "points": n,
+                "world_from_scan": np.asarray(T).tolist(),
+            }
+            if merged:
+                row["points_merged"] = kept_merged
+            if own:
+                row["files"] = [str(w.final.relative_to(out)) for w in own]
+                row["points_per_scan_file"] = kept_own
+            scan_rows.append(row)
+            log.debug("exported %s: %d points (%d kept in the merged cloud)", item.name, n, kept_merged)
+            del scan
+        loader.release()
+        for w in merged:
+            w.close()
+            open_writers.remove(w)
+            done_writers.append(w)
+        manifest = out / f"{request.stem}.export.json"
+        doc = _manifest(request, units, offset, scan_rows, merged, done_writers, out, time.perf_counter() - t0)
+        tmp = staging.temp_for(manifest)
+        try:
+            tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+        except OSError as exc:
+            raise ExportError(manifest, exc.strerror or str(exc)) from None
+        paths = staging.commit()
+    except BaseException:
+        for w in open_writers:
+            w.abort()
+        staging.discard()
+        loader.release()
+        raise
+    finally:
+        progress.finish()
+    total_out = sum(w.points for w in merged)
+    log.info(
+        "exported %d scans to %s (%s) in %.1f s%s",
+        len(items), out, ", ".join(formats), time.perf_counter() - t0,
+        f", {total_out} points merged" if merged else "",
+    )
+    return paths
+
+
+def _subset(chunk: Chunk, idx: np.ndarray | None) -> Chunk:
+    if idx is None:
+        return chunk
+    return Chunk(
+        chunk.scan_id,
+        chunk.world[idx],
+        chunk.local[idx],
+        None if chunk.colors is None else chunk.colors[idx],
+        None if chunk.intensity is None else chunk.intensity[idx],
+    )
+
+
+def _manifest(
+    request: ExportRequest,
+    units: str,
+    offset: np.ndarray,
+    scan_rows: list[dict[str, Any]],
+    merged: list[Writer],
+    writers: list[Writer],
+    out: Path,
+    seconds: float,
+) -> dict[str, Any]:
+    files = []
+    for w in writers:
+        files.append(
+            {
+                "path": str(w.final.relative_to(out)),
+                "format": w.final.suffix.lstrip(".").lower(),
+                "points": w.points,
+                "merged": w in merged,
+                **w.describe(),
+            }
+        )
+    return {
+        "software": f"Wednesday {__version__}",
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "units": units,
+        "convention": "world = world_from_scan @ [x, y, z, 1]^T (4x4 row-major)",
+        "offset": offset.tolist(),
+        "offset_note": "float32 PLY coordinates and LAS integers are relative to this offset",
+        "decimation": None if request.voxel is None else {"mode": request.decimation, "size": request.voxel},
+        "request": json.loads(request.model_dump_json()),
+        "seconds": seconds,
+        "files": files,
+        "scans": scan_rows,
+    }
