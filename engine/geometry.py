@@ -69,8 +69,12 @@ def invert(T: np.ndarray) -> np.ndarray:
 
 
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Apply a 4x4 transform to ``(N, 3)`` points."""
-    return points @ T[:3, :3].T + T[:3, 3]
+    """Apply a 4x4 transform to ``(N, 3)`` points.
+
+    Written as ``einsum`` rather than ``points @ R.T``: numpy's matmul with a 3-wide inner dimension is
+    several times slower for large ``N``.
+    """
+    return np.einsum("ij,nj->ni", T[:3, :3], points) + T[:3, 3]
 
 
 def project_to_so3(M: np.ndarray) -> np.ndarray:
