@@ -117,14 +117,15 @@ def align(
         str | None, typer.Option("--export", help="Also export OUT/merged.<ext>, e.g. ply,e57,laz (or las).")
     ] = None,
     per_scan: Annotated[bool, typer.Option("--per-scan", help="With --export: also one file per scan.")] = False,
+    project: Annotated[
+        Path | None, typer.Option("--project", "-p", help="Also record everything in this project file (new).")
+    ] = None,
 ) -> None:
     """Register all scans of SCAN_FOLDER into one frame; write poses.json, graph.json, config.yaml."""
     _setup_logging(verbose, out / "wednesday.log")
-    from engine.errors import Cancelled, WednesdayError
+    from engine.errors import WednesdayError
     from engine.io import read_folder
-    from engine.outputs import write_results
     from engine.pipeline import Pipeline
-    from engine.progress import TqdmProgress
 
     try:
         cfg = _load_config(config)
@@ -152,9 +153,28 @@ def align(
             raise WednesdayError(f"{scan_folder}: need at least two readable scans, found {len(folder.scans)}")
         log.info("read %d scans from %s", len(folder.scans), scan_folder)
         pipe = Pipeline(folder.scans, cfg, work_dir=out)
+        if project is not None:
+            from engine.errors import ProjectError
+            from engine.project import new_project
+
+            if project.exists():
+                err = ProjectError(project, "already exists")
+                err.hint = f"continue it with `wednesday resume {project}`, or choose another file"
+                raise err
+            new_project(project, pipe, scan_folder)
+            log.info("recording into project %s", project)
     except WednesdayError as exc:
         _fail(exc)
         return
+    _run_and_write(pipe, out, export_formats, per_scan, quiet)
+
+
+def _run_and_write(pipe, out: Path, export_formats: list[str], per_scan: bool, quiet: bool) -> None:  # type: ignore[no-untyped-def]
+    """Run the pending/stale stages, write the results (also after a failure or Ctrl-C), exit."""
+    from engine.errors import Cancelled, WednesdayError
+    from engine.outputs import write_results
+    from engine.progress import TqdmProgress
+
     progress = TqdmProgress(disable=quiet)
     code = 0
     try:
@@ -182,7 +202,45 @@ def align(
     typer.echo(f"poses: {paths['poses']}")
     typer.echo(f"graph: {paths['graph']}")
     typer.echo(f"config: {paths['config']}")
+    if pipe.project is not None:
+        typer.echo(f"project: {pipe.project.path}")
+        pipe.project.close()
     raise typer.Exit(code)
+
+
+@app.command()
+def resume(
+    project: Annotated[Path, typer.Argument(help="Project file written by `align --project` or the GUI.")],
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Results folder (default: next to PROJECT).")] = None,
+    relocate: Annotated[
+        Path | None, typer.Option("--relocate", help="The scans moved: their folder is now this one.")
+    ] = None,
+    export: Annotated[str | None, typer.Option("--export", help="Also export merged.<ext>, e.g. ply,e57.")] = None,
+    per_scan: Annotated[bool, typer.Option("--per-scan", help="With --export: also one file per scan.")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
+) -> None:
+    """Open a project, run what is pending or stale (finished stages and pair results are reused)."""
+    out = out or project.with_name(project.stem + "_results")
+    _setup_logging(verbose, out / "wednesday.log")
+    from engine.errors import WednesdayError
+    from engine.progress import TqdmProgress
+    from engine.project import Project, load_pipeline
+
+    try:
+        export_formats = _export_formats(export)
+        proj = Project.open(project)
+        if relocate is not None:
+            left = proj.relocate(relocate)
+            for p in left:
+                typer.secho(f"warning: {p.name}: {p.problem} at {p.path}", fg=typer.colors.YELLOW, err=True)
+        pipe = load_pipeline(proj, work_dir=out, progress=TqdmProgress(disable=quiet))
+    except WednesdayError as exc:
+        _fail(exc)
+        return
+    done = [s for s in pipe.stages if pipe.status[s].value == "done"]
+    log.info("project %s: %d pair results, stages done: %s", project, proj.pair_count(), ", ".join(done) or "none")
+    _run_and_write(pipe, out, export_formats, per_scan, quiet)
 
 
 @app.command("eval")
@@ -309,8 +367,9 @@ def _export_and_report(  # type: ignore[no-untyped-def]
 
 @app.command("export")
 def export_cmd(
-    results: Annotated[Path, typer.Argument(help="Results folder of `wednesday align` (its poses.json).")],
-    scans: Annotated[Path, typer.Option("--scans", help="The scan folder that was aligned.")],
+    results: Annotated[
+        Path, typer.Argument(help="A project file, or the results folder of `wednesday align` (its poses.json).")
+    ],
     fmt: Annotated[str, typer.Option("--format", "-f", help="Formats, e.g. ply,las,laz,e57.")],
     dest: Annotated[Path, typer.Option("--out", "-o", help="Destination folder (created).")],
     per_scan: Annotated[bool, typer.Option("--per-scan", help="Also one transformed file per scan.")] = False,
@@ -323,6 +382,9 @@ def export_cmd(
         bool, typer.Option("--e57-merged", help="E57: also a single merged data3D after the per-scan ones.")
     ] = False,
     e57_merged_only: Annotated[bool, typer.Option("--e57-merged-only", help="E57: only a merged data3D.")] = False,
+    scans: Annotated[
+        Path | None, typer.Option("--scans", help="The scan folder that was aligned (for a results folder).")
+    ] = None,
     las_scale: Annotated[float, typer.Option("--las-scale", help="LAS/LAZ resolution (<= 0.001).")] = 0.001,
     stem: Annotated[str, typer.Option("--stem", help="Base name of the merged files.")] = "merged",
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
@@ -346,8 +408,21 @@ def export_cmd(
             ply_dtype="float32" if float32 else "float64", las_scale=las_scale, stem=stem,
             e57_merged_data3d=e57_merged or e57_merged_only, e57_scan_data3d=not e57_merged_only,
         )
-        files = export_results(results, scans, req, progress)
-        files += write_pose_tables(load_results_graph(results), dest)
+        if results.is_file():  # a project
+            import tempfile
+
+            from engine.export import export_alignment
+            from engine.project import Project, load_pipeline
+
+            with Project.open(results) as proj:
+                pipe = load_pipeline(proj, work_dir=Path(tempfile.mkdtemp(prefix="wednesday-export-")))
+                files = export_alignment(pipe, req, progress)
+                files += write_pose_tables(pipe.graph, dest)
+        else:
+            if scans is None:
+                raise ConfigError("--scans FOLDER is needed to export a results folder")
+            files = export_results(results, scans, req, progress)
+            files += write_pose_tables(load_results_graph(results), dest)
     except (KeyboardInterrupt, Cancelled):
         progress.finish()
         typer.secho("export cancelled: no export file was written", fg=typer.colors.YELLOW, err=True)

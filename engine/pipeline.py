@@ -65,6 +65,7 @@ class Pipeline:
         config: PipelineConfig | None = None,
         work_dir: str | Path | None = None,
         keep_scans: bool = True,
+        project: Any | None = None,
     ):
         if not scans:
             raise WednesdayError("no scans to align")
@@ -96,7 +97,21 @@ class Pipeline:
         self.errors: dict[str, WednesdayError] = {}
         self.left_out: list[str] = []
         self._listeners: list[Listener] = []
+        #: an open engine.project.Project that records every result and change (None: not persisted)
+        self.project: Any | None = None
         self._apply_skips()
+        if project is not None:
+            self.attach_project(project)
+
+    # ---------------------------------------------------------------- project
+    def attach_project(self, project: Any, write_all: bool = True) -> None:
+        """Persist into ``project`` from now on: pair results as they arrive, each stage when it ends,
+        each edge change at once. ``write_all`` first writes the current state."""
+        self.project = project
+        if write_all:
+            project.save_config(self.config)
+            project.save_graph(self.graph)
+            project.save_statuses({s: st.value for s, st in self.status.items()})
 
     # ------------------------------------------------------------------ events
     def subscribe(self, fn: Listener) -> None:
@@ -108,6 +123,13 @@ class Pipeline:
 
     def _set_status(self, stage: str, status: StageStatus) -> None:
         self.status[stage] = status
+        if self.project is not None:
+            if status in (StageStatus.DONE, StageStatus.FAILED):
+                err = self.errors.get(stage)
+                self.project.save_stage(stage, status.value, self.results.get(stage) if status == StageStatus.DONE
+                                        else None, str(err) if err else None, self.graph)
+            elif status != StageStatus.RUNNING:
+                self.project.save_statuses({stage: status.value})
         self._emit("stage_status", stage=stage, status=status)
 
     def _apply_skips(self) -> None:
@@ -129,6 +151,8 @@ class Pipeline:
         old = self.config
         self.config = config
         self.graph.disconnected = config.disconnected
+        if self.project is not None:
+            self.project.save_config(config)
         first: str | None = None
         global_changed = (old.seed, old.reference_scan, old.disconnected) != (
             config.seed, config.reference_scan, config.disconnected,
@@ -154,11 +178,62 @@ class Pipeline:
     def set_edge_enabled(self, source: str, target: str, enabled: bool) -> list[str]:
         """Enable/disable an edge as the user's decision (connectivity rechecked); the global stages become
         stale. Automatic checks never override the user's decision."""
+        edge = self.graph.edge(source, target)
+        before = {"enabled": edge.enabled, "user_set": edge.user_set, "auto_disabled": edge.auto_disabled,
+                  "disabled_reason": edge.disabled_reason}
         left = self.graph.set_enabled(source, target, enabled)
         self.left_out = left
+        if self.project is not None:
+            self.project.save_edge(edge)
+            self.project.push_edit(
+                "edge_enabled", {"source": edge.source, "target": edge.target, "enabled": enabled, "before": before}
+            )
         self.mark_stale("spanning_tree")
         self._emit("edges", keys=[(source, target)])
         return left
+
+    def restore_edge(self, source: str, target: str, state: dict[str, Any]) -> list[str]:
+        """Put an edge back into a recorded state (undo/redo); connectivity is rechecked."""
+        edge = self.graph.edge(source, target)
+        old = (edge.enabled, edge.user_set, edge.auto_disabled, edge.disabled_reason)
+        edge.enabled, edge.user_set = bool(state["enabled"]), bool(state["user_set"])
+        edge.auto_disabled, edge.disabled_reason = bool(state["auto_disabled"]), str(state["disabled_reason"])
+        try:
+            self.left_out = self.graph.check_connectivity(context="after restoring an edge")
+        except WednesdayError:
+            edge.enabled, edge.user_set, edge.auto_disabled, edge.disabled_reason = old
+            raise
+        if self.project is not None:
+            self.project.save_edge(edge)
+        self.mark_stale("spanning_tree")
+        self._emit("edges", keys=[(source, target)])
+        return self.left_out
+
+    def undo(self) -> bool:
+        """Undo the last recorded edit of the project (edits survive restarts). False if none."""
+        if self.project is None:
+            return False
+        rec = self.project.undo_edit()
+        if rec is None:
+            return False
+        kind, p = rec
+        if kind == "edge_enabled":
+            self.restore_edge(p["source"], p["target"], p["before"])
+        return True
+
+    def redo(self) -> bool:
+        if self.project is None:
+            return False
+        rec = self.project.redo_edit()
+        if rec is None:
+            return False
+        kind, p = rec
+        if kind == "edge_enabled":
+            self.restore_edge(p["source"], p["target"], {
+                "enabled": p["enabled"], "user_set": True, "auto_disabled": False,
+                "disabled_reason": "" if p["enabled"] else "disabled by the user",
+            })
+        return True
 
     def set_stage_skipped(self, stage: str, skipped: bool) -> None:
         skip = [s for s in self.config.skip if s != stage] + ([stage] if skipped else [])
@@ -277,6 +352,7 @@ class Pipeline:
             fingerprints={n: i.fingerprint for n, i in self.info.items()},
             seed=self.config.seed,
             cache_dir=self.work_dir / "cache" / "pairwise",
+            store=self.project,
             scan_dir=self.work_dir / "scans",
             pair_description=desc,
         )
@@ -391,7 +467,6 @@ class Pipeline:
             edges=[(e.source, e.target, e.target_from_source[:3, :3]) for e in edges],
             initial=self.graph.poses(),
             reference=ref,
-            prior_weights=[float(np.clip(e.metrics.get("overlap", 1.0), 0.05, 1.0)) for e in edges],
             noise_deg=self._triangle_noise(),
         )
         result = ra.run(inputs, self.config.rotation_averaging, progress)

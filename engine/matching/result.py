@@ -43,7 +43,8 @@ class PairResult:
         )
 
     # ---------------------------------------------------------------- cache I/O
-    def save(self, path: str | Path) -> None:
+    def save(self, path: str | Path | io.BytesIO) -> None:
+        """Write as an ``.npz`` archive (atomically when ``path`` is a file path)."""
         meta = {
             "source": self.source,
             "target": self.target,
@@ -62,11 +63,14 @@ class PairResult:
             target_points=self.target_points,
             meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
         )
+        if isinstance(path, io.BytesIO):
+            path.write(buf.getvalue())
+            return
         with atomic_open(path, "wb") as fh:
             fh.write(buf.getvalue())
 
     @classmethod
-    def load(cls, path: str | Path) -> PairResult:
+    def load(cls, path: str | Path | io.BytesIO) -> PairResult:
         with np.load(path, allow_pickle=False) as z:
             meta = json.loads(z["meta"].tobytes().decode())
             return cls(

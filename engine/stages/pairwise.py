@@ -42,6 +42,9 @@ class PairwiseInputs:
     #: folder holding the prepared scans as ``<index>.npz`` for worker processes (None: pass in memory)
     scan_dir: Path | None = None
     pair_description: str = ""
+    #: a store with ``get(key)``/``put(key, result)`` (an engine.project.Project) used instead of the
+    #: folder cache, so results land in the project file as they are computed
+    store: Any | None = None
 
 
 @dataclass
@@ -195,7 +198,7 @@ def run(inputs: PairwiseInputs, config: PairwiseConfig, progress: Progress | Non
             import engine.matching.odin_matcher  # noqa: F401
         except ImportError as exc:
             raise ConfigError(f"matcher 'odin' is not available: {exc}") from None
-    cache = PairCache(inputs.cache_dir if config.cache else None)
+    cache: Any = inputs.store if inputs.store is not None else PairCache(inputs.cache_dir if config.cache else None)
     out: dict[tuple[str, str], PairResult] = {}
     keys = {p: pair_key(inputs, config, *p) for p in inputs.pairs}
     with timed() as t:

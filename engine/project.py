@@ -1,0 +1,529 @@
+"""Project files: one SQLite database per project that never loses the user's work.
+
+A project holds the scan list (paths, sizes, content hashes), the config, every pairwise result with its
+correspondences, every stage result and status, the pose graph state (node poses, edge flags, weights,
+residuals), the user's edits with their undo/redo history, and timestamps.
+
+Durability: WAL journal, ``synchronous=FULL``, one transaction per change. A pair result is committed as
+soon as it is computed, a stage result when the stage finishes, an edit when it is made. Killing the
+process at any moment therefore loses at most the stage that was running; the database is never left
+half-written (SQLite's atomic commit). ``PRAGMA integrity_check`` runs on every open.
+
+Schema versions are migrated forward on open (see ``_MIGRATIONS``); a file from a newer engine is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import sqlite3
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from engine import __version__
+from engine.errors import ProjectError
+from engine.fileio import file_sha256
+from engine.matching.result import PairResult
+
+log = logging.getLogger(__name__)
+
+SCHEMA_VERSION = 2
+
+# Version 1: the first release's layout (edge states without the automatic-check columns).
+_SCHEMA_V1 = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE scans (
+    name TEXT PRIMARY KEY, ord INTEGER NOT NULL, path TEXT NOT NULL, rel_path TEXT NOT NULL,
+    index_in_file INTEGER NOT NULL, size INTEGER NOT NULL, mtime REAL NOT NULL, sha256 TEXT NOT NULL,
+    num_points INTEGER NOT NULL, fingerprint TEXT NOT NULL, prior TEXT
+);
+CREATE TABLE config (id INTEGER PRIMARY KEY CHECK (id = 1), yaml TEXT NOT NULL, updated REAL NOT NULL);
+CREATE TABLE pair_results (key TEXT PRIMARY KEY, source TEXT NOT NULL, target TEXT NOT NULL,
+    data BLOB NOT NULL, created REAL NOT NULL);
+CREATE TABLE stage_results (stage TEXT PRIMARY KEY, status TEXT NOT NULL, seconds REAL, result TEXT,
+    error TEXT, updated REAL NOT NULL);
+CREATE TABLE nodes (name TEXT PRIMARY KEY, world_from_scan TEXT NOT NULL, included INTEGER NOT NULL);
+CREATE TABLE edges (source TEXT NOT NULL, target TEXT NOT NULL, enabled INTEGER NOT NULL,
+    weight REAL NOT NULL, residuals TEXT NOT NULL, metrics TEXT NOT NULL, PRIMARY KEY (source, target));
+CREATE TABLE edits (seq INTEGER PRIMARY KEY AUTOINCREMENT, ts REAL NOT NULL, kind TEXT NOT NULL,
+    payload TEXT NOT NULL, undone INTEGER NOT NULL DEFAULT 0);
+"""
+
+
+def _migrate_1_to_2(conn: sqlite3.Connection) -> None:
+    conn.execute("ALTER TABLE edges ADD COLUMN user_set INTEGER NOT NULL DEFAULT 0")
+    conn.execute("ALTER TABLE edges ADD COLUMN auto_disabled INTEGER NOT NULL DEFAULT 0")
+    conn.execute("ALTER TABLE edges ADD COLUMN disabled_reason TEXT NOT NULL DEFAULT ''")
+    # version 1 recorded every edge decision as the user's
+    conn.execute("UPDATE edges SET user_set = 1 WHERE enabled = 0")
+
+
+_MIGRATIONS = {1: _migrate_1_to_2}
+
+
+@dataclass
+class ScanRecord:
+    name: str
+    path: Path
+    rel_path: str
+    index_in_file: int
+    size: int
+    mtime: float
+    sha256: str
+    num_points: int
+    fingerprint: str
+    prior: np.ndarray | None
+
+
+@dataclass
+class ScanProblem:
+    """A scan file that moved or changed since it was added to the project."""
+
+    name: str
+    path: Path
+    problem: str  # "missing" or "changed"
+
+
+class Project:
+    """An open project file. Use :meth:`create` or :meth:`open`."""
+
+    def __init__(self, path: str | Path, conn: sqlite3.Connection):
+        self.path = Path(path)
+        self._conn = conn
+
+    # ---------------------------------------------------------------- opening
+    @classmethod
+    def create(cls, path: str | Path, overwrite: bool = False) -> Project:
+        path = Path(path)
+        if path.exists():
+            if not overwrite:
+                raise ProjectError(path, "already exists")
+            path.unlink()
+            for suffix in ("-wal", "-shm"):
+                Path(str(path) + suffix).unlink(missing_ok=True)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        conn = cls._connect(path)
+        with conn:
+            conn.executescript(_SCHEMA_V1)
+            conn.execute("INSERT INTO meta VALUES ('schema_version', '1')")
+            _MIGRATIONS[1](conn)
+            now = str(time.time())
+            conn.executemany(
+                "INSERT OR REPLACE INTO meta VALUES (?, ?)",
+                [("schema_version", str(SCHEMA_VERSION)), ("created", now), ("modified", now),
+                 ("engine_version", __version__)],
+            )
+        return cls(path, conn)
+
+    @classmethod
+    def open(cls, path: str | Path) -> Project:
+        path = Path(path)
+        if not path.is_file():
+            raise ProjectError(path, "no such project file")
+        try:
+            conn = cls._connect(path)
+            ok = conn.execute("PRAGMA integrity_check").fetchone()[0]
+        except sqlite3.DatabaseError as exc:
+            raise ProjectError(path, f"not a project file or damaged ({exc})") from None
+        if ok != "ok":
+            raise ProjectError(path, f"damaged database: {ok}")
+        try:
+            row = conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+        except sqlite3.DatabaseError as exc:
+            raise ProjectError(path, f"not a Wednesday project ({exc})") from None
+        if row is None:
+            raise ProjectError(path, "not a Wednesday project (no schema version)")
+        version = int(row[0])
+        if version > SCHEMA_VERSION:
+            raise ProjectError(path, f"written by a newer version (schema {version} > {SCHEMA_VERSION})")
+        while version < SCHEMA_VERSION:
+            log.info("migrating project %s from schema %d to %d", path, version, version + 1)
+            with conn:
+                _MIGRATIONS[version](conn)
+                version += 1
+                conn.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(version),))
+        return cls(path, conn)
+
+    @staticmethod
+    def _connect(path: Path) -> sqlite3.Connection:
+        conn = sqlite3.connect(str(path), timeout=30.0, isolation_level=None, check_same_thread=False)
+        conn.execute("PRAGMA journal_mode=WAL")
+        conn.execute("PRAGMA synchronous=FULL")
+        conn.execute("PRAGMA foreign_keys=ON")
+        # isolation_level=None: we open transactions explicitly (see _tx)
+        conn.isolation_level = ""
+        return conn
+
+    def close(self) -> None:
+        try:
+            self._conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        except sqlite3.Error:
+            pass
+        self._conn.close()
+
+    def __enter__(self) -> Project:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @contextmanager
+    def _tx(self) -> Iterator[sqlite3.Connection]:
+        try:
+            with self._conn:
+                yield self._conn
+                self._conn.execute("UPDATE meta SET value = ? WHERE key = 'modified'", (str(time.time()),))
+        except sqlite3.Error as exc:
+            raise ProjectError(self.path, f"database error: {exc}") from exc
+
+    def save_as(self, new_path: str | Path) -> Project:
+        """Copy the whole project (consistently, with SQLite's backup API) and return the new one."""
+        new_path = Path(new_path)
+        if new_path.resolve() == self.path.resolve():
+            return self
+        tmp = new_path.with_name(f".{new_path.name}.tmp")
+        tmp.unlink(missing_ok=True)
+        dst = sqlite3.connect(str(tmp))
+        try:
+            self._conn.backup(dst)
+        finally:
+            dst.close()
+        os.replace(tmp, new_path)
+        return Project.open(new_path)
+
+    def meta(self) -> dict[str, str]:
+        return dict(self._conn.execute("SELECT key, value FROM meta").fetchall())
+
+    # ------------------------------------------------------------------ scans
+    def set_scans(self, folder: str | Path, infos: list[Any]) -> None:
+        """Record the scans (``engine.pipeline.ScanInfo``) with the size, time and hash of their files."""
+        folder = Path(folder).resolve()
+        rows = []
+        hashes: dict[Path, tuple[int, float, str]] = {}
+        for i, info in enumerate(infos):
+            p = Path(info.source_path).resolve()
+            if p not in hashes:
+                st = p.stat()
+                hashes[p] = (st.st_size, st.st_mtime, file_sha256(p))
+            size, mtime, sha = hashes[p]
+            try:
+                rel = p.relative_to(folder).as_posix()
+            except ValueError:
+                rel = p.name
+            prior = None if info.prior is None else json.dumps(np.asarray(info.prior).tolist())
+            rows.append((info.name, i, str(p), rel, info.index_in_file, size, mtime, sha, info.num_points,
+                         info.fingerprint, prior))
+        with self._tx() as c:
+            c.execute("DELETE FROM scans")
+            c.executemany("INSERT INTO scans VALUES (?,?,?,?,?,?,?,?,?,?,?)", rows)
+            c.execute("INSERT OR REPLACE INTO meta VALUES ('scan_folder', ?)", (str(folder),))
+
+    def scans(self) -> list[ScanRecord]:
+        out = []
+        for r in self._conn.execute("SELECT * FROM scans ORDER BY ord"):
+            out.append(ScanRecord(
+                name=r[0], path=Path(r[2]), rel_path=r[3], index_in_file=r[4], size=r[5], mtime=r[6],
+                sha256=r[7], num_points=r[8], fingerprint=r[9],
+                prior=None if r[10] is None else np.array(json.loads(r[10])),
+            ))
+        return out
+
+    @property
+    def scan_folder(self) -> Path | None:
+        v = self.meta().get("scan_folder")
+        return Path(v) if v else None
+
+    def check_scans(self) -> list[ScanProblem]:
+        """Scans whose file is missing or whose content changed (by size, then hash)."""
+        problems = []
+        seen: dict[Path, bool] = {}
+        for s in self.scans():
+            if s.path in seen:
+                if not seen[s.path]:
+                    problems.append(ScanProblem(s.name, s.path, "changed"))
+                continue
+            if not s.path.is_file():
+                problems.append(ScanProblem(s.name, s.path, "missing"))
+                seen[s.path] = False
+                continue
+            st = s.path.stat()
+            same = st.st_size == s.size and (st.st_mtime == s.mtime or file_sha256(s.path) == s.sha256)
+            seen[s.path] = same
+            if not same:
+                problems.append(ScanProblem(s.name, s.path, "changed"))
+        return problems
+
+    def relocate(self, new_folder: str | Path) -> list[ScanProblem]:
+        """Point the scans at ``new_folder`` (same relative paths), keeping them only if their hashes
+        match. Returns the problems that remain (the project is updated for the scans that match)."""
+        new_folder = Path(new_folder).resolve()
+        remaining = []
+        with self._tx() as c:
+            for s in self.scans():
+                cand = new_folder / s.rel_path
+                if cand.is_file() and file_sha256(cand) == s.sha256:
+                    st = cand.stat()
+                    c.execute("UPDATE scans SET path = ?, mtime = ? WHERE name = ?", (str(cand), st.st_mtime, s.name))
+                else:
+                    remaining.append(ScanProblem(s.name, cand, "missing" if not cand.is_file() else "changed"))
+            c.execute("INSERT OR REPLACE INTO meta VALUES ('scan_folder', ?)", (str(new_folder),))
+        return remaining
+
+    # ----------------------------------------------------------------- config
+    def save_config(self, config: Any) -> None:
+        with self._tx() as c:
+            c.execute("INSERT OR REPLACE INTO config VALUES (1, ?, ?)", (config.to_yaml(), time.time()))
+
+    def load_config(self) -> Any:
+        from engine.config import PipelineConfig
+
+        row = self._conn.execute("SELECT yaml FROM config WHERE id = 1").fetchone()
+        if row is None:
+            return PipelineConfig()
+        import yaml
+
+        return PipelineConfig.from_dict(yaml.safe_load(row[0]) or {}, self.path)
+
+    # ----------------------------------------------------------- pair results
+    def get(self, key: str) -> PairResult | None:
+        """Pair cache protocol (``get``/``put``), so the pairwise stage stores results in the project."""
+        row = self._conn.execute("SELECT data FROM pair_results WHERE key = ?", (key,)).fetchone()
+        if row is None:
+            return None
+        import io
+
+        try:
+            return PairResult.load(io.BytesIO(row[0]))
+        except Exception as exc:  # a damaged entry is recomputed, never fatal
+            log.warning("ignoring unreadable pair result %s in %s (%s)", key, self.path, exc)
+            return None
+
+    def put(self, key: str, result: PairResult) -> None:
+        import io
+
+        buf = io.BytesIO()
+        result.save(buf)
+        with self._tx() as c:
+            c.execute(
+                "INSERT OR REPLACE INTO pair_results VALUES (?, ?, ?, ?, ?)",
+                (key, result.source, result.target, buf.getvalue(), time.time()),
+            )
+
+    def pair_count(self) -> int:
+        return int(self._conn.execute("SELECT COUNT(*) FROM pair_results").fetchone()[0])
+
+    # ----------------------------------------------------- stages and graph
+    def save_stage(self, stage: str, status: str, result: Any | None, error: str | None, graph: Any) -> None:
+        """A stage's status and result together with the graph state it produced (one transaction)."""
+        from engine.serialize import encode
+
+        data = None if result is None else json.dumps(encode(result))
+        seconds = getattr(result, "seconds", None)
+        with self._tx() as c:
+            c.execute(
+                "INSERT OR REPLACE INTO stage_results VALUES (?, ?, ?, ?, ?, ?)",
+                (stage, status, seconds, data, error, time.time()),
+            )
+            self._write_graph(c, graph)
+
+    def save_statuses(self, statuses: dict[str, str]) -> None:
+        with self._tx() as c:
+            for stage, status in statuses.items():
+                c.execute(
+                    "INSERT INTO stage_results (stage, status, updated) VALUES (?, ?, ?) "
+                    "ON CONFLICT(stage) DO UPDATE SET status = excluded.status, updated = excluded.updated",
+                    (stage, status, time.time()),
+                )
+
+    def stage_records(self) -> dict[str, tuple[str, Any | None, str | None]]:
+        """stage -> (status, decoded result or None, error text or None)."""
+        from engine.serialize import decode
+
+        out = {}
+        for stage, status, _secs, data, error, _upd in self._conn.execute("SELECT * FROM stage_results"):
+            result = None
+            if data:
+                try:
+                    result = decode(json.loads(data))
+                except (ValueError, TypeError) as exc:
+                    log.warning("stage %s: stored result unreadable (%s); it will run again", stage, exc)
+                    status = "stale"
+            out[stage] = (status, result, error)
+        return out
+
+    def save_graph(self, graph: Any) -> None:
+        with self._tx() as c:
+            self._write_graph(c, graph)
+
+    def _write_graph(self, c: sqlite3.Connection, graph: Any) -> None:
+        from engine.outputs import _clean
+
+        c.execute("DELETE FROM nodes")
+        c.executemany(
+            "INSERT INTO nodes VALUES (?, ?, ?)",
+            [(n, json.dumps(node.world_from_scan.tolist()), int(node.included)) for n, node in graph.nodes.items()],
+        )
+        c.execute("DELETE FROM edges")
+        c.executemany(
+            "INSERT INTO edges (source, target, enabled, weight, residuals, metrics, user_set, auto_disabled, "
+            "disabled_reason) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            [
+                (e.source, e.target, int(e.enabled), float(e.weight), json.dumps(_clean(e.residuals)),
+                 json.dumps(_clean(e.metrics)), int(e.user_set), int(e.auto_disabled), e.disabled_reason)
+                for e in graph.edges
+            ],
+        )
+
+    def save_edge(self, edge: Any) -> None:
+        with self._tx() as c:
+            c.execute(
+                "UPDATE edges SET enabled = ?, user_set = ?, auto_disabled = ?, disabled_reason = ? "
+                "WHERE source = ? AND target = ?",
+                (int(edge.enabled), int(edge.user_set), int(edge.auto_disabled), edge.disabled_reason,
+                 edge.source, edge.target),
+            )
+
+    def graph_state(self) -> tuple[dict[str, tuple[np.ndarray, bool]], dict[tuple[str, str], dict[str, Any]]]:
+        nodes = {
+            r[0]: (np.array(json.loads(r[1])), bool(r[2])) for r in self._conn.execute("SELECT * FROM nodes")
+        }
+        edges = {}
+        for r in self._conn.execute(
+            "SELECT source, target, enabled, weight, residuals, metrics, user_set, auto_disabled, disabled_reason "
+            "FROM edges"
+        ):
+            edges[(r[0], r[1])] = {
+                "enabled": bool(r[2]), "weight": r[3], "residuals": json.loads(r[4]), "metrics": json.loads(r[5]),
+                "user_set": bool(r[6]), "auto_disabled": bool(r[7]), "disabled_reason": r[8],
+            }
+        return nodes, edges
+
+    # ------------------------------------------------------------------ edits
+    def push_edit(self, kind: str, payload: dict[str, Any]) -> int:
+        """Record a user edit; edits undone before it can no longer be redone."""
+        with self._tx() as c:
+            c.execute("DELETE FROM edits WHERE undone = 1")
+            cur = c.execute("INSERT INTO edits (ts, kind, payload) VALUES (?, ?, ?)", (time.time(), kind, json.dumps(payload)))
+            return int(cur.lastrowid or 0)
+
+    def undo_edit(self) -> tuple[str, dict[str, Any]] | None:
+        """Mark the last applied edit undone and return it (the caller reverts it), or None."""
+        row = self._conn.execute("SELECT seq, kind, payload FROM edits WHERE undone = 0 ORDER BY seq DESC LIMIT 1").fetchone()
+        if row is None:
+            return None
+        with self._tx() as c:
+            c.execute("UPDATE edits SET undone = 1 WHERE seq = ?", (row[0],))
+        return row[1], json.loads(row[2])
+
+    def redo_edit(self) -> tuple[str, dict[str, Any]] | None:
+        row = self._conn.execute("SELECT seq, kind, payload FROM edits WHERE undone = 1 ORDER BY seq ASC LIMIT 1").fetchone()
+        if row is None:
+            return None
+        with self._tx() as c:
+            c.execute("UPDATE edits SET undone = 0 WHERE seq = ?", (row[0],))
+        return row[1], json.loads(row[2])
+
+    def edits(self) -> list[tuple[int, float, str, dict[str, Any], bool]]:
+        return [
+            (r[0], r[1], r[2], json.loads(r[3]), bool(r[4]))
+            for r in self._conn.execute("SELECT seq, ts, kind, payload, undone FROM edits ORDER BY seq")
+        ]
+
+    def can_undo(self) -> bool:
+        return self._conn.execute("SELECT 1 FROM edits WHERE undone = 0 LIMIT 1").fetchone() is not None
+
+    def can_redo(self) -> bool:
+        return self._conn.execute("SELECT 1 FROM edits WHERE undone = 1 LIMIT 1").fetchone() is not None
+
+
+# ------------------------------------------------------------------------------------- pipeline glue
+def new_project(path: str | Path, pipeline: Any, folder: str | Path, overwrite: bool = False) -> Project:
+    """Create a project for a pipeline built from ``folder`` and attach it (everything is written now)."""
+    project = Project.create(path, overwrite=overwrite)
+    project.set_scans(folder, list(pipeline.info.values()))
+    pipeline.attach_project(project)
+    return project
+
+
+def load_pipeline(project: Project, work_dir: str | Path | None = None, progress: Any | None = None) -> Any:
+    """Rebuild the pipeline of a project: read the scans (checking their hashes), then restore the pair
+    results, the graph state, the stage statuses and results, and the config. Stages that were running
+    when the project was last written come back as stale.
+
+    Raises ``ProjectError`` naming the scans that are missing or changed (relocate with
+    :meth:`Project.relocate`).
+    """
+    from engine.io import read_scan_file
+    from engine.pipeline import Pipeline
+    from engine.stages.base import GlobalState, StageStatus
+
+    problems = project.check_scans()
+    if problems:
+        err = ProjectError(
+            project.path,
+            "scan files moved or changed: " + ", ".join(f"{p.name} ({p.problem}: {p.path})" for p in problems),
+        )
+        err.hint = "Relocate the scan folder (File > Relocate scans, or `wednesday resume --relocate FOLDER`)."
+        err.problems = problems  # type: ignore[attr-defined]
+        raise err
+    records = project.scans()
+    by_file: dict[Path, list[Any]] = {}
+    scans = []
+    for r in records:
+        if r.path not in by_file:
+            by_file[r.path] = read_scan_file(r.path, r.rel_path)
+        match = [s for s in by_file[r.path] if s.name == r.name] or [
+            s for s in by_file[r.path] if s.index_in_file == r.index_in_file
+        ]
+        if not match:
+            raise ProjectError(project.path, f"scan {r.name!r} not found in {r.path}")
+        scans.append(match[0])
+    config = project.load_config()
+    wd = Path(work_dir) if work_dir is not None else project.path.with_name(project.path.name + ".work")
+    pipe = Pipeline(scans, config, work_dir=wd)
+    records_by_stage = project.stage_records()
+    nodes, edges = project.graph_state()
+    if records_by_stage.get("pairwise", ("pending", None, None))[0] == "done":
+        # pair results come from the project itself (no registration runs)
+        pipe.project = project
+        pipe.run_stage("pairwise", progress)
+    pipe.project = project
+    for n, (T, included) in nodes.items():
+        if n in pipe.graph.nodes:
+            pipe.graph.nodes[n].world_from_scan = T
+            pipe.graph.nodes[n].included = included
+    for key, st in edges.items():
+        if pipe.graph.has_edge(*key):
+            e = pipe.graph.edge(*key)
+            e.enabled = st["enabled"] and e.accepted
+            e.weight, e.residuals = st["weight"], st["residuals"]
+            e.metrics.update(st["metrics"])
+            e.user_set, e.auto_disabled, e.disabled_reason = st["user_set"], st["auto_disabled"], st["disabled_reason"]
+    for stage, (status, result, _error) in records_by_stage.items():
+        if stage not in pipe.status or stage == "pairwise":
+            continue
+        st = StageStatus(status) if status in StageStatus._value2member_map_ else StageStatus.STALE
+        if st == StageStatus.RUNNING:
+            st = StageStatus.STALE  # interrupted: it will run again
+        if st == StageStatus.DONE and result is None:
+            st = StageStatus.STALE
+        pipe.status[stage] = st
+        if result is not None:
+            pipe.results[stage] = result
+    # what the later stages read from earlier ones
+    ra = pipe.results.get("rotation_averaging")
+    tr = pipe.results.get("translation_reestimation")
+    pipe.gstate = GlobalState(
+        rotations=dict(ra.rotations) if ra is not None and pipe.status["rotation_averaging"] == StageStatus.DONE else None,
+        edge_translations=dict(tr.displacements) if tr is not None and pipe.status["translation_reestimation"] == StageStatus.DONE else {},
+    )
+    project.save_graph(pipe.graph)
+    project.save_statuses({s: st.value for s, st in pipe.status.items()})
+    return pipe
