@@ -155,6 +155,7 @@ class PipelineConfig(_Section):
     seed: int = 0
     reference_scan: str | None = Field(None, description="scan whose pose fixes the gauge; null = the first")
     disconnected: Literal["error", "largest_component"] = "error"
+    units_check: bool = Field(True, description="refuse a scan whose size is off by a units-like factor")
     skip: list[str] = Field(default_factory=list, description="stages to skip (their input passes through)")
     stages: list[str] = Field(
         default_factory=lambda: [

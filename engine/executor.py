@@ -13,6 +13,7 @@ import multiprocessing as mp
 import os
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Protocol, TypeVar
 
 from engine.progress import NullProgress, Progress
@@ -97,7 +98,18 @@ class ProcessExecutor:
                 progress.check()
                 for f in done:
                     item = pending.pop(f)
-                    yield item, f.result()
+                    try:
+                        res = f.result()
+                    except BrokenProcessPool as exc:
+                        from engine.errors import WednesdayError
+
+                        err = WednesdayError(f"a worker process died ({exc})")
+                        err.hint = (
+                            "Out of memory? Try fewer workers. A script that runs the pipeline must guard its "
+                            "entry point with `if __name__ == '__main__':` (worker processes are spawned)."
+                        )
+                        raise err from exc
+                    yield item, res
             clean = True
         finally:
             for f in pending:
@@ -105,10 +117,13 @@ class ProcessExecutor:
             pool.shutdown(wait=clean, cancel_futures=True)
 
 
-def make_executor(workers: int, initializer: Callable[..., Any] | None = None, initargs: tuple = ()) -> Executor:
-    """Serial for one worker, else a process pool (``workers=0``: one per CPU core)."""
+def make_executor(
+    workers: int, initializer: Callable[..., Any] | None = None, initargs: tuple = (), in_process: bool = True
+) -> Executor:
+    """A process pool (``workers=0``: one per CPU core); serial in this process for one worker when
+    ``in_process`` allows it."""
     n = workers or (os.cpu_count() or 1)
-    if n <= 1:
+    if n <= 1 and in_process:
         if initializer is not None:
             initializer(*initargs)
         return SerialExecutor()

@@ -56,6 +56,42 @@ class ScanInfo:
     metadata: dict[str, Any] = field(default_factory=dict)
 
 
+_UNIT_FACTORS = {1000.0: "mm vs m", 100.0: "cm vs m", 3.28084: "ft vs m", 39.3701: "in vs m"}
+
+
+def check_units(scans: list[Scan], factor: float = 30.0) -> None:
+    """Raise ``InvalidScanError`` for a scan whose size is off from the others by a units-like factor.
+
+    Scans of one project share their units; a scan exported in millimetres among scans in metres is
+    1000 times too big and would never register. The check compares each scan's robust extent with the
+    median of the others.
+    """
+    from engine.errors import InvalidScanError
+    from engine.resolution import robust_extent
+
+    if len(scans) < 3:
+        return
+    ext = np.array([robust_extent(s.points) if s.num_points > 10 else np.nan for s in scans])
+    med = float(np.nanmedian(ext))
+    if not med > 0:
+        return
+    for s, e in zip(scans, ext, strict=True):
+        if not np.isfinite(e) or e <= 0:
+            continue
+        ratio = e / med
+        if ratio > factor or ratio < 1.0 / factor:
+            r = ratio if ratio > 1 else 1.0 / ratio
+            guess = min(_UNIT_FACTORS, key=lambda f: abs(np.log(r / f)))
+            likely = f" (looks like {_UNIT_FACTORS[guess]})" if abs(np.log(r / guess)) < 0.5 else ""
+            err = InvalidScanError(
+                s.name,
+                f"its size ({e:.4g}) is {ratio:.3g} times the median of the other scans ({med:.4g}): "
+                f"mixed units{likely}?",
+            )
+            err.hint = "Re-export the scan in the project's units, or set `units_check: false` to align anyway."
+            raise err
+
+
 class Pipeline:
     """Holds the scans, the pose graph and the state of every stage of one alignment."""
 
@@ -74,6 +110,8 @@ class Pipeline:
             dup = sorted({n for n in names if names.count(n) > 1})
             raise WednesdayError(f"duplicate scan names: {dup}")
         self.config = config or PipelineConfig()
+        if self.config.units_check:
+            check_units(scans)
         self.scans: dict[str, Scan] = {s.name: s for s in scans} if keep_scans else {}
         self.info: dict[str, ScanInfo] = {}
         for s in scans:

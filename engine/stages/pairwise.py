@@ -9,6 +9,7 @@ reason, so every candidate appears in ``graph.json``.
 from __future__ import annotations
 
 import logging
+import os
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -218,8 +219,10 @@ def run(inputs: PairwiseInputs, config: PairwiseConfig, progress: Progress | Non
                 initargs: tuple = (None, files, inputs.resolution, config, inputs.seed)
             else:
                 initargs = (inputs.scans, None, inputs.resolution, config, inputs.seed)
-            workers = 1 if len(todo) < 4 else config.workers
-            executor = make_executor(workers, _init_worker, initargs)
+            # always worker processes (single-threaded native code): results are bit-identical whatever the
+            # number of workers or the order in which pairs finish
+            workers = min(config.workers or (os.cpu_count() or 1), len(todo))
+            executor = make_executor(workers, _init_worker, initargs, in_process=False)
             n_acc = 0
             for p, res in executor.map_unordered(_register_task, todo, progress):
                 out[p] = res

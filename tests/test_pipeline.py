@@ -1,0 +1,245 @@
+"""The pipeline end to end on synthetic scans with ground truth, its stage runner, and bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from engine.config import PipelineConfig
+from engine.errors import Cancelled, ConfigError, DisconnectedGraphError, InvalidScanError, ScanReadError
+from engine.evaluation import evaluate
+from engine.geometry import make_transform, random_rotation
+from engine.io import read_folder
+from engine.matching.classical import register_pair
+from engine.outputs import write_results
+from engine.pipeline import Pipeline
+from engine.preprocess import prepare_scan
+from engine.progress import RecordingProgress
+from engine.resolution import choose_resolution
+from engine.scan import Scan
+from engine.stages.base import StageStatus
+from engine.synthetic import make_dataset, save_dataset
+
+
+def _cfg(**kw) -> PipelineConfig:
+    cfg = PipelineConfig(**kw)
+    cfg.pairwise.workers = 1
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    """Six RGB-D fragments of a synthetic room (noise, outliers), written and read back as a user would."""
+    d = tmp_path_factory.mktemp("room") / "scans"
+    ds = make_dataset(kind="room", n_scans=6, seed=21, points_per_scan=8000, overlap="random",
+                      overlap_range=(0.4, 0.8), outlier_fraction=0.01, random_frames=True)
+    save_dataset(ds, d)
+    return d, ds
+
+
+@pytest.fixture(scope="module")
+def room_run(room, tmp_path_factory):
+    folder, ds = room
+    pipe = Pipeline(read_folder(folder).scans, _cfg(), work_dir=tmp_path_factory.mktemp("work"))
+    pipe.run()
+    return pipe
+
+
+def test_room_poses_within_tolerance(room, room_run) -> None:
+    _, ds = room
+    rep = evaluate(room_run.poses(), ds.gt_world_from_scan, [2.0], ["0.05"])
+    # measured: mean rotation error ~0.1-0.3 deg, translation ~5-10 mm on this set
+    assert rep.rotation_mean_deg < 1.0
+    assert rep.translation_mean < 0.03
+    assert next(iter(rep.recall.values())) == 1.0
+    assert all(room_run.status[s] == StageStatus.DONE for s in room_run.stages)
+    # the stages left per-edge residuals and weights behind
+    e = room_run.graph.enabled_edges()[0]
+    assert {"spanning_tree", "rotation_averaging", "translation_averaging"} <= set(e.residuals)
+    assert 0.0 <= e.weight <= 1.0
+
+
+def test_outputs_have_the_documented_shape(room_run, tmp_path: Path) -> None:
+    paths = write_results(room_run, tmp_path)
+    poses = json.loads(paths["poses"].read_text())
+    assert set(poses) == {"convention", "units", "scans"}
+    assert [s["name"] for s in poses["scans"]] == list(room_run.info)
+    assert all(np.array(s["world_from_scan"]).shape == (4, 4) for s in poses["scans"])
+    graph = json.loads(paths["graph"].read_text())
+    assert len(graph["edges"]) == 15  # every candidate pair, rejected ones included
+    for e in graph["edges"]:
+        assert {"source", "target", "target_from_source", "enabled", "method", "metrics"} <= set(e)
+        if not e["accepted"]:
+            assert e["reason"] and not e["enabled"]
+    cfg = PipelineConfig.from_dict(yaml.safe_load(paths["config"].read_text()))
+    assert cfg == room_run.config
+    assert (tmp_path / "stages" / "rotation_averaging.json").is_file()
+
+
+def test_same_inputs_same_poses(room, room_run, tmp_path: Path) -> None:
+    folder, _ = room
+    again = Pipeline(read_folder(folder).scans, _cfg(), work_dir=tmp_path)
+    again.run()
+    # the same to rounding: open3d's multi-threaded normal estimation in this process can differ in the
+    # last bit between runs (measured: <= 3e-15 on the poses); every decision is identical
+    for n, T in room_run.poses().items():
+        np.testing.assert_allclose(again.poses()[n], T, rtol=0, atol=1e-9)
+    assert [e.enabled for e in again.graph.edges] == [e.enabled for e in room_run.graph.edges]
+
+
+def test_skip_passes_poses_through_and_edits_mark_stale(room_run) -> None:
+    q = room_run.branch(_cfg(skip=["translation_averaging"]))
+    q.run()
+    assert q.status["translation_averaging"] == StageStatus.SKIPPED
+    # without translation averaging the positions are those of the spanning tree
+    tree = room_run.branch(_cfg(stages=["pairwise", "spanning_tree"]))
+    tree.run()
+    for n in q.poses():
+        np.testing.assert_allclose(q.poses()[n][:3, 3], tree.poses()[n][:3, 3], atol=1e-12)
+    # disabling an edge makes the global stages stale, not pairwise
+    r = room_run.branch()
+    r.run()
+    for e in r.graph.enabled_edges():
+        try:
+            r.set_edge_enabled(e.source, e.target, False)
+            break
+        except DisconnectedGraphError:
+            continue
+    assert r.status["pairwise"] == StageStatus.DONE
+    assert all(r.status[s] == StageStatus.STALE for s in r.stages[1:])
+    r.run()
+    assert all(r.status[s] == StageStatus.DONE for s in r.stages)
+
+
+def test_pairwise_cache_and_cancel(room, tmp_path: Path) -> None:
+    folder, _ = room
+    scans = read_folder(folder).scans
+    pipe = Pipeline(scans, _cfg(), work_dir=tmp_path)
+    with pytest.raises(Cancelled):
+        pipe.run(RecordingProgress(cancel_after=3 + len(scans)))  # prepare (6 advances) + 3 pairs
+    assert pipe.status["pairwise"] == StageStatus.PENDING
+    cached = len(list((tmp_path / "cache" / "pairwise").glob("*.npz")))
+    assert cached >= 2  # the pairs finished before the cancel are kept
+    rec = RecordingProgress()
+    pipe.run(rec)
+    assert pipe.results["pairwise"].from_cache == cached
+    assert all(pipe.status[s] == StageStatus.DONE for s in pipe.stages)
+    assert any(ev[0] == "advance" and ev[1] == "pairwise" for ev in rec.events)
+
+
+def test_classical_matcher_on_a_synthetic_pair(room) -> None:
+    folder, ds = room
+    scans = {s.name: s for s in read_folder(folder).scans}
+    cfg = _cfg()
+    res = choose_resolution([s.points for s in scans.values()], cfg.resolution)
+    w = {n: prepare_scan(s, res, cfg.pairwise.classical) for n, s in scans.items()}
+    src = "scan_001.ply"
+    tgt = ds.parents[src]  # the scan it was placed from: they overlap by construction
+    r = register_pair(w[src], w[tgt], res, cfg.pairwise.classical, cfg.pairwise.verification)
+    assert r.accepted, r.reason
+    T_gt = ds.gt_target_from_source(src, tgt)
+    dR = r.target_from_source[:3, :3].T @ T_gt[:3, :3]
+    assert np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) < 1.0
+    assert np.linalg.norm(r.target_from_source[:3, 3] - T_gt[:3, 3]) < 0.03
+    assert r.source_points.shape == r.target_points.shape and len(r.source_points) > 100
+    # deterministic
+    r2 = register_pair(w[src], w[tgt], res, cfg.pairwise.classical, cfg.pairwise.verification)
+    np.testing.assert_array_equal(r.target_from_source, r2.target_from_source)
+
+
+def _blob(name: str, rng, centre, n=3000) -> Scan:
+    pts = rng.normal(size=(n, 3)) * 0.3 + centre
+    return Scan(name, Path(name), pts)
+
+
+def test_disconnected_scans_are_named_and_largest_component_continues(room, tmp_path: Path) -> None:
+    folder, _ = room
+    scans = read_folder(folder).scans
+    rng = np.random.default_rng(0)
+    stranger = Scan("stranger.ply", Path("stranger.ply"), rng.uniform(-2, 2, size=(6000, 3)))
+    pipe = Pipeline([*scans, stranger], _cfg(), work_dir=tmp_path / "a")
+    with pytest.raises(DisconnectedGraphError) as ei:
+        pipe.run()
+    assert ["stranger.ply"] in ei.value.components
+    assert pipe.status["pairwise"] == StageStatus.DONE  # the registered pairs are kept
+    assert pipe.status["spanning_tree"] == StageStatus.FAILED
+    # results are still written, with the rejected pairs and their reasons
+    paths = write_results(pipe, tmp_path / "out")
+    edges = json.loads(paths["graph"].read_text())["edges"]
+    assert all(not e["accepted"] and e["reason"] for e in edges if "stranger.ply" in (e["source"], e["target"]))
+    # by option: keep the largest component and say which scan was left out
+    pipe.set_config(pipe.config.model_copy(update={"disconnected": "largest_component"}))
+    pipe.run()
+    assert pipe.left_out == ["stranger.ply"]
+    assert all(pipe.status[s] == StageStatus.DONE for s in pipe.stages)
+    summary = json.loads(write_results(pipe, tmp_path / "out2")["summary"].read_text())
+    assert summary["left_out_scans"] == ["stranger.ply"]
+
+
+def test_two_scans_without_overlap(tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    a = _blob("a.ply", rng, np.zeros(3))
+    b = _blob("b.ply", rng, np.array([50.0, 0, 0]))
+    pipe = Pipeline([a, b], _cfg(), work_dir=tmp_path)
+    with pytest.raises(DisconnectedGraphError, match="a.ply"):
+        pipe.run()
+    e = pipe.graph.edge("b.ply", "a.ply")
+    assert not e.accepted and e.reason
+
+
+def test_mixed_units_are_refused_with_the_scan_named(room) -> None:
+    folder, _ = room
+    scans = read_folder(folder).scans
+    mm = Scan("in_mm.ply", Path("in_mm.ply"), scans[0].points * 1000.0)
+    with pytest.raises(InvalidScanError, match="in_mm.ply.*mm vs m"):
+        Pipeline([*scans, mm], _cfg())
+    Pipeline([*scans, mm], _cfg(units_check=False))  # the user can override
+
+
+def test_bad_scans_in_a_folder(tmp_path: Path, room) -> None:
+    folder, _ = room
+    import shutil
+
+    d = tmp_path / "scans"
+    shutil.copytree(folder, d)
+    (d / "broken.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 100\n"
+                                   b"property float x\nproperty float y\nproperty float z\nend_header\n" + bytes(40))
+    (d / "empty.xyz").write_text("")
+    (d / "nan.xyz").write_text("nan nan nan\ninf 1 2\n")
+    res = read_folder(d)
+    assert {e.path.name for e in res.errors} == {"broken.ply", "empty.xyz", "nan.xyz"}
+    assert all(isinstance(e, ScanReadError) for e in res.errors)
+    assert len(res.scans) == 6  # the good scans still load
+
+
+def test_config_errors_are_typed(tmp_path: Path) -> None:
+    p = tmp_path / "c.yaml"
+    p.write_text("pairwise:\n  matcher: magic\n")
+    with pytest.raises(ConfigError, match="matcher"):
+        PipelineConfig.load(p)
+    p.write_text("skip: [not_a_stage]\n")
+    with pytest.raises(ConfigError, match="not_a_stage"):
+        PipelineConfig.load(p)
+    p.write_text("pairwise: [unclosed\n")
+    with pytest.raises(ConfigError, match="YAML"):
+        PipelineConfig.load(p)
+
+
+def test_prior_poses_fix_the_frame(room, tmp_path: Path) -> None:
+    """With priors (e.g. from an E57), the result is expressed in the reference scan's prior frame."""
+    folder, ds = room
+    scans = read_folder(folder).scans
+    rng = np.random.default_rng(5)
+    G = make_transform(random_rotation(rng), rng.normal(size=3) * 100)  # a site frame
+    for s in scans:
+        s.world_from_scan_prior = G @ ds.gt_world_from_scan[s.name]
+    pipe = Pipeline(scans, _cfg(), work_dir=tmp_path)
+    pipe.run()
+    ref = pipe.graph.included_names()[0]
+    np.testing.assert_allclose(pipe.poses()[ref], G @ ds.gt_world_from_scan[ref], atol=1e-9)
+    for s in scans:
+        assert np.linalg.norm(pipe.poses()[s.name][:3, 3] - s.world_from_scan_prior[:3, 3]) < 0.05
