@@ -51,6 +51,9 @@ class CandidatePairsConfig(_Section):
     all_pairs_max_scans: int = Field(40, ge=2)
     neighbours: int = Field(10, ge=1, description="knn: candidate partners per scan (registered pairs ~ n*k)")
     use_priors: bool = Field(True, description="knn: also pair scans whose prior poses put them close together")
+    spatial_rounds: int = Field(
+        2, ge=0, description="knn: rounds of adding the pairs that the provisional poses put next to each other"
+    )
 
 
 class VerificationConfig(_Section):

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from engine.cache import PairCache, config_key, load_working_scan
-from engine.config import PairwiseConfig
+from engine.config import PairwiseConfig, SpanningTreeConfig
 from engine.errors import ConfigError
 from engine.executor import make_executor
 from engine.matching.result import PairResult
@@ -177,6 +177,97 @@ def without_free_space(
     return out
 
 
+# --------------------------------------------------------------------------- candidates
+def _register_batch(
+    pairs: list[tuple[str, str]], inputs: PairwiseInputs, config: PairwiseConfig, cache: Any,
+    out: dict[tuple[str, str], PairResult], stats: dict[str, int], progress: Progress,
+) -> None:
+    """Register ``pairs`` (cached ones are read back) into ``out``."""
+    todo = []
+    for p in pairs:
+        hit = cache.get(pair_key(inputs, config, *p))
+        if hit is not None:
+            out[p] = hit
+            stats["from_cache"] += 1
+            progress.advance()
+        else:
+            todo.append(p)
+    if not todo:
+        return
+    if inputs.scan_dir is not None:
+        files = {n: str(inputs.scan_dir / f"{i}.npz") for i, n in enumerate(inputs.scans)}
+        initargs: tuple = (None, files, inputs.resolution, config, inputs.seed)
+    else:
+        initargs = (inputs.scans, None, inputs.resolution, config, inputs.seed)
+    # always worker processes (single-threaded native code): results are bit-identical whatever the number
+    # of workers or the order in which pairs finish
+    workers = min(config.workers or (os.cpu_count() or 1), len(todo))
+    executor = make_executor(workers, _init_worker, initargs, in_process=False)
+    for p, res in executor.map_unordered(_register_task, todo, progress):
+        out[p] = res
+        cache.put(pair_key(inputs, config, *p), res)  # kept even if the run is cancelled later
+        stats["accepted"] += res.accepted
+        progress.advance()
+        progress.message(f"{stats['accepted']} accepted")
+
+
+def spatial_candidates(
+    inputs: PairwiseInputs, results: list[PairResult], tried: set[tuple[str, str]]
+) -> list[tuple[str, str]]:
+    """Untried pairs whose scans the provisional poses (a spanning tree over the accepted edges) put so
+    close that their working copies' bounding spheres overlap."""
+    from engine.errors import DisconnectedGraphError
+    from engine.stages.spanning_tree import TreeEdge, TreeInputs
+    from engine.stages.spanning_tree import run as tree_run
+
+    names = list(inputs.scans)
+    acc = [r for r in results if r.accepted]
+    if not acc:
+        return []
+    # provisional poses per connected group (groups are placed independently)
+    adj: dict[str, set[str]] = {n: set() for n in names}
+    for r in acc:
+        adj[r.source].add(r.target)
+        adj[r.target].add(r.source)
+    seen: set[str] = set()
+    poses: dict[str, tuple[int, np.ndarray]] = {}
+    for g, n0 in enumerate(names):
+        if n0 in seen:
+            continue
+        comp, stack = [], [n0]
+        seen.add(n0)
+        while stack:
+            x = stack.pop()
+            comp.append(x)
+            for y in sorted(adj[x] - seen):
+                seen.add(y)
+                stack.append(y)
+        edges = [TreeEdge(r.source, r.target, r.target_from_source, float(r.metrics.get("score", 0.1)) + 1e-6)
+                 for r in acc if r.source in comp]
+        try:
+            res = tree_run(TreeInputs(comp, edges, n0), SpanningTreeConfig())
+        except DisconnectedGraphError:  # pragma: no cover - comp is connected by construction
+            continue
+        for n in comp:
+            poses[n] = (g, res.poses[n])
+    centre, radius = {}, {}
+    for n, ws in inputs.scans.items():
+        c = ws.coarse.mean(axis=0)
+        centre[n] = poses[n][1][:3, :3] @ c + poses[n][1][:3, 3]
+        radius[n] = float(np.percentile(np.linalg.norm(ws.coarse - c, axis=1), 90))
+    tried_u = {tuple(sorted(p)) for p in tried}
+    order = {n: i for i, n in enumerate(names)}
+    new = []
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            if tuple(sorted((a, b))) in tried_u or poses[a][0] != poses[b][0]:
+                continue
+            if np.linalg.norm(centre[a] - centre[b]) < 0.8 * (radius[a] + radius[b]):
+                s, t = (b, a) if order[a] < order[b] else (a, b)
+                new.append((s, t))
+    return new
+
+
 # --------------------------------------------------------------------------- stage
 def pair_key(inputs: PairwiseInputs, config: PairwiseConfig, source: str, target: str) -> str:
     matcher_cfg = config.classical.model_dump() if config.matcher == "classical" else {}
@@ -201,43 +292,31 @@ def run(inputs: PairwiseInputs, config: PairwiseConfig, progress: Progress | Non
             raise ConfigError(f"matcher 'odin' is not available: {exc}") from None
     cache: Any = inputs.store if inputs.store is not None else PairCache(inputs.cache_dir if config.cache else None)
     out: dict[tuple[str, str], PairResult] = {}
-    keys = {p: pair_key(inputs, config, *p) for p in inputs.pairs}
+    pairs = list(inputs.pairs)
+    stats = {"from_cache": 0, "accepted": 0}
     with timed() as t:
-        progress.start(NAME, len(inputs.pairs))
-        todo = []
-        for p in inputs.pairs:
-            hit = cache.get(keys[p])
-            if hit is not None:
-                out[p] = hit
-                progress.advance()
-            else:
-                todo.append(p)
-        from_cache = len(out)
-        if todo:
-            if inputs.scan_dir is not None:
-                files = {n: str(inputs.scan_dir / f"{i}.npz") for i, n in enumerate(inputs.scans)}
-                initargs: tuple = (None, files, inputs.resolution, config, inputs.seed)
-            else:
-                initargs = (inputs.scans, None, inputs.resolution, config, inputs.seed)
-            # always worker processes (single-threaded native code): results are bit-identical whatever the
-            # number of workers or the order in which pairs finish
-            workers = min(config.workers or (os.cpu_count() or 1), len(todo))
-            executor = make_executor(workers, _init_worker, initargs, in_process=False)
-            n_acc = 0
-            for p, res in executor.map_unordered(_register_task, todo, progress):
-                out[p] = res
-                cache.put(keys[p], res)  # kept even if the run is cancelled later
-                n_acc += res.accepted
-                progress.advance()
-                progress.message(f"{n_acc} accepted")
+        progress.start(NAME, len(pairs))
+        _register_batch(pairs, inputs, config, cache, out, stats, progress)
+        # spatial candidates: pairs that the provisional poses put next to each other
+        for rnd in range(config.candidates.spatial_rounds if config.candidates.strategy != "all" else 0):
+            if inputs.pair_description.startswith("all"):
+                break
+            new = spatial_candidates(inputs, [out[p] for p in pairs], set(pairs))
+            if not new:
+                break
+            log.info("spatial candidates, round %d: %d new pairs", rnd + 1, len(new))
+            progress.start(NAME, len(new))
+            pairs += new
+            _register_batch(new, inputs, config, cache, out, stats, progress)
         progress.finish()
-        results = [out[p] for p in inputs.pairs]
+        from_cache = stats["from_cache"]
+        results = [out[p] for p in pairs]
         use_fs, fs_reason = decide_free_space(results, config, inputs.resolution.voxel)
         log.info("free-space check: %s", fs_reason)
         if not use_fs:
             results = [
                 without_free_space(r, inputs.scans, inputs.resolution, config, _pair_seed(inputs.seed, *p))
-                for r, p in zip(results, inputs.pairs, strict=True)
+                for r, p in zip(results, pairs, strict=True)
             ]
         else:
             for r in results:
@@ -246,7 +325,8 @@ def run(inputs: PairwiseInputs, config: PairwiseConfig, progress: Progress | Non
     times = [r.seconds for r in results if r.seconds]
     res.summary = {
         "candidate_pairs": len(results),
-        "candidates": inputs.pair_description,
+        "candidates": inputs.pair_description
+        + (f" + {len(pairs) - len(inputs.pairs)} spatial" if len(pairs) > len(inputs.pairs) else ""),
         "accepted": sum(r.accepted for r in results),
         "rejected": sum(not r.accepted for r in results),
         "from_cache": from_cache,

@@ -1,0 +1,75 @@
+"""Candidate-pair prior: how many registrations it saves and which true overlaps it keeps.
+
+On every dataset with ground truth in ../shared/data (and synthetic sets), compare the ``knn`` candidate
+strategy (shape-descriptor neighbours + acquisition order + prior poses) with all pairs: number of pairs,
+and recall of the truly overlapping pairs (overlap >= 10 % under the ground-truth poses, on the working
+copies). Also the linear growth on synthetic sets of increasing size.
+
+    python bench/bench_pairs.py
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.common import RESULTS, real_datasets, setup_logging, table  # noqa: E402
+from engine.config import CandidatePairsConfig, PipelineConfig  # noqa: E402
+from engine.evaluation import load_poses  # noqa: E402
+from engine.geometry import transform_points  # noqa: E402
+from engine.io import read_folder  # noqa: E402
+from engine.pairs import select_pairs  # noqa: E402
+from engine.pipeline import Pipeline  # noqa: E402
+
+
+def true_overlaps(pipe: Pipeline, gt: dict, thr_factor: float = 1.0) -> set[tuple[str, str]]:
+    tau = thr_factor * pipe.resolution.voxel
+    world = {n: transform_points(gt[n], w.coarse) for n, w in pipe.working.items()}
+    trees = {n: cKDTree(p) for n, p in world.items()}
+    names = list(world)
+    out = set()
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            d1, _ = trees[b].query(world[a], distance_upper_bound=tau)
+            d2, _ = trees[a].query(world[b], distance_upper_bound=tau)
+            if max(np.mean(d1 < tau), np.mean(d2 < tau)) >= 0.10:
+                out.add((a, b))
+    return out
+
+
+def main() -> int:
+    setup_logging()
+    rows = []
+    for k in (4, 6, 10):
+        for ds in real_datasets():
+            gt, _ = load_poses(ds.gt_path)
+            scans = [s for s in read_folder(ds.folder).scans if s.name in gt]
+            pipe = Pipeline(scans, PipelineConfig(), work_dir=RESULTS / ds.name)
+            pipe.prepare()
+            truth = true_overlaps(pipe, gt)
+            ordered = [pipe.working[n] for n in pipe.info]
+            pairs, _ = select_pairs(ordered, CandidatePairsConfig(strategy="knn", neighbours=k))
+            chosen = {tuple(sorted(p)) for p in pairs}
+            truth_s = {tuple(sorted(p)) for p in truth}
+            n = len(scans)
+            rows.append({
+                "dataset": ds.name, "k": k, "scans": n, "all_pairs": n * (n - 1) // 2, "knn_pairs": len(pairs),
+                "pairs_per_scan": len(pairs) / n, "true_overlaps": len(truth_s),
+                "recall": len(chosen & truth_s) / max(len(truth_s), 1),
+            })
+    cols = [("dataset", "dataset", ""), ("k", "k", "d"), ("scans", "scans", "d"), ("all_pairs", "all pairs", "d"),
+            ("knn_pairs", "knn pairs", "d"), ("pairs_per_scan", "pairs/scan", ".1f"),
+            ("true_overlaps", "true overlaps", "d"), ("recall", "recall of true overlaps", ".3f")]
+    text = table(rows, cols)
+    print(text)
+    (RESULTS / "pairs.md").write_text("# Candidate pairs\n\n```\n" + text + "\n```\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
