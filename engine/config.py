@@ -137,7 +137,8 @@ class RotationAveragingConfig(_Section):
 class TranslationReestimationConfig(_Section):
     method: Literal["bnb", "exhaustive_ransac"] = "bnb"
     epsilon_factor: float = Field(2.0, gt=0, description="inlier radius epsilon / voxel")
-    max_zoom_levels: int = Field(30, ge=1)
+    max_zoom_levels: int = Field(20, ge=1, description="cells stop splitting at epsilon / 2**levels")
+    max_work_pairs: int = Field(2_000_000, ge=1000, description="work limit per zoom level (cell, sphere) pairs")
 
 
 class TranslationAveragingConfig(_Section):

@@ -129,7 +129,6 @@ class Pipeline:
             self.graph.nodes[s.name].num_points = s.num_points
         self.working: dict[str, WorkingScan] = {}
         self.resolution: Resolution | None = None
-        self.gstate = GlobalState()
         self.status: dict[str, StageStatus] = {n: StageStatus.PENDING for n in STAGE_NAMES}
         self.results: dict[str, StageResult] = {}
         self.errors: dict[str, WednesdayError] = {}
@@ -409,7 +408,6 @@ class Pipeline:
             graph.add_edge(e)
         graph._listeners = self.graph._listeners
         self.graph = graph
-        self.gstate = GlobalState()
         self._emit("graph", graph=graph)
         return result
 
@@ -449,7 +447,6 @@ class Pipeline:
                 e.enabled, e.auto_disabled, e.disabled_reason = False, True, why
             self._check_connected()
         self.graph.set_poses(result.poses)
-        self.gstate = GlobalState()
         self.graph.record_residuals("spanning_tree")
         self._emit("edges", keys=list(result.inconsistent))
         return result
@@ -512,7 +509,6 @@ class Pipeline:
             e.weight = result.weights[e.key]
         poses = {n: make_transform(R, self.graph.pose(n)[:3, 3]) for n, R in result.rotations.items()}
         self.graph.set_poses(poses)
-        self.gstate = GlobalState(rotations=dict(result.rotations))
         self.graph.record_residuals("rotation_averaging")
         return result
 
@@ -520,9 +516,24 @@ class Pipeline:
         tree = self.results.get("spanning_tree")
         return getattr(tree, "triangle_closure_deg", None) if tree is not None else None
 
+    @property
+    def gstate(self) -> GlobalState:
+        """What the global stages pass along, derived from the stages that are done (not skipped, not
+        stale): a skipped or outdated stage's old output is never used."""
+        ra = self.results.get("rotation_averaging")
+        tr = self.results.get("translation_reestimation")
+        ra_ok = ra is not None and self.status["rotation_averaging"] == StageStatus.DONE
+        tr_ok = tr is not None and self.status["translation_reestimation"] == StageStatus.DONE
+        return GlobalState(
+            rotations=dict(ra.rotations) if ra_ok else None,  # type: ignore[union-attr]
+            edge_translations=dict(tr.displacements) if tr_ok else {},  # type: ignore[union-attr]
+            edge_translation_inliers=dict(tr.inliers) if tr_ok else {},  # type: ignore[union-attr]
+        )
+
     def _rotations(self) -> dict[str, np.ndarray]:
-        if self.gstate.rotations is not None:
-            return self.gstate.rotations
+        rot = self.gstate.rotations
+        if rot is not None:
+            return rot
         return {n: self.graph.pose(n)[:3, :3] for n in self.graph.included_names()}
 
     def _run_translation_reestimation(self, progress: Progress) -> StageResult:
@@ -537,8 +548,6 @@ class Pipeline:
             eps=self.config.translation_reestimation.epsilon_factor * self.resolution.voxel,
         )
         result = tr.run(inputs, self.config.translation_reestimation, progress)
-        self.gstate.edge_translations = dict(result.displacements)
-        self.gstate.edge_translation_inliers = dict(result.inliers)
         for e in edges:
             if e.key in result.inliers:
                 e.metrics["reestimated_inliers"] = result.inliers[e.key]
@@ -552,9 +561,10 @@ class Pipeline:
         v = self.resolution.voxel if self.resolution else 1.0
         R = self._rotations()
         edges = self.graph.enabled_edges()
+        reestimated = self.gstate.edge_translations
         obs = []
         for e in edges:
-            d = self.gstate.edge_translations.get(e.key)
+            d = reestimated.get(e.key)
             if d is None:  # no re-estimation: the edge's own translation, rotated into the world
                 d = R[e.target] @ e.target_from_source[:3, 3]
             obs.append((e.source, e.target, d))
@@ -585,7 +595,6 @@ class Pipeline:
 
         other = copy.copy(self)
         other.graph = self.graph.copy()
-        other.gstate = GlobalState()
         other.status = dict(self.status)
         other.results = dict(self.results)
         other.errors = dict(self.errors)

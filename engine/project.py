@@ -462,7 +462,7 @@ def load_pipeline(project: Project, work_dir: str | Path | None = None, progress
     """
     from engine.io import read_scan_file
     from engine.pipeline import Pipeline
-    from engine.stages.base import GlobalState, StageStatus
+    from engine.stages.base import StageStatus
 
     problems = project.check_scans()
     if problems:
@@ -517,13 +517,6 @@ def load_pipeline(project: Project, work_dir: str | Path | None = None, progress
         pipe.status[stage] = st
         if result is not None:
             pipe.results[stage] = result
-    # what the later stages read from earlier ones
-    ra = pipe.results.get("rotation_averaging")
-    tr = pipe.results.get("translation_reestimation")
-    pipe.gstate = GlobalState(
-        rotations=dict(ra.rotations) if ra is not None and pipe.status["rotation_averaging"] == StageStatus.DONE else None,
-        edge_translations=dict(tr.displacements) if tr is not None and pipe.status["translation_reestimation"] == StageStatus.DONE else {},
-    )
     project.save_graph(pipe.graph)
     project.save_statuses({s: st.value for s, st in pipe.status.items()})
     return pipe

@@ -31,7 +31,7 @@ import numpy as np
 
 from engine.config import SpanningTreeConfig
 from engine.errors import DisconnectedGraphError
-from engine.geometry import invert, pose_errors
+from engine.geometry import invert, pose_errors, project_to_so3
 from engine.graph import EdgeKey
 from engine.progress import NullProgress, Progress
 from engine.stages.base import StageResult, timed
@@ -133,6 +133,10 @@ class _Groups:
         return ga, gb, M
 
     def merge(self, keep: str, absorbed: str, M: np.ndarray) -> None:
+        # M is rigid by construction; re-project its rotation so that rounding does not compound over many
+        # merges (``invert`` assumes an orthonormal rotation: unprojected, 200 scans ended 0.6 off SO(3))
+        M = M.copy()
+        M[:3, :3] = project_to_so3(M[:3, :3])
         for n in self.members[absorbed]:
             self.pose[n] = M @ self.pose[n]
             self.group[n] = keep
@@ -243,13 +247,23 @@ def run(inputs: TreeInputs, config: SpanningTreeConfig, progress: Progress | Non
         G = inputs.reference_pose @ invert(groups.pose[inputs.reference])
         poses = {n: G @ groups.pose[n] for n in inputs.names}
         inconsistent: dict[EdgeKey, str] = {}
+        noise = float(np.median(closures)) if closures else 0.0
+        hops = _tree_distance(inputs.names, tree, inputs.reference)
+        tree_set = set(tree)
         for e in inputs.edges:
-            if e.forced or _key(e) in tree:
+            if e.forced or _key(e) in tree_set:
                 continue
             T = invert(poses[e.target]) @ poses[e.source]
             r, tr = pose_errors(T, e.target_from_source)
-            if r > inputs.inconsistent_rotation_deg or tr > inputs.inconsistent_translation:
-                inconsistent[_key(e)] = f"contradicts the verified spanning tree by {r:.1f} deg / {tr:.3g}"
+            # a loop of L tree edges drifts like sqrt(L) times the edge noise: tolerate that much
+            L = hops(e.source, e.target)
+            rot_tol = max(inputs.inconsistent_rotation_deg, 4.0 * noise * np.sqrt(L))
+            trans_tol = inputs.inconsistent_translation * rot_tol / inputs.inconsistent_rotation_deg
+            if r > rot_tol or tr > trans_tol:
+                inconsistent[_key(e)] = (
+                    f"contradicts the verified spanning tree by {r:.1f} deg / {tr:.3g} "
+                    f"(tolerance {rot_tol:.1f} deg / {trans_tol:.3g} over a {L}-edge loop)"
+                )
     res = TreeResult(
         stage=NAME, seconds=t["seconds"], poses=poses, tree_edges=tree, cycles=cycles, weights=weights,
         inconsistent=inconsistent, merges=merges,
@@ -272,6 +286,37 @@ def run(inputs: TreeInputs, config: SpanningTreeConfig, progress: Progress | Non
         len(tree), len(inputs.names), n_cons, len(inputs.edges), len(inconsistent), res.seconds,
     )
     return res
+
+
+def _tree_distance(names: list[str], tree: list[EdgeKey], root: str) -> Callable[[str, str], int]:
+    """Number of tree edges between two scans (depths from the root and a walk up to the common ancestor)."""
+    adj: dict[str, list[str]] = defaultdict(list)
+    for a, b in tree:
+        adj[a].append(b)
+        adj[b].append(a)
+    parent: dict[str, str | None] = {root: None}
+    depth = {root: 0}
+    stack = [root]
+    while stack:
+        x = stack.pop()
+        for y in adj[x]:
+            if y not in depth:
+                parent[y], depth[y] = x, depth[x] + 1
+                stack.append(y)
+
+    def dist(a: str, b: str) -> int:
+        if a not in depth or b not in depth:
+            return len(names)
+        n = 0
+        while a != b:
+            if depth[a] >= depth[b]:
+                a = parent[a]  # type: ignore[assignment]
+            else:
+                b = parent[b]  # type: ignore[assignment]
+            n += 1
+        return n
+
+    return dist
 
 
 def _same(M: np.ndarray, other: np.ndarray, flipped: bool, inputs: TreeInputs) -> bool:

@@ -50,6 +50,10 @@ class ConsensusResult:
     inliers: np.ndarray  # boolean mask over the correspondences (at the optimum)
     count: int
     nodes_explored: int = 0
+    #: no cell could hold more inliers than ``count`` (False when a work limit stopped the search)
+    certified: bool = True
+    #: the largest count any unexplored cell could still hold (== count when certified)
+    upper_bound: int = 0
 
 
 def _box_distance(centres: np.ndarray, lo: np.ndarray, size: float) -> np.ndarray:
@@ -64,9 +68,13 @@ def _far_distance(centres: np.ndarray, lo: np.ndarray, size: float) -> np.ndarra
     return np.sqrt((d * d).sum(axis=-1))
 
 
+#: closed balls, with a relative tolerance so that exactly touching balls count as intersecting
+_TOL = 1.0 + 1e-12
+
+
 def _count_within(c: np.ndarray, point: np.ndarray, eps: float) -> int:
     diff = c - point
-    return int(((diff * diff).sum(axis=1) <= eps * eps).sum())
+    return int(((diff * diff).sum(axis=1) <= eps * eps * _TOL).sum())
 
 
 def _mean_shift(c: np.ndarray, start: np.ndarray, eps: float, iters: int = 10) -> tuple[np.ndarray, int]:
@@ -96,7 +104,7 @@ def _classify(c: np.ndarray, lo: np.ndarray, size: float, e2: float) -> tuple[np
 
 
 def max_consensus_translation(
-    centres: np.ndarray, eps: float, max_depth: int = 40
+    centres: np.ndarray, eps: float, max_depth: int = 20, max_pairs: int = 2_000_000
 ) -> ConsensusResult:
     """Globally optimal maximum-consensus point of radius-``eps`` balls around ``centres`` ``(K, 3)``.
 
@@ -109,6 +117,12 @@ def max_consensus_translation(
     bound). Splitting a cell only re-tests its partial spheres, which become fewer as cells shrink. The
     search is level synchronous and vectorised over (cell, partial sphere) pairs; a cell survives while its
     upper bound beats the best count found, and a cell without partial spheres is solved exactly.
+
+    Work is bounded: cells stop splitting at ``eps / 2**max_depth`` and a level keeps at most ``max_pairs``
+    (cell, sphere) pairs (the cells with the highest bounds). Degenerate inputs (balls that nearly touch
+    along a line or a lattice) hit these limits; the result then says ``certified=False`` and gives the
+    remaining ``upper_bound``. The best cells left are polished (local ascent, centroid of the balls
+    crossing them), which finds optima at single points such as exactly touching balls.
     """
     c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
     K = len(c)
@@ -121,7 +135,7 @@ def max_consensus_translation(
     # lower bound seed: local ascent from the coordinate-wise median; all inliers ends the search
     best_p, best_n = _mean_shift(c, np.median(c, axis=0), eps)
     if best_n == K:
-        return _finish(c, best_p, e2, 0)
+        return _finish(c, best_p, e2, 0, True, K)
     # 1. sparse grid of cell size eps, hashed: each sphere touches at most the 27 cells around its own
     base = np.floor(c / size).astype(np.int64)
     lo_idx = base.min(axis=0) - 1
@@ -152,6 +166,8 @@ def max_consensus_translation(
         if n > best_n:
             best_n, best_p = n, p
     explored = 0
+    dropped_upper = 0
+    keep = np.zeros(len(upper), bool)
     # 2.-3. zoom level by level into the cells whose bound beats the best count
     for depth in range(max_depth + 1):
         # cells without partial spheres are solved exactly
@@ -163,6 +179,22 @@ def max_consensus_translation(
         keep = (upper > best_n) & ~exact
         if not keep.any() or depth == max_depth:
             break
+        if depth >= 2:  # cheap lower bounds from the most promising cells keep the frontier small
+            best_p, best_n = _polish(c, eps, np.nonzero(keep)[0], upper, cell_lo, size, cell_of, sph, best_p, best_n, 4)
+            keep &= upper > best_n
+            if not keep.any():
+                break
+        # bounded work: at most max_pairs (cell, sphere) pairs go to the next level
+        n_pairs = np.bincount(cell_of, minlength=len(upper))
+        if 8 * int(n_pairs[keep].sum()) > max_pairs:
+            idx = np.nonzero(keep)[0]
+            idx = idx[np.argsort(-upper[idx], kind="stable")]
+            budget = np.cumsum(8 * n_pairs[idx]) <= max_pairs
+            budget[0] = True
+            if not budget.all():
+                dropped_upper = max(dropped_upper, int(upper[idx[~budget]].max()))
+            keep = np.zeros_like(keep)
+            keep[idx[budget]] = True
         explored += int(keep.sum())
         new_id = np.cumsum(keep) - 1
         pk = keep[cell_of]
@@ -183,21 +215,59 @@ def max_consensus_translation(
         # exact counts at the child centres (lower bounds)
         dc = c[s_rep] - (child_lo[child_of] + 0.5 * half)
         at_ctr = child_full + np.bincount(
-            child_of, weights=(dc * dc).sum(axis=1) <= e2, minlength=nchild
+            child_of, weights=(dc * dc).sum(axis=1) <= e2 * _TOL, minlength=nchild
         ).astype(np.int64)
         j = int(np.argmax(at_ctr))
         if at_ctr[j] > best_n:
             best_n, best_p = int(at_ctr[j]), child_lo[j] + 0.5 * half
         cell_of, sph, cell_lo, full, upper, size = child_of, s_rep, child_lo, child_full, child_upper, half
-    return _finish(c, best_p, e2, explored)
+    remaining = np.nonzero(keep & (upper > best_n))[0]
+    if len(remaining):
+        best_p, best_n = _polish(c, eps, remaining, upper, cell_lo, size, cell_of, sph, best_p, best_n, 16)
+        remaining = remaining[upper[remaining] > best_n]
+    ub = int(max(best_n, upper[remaining].max())) if len(remaining) else best_n
+    ub = max(ub, dropped_upper)
+    return _finish(c, best_p, e2, explored, ub == best_n, ub)
 
 
-def _finish(c: np.ndarray, best_p: np.ndarray, e2: float, explored: int) -> ConsensusResult:
+def _polish(
+    c: np.ndarray, eps: float, cells: np.ndarray, upper: np.ndarray, cell_lo: np.ndarray, size: float,
+    cell_of: np.ndarray, sph: np.ndarray, best_p: np.ndarray, best_n: int, n_cells: int,
+) -> tuple[np.ndarray, int]:
+    """Exact counts at promising points of the best cells: the centre (and a local ascent from it), the
+    centroid of the balls crossing the cell, and the cell's nearest points to those balls (a cell inside ball
+    A that touches ball B holds a point of both exactly there)."""
+    top = cells[np.argsort(-upper[cells], kind="stable")][:n_cells]
+    for ci in top:
+        if upper[ci] <= best_n:
+            continue
+        ids = sph[cell_of == ci]
+        lo_c = cell_lo[ci]
+        cands = [lo_c + 0.5 * size]
+        if len(ids):
+            cands.append(c[ids].mean(axis=0))
+            cands.extend(np.clip(c[ids[:8]], lo_c, lo_c + size))
+        for q in cands:
+            n_q = _count_within(c, q, eps)
+            if n_q > best_n:
+                best_n, best_p = n_q, q
+        p, n = _mean_shift(c, cands[0], eps)
+        if n > best_n:
+            best_n, best_p = n, p
+    return best_p, best_n
+
+
+def _finish(
+    c: np.ndarray, best_p: np.ndarray, e2: float, explored: int, certified: bool, upper_bound: int
+) -> ConsensusResult:
     diff = c - best_p
-    inl = (diff * diff).sum(axis=1) <= e2
+    inl = (diff * diff).sum(axis=1) <= e2 * _TOL
     # 4. least squares on the inliers
     t = c[inl].mean(axis=0) if inl.any() else best_p
-    return ConsensusResult(t, np.asarray(best_p, dtype=np.float64), inl, int(inl.sum()), explored)
+    return ConsensusResult(
+        t, np.asarray(best_p, dtype=np.float64), inl, int(inl.sum()), explored, certified,
+        max(upper_bound, int(inl.sum())),
+    )
 
 
 def exhaustive_ransac(centres: np.ndarray, eps: float, chunk: int = 2048) -> ConsensusResult:
@@ -220,8 +290,8 @@ def exhaustive_ransac(centres: np.ndarray, eps: float, chunk: int = 2048) -> Con
             best_n, best_i = int(n[i]), s + i
     p = c[best_i]
     diff = c - p
-    inl = (diff * diff).sum(axis=1) <= e2
-    return ConsensusResult(c[inl].mean(axis=0), p.copy(), inl, int(inl.sum()), K)
+    inl = (diff * diff).sum(axis=1) <= e2 * _TOL
+    return ConsensusResult(c[inl].mean(axis=0), p.copy(), inl, int(inl.sum()), K, False, int(inl.sum()))
 
 
 def implied_displacements(
@@ -245,6 +315,8 @@ class TranslationResult(StageResult):
     displacements: dict[EdgeKey, np.ndarray] = field(default_factory=dict)
     inliers: dict[EdgeKey, int] = field(default_factory=dict)
     correspondences: dict[EdgeKey, int] = field(default_factory=dict)
+    #: edges where a work limit stopped the search before optimality was proven
+    uncertified: list[EdgeKey] = field(default_factory=list)
 
 
 def run(
@@ -266,12 +338,14 @@ def run(
                 continue
             dk = implied_displacements(xs, xt, inputs.rotations[s], inputs.rotations[tt])
             res = (
-                solver(dk, inputs.eps, max_depth=config.max_zoom_levels)
+                solver(dk, inputs.eps, max_depth=config.max_zoom_levels, max_pairs=config.max_work_pairs)
                 if solver is max_consensus_translation
                 else solver(dk, inputs.eps)
             )
             out.displacements[key] = res.translation
             out.inliers[key] = res.count
+            if not res.certified and solver is max_consensus_translation:
+                out.uncertified.append(key)
             out.correspondences[key] = len(dk)
             progress.advance()
         progress.finish()
@@ -283,6 +357,7 @@ def run(
         "epsilon": inputs.eps,
         "median_inlier_ratio": float(np.median(ratios)) if ratios else 0.0,
         "total_inliers": int(sum(out.inliers.values())),
+        "edges_not_certified_optimal": len(out.uncertified),
     }
     log.info(
         "translation re-estimation (%s): %d edges, median inlier ratio %.3f (%.3f s)",
