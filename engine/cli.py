@@ -462,6 +462,30 @@ def report_cmd(
 # ============================================================================ end of exports and report
 
 
+@app.command(
+    "train",
+    context_settings={"allow_extra_args": True, "ignore_unknown_options": True, "help_option_names": []},
+)
+def train_cmd(
+    ctx: typer.Context,
+    model: Annotated[str, typer.Argument(help="odin (pairwise matcher) or diffusion (pose-graph refinement).")],
+) -> None:
+    """Train a model: `wednesday train odin --help`, `wednesday train diffusion --help` for its options."""
+    import importlib
+
+    modules = {"odin": "engine.odin.train", "diffusion": "engine.diffusion.train"}
+    if model not in modules:
+        typer.secho(f"error: unknown model {model!r}; choose one of {', '.join(modules)}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2)
+    _setup_logging("--verbose" in ctx.args or "-v" in ctx.args)
+    try:
+        mod = importlib.import_module(modules[model])
+    except ImportError as exc:
+        typer.secho(f"error: training for {model!r} is not available ({exc})", fg=typer.colors.RED, err=True)
+        raise typer.Exit(1) from None
+    raise typer.Exit(int(mod.main(list(ctx.args)) or 0))
+
+
 def main() -> None:
     app()
 
