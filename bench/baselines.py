@@ -50,3 +50,75 @@ def open3d_multiway(pipeline: Pipeline, initial: dict[str, np.ndarray], referenc
         )
     poses = {n: np.asarray(pg.nodes[idx[n]].pose).copy() for n in names}
     return poses, time.perf_counter() - t0
+
+
+def open3d_full_recipe(scans: dict[str, np.ndarray], voxel: float, cache: str | None = None) -> tuple[dict[str, np.ndarray], float]:
+    """The standard Open3D multiway recipe end to end, with its own pairwise registration.
+
+    As in the Open3D multiway / reconstruction-system tutorials: voxel downsampling, normals (radius 2v),
+    FPFH (radius 5v); for every pair RANSAC on FPFH matches (mutual filter, edge-length and distance
+    checkers, 100k iterations, confidence 0.999) then point-to-plane ICP (coarse to fine: 1.5v then 0.5v),
+    information matrix from the clouds; consecutive scans (in name order) are
+    odometry edges that chain the initial poses, all other pairs are uncertain loop closures; then
+    ``global_optimization`` (Levenberg-Marquardt, line process, edge prune threshold 0.25). Returns the poses
+    and the wall time (pairwise included). ``cache``: an .npz path to reuse the pairwise part.
+    """
+    import os
+
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    t0 = time.perf_counter()
+    names = sorted(scans)
+    n = len(names)
+    pcs, feats = [], []
+    for nm in names:
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scans[nm])).voxel_down_sample(voxel)
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
+        pcs.append(pc)
+        feats.append(reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)))
+    pair_T: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+    if cache and os.path.isfile(cache):
+        z = np.load(cache)
+        for k in range(len(z["i"])):
+            pair_T[(int(z["i"][k]), int(z["j"][k]))] = (z["T"][k], z["info"][k])
+        t_pairs = float(z["seconds"])
+    else:
+        o3d.utility.random.seed(0)
+        for i in range(n):
+            for j in range(i + 1, n):
+                # source j into target i
+                res = reg.registration_ransac_based_on_feature_matching(
+                    pcs[j], pcs[i], feats[j], feats[i], True, 1.5 * voxel,
+                    reg.TransformationEstimationPointToPoint(False), 3,
+                    [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+                    reg.RANSACConvergenceCriteria(100000, 0.999),
+                )
+                icp = reg.registration_icp(pcs[j], pcs[i], 1.5 * voxel, res.transformation,
+                                           reg.TransformationEstimationPointToPlane())
+                icp = reg.registration_icp(pcs[j], pcs[i], 0.5 * voxel, icp.transformation,
+                                           reg.TransformationEstimationPointToPlane())
+                info = reg.get_information_matrix_from_point_clouds(pcs[j], pcs[i], 0.5 * voxel, icp.transformation)
+                pair_T[(i, j)] = (np.asarray(icp.transformation).copy(), np.asarray(info).copy())
+        t_pairs = time.perf_counter() - t0
+        if cache:
+            keys = sorted(pair_T)
+            np.savez(cache, i=[k[0] for k in keys], j=[k[1] for k in keys], T=[pair_T[k][0] for k in keys],
+                     info=[pair_T[k][1] for k in keys], seconds=t_pairs)
+    t1 = time.perf_counter()
+    pg = reg.PoseGraph()
+    odo = np.eye(4)
+    pg.nodes.append(reg.PoseGraphNode(odo.copy()))
+    for i in range(n - 1):
+        T, _ = pair_T[(i, i + 1)]  # maps scan i+1 into scan i
+        odo = odo @ T
+        pg.nodes.append(reg.PoseGraphNode(odo.copy()))
+    for (i, j), (T, info) in sorted(pair_T.items()):
+        pg.edges.append(reg.PoseGraphEdge(j, i, T, info, uncertain=(j != i + 1)))
+    option = reg.GlobalOptimizationOption(max_correspondence_distance=0.5 * voxel, edge_prune_threshold=0.25,
+                                          preference_loop_closure=1.0, reference_node=0)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        reg.global_optimization(pg, reg.GlobalOptimizationLevenbergMarquardt(),
+                                reg.GlobalOptimizationConvergenceCriteria(), option)
+    poses = {nm: np.asarray(pg.nodes[k].pose).copy() for k, nm in enumerate(names)}
+    return poses, t_pairs + (time.perf_counter() - t1)

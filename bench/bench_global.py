@@ -20,23 +20,35 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.baselines import open3d_multiway  # noqa: E402
-from bench.common import RESULTS, Dataset, log, real_datasets, setup_logging, stopwatch, synthetic_datasets, table  # noqa: E402
+from bench.baselines import open3d_full_recipe, open3d_multiway  # noqa: E402
+from bench.common import (  # noqa: E402
+    RESULTS,
+    Dataset,
+    log,
+    real_datasets,
+    setup_logging,
+    stopwatch,
+    synthetic_datasets,
+    table,
+)
 from engine.config import PipelineConfig  # noqa: E402
 from engine.errors import WednesdayError  # noqa: E402
 from engine.evaluation import evaluate, load_poses, scene_size_of  # noqa: E402
 from engine.geometry import transform_points  # noqa: E402
 from engine.io import read_folder  # noqa: E402
 from engine.pipeline import Pipeline  # noqa: E402
-from engine.stages.translation_reestimation import exhaustive_ransac, implied_displacements, max_consensus_translation  # noqa: E402
+from engine.stages.translation_reestimation import (  # noqa: E402
+    exhaustive_ransac,
+    implied_displacements,
+    max_consensus_translation,
+)
 
 GLOBAL = ["rotation_averaging", "translation_reestimation", "translation_averaging"]
 
@@ -56,7 +68,7 @@ def variants(base: PipelineConfig) -> dict[str, PipelineConfig]:
     }
 
 
-def run_dataset(ds: Dataset, workers: int) -> tuple[list[dict], list[dict]]:
+def run_dataset(ds: Dataset, workers: int, full_recipe: bool = True) -> tuple[list[dict], list[dict]]:
     folder = read_folder(ds.folder)
     gt, units = load_poses(ds.gt_path)
     scans = [s for s in folder.scans if s.name in gt]
@@ -71,15 +83,20 @@ def run_dataset(ds: Dataset, workers: int) -> tuple[list[dict], list[dict]]:
     log.info("%s: pairwise %.1f s (%s)", ds.name, tp["s"], pw.summary)
     rows = []
 
+    # pairwise compute time: the per-pair times over the workers (a cached run takes seconds)
+    n_workers = workers or (os.cpu_count() or 1)
+    t_pair_compute = sum(r.seconds for r in pw.results) / n_workers
+
     def record(method: str, poses: dict, stage_times: dict[str, float], note: str = "") -> None:
         rep = evaluate(poses, gt, [5.0], ["2%"], size, units)
+        three = sum(stage_times.get(s, 0.0) for s in GLOBAL)
         rows.append({
             "dataset": ds.name, "method": method,
             "re_mean": rep.rotation_mean_deg, "re_med": rep.rotation_median_deg,
             "te_mean": rep.translation_mean, "te_med": rep.translation_median,
             "recall": next(iter(rep.recall.values())),
-            "t_global": sum(stage_times.get(s, 0.0) for s in stage_times if s not in ("pairwise",)),
-            "t_pairwise": pw.seconds, "times": stage_times, "note": note,
+            "t_tree": stage_times.get("spanning_tree"), "t_three": three if three else None,
+            "t_pairwise": t_pair_compute, "times": stage_times, "note": note,
         })
 
     for method, cfg in variants(base).items():
@@ -101,6 +118,14 @@ def run_dataset(ds: Dataset, workers: int) -> tuple[list[dict], list[dict]]:
         record("Open3D multiway (LM + line process)", poses, times)
     except Exception as exc:  # a baseline failing is a result, not a crash
         rows.append({"dataset": ds.name, "method": "Open3D multiway (LM + line process)", "note": f"failed: {exc}"})
+    # the full Open3D recipe with its own pairwise registration (RANSAC + ICP on all pairs)
+    if full_recipe:
+        try:
+            pts = {s.name: s.points for s in scans}
+            poses, secs = open3d_full_recipe(pts, pipe.resolution.voxel, cache=str(work / "open3d_pairs.npz"))
+            record("Open3D full recipe (own RANSAC+ICP pairs)", poses, {"open3d_total": secs})
+        except Exception as exc:
+            rows.append({"dataset": ds.name, "method": "Open3D full recipe", "note": f"failed: {exc}"})
     # translation re-estimation micro-benchmark on the real edges (rotations from rotation averaging)
     q = pipe.branch(base)
     q.run(only=["spanning_tree", "rotation_averaging"])
@@ -139,6 +164,7 @@ def main() -> int:
     ap.add_argument("--only", help="run only datasets whose name contains this")
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--workers", type=int, default=0)
+    ap.add_argument("--no-full-recipe", action="store_true", help="skip the Open3D recipe with its own pairs")
     ap.add_argument("--out", type=Path, default=RESULTS / "global.md")
     args = ap.parse_args()
     setup_logging()
@@ -150,23 +176,26 @@ def main() -> int:
         return 1
     rows, micro = [], []
     for ds in datasets:
-        r, m = run_dataset(ds, args.workers)
+        r, m = run_dataset(ds, args.workers, not args.no_full_recipe)
         rows += r
         micro += m
-    # ratios against the Open3D recipe on the same dataset
+    # ratios against the Open3D recipes on the same dataset
     for r in rows:
-        o3d = next((x for x in rows if x["dataset"] == r["dataset"] and x["method"].startswith("Open3D")), None)
-        if o3d and "re_mean" in o3d and "re_mean" in r:
-            r["re_ratio"] = r["re_mean"] / max(o3d["re_mean"], 1e-12)
-            r["te_ratio"] = r["te_mean"] / max(o3d["te_mean"], 1e-12)
-        if "t_global" in r and r.get("t_pairwise"):
-            r["global_share"] = r["t_global"] / r["t_pairwise"]
+        for tag, prefix in (("same", "Open3D multiway"), ("full", "Open3D full")):
+            o3d = next((x for x in rows if x["dataset"] == r["dataset"] and x["method"].startswith(prefix)), None)
+            if o3d and "re_mean" in o3d and "re_mean" in r:
+                r[f"re_{tag}"] = r["re_mean"] / max(o3d["re_mean"], 1e-12)
+                r[f"te_{tag}"] = r["te_mean"] / max(o3d["te_mean"], 1e-12)
+        if r.get("t_three") and r.get("t_pairwise"):
+            r["global_share"] = r["t_three"] / r["t_pairwise"]
     cols = [
         ("dataset", "dataset", ""), ("method", "method", ""),
         ("re_mean", "RE mean deg", ".3f"), ("re_med", "RE med", ".3f"),
         ("te_mean", "TE mean", ".4f"), ("te_med", "TE med", ".4f"), ("recall", "recall", ".3f"),
-        ("re_ratio", "RE/O3D", ".2f"), ("te_ratio", "TE/O3D", ".2f"),
-        ("t_global", "global s", ".2f"), ("global_share", "global/pairwise", ".3f"), ("note", "note", ""),
+        ("re_same", "RE/O3D-same", ".2f"), ("te_same", "TE/O3D-same", ".2f"),
+        ("re_full", "RE/O3D-full", ".2f"), ("te_full", "TE/O3D-full", ".2f"),
+        ("t_tree", "tree s", ".2f"), ("t_three", "R+TR+TA s", ".2f"), ("t_pairwise", "pairwise s", ".0f"),
+        ("global_share", "3 stages/pairwise", ".4f"), ("note", "note", ""),
     ]
     text = table(rows, cols)
     mcols = [
@@ -181,7 +210,11 @@ def main() -> int:
             stage_lines.append(f"{r['dataset']:<40} {r['method']:<38} " + ", ".join(f"{k} {v:.3f}s" for k, v in r["times"].items()))
     report = (
         "# Global stages benchmark\n\nErrors over all pairs of scans (relative poses from absolute poses); recall at "
-        "5 deg / 2% of the scene size; translation errors in scene units (m).\n\n```\n" + text + "\n```\n\n"
+        "5 deg / 2% of the scene size; translation errors in scene units (m). O3D-same: the Open3D pose graph "
+        "(LM + line process) on Wednesday's pairwise edges; O3D-full: the whole Open3D recipe with its own "
+        "RANSAC+ICP pairs. 'pairwise s': the pairwise stage's compute time (sum of per-pair times / workers); "
+        "'3 stages': rotation averaging + translation re-estimation + translation averaging.\n\n```\n"
+        + text + "\n```\n\n"
         "## Translation re-estimation vs exhaustive RANSAC (real edges, global rotations)\n\n```\n" + mtext + "\n```\n\n"
         "## Stage times\n\n```\n" + "\n".join(stage_lines) + "\n```\n"
     )

@@ -11,6 +11,8 @@ Transforms are ``(4, 4)`` float64 numpy arrays; points are ``(N, 3)`` float64 ar
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from engine.errors import InvalidTransformError
@@ -126,8 +128,16 @@ def so3_log(R: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle(R: np.ndarray) -> np.ndarray:
-    """Rotation angle in radians of rotation matrices ``(..., 3, 3)``."""
-    return np.linalg.norm(so3_log(R), axis=-1)
+    """Rotation angle in radians of rotation matrices ``(..., 3, 3)``.
+
+    ``atan2(|R - R^T| / 2, (trace - 1) / 2)``: accurate near 0 (unlike ``arccos`` of the trace) and at pi.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    s = 0.5 * np.sqrt(
+        (R[..., 2, 1] - R[..., 1, 2]) ** 2 + (R[..., 0, 2] - R[..., 2, 0]) ** 2 + (R[..., 1, 0] - R[..., 0, 1]) ** 2
+    )
+    c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
+    return np.arctan2(s, c)
 
 
 def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
@@ -197,9 +207,12 @@ def relative_pose(world_from_target: np.ndarray, world_from_source: np.ndarray) 
 def pose_errors(T_est: np.ndarray, T_ref: np.ndarray) -> tuple[float, float]:
     """Rotation error (degrees) and translation error (same units as T) between two transforms."""
     dR = T_ref[:3, :3].T @ T_est[:3, :3]
-    rot = float(np.degrees(rotation_angle(dR)))
-    trans = float(np.linalg.norm(T_est[:3, 3] - T_ref[:3, 3]))
-    return rot, trans
+    s = 0.5 * math.sqrt(
+        (dR[2, 1] - dR[1, 2]) ** 2 + (dR[0, 2] - dR[2, 0]) ** 2 + (dR[1, 0] - dR[0, 1]) ** 2
+    )
+    c = 0.5 * (dR[0, 0] + dR[1, 1] + dR[2, 2] - 1.0)
+    d = T_est[:3, 3] - T_ref[:3, 3]
+    return math.degrees(math.atan2(s, c)), math.sqrt(float(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]))
 
 
 def random_rotation(rng: np.random.Generator, max_angle: float | None = None) -> np.ndarray:

@@ -146,9 +146,11 @@ def test_classical_matcher_on_a_synthetic_pair(room) -> None:
     assert np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) < 1.0
     assert np.linalg.norm(r.target_from_source[:3, 3] - T_gt[:3, 3]) < 0.03
     assert r.source_points.shape == r.target_points.shape and len(r.source_points) > 100
-    # deterministic
+    # deterministic (to rounding in this multi-threaded process; the pipeline's single-threaded workers
+    # give bit-identical results)
     r2 = register_pair(w[src], w[tgt], res, cfg.pairwise.classical, cfg.pairwise.verification)
-    np.testing.assert_array_equal(r.target_from_source, r2.target_from_source)
+    np.testing.assert_allclose(r.target_from_source, r2.target_from_source, rtol=0, atol=1e-12)
+    assert r2.accepted == r.accepted and r2.reason == r.reason
 
 
 def _blob(name: str, rng, centre, n=3000) -> Scan:

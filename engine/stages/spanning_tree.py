@@ -125,11 +125,16 @@ class _Groups:
         self.pose: dict[str, np.ndarray] = {n: np.eye(4) for n in names}
 
     def merge_transform(self, e: TreeEdge) -> tuple[str, str, np.ndarray]:
-        """(keep, absorbed, M): M maps the absorbed group's frame into the kept group's frame."""
+        """(keep, absorbed, M): M maps the absorbed group's frame into the kept group's frame. The larger
+        group is kept, so its poses (and the proposals that involve it) stay valid."""
         ga, gb = self.group[e.source], self.group[e.target]
-        # world_from_target = world_from_source @ inv(target_from_source)
-        # put the target's group into the source's group frame
+        # world_from_target = world_from_source @ inv(target_from_source):
+        # M puts the target's group into the source's group frame
         M = self.pose[e.source] @ invert(e.target_from_source) @ invert(self.pose[e.target])
+        if len(self.members[gb]) > len(self.members[ga]) or (
+            len(self.members[gb]) == len(self.members[ga]) and gb < ga
+        ):
+            return gb, ga, invert(M)
         return ga, gb, M
 
     def merge(self, keep: str, absorbed: str, M: np.ndarray) -> None:
@@ -146,6 +151,34 @@ class _Groups:
         T = invert(self.pose[e.target]) @ self.pose[e.source]
         r, t = pose_errors(T, e.target_from_source)
         return r <= rot_tol and t <= trans_tol
+
+
+def _pair(a: str, b: str) -> tuple[str, str]:
+    return (a, b) if a < b else (b, a)
+
+
+def _proposals(
+    groups: _Groups, cands: list[TreeEdge], weights: dict[EdgeKey, float], inputs: TreeInputs
+) -> list[tuple[float, float, TreeEdge, str, str, np.ndarray]]:
+    """The distinct merges that the candidate edges between two groups propose, best first:
+    (evidence, weight, edge, keep, absorbed, M)."""
+    options: list[tuple[TreeEdge, str, str, np.ndarray]] = []
+    for e in cands:
+        keep, absorbed, M = groups.merge_transform(e)
+        if any(_same(M, o[3], keep == o[2], inputs) for o in options):
+            continue  # agrees with a heavier candidate: the same merge
+        options.append((e, keep, absorbed, M))
+        if len(options) >= 8:
+            break
+    if len(options) == 1 and inputs.pair_evidence is None:
+        e, keep, absorbed, M = options[0]
+        return [(sum(c.weight for c in cands), weights[_key(e)], e, keep, absorbed, M)]
+    out = [
+        (_merge_evidence(groups, keep, absorbed, M, cands, inputs), weights[_key(e)], e, keep, absorbed, M)
+        for e, keep, absorbed, M in options
+    ]
+    out.sort(key=lambda p: (-p[0], -p[1]))
+    return out
 
 
 def _merge_evidence(
@@ -198,47 +231,45 @@ def run(inputs: TreeInputs, config: SpanningTreeConfig, progress: Progress | Non
             progress.advance()
         # 2. merge the groups one at a time: every candidate edge between two groups proposes a merge
         #    (candidates that agree are one proposal); the proposal with the most evidence is taken
-        cache: dict[tuple[str, str, EdgeKey], float] = {}
-        while len(groups.members) > 1:
+        rank = {i: r for r, i in enumerate(order)}
+        between: dict[tuple[str, str], list[int]] = defaultdict(list)
+        for i in order:
+            e = inputs.edges[i]
+            ga, gb = groups.group[e.source], groups.group[e.target]
+            if ga != gb:
+                between[_pair(ga, gb)].append(i)
+        props: dict[tuple[str, str], list[tuple[float, float, TreeEdge, str, str, np.ndarray]]] = {
+            pk: _proposals(groups, [inputs.edges[i] for i in lst], weights, inputs) for pk, lst in between.items()
+        }
+        while len(groups.members) > 1 and props:
             progress.check()
-            between: dict[tuple[str, str], list[TreeEdge]] = defaultdict(list)
-            for i in order:
-                e = inputs.edges[i]
-                ga, gb = groups.group[e.source], groups.group[e.target]
-                if ga != gb:
-                    between[(min(ga, gb), max(ga, gb))].append(e)
-            if not between:
-                break
-            proposals: list[tuple[float, float, TreeEdge, str, str, np.ndarray, list[TreeEdge]]] = []
-            for cands in between.values():
-                options: list[tuple[TreeEdge, str, str, np.ndarray]] = []
-                for e in cands:
-                    keep, absorbed, M = groups.merge_transform(e)
-                    if any(_same(M, o[3], keep == o[2], inputs) for o in options):
-                        continue  # agrees with a heavier candidate: the same merge
-                    options.append((e, keep, absorbed, M))
-                    if len(options) >= 8:
-                        break
-                for e, keep, absorbed, M in options:
-                    ck = (keep, absorbed, _key(e))
-                    if ck not in cache:
-                        cache[ck] = _merge_evidence(groups, keep, absorbed, M, cands, inputs)
-                    proposals.append((cache[ck], weights[_key(e)], e, keep, absorbed, M, cands))
-            ev, _w, e, keep, absorbed, M, cands = max(proposals, key=lambda p: (p[0], p[1]))
-            rivals = [p for p in proposals if p[6] is cands and p[2] is not e]
+            pk = max(props, key=lambda k: props[k][0][:2])
+            ev, _w, e, keep, absorbed, M = props[pk][0]
+            rivals = props[pk][1:]
             merges.append(
                 f"{e.source} -> {e.target}: joins {len(groups.members[absorbed])} scans to "
                 f"{len(groups.members[keep])} (evidence {ev:.3f}"
-                + (
-                    "; rejected " + ", ".join(f"{p[2].source} -> {p[2].target} ({p[0]:.3f})" for p in rivals)
-                    if rivals else ""
-                )
+                + ("; rejected " + ", ".join(f"{p[2].source} -> {p[2].target} ({p[0]:.3f})" for p in rivals)
+                   if rivals else "")
                 + ")"
             )
             groups.merge(keep, absorbed, M)
-            cache = {k: v for k, v in cache.items() if k[0] not in (keep, absorbed) and k[1] not in (keep, absorbed)}
             tree.append(_key(e))
             progress.advance()
+            # re-key the absorbed group's pairs; re-evaluate the pairs whose candidates (or, with pair
+            # evidence, whose members) changed
+            del between[pk], props[pk]
+            changed: set[tuple[str, str]] = set()
+            for k in [k for k in between if absorbed in k]:
+                other = k[0] if k[1] == absorbed else k[1]
+                nk = _pair(keep, other)
+                between[nk] = sorted(between[nk] + between.pop(k), key=rank.__getitem__)
+                props.pop(k, None)
+                changed.add(nk)
+            if inputs.pair_evidence is not None:
+                changed |= {k for k in between if keep in k}
+            for k in changed:
+                props[k] = _proposals(groups, [inputs.edges[i] for i in between[k]], weights, inputs)
         progress.finish()
         if len(groups.members) > 1:
             comps = sorted((sorted(m) for m in groups.members.values()), key=len, reverse=True)

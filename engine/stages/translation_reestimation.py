@@ -77,6 +77,16 @@ def _count_within(c: np.ndarray, point: np.ndarray, eps: float) -> int:
     return int(((diff * diff).sum(axis=1) <= eps * eps * _TOL).sum())
 
 
+def _neighbour_counts(c: np.ndarray, r: float) -> np.ndarray:
+    """For every centre, how many centres (itself included) lie within ``r``."""
+    if len(c) <= 1500:
+        d2 = ((c[:, None, :] - c[None, :, :]) ** 2).sum(axis=2)
+        return (d2 <= r * r * _TOL).sum(axis=1)
+    from scipy.spatial import cKDTree
+
+    return np.asarray(cKDTree(c).query_ball_point(c, r * (1 + 1e-12), return_length=True))
+
+
 def _mean_shift(c: np.ndarray, start: np.ndarray, eps: float, iters: int = 10) -> tuple[np.ndarray, int]:
     """Local ascent from ``start`` (mean of the centres within eps); returns the best point seen and its count."""
     p = start
@@ -136,6 +146,14 @@ def max_consensus_translation(
     best_p, best_n = _mean_shift(c, np.median(c, axis=0), eps)
     if best_n == K:
         return _finish(c, best_p, e2, 0, True, K)
+    # exact pruning: a point in ball k sees only centres within 2 eps of centre k, so u_k bounds every
+    # count that includes k; balls with u_k <= best_n cannot be part of a better solution
+    u = _neighbour_counts(c, 2.0 * eps)
+    if int(u.max()) <= best_n:
+        return _finish(c, best_p, e2, 0, True, best_n)
+    full_c = c
+    c = c[u > best_n]
+    K = len(c)
     # 1. sparse grid of cell size eps, hashed: each sphere touches at most the 27 cells around its own
     base = np.floor(c / size).astype(np.int64)
     lo_idx = base.min(axis=0) - 1
@@ -227,7 +245,7 @@ def max_consensus_translation(
         remaining = remaining[upper[remaining] > best_n]
     ub = int(max(best_n, upper[remaining].max())) if len(remaining) else best_n
     ub = max(ub, dropped_upper)
-    return _finish(c, best_p, e2, explored, ub == best_n, ub)
+    return _finish(full_c, best_p, e2, explored, ub == best_n, ub)
 
 
 def _polish(
