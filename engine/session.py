@@ -149,6 +149,12 @@ class EdgeRow:
     metrics: dict[str, Any]
     #: {stage: {metric: value}}, in pipeline stage order
     residuals: dict[str, dict[str, float]]
+    #: disabled by an automatic global check (e.g. it contradicts the verified spanning tree)
+    auto_disabled: bool = False
+    #: why it is disabled (by the user, or the automatic check's finding)
+    disabled_reason: str = ""
+    #: the user decided this edge's state (automatic checks leave it alone)
+    user_set: bool = False
 
     @property
     def key(self) -> EdgeKey:
@@ -156,10 +162,20 @@ class EdgeRow:
 
     @property
     def state(self) -> str:
-        """``enabled``, ``disabled`` (by the user) or ``rejected`` (by pairwise verification)."""
+        """``enabled``, ``disabled`` (by the user), ``auto-disabled`` (by a global consistency check) or
+        ``rejected`` (by pairwise verification)."""
         if self.enabled:
             return "enabled"
-        return "disabled" if self.accepted else "rejected"
+        if not self.accepted:
+            return "rejected"
+        return "auto-disabled" if self.auto_disabled else "disabled"
+
+    @property
+    def why(self) -> str:
+        """The reason behind the state (verification's reason for a rejected edge)."""
+        if not self.accepted:
+            return self.reason
+        return self.disabled_reason if not self.enabled else ""
 
     def metric(self, name: str) -> float | None:
         v = self.metrics.get(name)
@@ -341,21 +357,29 @@ class _Command:
 
 
 # ------------------------------------------------------------------------------------------- exports
-def export_available() -> tuple[bool, str]:
-    """Whether ``engine.export`` can be imported, and why not."""
-    try:
-        import engine.export as _  # noqa: F401
-    except ImportError as exc:
-        return False, str(exc)
-    return True, ""
+_EXPORT_API = ("ExportRequest", "export_alignment", "write_pose_tables")
 
 
 def _export_module() -> Any:
+    """``engine.export``, imported on first use; ``ExportUnavailableError`` when it (or a part of its API)
+    is missing from this installation."""
     try:
         import engine.export as mod
     except ImportError as exc:
         raise ExportUnavailableError(str(exc)) from exc
+    missing = [n for n in _EXPORT_API if not hasattr(mod, n)]
+    if missing:
+        raise ExportUnavailableError(f"engine.export has no {', '.join(missing)}")
     return mod
+
+
+def export_available() -> tuple[bool, str]:
+    """Whether the exporters can be used, and if not, why."""
+    try:
+        _export_module()
+    except ExportUnavailableError as exc:
+        return False, exc.reason
+    return True, ""
 
 
 def default_cache_dir(folder: Path) -> Path:
@@ -377,8 +401,16 @@ def _edge_row(e: Edge, stage_order: Sequence[str]) -> EdgeRow:
     return EdgeRow(
         source=e.source, target=e.target, method=e.method, accepted=e.accepted, enabled=e.enabled,
         reason=e.reason, weight=float(e.weight), correspondences=e.num_correspondences,
-        metrics=dict(e.metrics), residuals=res,
+        metrics=dict(e.metrics), residuals=res, auto_disabled=bool(getattr(e, "auto_disabled", False)),
+        disabled_reason=str(getattr(e, "disabled_reason", "") or ""), user_set=bool(getattr(e, "user_set", False)),
     )
+
+
+_EDGE_STATE = ("enabled", "user_set", "auto_disabled", "disabled_reason")
+
+
+def _edge_state(e: Edge) -> dict[str, Any]:
+    return {k: getattr(e, k) for k in _EDGE_STATE if hasattr(e, k)}
 
 
 # ------------------------------------------------------------------------------------------- session
@@ -393,7 +425,7 @@ class Session:
         """``config``: the configuration new folders start with (default: the engine defaults).
         ``cache_dir``: a folder, or ``folder -> folder``, for the pipeline's work files
         (default :func:`default_cache_dir`)."""
-        self.base_config = config or PipelineConfig()
+        self.base_config = config or PipelineConfig.model_validate({})
         self._cache_dir = cache_dir
         self.folder: Path | None = None
         self.read_result: FolderReadResult | None = None
@@ -572,16 +604,21 @@ class Session:
                 self._emit("selection", edge=None, scan=self.selected_scan)
             self._pose_changed()
             self._emit("graph", rows=self.edge_rows(), poses=self.poses())
-        # "edges" duplicates the graph's own "edge_enabled"
+        elif event == "edges" and self._busy is not None:
+            # edges changed by a stage (e.g. disabled by the consistency check); the user's own edits are
+            # announced by the edit itself
+            self._emit_edges(info.get("keys"))
 
     def _on_graph_event(self, event: str, info: dict[str, Any]) -> None:
         if event == "node_pose":
             self._pose_changed()
             self._emit("poses", poses=self.poses())
-        elif event in ("edge_enabled", "edges_changed"):
-            keys = info.get("keys")
-            self._emit("edges", rows=self.edge_rows(), keys=list(keys) if keys else None,
-                       left_out=list(self.pipeline.left_out))
+        elif event == "edges_changed":  # residuals recorded
+            self._emit_edges(None)
+
+    def _emit_edges(self, keys: Iterable[EdgeKey] | None) -> None:
+        self._emit("edges", rows=self.edge_rows(), keys=list(keys) if keys else None,
+                   left_out=list(self.pipeline.left_out) if self.pipeline is not None else [])
 
     def _pose_changed(self) -> None:
         self._pose_version += 1
@@ -789,17 +826,22 @@ class Session:
         """Enable or disable several edges as one undoable edit (all or nothing)."""
         p = self._require_idle("change edges")
         edges = [self._edge(k) for k in keys]
-        before = {e.key: e.enabled for e in edges}
-        change = [k for k, was in before.items() if was != enabled]
+        change = [e.key for e in edges if e.enabled != enabled]
         if not change:
             return list(p.left_out)
         verb = "Enable" if enabled else "Disable"
         text = f"{verb} edge {change[0][0]} – {change[0][1]}" if len(change) == 1 else f"{verb} {len(change)} edges"
+        before = {k: _edge_state(self._edge(k)) for k in change}  # restored exactly by undo
 
-        def apply(value: bool) -> None:
-            self._set_enabled_many(change, value)
+        def redo() -> None:
+            self._set_enabled_many(change, enabled)
+            self._emit_edges(change)
 
-        self._push(_Command(text, lambda: apply(enabled), lambda: apply(not enabled)))
+        def undo() -> None:
+            self._restore_edges(before)
+            self._emit_edges(change)
+
+        self._push(_Command(text, redo, undo))
         return list(p.left_out)
 
     def _set_enabled_many(self, keys: list[EdgeKey], enabled: bool) -> None:
@@ -813,6 +855,21 @@ class Session:
         first = next((s for s in p.stages if s != "pairwise"), None)
         if first is not None:
             p.mark_stale(first)
+
+    def _restore_edges(self, states: dict[EdgeKey, dict[str, Any]]) -> None:
+        """Put edges back exactly as they were (an automatically disabled edge becomes automatic again)."""
+        p = self._require_idle("change edges")
+        restore = getattr(p, "restore_edge", None)
+        if restore is None:  # an engine without restore_edge: the user's decision is all it keeps
+            enabled = {k: bool(st["enabled"]) for k, st in states.items()}
+            for value in (True, False):  # enable first: restoring never passes through a split graph
+                keys = [k for k, v in enabled.items() if v == value]
+                if keys:
+                    self._set_enabled_many(keys, value)
+            return
+        order = sorted(states, key=lambda k: not states[k]["enabled"])  # enable first, then disable
+        for k in order:
+            restore(k[0], k[1], states[k])
 
     def toggle_edge(self, key: EdgeKey) -> bool:
         """Flip an edge; returns its new state."""
@@ -895,7 +952,7 @@ class Session:
 
     def reset_section(self, section: str) -> None:
         """Put one config section back to its default values (undoable)."""
-        default = getattr(PipelineConfig(), section).model_dump()
+        default = getattr(PipelineConfig.model_validate({}), section).model_dump()
         self.update_config({section: default}, f"Reset {section} parameters")
 
     def set_skipped(self, stage: str, skipped: bool) -> None:
@@ -1034,13 +1091,9 @@ class Session:
                 if options.pose_tables or options.formats:
                     mod = _export_module()
                     if options.pose_tables:
-                        out.paths.extend(mod.write_pose_tables(p.graph, out_dir))
+                        out.paths.extend(mod.write_pose_tables(p.graph, out_dir, units=self.units))
                     if options.formats:
-                        req = mod.ExportRequest(
-                            formats=list(options.formats), out_dir=out_dir, merged=options.merged,
-                            per_scan=options.per_scan, voxel=options.voxel,
-                        )
-                        out.paths.extend(mod.export_alignment(p, req, pr))
+                        out.paths.extend(mod.export_alignment(p, self._export_request(mod, options, out_dir), pr))
             except Cancelled:
                 out.cancelled = True
             except WednesdayError as exc:
@@ -1053,9 +1106,23 @@ class Session:
                 log.error("export stopped: %s", exc)
             finally:
                 out.seconds = time.perf_counter() - t0
+                out.paths = list(dict.fromkeys(out.paths))  # poses.json/graph.json come from both writers
                 self._token = None
         self._emit("export_finished", outcome=out)
         return out
+
+    @staticmethod
+    def _export_request(mod: Any, options: ExportOptions, out_dir: Path) -> Any:
+        from pydantic import ValidationError
+
+        try:
+            return mod.ExportRequest(
+                formats=list(options.formats), out_dir=out_dir, merged=options.merged,
+                per_scan=options.per_scan, voxel=options.voxel,
+            )
+        except ValidationError as exc:
+            msgs = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
+            raise ConfigError(f"export settings: {msgs}") from None
 
     def write_results(self, out_dir: str | Path) -> dict[str, Path]:
         """poses.json, graph.json, config.yaml, summary.json and stages/ (see ``engine.outputs``)."""
@@ -1096,7 +1163,9 @@ class Session:
 
     def scan_residuals(self, max_points: int, cap: float | None = None) -> dict[str, np.ndarray]:
         """For each scan's display points: the distance to the nearest point of any other included scan
-        under the current poses (NaN where no other scan is within ``cap``, default 2 voxels)."""
+        under the current poses (NaN where no other scan is within ``cap``, default 2 voxels).
+
+        Seconds for a few hundred thousand points: a GUI calls it off its own thread."""
         from scipy.spatial import cKDTree
 
         from engine.geometry import transform_points
@@ -1126,7 +1195,7 @@ class Session:
                 inside = np.all((pts >= lo) & (pts <= hi), axis=1)
                 if not inside.any():
                     continue
-                d, _ = trees[m].query(pts[inside], distance_upper_bound=cap)
+                d, _ = trees[m].query(pts[inside], distance_upper_bound=cap, workers=-1)
                 best[inside] = np.minimum(best[inside], d)
             best[~np.isfinite(best)] = np.nan
             out[n] = best
@@ -1165,8 +1234,8 @@ class Session:
         src_dense, _ = self._dense_tree(e.source)
         from scipy.spatial import cKDTree
 
-        ds, _ = tgt_tree.query(src, distance_upper_bound=cap)
-        dt, _ = cKDTree(transform_points(T, src_dense)).query(tgt, distance_upper_bound=cap)
+        ds, _ = tgt_tree.query(src, distance_upper_bound=cap, workers=-1)
+        dt, _ = cKDTree(transform_points(T, src_dense)).query(tgt, distance_upper_bound=cap, workers=-1)
         ds[~np.isfinite(ds)] = np.nan
         dt[~np.isfinite(dt)] = np.nan
         return EdgeOverlay(e.key, frame, src, tgt, ds, dt, cap, T.copy())

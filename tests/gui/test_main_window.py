@@ -1,0 +1,357 @@
+"""The main window built from a real session on the shipped sample: load, run, inspect the worst edge,
+disable it, re-optimise, undo/redo, errors with their fixes, parameters, export."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("PySide6.QtWidgets", reason="GUI tests need PySide6 (pip install -r requirements/gui.txt)")
+pytest.importorskip("pyvistaqt", reason="GUI tests need pyvistaqt (pip install -r requirements/gui.txt)")
+
+from gui_helpers import close_window, make_window  # noqa: E402
+from PySide6 import QtCore, QtGui  # noqa: E402
+
+GLOBAL = ["spanning_tree", "rotation_averaging", "translation_reestimation", "translation_averaging"]
+
+
+def stage_texts(w) -> dict[str, str]:  # noqa: ANN001
+    t = w.stage_panel.table
+    return {t.topLevelItem(i).data(0, QtCore.Qt.ItemDataRole.UserRole): t.topLevelItem(i).text(1)
+            for i in range(t.topLevelItemCount())}
+
+
+def test_settings_are_kept_out_of_the_users_home(isolated_settings: Path) -> None:
+    from wednesday_gui.settings import make_settings
+
+    assert Path(make_settings().fileName()).is_relative_to(isolated_settings)
+    assert Path(QtCore.QSettings().fileName()).is_relative_to(isolated_settings)
+
+
+def test_empty_window(qtbot, qapp) -> None:  # noqa: ANN001
+    w = make_window(qapp)
+    try:
+        assert not w.actions["run_all"].isEnabled() and not w.actions["undo"].isEnabled()
+        assert "No folder open" in w.numbers.text()
+        assert w.actions["open"].isEnabled()
+        assert w.actions["undo"].shortcut() == QtGui.QKeySequence(QtGui.QKeySequence.StandardKey.Undo)
+        assert w.actions["redo"].shortcuts()[0] == QtGui.QKeySequence("Ctrl+Shift+Z")
+        assert all(a.toolTip() for a in w.actions.values())
+    finally:
+        close_window(qapp, w)
+
+
+def test_after_the_run_every_view_shows_the_result(ran_window) -> None:  # noqa: ANN001
+    w = ran_window
+    s = w.session
+    assert set(stage_texts(w).values()) == {"done"}
+    rows = s.edge_rows()
+    assert w.edge_table.model.rowCount() == len(rows) > 0
+    assert len(w.graph_view.nodes) == len(s.scan_names)
+    assert len(w.graph_view.edges) == sum(r.accepted for r in rows)
+    assert len(w.scene.scan_actors) == len(s.scan_names)
+    assert len(w.scene.edge_actors) == sum(r.accepted for r in rows)
+    text = w.numbers.text()
+    assert "connected" in text and "mean edge RMSE" in text
+    assert f"{s.global_numbers().enabled_edges}</b>/" in text
+    # poses reached the 3D view: each actor carries its scan's global pose
+    for n, actor in w.scene.scan_actors.items():
+        np.testing.assert_allclose(np.asarray(actor.user_matrix), s.poses()[n], atol=1e-9)
+    assert w.actions["run_all"].text() == "&Run all"
+
+
+def test_3d_view_renders_points(ran_window) -> None:  # noqa: ANN001
+    from wednesday_gui.view3d import foreground_fraction
+
+    img = ran_window.scene.screenshot()
+    assert img.ndim == 3 and img.shape[0] > 100
+    frac = foreground_fraction(img)
+    assert frac > 0.05, f"only {100 * frac:.1f} % of the 3D view differs from the background"
+    pair = np.asarray(ran_window.inspector.plotter.screenshot(return_img=True))
+    assert pair.shape[0] > 50
+
+
+def test_worst_edge_is_selected_everywhere(ran_window, qtbot) -> None:  # noqa: ANN001
+    w = ran_window
+    worst = w.session.worst_edges(2)
+    w.actions["worst"].trigger()
+    assert w.session.selected_edge == worst[0].key
+    assert w.edge_table.selected_key() == worst[0].key
+    assert w.graph_view.edges[worst[0].key].selected
+    assert w.inspector.key == worst[0].key
+    assert worst[0].source in w.inspector.title.text()
+    assert set(w.inspector.overlays) == {"edge", "global"}
+    assert w.inspector.overlays["global"].overlap_median < w.session.voxel
+    assert w.inspector.residuals.rowCount() == 3
+    w.actions["worst"].trigger()  # again: the next worst
+    assert w.session.selected_edge == worst[1].key
+    # the table is sorted worst first
+    top = w.edge_table.proxy.index(0, 0)
+    from wednesday_gui.edge_table import KEY_ROLE
+
+    assert w.edge_table.proxy.data(top, KEY_ROLE) == worst[0].key
+
+
+def test_select_edges_in_the_graph_and_in_3d(ran_window, qtbot) -> None:  # noqa: ANN001
+    w = ran_window
+    rows = [r for r in w.session.edge_rows() if r.accepted]
+    a, b = rows[0], rows[-1]
+    w.controller.select_edge(None)
+    gv = w.graph_view
+    gv.fit()
+    qtbot.mouseClick(gv.view.viewport(), QtCore.Qt.MouseButton.LeftButton, pos=gv.scene_pos_of_edge(a.key))
+    assert w.session.selected_edge == a.key
+    # 3D: click the middle of the other edge's line (on the sample the scan positions lie almost on a line,
+    # so several lines can pass there: any edge whose line passes under the click is a correct pick)
+    poses = w.session.poses()
+
+    def seg_dist(key, x, y):  # noqa: ANN001, ANN202
+        r = w.session.edge_row(key)
+        p = np.array(w.scene.display_position(poses[r.source][:3, 3]), float)
+        q = np.array(w.scene.display_position(poses[r.target][:3, 3]), float)
+        c = np.array([x, y], float)
+        t = np.clip(np.dot(c - p, q - p) / max(np.dot(q - p, q - p), 1e-9), 0, 1)
+        return float(np.linalg.norm(p + t * (q - p) - c))
+
+    mid = (poses[b.source][:3, 3] + poses[b.target][:3, 3]) / 2
+    x, y = w.scene.display_position(mid)
+    picked = w.scene.pick(x, y)
+    assert picked is not None and seg_dist(picked, x, y) < 6
+    assert w.session.selected_edge == picked
+    # a click with the mouse on the VTK widget does the same
+    w.controller.select_edge(None)
+    h = w.scene.plotter.height()
+    ratio = w.scene.plotter.devicePixelRatioF()
+    qtbot.mouseClick(w.scene.plotter, QtCore.Qt.MouseButton.LeftButton,
+                     pos=QtCore.QPoint(int(x / ratio), int(h - y / ratio)))
+    qtbot.waitUntil(lambda: w.session.selected_edge == picked, timeout=3000)
+    # a node: its scan is selected
+    name = w.session.scan_names[0]
+    assert w.scene.pick(*w.scene.display_position(poses[name][:3, 3])) in (name, *[r.key for r in rows])
+
+
+def test_disable_worst_edge_and_reoptimise(ran_window, qtbot) -> None:  # noqa: ANN001
+    w = ran_window
+    s = w.session
+    worst = s.worst_edges(1)[0]
+    w.controller.select_edge(worst.key)
+    before = s.poses()
+    pw_seconds = s.stage_row("pairwise").seconds
+    # untick the "On" checkbox of the selected row, as a user does
+    model = w.edge_table.model
+    idx = model.index(model.row_of(worst.key), model.column_index("enabled"))
+    model.setData(idx, QtCore.Qt.CheckState.Unchecked.value, QtCore.Qt.ItemDataRole.CheckStateRole)
+    qtbot.waitUntil(lambda: not model.rows[model.row_of(worst.key)].enabled, timeout=5000)
+    assert not s.edge_row(worst.key).enabled
+    texts = stage_texts(w)
+    assert texts["pairwise"] == "done" and all(texts[st] == "stale" for st in GLOBAL)
+    pen = w.graph_view.edges[worst.key].pen()
+    assert pen.style() == QtCore.Qt.PenStyle.DashLine
+    assert w.actions["undo"].isEnabled() and "Disable edge" in w.actions["undo"].text()
+    assert w.actions["run_all"].text() == "&Re-optimise"
+    assert "stale" in w.numbers.text()
+
+    # one click re-optimises without pairwise
+    with qtbot.waitSignal(w.controller.run_finished, timeout=300_000) as blocker:
+        w.actions["run_all"].trigger()
+        assert w.controller.busy
+    out = blocker.args[0]
+    assert out.ok and out.stages_run == GLOBAL
+    assert s.stage_row("pairwise").seconds == pw_seconds
+    assert set(stage_texts(w).values()) == {"done"}
+    assert any(not np.allclose(before[n], s.poses()[n]) for n in before)
+    assert not s.edge_row(worst.key).enabled
+    assert f"{s.global_numbers().enabled_edges}</b>/" in w.numbers.text()
+
+    # undo / redo from the actions (Ctrl+Z / Ctrl+Shift+Z)
+    w.actions["undo"].trigger()
+    assert s.edge_row(worst.key).enabled and stage_texts(w)["spanning_tree"] == "stale"
+    w.actions["redo"].trigger()
+    assert not s.edge_row(worst.key).enabled
+    w.actions["undo"].trigger()
+    with qtbot.waitSignal(w.controller.run_finished, timeout=300_000):
+        w.actions["run_all"].trigger()
+    assert s.edge_row(worst.key).enabled and set(stage_texts(w).values()) == {"done"}
+
+
+def test_keyboard_toggles_and_undoes(ran_window, qtbot) -> None:  # noqa: ANN001
+    w = ran_window
+    s = w.session
+    key = s.worst_edges(1)[0].key
+    w.controller.select_edge(key)
+    view = w.edge_table.view
+    view.setFocus()
+    qtbot.keyClick(view, QtCore.Qt.Key.Key_Space)
+    assert not s.edge_row(key).enabled
+    qtbot.keyClick(view, QtCore.Qt.Key.Key_Space)
+    assert s.edge_row(key).enabled
+    w.activateWindow()
+    qtbot.waitUntil(lambda: w.isActiveWindow(), timeout=3000)
+    qtbot.keyClick(view, QtCore.Qt.Key.Key_Z, QtCore.Qt.KeyboardModifier.ControlModifier)
+    assert not s.edge_row(key).enabled  # the last toggle (enable) is undone
+    qtbot.keyClick(view, QtCore.Qt.Key.Key_Z,
+                   QtCore.Qt.KeyboardModifier.ControlModifier | QtCore.Qt.KeyboardModifier.ShiftModifier)
+    assert s.edge_row(key).enabled
+    with qtbot.waitSignal(w.controller.run_finished, timeout=300_000):
+        w.actions["run_all"].trigger()
+
+
+def test_disconnecting_an_edge_explains_and_offers_a_fix(ran_window, qtbot) -> None:  # noqa: ANN001
+    w = ran_window
+    s = w.session
+    name = s.scan_names[-1]
+    keys = [r.key for r in s.edge_rows() if r.enabled and name in r.key]
+    s.set_edges_enabled(keys[:-1], False)  # leave one edge holding the scan
+    with qtbot.waitSignal(w.controller.error_reported, timeout=5000) as blocker:
+        assert not w.controller.set_edge_enabled(keys[-1], False)
+    rep = blocker.args[0]
+    assert "fall apart" in rep.title and name in rep.text and rep.hint
+    box = w.controller.last_box
+    assert box is not None and box.isVisible()
+    assert s.edge_row(keys[-1]).enabled  # refused: nothing changed
+    fix = "Disable anyway and leave out the smaller group"
+    assert fix in box.property("fixes")
+    assert w.controller.trigger_fix(fix)
+    qtbot.waitUntil(lambda: not s.edge_row(keys[-1]).enabled, timeout=5000)
+    assert s.config.disconnected == "largest_component"
+    assert s.global_numbers().left_out == (name,)
+    assert "left out" in w.numbers.text()
+    with qtbot.waitSignal(w.controller.run_finished, timeout=300_000) as blocker:
+        w.actions["run_all"].trigger()
+    assert blocker.args[0].ok
+    item = next(w.scan_list.tree.topLevelItem(i) for i in range(w.scan_list.tree.topLevelItemCount())
+                if w.scan_list.tree.topLevelItem(i).text(0) == name)
+    assert item.font(0).strikeOut()
+    for _ in range(3):  # the fix's edge, the policy, the first edges
+        w.actions["undo"].trigger()
+    assert all(s.edge_row(k).enabled for k in keys) and s.config.disconnected == "error"
+    with qtbot.waitSignal(w.controller.run_finished, timeout=300_000):
+        w.actions["run_all"].trigger()
+    assert s.global_numbers().connected
+
+
+def test_parameters_form_skip_and_reference(ran_window, qtbot) -> None:  # noqa: ANN001
+    w = ran_window
+    s = w.session
+    panel = w.stage_panel
+    panel.select_stage("rotation_averaging")
+    combo = panel.form.field("rotation_averaging", "kernel")
+    combo.setCurrentIndex(combo.findText("huber"))
+    assert panel.apply_btn.isEnabled()
+    qtbot.mouseClick(panel.apply_btn, QtCore.Qt.MouseButton.LeftButton)
+    assert s.config.rotation_averaging.kernel == "huber"
+    texts = stage_texts(w)
+    assert texts["spanning_tree"] == "done" and texts["rotation_averaging"] == "stale"
+    # an invalid value is refused with the field named, and highlighted
+    scale = panel.form.field("rotation_averaging", "kernel_scale_deg")
+    scale.setText("-3")
+    scale.textEdited.emit("-3")
+    with qtbot.waitSignal(w.controller.error_reported, timeout=5000) as blocker:
+        panel.apply()
+    assert "kernel_scale_deg" in blocker.args[0].text
+    assert "ffd6d6" in scale.styleSheet()
+    w.controller.last_box.close()
+    w.actions["undo"].trigger()
+    assert s.config.rotation_averaging.kernel == "cauchy"
+    assert panel.form.field("rotation_averaging", "kernel").currentText() == "cauchy"
+
+    panel.select_stage("translation_reestimation")
+    qtbot.mouseClick(panel.skip_btn, QtCore.Qt.MouseButton.LeftButton)
+    assert stage_texts(w)["translation_reestimation"] == "skipped" and panel.skip_btn.text() == "Unskip"
+    w.actions["undo"].trigger()
+    assert stage_texts(w)["translation_reestimation"] != "skipped"
+
+    # reference from the scan list's context menu
+    other = s.scan_names[1]
+    menu = w.scan_list.context_menu(other)
+    next(a for a in menu.actions() if a.text() == "Set as reference scan").trigger()
+    assert s.reference == other
+    assert w.graph_view.nodes[other].pen().widthF() > 3
+    with qtbot.waitSignal(w.controller.run_finished, timeout=300_000) as blocker:
+        w.actions["run_all"].trigger()
+    assert "pairwise" not in blocker.args[0].stages_run
+    prior = s.pipeline.info[other].prior
+    np.testing.assert_allclose(s.poses()[other], prior if prior is not None else np.eye(4), atol=1e-9)
+    w.actions["undo"].trigger()
+    with qtbot.waitSignal(w.controller.run_finished, timeout=300_000):
+        w.actions["run_all"].trigger()
+    assert set(stage_texts(w).values()) == {"done"}
+
+
+def test_view_options(ran_window, qtbot) -> None:  # noqa: ANN001
+    w = ran_window
+    name = w.session.scan_names[0]
+    with qtbot.waitSignal(w.scene.residuals_ready, timeout=60_000):
+        w.set_color_mode("residual")  # the distances are computed off the GUI thread
+    assert w.color_box.currentData() == "residual"
+    mesh = w.scene.scan_meshes[name]
+    assert "residual" in mesh.point_data and np.isfinite(mesh["residual"]).sum() > 100
+    w.set_color_mode("scan")
+    w.scan_list.set_visible(name, False)
+    assert not w.scene.scan_actors[name].GetVisibility()
+    w.scan_list.set_visible(name, True)
+    assert w.scene.scan_actors[name].GetVisibility()
+    w.point_size.setValue(5)
+    assert w.scene.scan_actors[name].prop.point_size == 5
+    w.point_size.setValue(2)
+    w.actions["graph3d"].trigger()
+    assert not w.scene.edge_actors
+    w.actions["graph3d"].trigger()
+    assert w.scene.edge_actors
+    assert "points shown" in w.scene.info_text
+
+
+def test_export_dialog(ran_window, qtbot, tmp_path: Path) -> None:  # noqa: ANN001
+    from engine.session import export_available
+
+    w = ran_window
+    dlg = w.show_export()
+    dlg.out_edit.setText(str(tmp_path / "out"))
+    for key, cb in dlg.format_boxes.items():
+        cb.setChecked(key == "ply")
+    with qtbot.waitSignal(w.controller.export_finished, timeout=300_000) as blocker:
+        assert dlg.start()
+    outcome = blocker.args[0]
+    names = {p.name for p in outcome.paths}
+    assert {"poses.json", "graph.json", "summary.json"} <= names
+    if export_available()[0]:
+        assert outcome.ok, outcome.error
+        assert any(p.suffix == ".ply" for p in outcome.paths)
+        assert "Wrote" in dlg.status.text()
+    else:
+        assert "not available" in dlg.note.text()
+        assert outcome.error is not None
+    dlg.close()
+
+
+def test_failed_stage_is_explained_with_fixes(ran_window, qtbot, monkeypatch: pytest.MonkeyPatch) -> None:  # noqa: ANN001
+    import engine.stages.rotation_averaging as ra
+
+    w = ran_window
+
+    def broken(*_a, **_k):  # noqa: ANN002, ANN003, ANN202
+        raise RuntimeError("solver exploded")
+
+    monkeypatch.setattr(ra, "run", broken)
+    with qtbot.waitSignal(w.controller.run_finished, timeout=300_000) as blocker:
+        w.controller.run("run_from", "rotation_averaging")
+    out = blocker.args[0]
+    assert out.error is not None and not out.ok
+    assert stage_texts(w)["rotation_averaging"] == "failed"
+    box = w.controller.last_box
+    assert box is not None and box.isVisible() and "Stage rotation averaging failed" in box.text()
+    assert "solver exploded" in box.informativeText()
+    assert "solver exploded" in w.stage_panel.table.topLevelItem(2).text(3)
+    fixes = box.property("fixes")
+    assert "Skip rotation averaging and continue" in fixes and "Reset rotation averaging parameters and run again" in fixes
+    with qtbot.waitSignal(w.controller.run_finished, timeout=300_000) as blocker:
+        assert w.controller.trigger_fix("Skip rotation averaging and continue")
+    assert blocker.args[0].ok
+    assert stage_texts(w)["rotation_averaging"] == "skipped"
+    monkeypatch.undo()
+    w.actions["undo"].trigger()
+    with qtbot.waitSignal(w.controller.run_finished, timeout=300_000):
+        w.actions["run_all"].trigger()
+    assert set(stage_texts(w).values()) == {"done"}

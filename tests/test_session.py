@@ -1,0 +1,405 @@
+"""The Qt-free session model: every GUI workflow, headless, on the shipped sample (assets/sample).
+
+One module-scoped session runs the pipeline once; the tests that change it restore what they changed
+(undo) or work on a session of their own.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from engine.errors import ConfigError, DisconnectedGraphError, ScanReadError
+from engine.session import (
+    ExportOptions,
+    ExportUnavailableError,
+    NoProjectError,
+    NotEnoughScansError,
+    Session,
+    SessionBusyError,
+    StageOrderError,
+    export_available,
+)
+from engine.stages.base import StageStatus
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE = REPO / "assets" / "sample"
+GLOBAL = ["spanning_tree", "rotation_averaging", "translation_reestimation", "translation_averaging"]
+
+pytestmark = pytest.mark.slow
+
+
+def sample_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The shipped sample; a small synthetic room if it is not there (a partial checkout)."""
+    if any(SAMPLE.glob("*.pcd")):
+        return SAMPLE
+    from engine.synthetic import make_dataset, save_dataset
+
+    folder = tmp_path_factory.mktemp("synthetic")
+    save_dataset(make_dataset(kind="room", n_scans=4, seed=3, points_per_scan=8000), folder)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return sample_folder(tmp_path_factory)
+
+
+class Recorder:
+    def __init__(self) -> None:
+        self.events: list[tuple[str, dict]] = []
+        self.lock = threading.Lock()
+
+    def __call__(self, event: str, info: dict) -> None:
+        with self.lock:
+            self.events.append((event, info))
+
+    def names(self) -> list[str]:
+        return [e for e, _ in self.events]
+
+    def of(self, name: str) -> list[dict]:
+        return [i for e, i in self.events if e == name]
+
+    def clear(self) -> None:
+        self.events.clear()
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One pipeline cache for the module: sessions after the first reuse its registered pairs."""
+    return tmp_path_factory.mktemp("cache")
+
+
+@pytest.fixture(scope="module")
+def ran(folder: Path, cache_dir: Path) -> tuple[Session, Recorder]:
+    s = Session(cache_dir=cache_dir)
+    rec = Recorder()
+    s.subscribe(rec)
+    s.open_folder(folder)
+    out = s.run_all()
+    assert out.ok, out.error
+    return s, rec
+
+
+def connected_free_edge(s: Session):
+    """An enabled edge that can be disabled without splitting the graph (the worst such edge)."""
+    from engine.errors import DisconnectedGraphError
+
+    for row in s.worst_edges(100):
+        try:
+            s.set_edge_enabled(row.key, False)
+        except DisconnectedGraphError:
+            continue
+        s.undo()
+        s._redo.clear()
+        return row
+    pytest.skip("every edge is a bridge")
+
+
+# ------------------------------------------------------------------------------------------- loading
+def test_open_folder_lists_scans_and_other_files(ran: tuple[Session, Recorder], folder: Path) -> None:
+    s, rec = ran
+    assert s.folder == folder
+    assert len(s.scan_names) >= 4
+    assert s.unreadable == []
+    opened = rec.of("opened")[0]
+    assert opened["scans"] == s.scan_names
+    if folder == SAMPLE:
+        assert any(p.name.startswith("LICENSE") for p in opened["skipped"])
+    rows = s.scan_rows()
+    assert [r.name for r in rows] == s.scan_names
+    assert sum(r.is_reference for r in rows) == 1
+    assert all(r.num_points > 1000 for r in rows)
+
+
+def test_unreadable_files_are_listed_and_the_rest_loads(folder: Path, tmp_path: Path) -> None:
+    import shutil
+
+    for p in sorted(folder.iterdir())[:10]:
+        if p.is_file():
+            shutil.copy(p, tmp_path / p.name)
+    (tmp_path / "broken.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 99\nend_header\n")
+    s = Session(cache_dir=tmp_path / "cache")
+    result = s.open_folder(tmp_path)
+    assert [Path(e.path).name for e in s.unreadable] == ["broken.ply"]
+    assert all(isinstance(e, ScanReadError) and e.hint for e in s.unreadable)
+    assert len(result.scans) >= 2
+    assert "broken.ply" not in s.scan_names
+
+
+def test_folder_without_two_scans_is_a_clear_error(tmp_path: Path) -> None:
+    (tmp_path / "notes.md").write_text("nothing here")
+    s = Session(cache_dir=tmp_path / "cache")
+    with pytest.raises(NotEnoughScansError) as info:
+        s.open_folder(tmp_path)
+    assert "found 0" in str(info.value) and info.value.hint
+    assert not s.has_project and not s.busy
+    with pytest.raises(ScanReadError):
+        s.open_folder(tmp_path / "missing")
+    with pytest.raises(NoProjectError):
+        s.run_all()
+
+
+# ---------------------------------------------------------------------------------------------- runs
+def test_run_all_finishes_every_stage(ran: tuple[Session, Recorder]) -> None:
+    s, rec = ran
+    assert all(r.status == StageStatus.DONE for r in s.stage_rows())
+    assert all(r.seconds is not None and r.summary for r in s.stage_rows())
+    names = rec.names()
+    assert "run_started" in names and "run_finished" in names and "poses" in names and "graph" in names
+    started = [i["stage"] for i in rec.of("stage_status") if i["status"] == StageStatus.RUNNING]
+    assert started[: len(s.stages)] == s.stages
+    outcome = rec.of("run_finished")[0]["outcome"]
+    assert outcome.ok and outcome.stages_run == s.stages
+    assert rec.of("progress"), "progress events reach subscribers"
+    g = s.global_numbers()
+    assert g.connected and g.components == 1
+    assert g.enabled_edges == g.accepted_edges > 0
+    assert g.rmse_stage == "translation_averaging"
+    assert g.mean_rmse is not None and 0 < g.mean_rmse < 2 * s.voxel
+    assert g.final_stage == s.stages[-1] and g.stale_stages == ()
+
+
+def test_worst_edges_are_sorted_by_global_residual(ran: tuple[Session, Recorder]) -> None:
+    s, _ = ran
+    worst = s.worst_edges(100)
+    vals = [r.global_rmse for r in worst]
+    assert all(v is not None for v in vals)
+    assert vals == sorted(vals, reverse=True)
+    assert all(r.enabled and r.accepted for r in worst)
+    assert list(worst[0].residuals) == [st for st in s.stages if st in worst[0].residuals]
+    rot = s.worst_edges(3, metric="rotation_deg")
+    assert [r.residual("rotation_deg") for r in rot] == sorted((r.residual("rotation_deg") for r in rot), reverse=True)
+
+
+def test_disable_worst_edge_then_reoptimise_without_pairwise(ran: tuple[Session, Recorder]) -> None:
+    s, rec = ran
+    row = connected_free_edge(s)
+    pairwise_seconds = s.stage_row("pairwise").seconds
+    before = s.poses()
+    rec.clear()
+    s.set_edge_enabled(row.key, False)
+    assert not s.edge_row(row.key).enabled
+    assert s.stage_row("pairwise").status == StageStatus.DONE
+    assert [s.stage_row(st).status for st in GLOBAL] == [StageStatus.STALE] * 4
+    assert s.global_numbers().enabled_edges == s.global_numbers().accepted_edges - 1
+    edges_ev = rec.of("edges")[-1]
+    assert row.key in edges_ev["keys"] and not next(r for r in edges_ev["rows"] if r.key == row.key).enabled
+    assert s.can_undo and "Disable edge" in s.undo_text
+
+    out = s.run_all()
+    assert out.ok and out.stages_run == GLOBAL, out.stages_run
+    assert s.stage_row("pairwise").seconds == pairwise_seconds  # not re-run
+    assert all(r.status == StageStatus.DONE for r in s.stage_rows())
+    after = s.poses()
+    assert any(not np.allclose(before[n], after[n]) for n in before)  # re-optimised without the edge
+    assert not s.edge_row(row.key).enabled
+
+    # undo: the edge is back and the global stages are stale again; redo disables it again
+    assert s.undo() is not None
+    assert s.edge_row(row.key).enabled
+    assert s.stage_row("spanning_tree").status == StageStatus.STALE
+    assert s.can_redo
+    s.redo()
+    assert not s.edge_row(row.key).enabled
+    s.undo()
+    assert s.run_all().ok
+    assert s.edge_row(row.key).enabled
+
+
+def test_disconnecting_edit_is_refused_and_leaves_everything_unchanged(ran: tuple[Session, Recorder]) -> None:
+    s, _ = ran
+    name = s.scan_names[-1]
+    keys = [r.key for r in s.edge_rows() if r.enabled and name in r.key]
+    history = list(s.history)
+    status = {r.name: r.status for r in s.stage_rows()}
+    with pytest.raises(DisconnectedGraphError) as info:
+        s.set_edges_enabled(keys, False)
+    assert [name] in info.value.components and info.value.hint
+    assert all(s.edge_row(k).enabled for k in keys)  # all or nothing
+    assert s.history == history
+    assert {r.name: r.status for r in s.stage_rows()} == status
+
+
+def test_largest_component_policy_leaves_a_scan_out(folder: Path, cache_dir: Path,
+                                                   ran: tuple[Session, Recorder]) -> None:
+    s = Session(cache_dir=cache_dir)  # a session of its own, with the pairs registered by `ran`
+    s.open_folder(folder)
+    assert s.run_all().ok
+    assert s.stage_row("pairwise").summary["from_cache"] == s.stage_row("pairwise").summary["candidate_pairs"]
+    name = s.scan_names[-1]
+    keys = [r.key for r in s.edge_rows() if r.enabled and name in r.key]
+    s.set_disconnected_policy("largest_component")
+    assert s.stage_row("pairwise").status == StageStatus.DONE
+    left = s.set_edges_enabled(keys, False)
+    assert left == [name]
+    out = s.run_all()
+    assert out.ok and "pairwise" not in out.stages_run
+    g = s.global_numbers()
+    assert g.left_out == (name,) and not g.connected
+    assert not next(r for r in s.scan_rows() if r.name == name).included
+    # one undo brings the edges back, the next the policy
+    s.undo()
+    assert all(s.edge_row(k).enabled for k in keys)
+    s.undo()
+    assert s.config.disconnected == "error"
+
+
+def test_reference_scan_fixes_the_frame(ran: tuple[Session, Recorder]) -> None:
+    s, rec = ran
+    first, other = s.scan_names[0], s.scan_names[2]
+    assert s.reference == first
+    rec.clear()
+    s.set_reference(other)
+    assert s.reference == other and rec.of("reference")[0]["reference"] == other
+    assert s.stage_row("pairwise").status == StageStatus.DONE
+    assert s.stage_row("spanning_tree").status == StageStatus.STALE
+    out = s.run_all()
+    assert out.ok and "pairwise" not in out.stages_run
+    prior = s.pipeline.info[other].prior
+    np.testing.assert_allclose(s.poses()[other], prior if prior is not None else np.eye(4), atol=1e-9)
+    assert next(r for r in s.scan_rows() if r.is_reference).name == other
+    s.undo()
+    assert s.reference == first
+    with pytest.raises(ConfigError):
+        s.set_reference("no such scan")
+    assert s.run_all().ok
+
+
+def test_parameters_skip_and_stage_order(ran: tuple[Session, Recorder]) -> None:
+    s, _ = ran
+    with pytest.raises(ConfigError) as info:
+        s.update_config({"rotation_averaging": {"kernel_scale_deg": -1}})
+    assert "kernel_scale_deg" in str(info.value)
+    s.update_config({"rotation_averaging": {"kernel": "huber"}})
+    assert s.config.rotation_averaging.kernel == "huber"
+    assert s.stage_row("spanning_tree").status == StageStatus.DONE
+    assert s.stage_row("rotation_averaging").status == StageStatus.STALE
+    s.undo()
+    assert s.config.rotation_averaging.kernel == "cauchy"
+
+    s.set_skipped("translation_reestimation", True)
+    assert s.stage_row("translation_reestimation").status == StageStatus.SKIPPED
+    out = s.run_all()
+    assert out.ok and "translation_reestimation" not in out.stages_run
+    s.undo()
+    assert s.stage_row("translation_reestimation").status != StageStatus.SKIPPED
+    with pytest.raises(ConfigError):
+        s.set_skipped("pairwise", True)
+    out = s.run_one("translation_reestimation")
+    assert out.ok and out.stages_run == ["translation_reestimation"]
+    assert s.stage_row("translation_averaging").status == StageStatus.STALE
+    out = s.run_from("rotation_averaging")
+    assert out.stages_run == GLOBAL[1:]
+    assert all(r.status == StageStatus.DONE for r in s.stage_rows())
+
+
+def test_run_one_before_pairwise_is_refused(folder: Path, tmp_path: Path) -> None:
+    s = Session(cache_dir=tmp_path)
+    s.open_folder(folder)
+    with pytest.raises(StageOrderError) as info:
+        s.run_one("rotation_averaging")
+    assert info.value.missing[0] == "pairwise" and "pairwise" in info.value.hint
+    with pytest.raises(StageOrderError):
+        s.run_from("translation_averaging")
+    with pytest.raises(ConfigError):
+        s.run_one("no_such_stage")
+
+
+def test_cancel_keeps_finished_pairs_and_a_consistent_state(folder: Path, tmp_path: Path) -> None:
+    s = Session(cache_dir=tmp_path)
+    s.open_folder(folder)
+    pairs_done = threading.Event()
+
+    def watch(event: str, info: dict) -> None:
+        if event == "progress" and info["task"] == "pairwise" and info["done"] >= 1:
+            pairs_done.set()
+
+    s.subscribe(watch)
+    box = {}
+    t = threading.Thread(target=lambda: box.setdefault("out", s.run_all()))
+    t.start()
+    assert pairs_done.wait(300)
+    assert s.busy
+    with pytest.raises(SessionBusyError):
+        s.set_reference(s.scan_names[1])
+    assert s.cancel()
+    t.join(120)
+    assert not t.is_alive()
+    out = box["out"]
+    assert out.cancelled and not out.ok and out.error is None
+    assert not s.busy
+    statuses = {r.name: r.status for r in s.stage_rows()}
+    assert StageStatus.RUNNING not in statuses.values()
+    assert statuses["pairwise"] == StageStatus.PENDING
+    # the next run reuses the pairs finished before the cancel
+    out = s.run_all()
+    assert out.ok
+    assert s.stage_row("pairwise").summary["from_cache"] >= 1
+
+
+# -------------------------------------------------------------------------------- display and export
+def test_display_clouds_residuals_and_edge_overlay(ran: tuple[Session, Recorder]) -> None:
+    s, _ = ran
+    name = s.scan_names[0]
+    a = s.display_cloud(name, 5000)
+    assert a.points.shape == (5000, 3) and a.points.dtype == np.float32
+    assert a is s.display_cloud(name, 5000)
+    np.testing.assert_array_equal(Session.display_cloud(s, name, 5000).points, a.points)
+    assert s.display_budget(total_points=1_000_000) >= 1000
+    res = s.scan_residuals(5000)
+    assert set(res) == set(s.scan_names)
+    d = res[name]
+    assert d.shape == (5000,)
+    finite = d[np.isfinite(d)]
+    assert len(finite) > 500  # the scans overlap
+    assert np.median(finite) < s.voxel
+    row = s.worst_edges(100)[-1]  # the best edge
+    own = s.edge_overlay(row.key, "edge", max_points=5000)
+    glob = s.edge_overlay(row.key, "global", max_points=5000)
+    assert own.source_points.shape == (5000, 3) and own.source_distances.shape == (5000,)
+    assert own.overlap_median is not None and own.overlap_median < s.voxel
+    assert glob.overlap_median is not None and glob.overlap_median < s.voxel
+    with pytest.raises(ValueError):
+        s.edge_overlay(row.key, "sideways")
+
+
+def test_selection_events(ran: tuple[Session, Recorder]) -> None:
+    s, rec = ran
+    rec.clear()
+    row = s.edge_rows()[0]
+    s.select_edge((row.target, row.source))  # either direction
+    assert s.selected_edge == row.key
+    s.select_scan(s.scan_names[1])
+    assert rec.of("selection")[-1] == {"edge": row.key, "scan": s.scan_names[1]}
+    s.select_edge(None)
+    assert s.selected_edge is None
+
+
+def test_export_writes_results_and_clouds(ran: tuple[Session, Recorder], tmp_path: Path) -> None:
+    s, _ = ran
+    ok, _ = export_available()
+    out = s.export(ExportOptions(out_dir=tmp_path, formats=("ply",), pose_tables=ok))
+    names = {p.name for p in out.paths}
+    assert {"poses.json", "graph.json", "summary.json"} <= names
+    if ok:
+        assert out.ok, out.error
+        assert any(p.suffix == ".ply" for p in out.paths)
+        assert all(p.exists() for p in out.paths)
+    else:
+        assert isinstance(out.error, ExportUnavailableError) and out.error.hint
+
+
+def test_engine_session_does_not_import_qt() -> None:
+    code = (
+        "import sys, engine.session, engine.pipeline; "
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('PySide6', 'pyvista', 'pyvistaqt', 'vtk', "
+        "'wednesday_gui')]; "
+        "assert not bad, bad"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)

@@ -1,0 +1,367 @@
+"""What the user's actions do: each one calls the session, runs long work in the worker thread, and turns
+engine errors into messages with the fixes the controller can apply itself. Widgets call the controller;
+they never catch engine errors on their own."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from PySide6 import QtCore, QtWidgets
+
+from engine.config import PipelineConfig
+from engine.errors import DisconnectedGraphError, StageError, WednesdayError
+from engine.graph import EdgeKey
+from engine.session import ExportOptions, ExportOutcome, RunOutcome, Session, StageOrderError
+from wednesday_gui import fmt
+from wednesday_gui.errors import Report, describe
+from wednesday_gui.settings import add_recent_folder
+from wednesday_gui.worker import JobRunner, SessionBridge
+
+log = logging.getLogger(__name__)
+
+Fix = tuple[str, Callable[[], Any]]
+
+
+class Controller(QtCore.QObject):
+    #: a status bar message and how long to show it (ms, 0 = until replaced)
+    message = QtCore.Signal(str, int)
+    #: a Report was shown to the user (tests and the screenshot mode listen)
+    error_reported = QtCore.Signal(object)
+    opened = QtCore.Signal(object)  # Path
+    open_failed = QtCore.Signal(object)  # exception
+    run_finished = QtCore.Signal(object)  # RunOutcome
+    export_finished = QtCore.Signal(object)  # ExportOutcome
+    busy_changed = QtCore.Signal(bool)
+
+    def __init__(self, session: Session, settings: QtCore.QSettings, parent: QtWidgets.QWidget | None = None):
+        super().__init__(parent)
+        self.session = session
+        self.settings = settings
+        self.bridge = SessionBridge(session, self)
+        self.runner = JobRunner(self)
+        self.runner.started.connect(lambda _label: self.busy_changed.emit(True))
+        self.runner.finished.connect(lambda *_: self.busy_changed.emit(False))
+        self.window: QtWidgets.QWidget | None = parent
+        self.last_box: QtWidgets.QMessageBox | None = None
+        self.config_for_open: PipelineConfig | None = None
+        #: show errors as dialogs (False: log them and report them through error_reported only)
+        self.interactive = True
+
+    @property
+    def busy(self) -> bool:
+        return self.runner.busy
+
+    # ----------------------------------------------------------------------------------------- errors
+    def show_error(self, exc: BaseException, context: str = "", fixes: Sequence[Fix] = ()) -> Report:
+        rep = describe(exc, context)
+        if isinstance(exc, WednesdayError):
+            log.warning("%s: %s", rep.title, exc)
+        else:
+            log.error("%s", rep.details or exc)
+        self.error_reported.emit(rep)
+        if rep.warning and not fixes:
+            self.message.emit(f"{rep.title}: {rep.text}", 8000)
+            return rep
+        if self.interactive:
+            self._box(rep, fixes)
+        return rep
+
+    def _box(self, rep: Report, fixes: Sequence[Fix]) -> None:
+        if self.last_box is not None:
+            self.last_box.close()
+        box = QtWidgets.QMessageBox(self.window)
+        box.setIcon(QtWidgets.QMessageBox.Icon.Warning if rep.warning else QtWidgets.QMessageBox.Icon.Critical)
+        box.setWindowTitle(rep.title)
+        box.setText(f"<b>{rep.title}</b>")
+        box.setInformativeText(rep.text + (f"\n\nWhat to do: {rep.hint}" if rep.hint else ""))
+        if rep.details:
+            box.setDetailedText(rep.details)
+        actions: dict[QtWidgets.QAbstractButton, Callable[[], Any]] = {}
+        for label, fn in fixes:
+            actions[box.addButton(label, QtWidgets.QMessageBox.ButtonRole.AcceptRole)] = fn
+        box.addButton(QtWidgets.QMessageBox.StandardButton.Close)
+
+        def clicked(button: QtWidgets.QAbstractButton) -> None:
+            fn = actions.get(button)
+            if fn is not None:
+                QtCore.QTimer.singleShot(0, fn)
+
+        box.buttonClicked.connect(clicked)
+        box.setWindowModality(QtCore.Qt.WindowModality.WindowModal)
+        box.setProperty("fixes", [label for label, _ in fixes])
+        self.last_box = box
+        box.open()  # never exec(): the event loop (and the window) keeps running
+
+    def trigger_fix(self, label: str) -> bool:
+        """Press a fix button of the message shown last (what a user does; tests use it)."""
+        box = self.last_box
+        if box is None:
+            return False
+        for b in box.buttons():
+            if b.text() == label:
+                b.click()
+                return True
+        return False
+
+    def _busy_refusal(self) -> bool:
+        if self.runner.busy:
+            self.message.emit(f"Busy: {self.runner.label}. Wait for it, or press Cancel (Esc).", 6000)
+            return True
+        return False
+
+    # ---------------------------------------------------------------------------------------- folders
+    def open_folder(self, folder: str | Path, then_run: bool = False) -> bool:
+        """Read a folder in the worker thread; ``then_run``: run the pipeline once it is loaded."""
+        if self._busy_refusal():
+            return False
+        folder = Path(folder)
+        if folder.is_file():
+            folder = folder.parent
+        self.message.emit(f"Reading scans in {folder} …", 0)
+
+        def done(result: Any, error: BaseException | None) -> None:
+            if error is not None:
+                self.open_failed.emit(error)
+                self.show_error(error, fixes=[("Open another folder…", self.ask_open_folder)])
+                return
+            add_recent_folder(self.settings, folder)
+            n = len(self.session.scan_names)
+            self.message.emit(f"Opened {folder.name}: {n} scans. Press F5 to align them.", 10000)
+            self.opened.emit(folder)
+            bad = self.session.unreadable
+            if bad:
+                self._report_unreadable(bad)
+            if then_run:
+                self.run("run_all")
+
+        return self.runner.start(
+            f"reading {folder.name}",
+            lambda: self.session.open_folder(folder, config=self.config_for_open),
+            done,
+        )
+
+    def _report_unreadable(self, errors: Sequence[WednesdayError]) -> None:
+        lines = [f"{Path(getattr(e, 'path', '?')).name}: {getattr(e, 'reason', e)}" for e in errors]
+        rep = Report(
+            f"{len(errors)} file{'s' if len(errors) != 1 else ''} could not be read",
+            "The other scans were loaded. Unreadable:\n" + "\n".join(f"  {ln}" for ln in lines[:12])
+            + ("\n  …" if len(lines) > 12 else ""),
+            str(getattr(errors[0], "hint", "")),
+            "\n".join(str(e) for e in errors),
+            warning=True,
+        )
+        log.warning("%s", rep.text)
+        self.error_reported.emit(rep)
+        if self.interactive:
+            self._box(rep, ())
+
+    def ask_open_folder(self) -> None:
+        start = str(self.settings.value("lastDir", str(Path.home())))
+        folder = QtWidgets.QFileDialog.getExistingDirectory(self.window, "Open scan folder", start)
+        if folder:
+            self.settings.setValue("lastDir", str(Path(folder).parent))
+            self.open_folder(folder)
+
+    # ------------------------------------------------------------------------------------------- runs
+    def run(self, kind: str = "run_all", stage: str | None = None) -> bool:
+        """Start a run in the worker thread: ``run_all`` (everything pending or stale: after edge edits this
+        re-optimises), ``run_from`` or ``run_one`` (``stage``)."""
+        if self._busy_refusal():
+            return False
+        try:
+            self.session.check_can_run(kind, stage)
+        except StageOrderError as exc:
+            first = exc.missing[0]
+            self.show_error(exc, fixes=[(f"Run from {first}", lambda: self.run("run_from", first))])
+            return False
+        except WednesdayError as exc:
+            self.show_error(exc)
+            return False
+        s = self.session
+        if kind == "run_all":
+            fn: Callable[[], RunOutcome] = s.run_all
+            what = "the pipeline"
+        elif kind == "run_from":
+            assert stage is not None
+            fn, what = (lambda: s.run_from(stage)), f"from {stage}"
+        elif kind == "run_one":
+            assert stage is not None
+            fn, what = (lambda: s.run_one(stage)), stage
+        else:
+            raise ValueError(kind)
+        self.message.emit(f"Running {what.replace('_', ' ')} …", 0)
+        return self.runner.start(f"running {what.replace('_', ' ')}", fn, self._run_done)
+
+    def _run_done(self, outcome: RunOutcome | None, error: BaseException | None) -> None:
+        if error is not None or outcome is None:  # not an engine error: a bug; reported, the window goes on
+            self.show_error(error or RuntimeError("the run returned nothing"), "running the pipeline")
+            outcome = RunOutcome(kind="run", requested=None,
+                                 error=WednesdayError(f"internal error: {type(error).__name__}: {error}"))
+            self.message.emit("Stopped by an internal error (see the message and View > Log).", 0)
+        elif outcome.error is not None:
+            self.show_error(outcome.error, fixes=self._fixes_for(outcome.error))
+            self.message.emit(f"Stopped: {outcome.error}", 0)
+        elif outcome.cancelled:
+            self.message.emit("Cancelled. Finished work (registered pairs, completed stages) is kept.", 10000)
+        elif not outcome.stages_run:
+            self.message.emit("Everything is up to date: nothing to run.", 6000)
+        else:
+            self.message.emit(
+                f"Done: {', '.join(outcome.stages_run).replace('_', ' ')} in {fmt.seconds(outcome.seconds)}", 10000
+            )
+        self.run_finished.emit(outcome)
+
+    def _fixes_for(self, exc: WednesdayError) -> list[Fix]:
+        fixes: list[Fix] = []
+        if isinstance(exc, DisconnectedGraphError):
+            def go_on() -> None:
+                self._guard(lambda: self.session.set_disconnected_policy("largest_component"))
+                self.run("run_all")
+
+            fixes.append(("Continue with the largest group", go_on))
+        elif isinstance(exc, StageError) and exc.stage in self.session.stages:
+            stage = exc.stage
+
+            def reset_and_run() -> None:
+                if self._guard(lambda: self.session.reset_section(stage)):
+                    self.run("run_all")
+
+            fixes.append((f"Reset {stage.replace('_', ' ')} parameters and run again", reset_and_run))
+            if stage != "pairwise":
+                def skip_and_run() -> None:
+                    if self._guard(lambda: self.session.set_skipped(stage, True)):
+                        self.run("run_all")
+
+                fixes.append((f"Skip {stage.replace('_', ' ')} and continue", skip_and_run))
+        return fixes
+
+    def cancel(self) -> bool:
+        if self.session.cancel():
+            self.message.emit("Cancelling … (finished work is kept)", 0)
+            return True
+        return False
+
+    # ---------------------------------------------------------------------------------------- edits
+    def _guard(self, fn: Callable[[], Any], context: str = "", fixes: Sequence[Fix] = ()) -> bool:
+        try:
+            fn()
+        except WednesdayError as exc:
+            self.show_error(exc, context, fixes)
+            return False
+        return True
+
+    def set_edge_enabled(self, key: EdgeKey, enabled: bool) -> bool:
+        s = self.session
+        a, b = key
+        try:
+            left = s.set_edge_enabled(key, enabled)
+        except DisconnectedGraphError as exc:
+            def anyway() -> None:
+                try:
+                    s.set_disconnected_policy("largest_component")
+                    left = s.set_edge_enabled(key, False)
+                except WednesdayError as err:
+                    self.show_error(err)
+                    return
+                self.message.emit(
+                    f"Edge {a} – {b} disabled; left out: {', '.join(left)}. Press F5 to re-optimise.", 0
+                )
+
+            self.show_error(exc, f"disabling {a} – {b}",
+                            [("Disable anyway and leave out the smaller group", anyway)])
+            return False
+        except WednesdayError as exc:
+            self.show_error(exc)
+            return False
+        verb = "enabled" if enabled else "disabled"
+        extra = f"; left out: {', '.join(left)}" if left else ""
+        self.message.emit(f"Edge {a} – {b} {verb}{extra}. Global stages are stale: press F5 to re-optimise.", 0)
+        return True
+
+    def toggle_edge(self, key: EdgeKey) -> bool:
+        try:
+            row = self.session.edge_row(key)
+        except WednesdayError as exc:
+            self.show_error(exc)
+            return False
+        return self.set_edge_enabled(row.key, not row.enabled)
+
+    def undo(self) -> None:
+        try:
+            text = self.session.undo()
+        except WednesdayError as exc:
+            self.show_error(exc, "undo")
+            return
+        self.message.emit(f"Undone: {text}" if text else "Nothing to undo", 5000)
+
+    def redo(self) -> None:
+        try:
+            text = self.session.redo()
+        except WednesdayError as exc:
+            self.show_error(exc, "redo")
+            return
+        self.message.emit(f"Redone: {text}" if text else "Nothing to redo", 5000)
+
+    def set_reference(self, name: str | None) -> bool:
+        ok = self._guard(lambda: self.session.set_reference(name))
+        if ok:
+            self.message.emit(f"Reference scan: {name}. Global stages are stale: press F5 to re-optimise.", 0)
+        return ok
+
+    def set_skipped(self, stage: str, skipped: bool) -> bool:
+        return self._guard(lambda: self.session.set_skipped(stage, skipped))
+
+    def apply_config(self, sections: dict[str, dict[str, Any]], fixes: Sequence[Fix] = ()) -> WednesdayError | None:
+        """Change parameters; returns the error shown (None when they were applied)."""
+        try:
+            self.session.update_config(sections)
+        except WednesdayError as exc:
+            self.show_error(exc, "parameters", fixes)
+            return exc
+        stale = self.session.global_numbers().stale_stages
+        self.message.emit(f"Parameters changed; stale: {', '.join(stale) or 'nothing'}. Press F5 to run.", 8000)
+        return None
+
+    def reset_section(self, section: str) -> bool:
+        return self._guard(lambda: self.session.reset_section(section))
+
+    def select_edge(self, key: EdgeKey | None) -> None:
+        self._guard(lambda: self.session.select_edge(key))
+
+    def select_scan(self, name: str | None) -> None:
+        self._guard(lambda: self.session.select_scan(name))
+
+    def select_worst_edge(self) -> EdgeKey | None:
+        worst = self.session.worst_edges(1)
+        if not worst:
+            self.message.emit("No enabled edge yet: run the pipeline first (F5).", 5000)
+            return None
+        self.select_edge(worst[0].key)
+        return worst[0].key
+
+    # ----------------------------------------------------------------------------------------- export
+    def export(self, options: ExportOptions, done: Callable[[ExportOutcome], None] | None = None) -> bool:
+        if self._busy_refusal():
+            return False
+        if not self.session.has_project:
+            self.show_error(WednesdayError("open a scan folder before exporting"))
+            return False
+
+        def finished(outcome: ExportOutcome | None, error: BaseException | None) -> None:
+            if error is not None or outcome is None:  # a bug, reported; the window goes on
+                self.show_error(error or RuntimeError("the export returned nothing"), "export")
+                outcome = ExportOutcome(error=WednesdayError(f"internal error: {error}"))
+            elif outcome.error is not None:
+                self.show_error(outcome.error)
+            elif outcome.cancelled:
+                self.message.emit("Export cancelled.", 6000)
+            else:
+                self.message.emit(f"Exported {len(outcome.paths)} files to {options.out_dir}", 10000)
+            self.export_finished.emit(outcome)
+            if done is not None:
+                done(outcome)
+
+        return self.runner.start("exporting", lambda: self.session.export(options), finished)
