@@ -92,7 +92,7 @@ run: setup
 	fi
 
 lint: setup
-	$(VENV)/bin/ruff check engine tests bench assets
+	$(VENV)/bin/ruff check engine wednesday_gui tests bench assets
 	$(VENV)/bin/mypy
 
 bench: setup

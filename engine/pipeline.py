@@ -184,20 +184,25 @@ class Pipeline:
 
     # --------------------------------------------------------------- changes
     def set_config(self, config: PipelineConfig) -> None:
-        """Replace the config; stages whose section (or an earlier one) changed become stale."""
+        """Replace the config; the first stage whose inputs changed, and every later one, become stale.
+
+        The seed and the resolution feed pairwise registration; the reference scan, the disconnected-graph
+        policy and the stage sections feed the global stages from the spanning tree on.
+        """
         old = self.config
         self.config = config
         self.graph.disconnected = config.disconnected
         if self.project is not None:
             self.project.save_config(config)
         first: str | None = None
-        global_changed = (old.seed, old.reference_scan, old.disconnected) != (
-            config.seed, config.reference_scan, config.disconnected,
-        ) or old.resolution != config.resolution
-        for s in self.stages:
-            if global_changed or getattr(old, s) != getattr(config, s):
-                first = s
-                break
+        if old.resolution != config.resolution or old.seed != config.seed:
+            first = "pairwise"
+        else:
+            graph_level = (old.reference_scan, old.disconnected) != (config.reference_scan, config.disconnected)
+            for s in self.stages:
+                if getattr(old, s) != getattr(config, s) or (graph_level and s == "spanning_tree"):
+                    first = s
+                    break
         if old.resolution != config.resolution:
             self.working, self.resolution = {}, None
         self._apply_skips()
