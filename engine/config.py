@@ -94,10 +94,28 @@ class ClassicalMatcherConfig(_Section):
     max_correspondences: int = Field(4000, ge=10, description="correspondences stored per edge")
 
 
+class OdinMatcherConfig(_Section):
+    """ODIN: the learned, overlap-aware, diffusion-denoised matcher (engine.odin)."""
+
+    weights: str | None = Field(None, description="weights file; null = the shipped assets/odin/odin.pt")
+    overlap_iterations: int = Field(1, ge=0, description="overlap reintegration rounds (I)")
+    denoise: bool = Field(True, description="diffusion denoising of the superpoint correlation matrix")
+    denoise_steps: int = Field(1, ge=1)
+    denoise_start: float = Field(0.1, gt=0, le=1, description="noise level the denoising starts from (of K)")
+    superpoint_correspondences: int = Field(128, ge=1)
+    hypotheses: int = Field(4, ge=1, description="distinct poses refined by ICP and verified")
+    icp: bool = Field(True, description="refine the network's poses with point-to-plane ICP")
+    max_correspondences: int = Field(4000, ge=10, description="correspondences stored per edge")
+    threads: int = Field(1, ge=0, description="torch threads per worker (0 = torch's default)")
+
+
 class PairwiseConfig(_Section):
-    matcher: Literal["classical", "odin"] = "classical"
+    matcher: Literal["classical", "odin"] = Field(
+        "classical", description="classical (FPFH + SC2 + ICP; better on the real benchmarks) or odin (learned)"
+    )
     candidates: CandidatePairsConfig = Field(default_factory=CandidatePairsConfig)
     classical: ClassicalMatcherConfig = Field(default_factory=ClassicalMatcherConfig)
+    odin: OdinMatcherConfig = Field(default_factory=OdinMatcherConfig)
     verification: VerificationConfig = Field(default_factory=VerificationConfig)
     workers: int = Field(0, ge=0, description="worker processes; 0 = number of CPU cores")
     cache: bool = Field(True, description="reuse pair results cached under the output folder")
@@ -148,9 +166,30 @@ class TranslationAveragingConfig(_Section):
 
 
 class DiffusionRefinementConfig(_Section):
+    """Diffusion refinement of the global poses, guided by the edge loss (engine.stages.diffusion_refinement)."""
+
+    weights: str | None = Field(None, description="denoiser weights file; null = the shipped assets/diffusion/diffusion.pt")
     gamma_factor: float = Field(3.0, gt=0, description="edge loss truncation gamma / voxel")
-    guidance_scale: float = Field(1.0, ge=0)
-    start_step: int = Field(20, ge=1)
+    guidance_scale: float = Field(
+        1000.0, ge=0,
+        description="guidance strength s: the edge loss enters each guided step as s * L / voxel against the "
+        "denoiser's Gaussian prior; large = each guided estimate is close to a local minimum of L; 0 = none",
+    )
+    start_step: int | None = Field(
+        None, ge=1,
+        description="the previous poses are noised to this step of the schedule, then denoised to 0; "
+        "null = the step whose noise moves points by about start_noise_voxels",
+    )
+    start_noise_voxels: float = Field(
+        0.5, gt=0, description="automatic start_step: noise level sigma = this * voxel / scene scale"
+    )
+    guidance_from_step: int | None = Field(
+        None, ge=1, description="guide the reverse steps t <= this; null = every step from start_step"
+    )
+    guidance_iterations: int = Field(3, ge=1, description="Newton iterations of each guided step")
+    eta: float = Field(
+        0.0, ge=0, le=1, description="reverse-step stochasticity: 0 = deterministic DDIM, 1 = ancestral DDPM sampling"
+    )
 
 
 class PipelineConfig(_Section):

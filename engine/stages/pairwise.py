@@ -270,7 +270,12 @@ def spatial_candidates(
 
 # --------------------------------------------------------------------------- stage
 def pair_key(inputs: PairwiseInputs, config: PairwiseConfig, source: str, target: str) -> str:
-    matcher_cfg = config.classical.model_dump() if config.matcher == "classical" else {}
+    if config.matcher == "classical":
+        matcher_cfg = config.classical.model_dump()
+    else:  # retrained weights invalidate the cached results
+        from engine.odin.weights import weights_digest
+
+        matcher_cfg = {**config.odin.model_dump(), "weights_digest": weights_digest(config.odin.weights)}
     return config_key(
         source=inputs.fingerprints[source],
         target=inputs.fingerprints[target],
