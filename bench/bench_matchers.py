@@ -1,0 +1,80 @@
+"""Multiway with each pairwise matcher: the whole pipeline with ODIN edges against the same with classical
+edges, on every dataset with ground truth in ../shared/data.
+
+Pair results are cached per matcher under bench/results/<dataset>/ (classical) and
+bench/results/<dataset>-odin/ (ODIN), so a second run only re-runs the global stages.
+
+    python bench/bench_matchers.py [--only NAME]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.common import RESULTS, log, real_datasets, setup_logging, stopwatch, table  # noqa: E402
+from engine.config import PipelineConfig  # noqa: E402
+from engine.errors import WednesdayError  # noqa: E402
+from engine.evaluation import evaluate, load_poses, scene_size_of  # noqa: E402
+from engine.geometry import transform_points  # noqa: E402
+from engine.io import read_folder  # noqa: E402
+from engine.pipeline import Pipeline  # noqa: E402
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--only")
+    ap.add_argument("--workers", type=int, default=0)
+    args = ap.parse_args()
+    setup_logging()
+    rows = []
+    for ds in real_datasets():
+        if args.only and args.only not in ds.name:
+            continue
+        gt, units = load_poses(ds.gt_path)
+        scans = [s for s in read_folder(ds.folder).scans if s.name in gt]
+        size = scene_size_of([transform_points(gt[s.name], s.points) for s in scans])
+        for matcher in ("classical", "odin"):
+            cfg = PipelineConfig()
+            cfg.pairwise.matcher = matcher
+            cfg.pairwise.workers = args.workers
+            work = RESULTS / (ds.name if matcher == "classical" else f"{ds.name}-odin")
+            pipe = Pipeline(scans, cfg, work_dir=work)
+            with stopwatch() as sw:
+                try:
+                    pipe.run()
+                except WednesdayError as exc:
+                    rows.append({"dataset": ds.name, "matcher": matcher, "note": f"failed: {exc}"[:100]})
+                    continue
+            pw = pipe.results["pairwise"]
+            n_w = args.workers or (os.cpu_count() or 1)
+            rep = evaluate(pipe.poses(), gt, [5.0], ["2%"], size, units)
+            rows.append({
+                "dataset": ds.name, "matcher": matcher, "accepted": pw.summary["accepted"],
+                "pairs": pw.summary["candidate_pairs"],
+                "pair_s": sum(r.seconds for r in pw.results) / max(len(pw.results), 1),
+                "pairwise_s": sum(r.seconds for r in pw.results) / n_w,
+                "re_mean": rep.rotation_mean_deg, "re_med": rep.rotation_median_deg,
+                "te_mean": rep.translation_mean, "te_med": rep.translation_median,
+                "recall": next(iter(rep.recall.values())), "wall_s": sw["s"],
+            })
+            log.info("%s / %s: %s", ds.name, matcher, rows[-1])
+    cols = [("dataset", "dataset", ""), ("matcher", "matcher", ""), ("pairs", "pairs", "d"),
+            ("accepted", "accepted", "d"), ("pair_s", "s/pair", ".2f"), ("pairwise_s", "pairwise s", ".0f"),
+            ("re_mean", "RE mean deg", ".3f"), ("re_med", "RE med", ".3f"), ("te_mean", "TE mean", ".4f"),
+            ("te_med", "TE med", ".4f"), ("recall", "recall", ".3f"), ("note", "note", "")]
+    text = table(rows, cols)
+    print(text)
+    (RESULTS / "matchers.md").write_text(
+        "# Multiway with each pairwise matcher (full pipeline, R+TR+TA)\n\nRecall at 5 deg / 2% of the scene "
+        "size; errors over all pairs of scans.\n\n```\n" + text + "\n```\n"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
