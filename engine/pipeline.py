@@ -41,6 +41,25 @@ log = logging.getLogger(__name__)
 
 Listener = Callable[[str, dict[str, Any]], None]
 
+#: the config edits a user makes (payload: the changed top-level fields ``before``/``after``, ``text``)
+CONFIG_EDIT_KINDS: tuple[str, ...] = ("parameters", "reference", "policy")
+#: every kind of user edit the pipeline records in a project and can undo/redo. Payloads:
+#: ``edge_enabled`` {source, target, enabled, before: edge state}; ``edges_enabled`` {enabled, edges: [{source,
+#: target, before}]}; the config kinds {before, after, text}; ``stage_skipped`` {stage, skipped, text}
+EDIT_KINDS: tuple[str, ...] = ("edge_enabled", "edges_enabled", *CONFIG_EDIT_KINDS, "stage_skipped")
+
+_EDGE_STATE = ("enabled", "user_set", "auto_disabled", "disabled_reason")
+
+
+def _edge_state(e: Any) -> dict[str, Any]:
+    return {k: getattr(e, k) for k in _EDGE_STATE}
+
+
+def _user_state(enabled: bool) -> dict[str, Any]:
+    """The state of an edge the user enabled or disabled (what ``PoseGraph.set_enabled`` gives it)."""
+    return {"enabled": enabled, "user_set": True, "auto_disabled": False,
+            "disabled_reason": "" if enabled else "disabled by the user"}
+
 
 @dataclass
 class ScanInfo:
@@ -227,12 +246,119 @@ class Pipeline:
         self.left_out = left
         if self.project is not None:
             self.project.save_edge(edge)
-            self.project.push_edit(
-                "edge_enabled", {"source": edge.source, "target": edge.target, "enabled": enabled, "before": before}
-            )
+        self._record_edit(
+            "edge_enabled", {"source": edge.source, "target": edge.target, "enabled": enabled, "before": before}
+        )
         self.mark_stale("spanning_tree")
         self._emit("edges", keys=[(source, target)])
         return left
+
+    def set_edges_enabled(self, keys: list[tuple[str, str]], enabled: bool) -> list[str]:
+        """Enable/disable several edges as one user edit (all or nothing, connectivity checked once; one
+        ``edges_enabled`` record). One edge goes through :meth:`set_edge_enabled` (an ``edge_enabled``
+        record)."""
+        keys = list(keys)
+        if len(keys) == 1:
+            return self.set_edge_enabled(keys[0][0], keys[0][1], enabled)
+        edges = [self.graph.edge(a, b) for a, b in keys]
+        before = [_edge_state(e) for e in edges]
+        left = self.graph.set_enabled_many([e.key for e in edges], enabled)
+        self.left_out = left
+        if self.project is not None:
+            self.project.save_graph(self.graph)  # every edge in one transaction
+        self._record_edit("edges_enabled", {
+            "enabled": enabled,
+            "edges": [{"source": e.source, "target": e.target, "before": b} for e, b in zip(edges, before, strict=True)],
+        })
+        self.mark_stale("spanning_tree")
+        self._emit("edges", keys=[e.key for e in edges])
+        return left
+
+    def restore_edges(self, states: dict[tuple[str, str], dict[str, Any]]) -> list[str]:
+        """Put several edges back into recorded states at once (one connectivity check; on failure nothing
+        changes)."""
+        if len(states) == 1:
+            (key, state), = states.items()
+            return self.restore_edge(key[0], key[1], state)
+        edges = {k: self.graph.edge(*k) for k in states}
+        old = {k: _edge_state(e) for k, e in edges.items()}
+
+        def put(values: dict[tuple[str, str], dict[str, Any]]) -> None:
+            for k, e in edges.items():
+                st = values[k]
+                e.enabled, e.user_set = bool(st["enabled"]), bool(st["user_set"])
+                e.auto_disabled, e.disabled_reason = bool(st["auto_disabled"]), str(st["disabled_reason"])
+
+        put(states)
+        try:
+            self.left_out = self.graph.check_connectivity(context="after restoring edges")
+        except WednesdayError:
+            put(old)
+            raise
+        if self.project is not None:
+            self.project.save_graph(self.graph)
+        self.mark_stale("spanning_tree")
+        self._emit("edges", keys=[e.key for e in edges.values()])
+        return self.left_out
+
+    def edit_config(self, update: dict[str, Any], kind: str = "parameters", text: str = "") -> bool:
+        """Change top-level config fields (``{"reference_scan": "b"}``, ``{"rotation_averaging": {...}}``
+        with whole sections) as a user edit: applied with :meth:`set_config` (so the right stages become
+        stale and the project saves it) and recorded as ``kind`` (``parameters``, ``reference`` or
+        ``policy``) with the fields' values before and after. Returns False when nothing changed.
+        Raises ``ConfigError`` for invalid values (nothing is changed)."""
+        if kind not in CONFIG_EDIT_KINDS:
+            raise ValueError(f"kind must be one of {CONFIG_EDIT_KINDS}, not {kind!r}")
+        old = self.config.model_dump(mode="json")
+        cfg = PipelineConfig.from_dict({**old, **update})
+        new = cfg.model_dump(mode="json")
+        changed = [k for k in new if new[k] != old.get(k)]
+        if not changed:
+            return False
+        self.set_config(cfg)
+        self._record_edit(kind, {
+            "before": {k: old.get(k) for k in changed}, "after": {k: new[k] for k in changed}, "text": text,
+        })
+        return True
+
+    def _record_edit(self, kind: str, payload: dict[str, Any]) -> None:
+        """Record a user edit in the project (when one is attached) and announce it (``edit`` event: the
+        session keeps the in-memory history of a pipeline without a project from it)."""
+        if self.project is not None:
+            self.project.push_edit(kind, payload)
+        self._emit("edit", kind=kind, payload=payload)
+
+    def apply_edit(self, kind: str, payload: dict[str, Any], undo: bool) -> None:
+        """Replay a recorded edit: revert it (``undo``) or apply it again. Nothing is recorded.
+
+        Every kind sets absolute states (the edge states or config values before/after), so replaying one
+        twice is harmless. Raises ``ProjectError`` for a kind this version does not know (written by a
+        newer one), and the errors of the change itself (e.g. ``DisconnectedGraphError``)."""
+        p = payload
+        if kind == "edge_enabled":
+            if undo:
+                self.restore_edge(p["source"], p["target"], p["before"])
+            else:
+                self.restore_edge(p["source"], p["target"], _user_state(bool(p["enabled"])))
+        elif kind == "edges_enabled":
+            if undo:
+                states = {(e["source"], e["target"]): e["before"] for e in p["edges"]}
+            else:
+                states = {(e["source"], e["target"]): _user_state(bool(p["enabled"])) for e in p["edges"]}
+            self.restore_edges(states)
+        elif kind in CONFIG_EDIT_KINDS:
+            values = p["before"] if undo else p["after"]
+            self.set_config(PipelineConfig.from_dict({**self.config.model_dump(mode="json"), **values}))
+        elif kind == "stage_skipped":
+            skipped = bool(p["skipped"])
+            self.set_stage_skipped(p["stage"], not skipped if undo else skipped)
+        else:
+            from engine.errors import ProjectError
+
+            where = self.project.path if self.project is not None else "(in memory)"
+            err = ProjectError(where, f"cannot replay an edit of kind {kind!r} (written by a newer version?)")
+            err.hint = "Update Wednesday to undo or redo this edit; the edits before it can still be undone."
+            raise err
 
     def restore_edge(self, source: str, target: str, state: dict[str, Any]) -> list[str]:
         """Put an edge back into a recorded state (undo/redo); connectivity is rechecked."""
@@ -252,36 +378,37 @@ class Pipeline:
         return self.left_out
 
     def undo(self) -> bool:
-        """Undo the last recorded edit of the project (edits survive restarts). False if none."""
+        """Undo the last recorded edit of the project (edits survive restarts). False if none.
+
+        Every kind of :data:`EDIT_KINDS` is reverted. An edit whose replay fails (its error is raised) is
+        still marked undone, as the edit does not apply any more (e.g. its edge is gone)."""
         if self.project is None:
             return False
         rec = self.project.undo_edit()
         if rec is None:
             return False
-        kind, p = rec
-        if kind == "edge_enabled":
-            self.restore_edge(p["source"], p["target"], p["before"])
+        self.apply_edit(rec[0], rec[1], undo=True)
         return True
 
     def redo(self) -> bool:
+        """Apply again the edit undone last (False if none)."""
         if self.project is None:
             return False
         rec = self.project.redo_edit()
         if rec is None:
             return False
-        kind, p = rec
-        if kind == "edge_enabled":
-            self.restore_edge(p["source"], p["target"], {
-                "enabled": p["enabled"], "user_set": True, "auto_disabled": False,
-                "disabled_reason": "" if p["enabled"] else "disabled by the user",
-            })
+        self.apply_edit(rec[0], rec[1], undo=False)
         return True
 
-    def set_stage_skipped(self, stage: str, skipped: bool) -> None:
+    def set_stage_skipped(self, stage: str, skipped: bool, record: bool = False, text: str = "") -> None:
+        """Skip a stage (its input passes through) or bring it back; ``record``: as a user edit
+        (``stage_skipped``, undoable)."""
         skip = [s for s in self.config.skip if s != stage] + ([stage] if skipped else [])
         self.set_config(self.config.model_copy(update={"skip": skip}))
         self.mark_stale(stage)
         self._set_status(stage, StageStatus.SKIPPED if skipped else StageStatus.STALE)
+        if record:
+            self._record_edit("stage_skipped", {"stage": stage, "skipped": skipped, "text": text})
 
     # -------------------------------------------------------------- preparing
     def prepare(self, progress: Progress | None = None) -> None:

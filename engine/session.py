@@ -36,6 +36,15 @@ Events (``info`` keys in brackets):
 * ``config`` [config]
 * ``history`` [can_undo, can_redo, undo_text, redo_text]
 * ``export_finished`` [outcome]
+* ``project`` [path, folder] (a project file was created, opened, saved under another name or closed: path None)
+* ``saved`` [path, at] (the project file was written: every change is, at once)
+
+Projects: :meth:`Session.new_project` records the open folder's work in a project file
+(:mod:`engine.project`), :meth:`Session.open_project` restores one (scans in their poses, the pose graph, edge
+and stage states, the undo history), :meth:`Session.save_project_as` copies it, :meth:`Session.close_project`
+closes it. While a project is open, every change is written at once by the pipeline, and the undo history
+*is* the project's edit history (``Pipeline.undo``/``redo``), so undo survives a restart. Without a project
+the same edits are kept in memory (and go into the project when one is created).
 """
 
 from __future__ import annotations
@@ -43,6 +52,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import sqlite3
 import threading
 import time
 import zlib
@@ -50,18 +60,24 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from engine.config import PipelineConfig
-from engine.errors import Cancelled, ConfigError, EdgeError, WednesdayError
+from engine.errors import Cancelled, ConfigError, EdgeError, ProjectError, StageError, WednesdayError
 from engine.graph import Edge, EdgeKey
 from engine.io.registry import FolderReadResult
 from engine.progress import CallbackProgress, CancelToken
 from engine.stages.base import StageStatus
 
+if TYPE_CHECKING:
+    from engine.project import Project, ScanProblem
+
 log = logging.getLogger(__name__)
+
+#: the file name suffix of project files
+PROJECT_SUFFIX = ".wedproj"
 
 Listener = Callable[[str, dict[str, Any]], None]
 ProgressCallback = Callable[[str, int, int | None, str], None]
@@ -131,6 +147,88 @@ class ExportUnavailableError(SessionError):
             "files (poses.json, graph.json, summary.json) can still be written."
         )
         super().__init__(f"point cloud export is not available: {reason}")
+
+
+class ScansMovedError(ProjectError):
+    """A project's scan files moved or changed since they were added (found by size and content hash).
+
+    ``problems``: one :class:`engine.project.ScanProblem` per scan (name, path, ``missing``/``changed``);
+    ``folder``: where the project expected them. :meth:`Session.relocate_project` with the folder that now
+    holds them retries (the scans are recognised by their content)."""
+
+    def __init__(self, path: str | Path, problems: Sequence[ScanProblem], folder: Path | None = None):
+        self.problems = list(problems)
+        self.folder = folder
+        missing = sum(p.problem == "missing" for p in self.problems)
+        changed = len(self.problems) - missing
+        parts = [f"{missing} missing" if missing else "", f"{changed} changed" if changed else ""]
+        super().__init__(path, f"scan files moved or changed ({', '.join(x for x in parts if x)}): "
+                         + ", ".join(f"{p.name} ({p.problem})" for p in self.problems[:8])
+                         + (f" and {len(self.problems) - 8} more" if len(self.problems) > 8 else ""))
+        self.hint = (
+            "Relocate the scans: choose the folder that now holds them (File > Relocate Scans…); they are "
+            "recognised by their content. A changed file has to be put back as it was."
+        )
+
+
+class NoProjectFileError(SessionError):
+    """An operation needs an open project file (not just a scan folder)."""
+
+    def __init__(self, what: str = "this"):
+        self.hint = "Create one with File > New Project…, or open one with File > Open Project…."
+        super().__init__(f"no project file is open: cannot {what}")
+
+
+def looks_like_project(path: str | Path) -> bool:
+    """Whether ``path`` is a project file (its suffix, or an SQLite file) rather than a scan."""
+    path = Path(path)
+    if path.suffix.lower() == PROJECT_SUFFIX:
+        return True
+    try:
+        with open(path, "rb") as fh:
+            return path.is_file() and fh.read(16) == b"SQLite format 3\x00"
+    except OSError:
+        return False
+
+
+# ------------------------------------------------------------------------------------------- edits
+@dataclass(frozen=True)
+class EditRecord:
+    """One user edit as it is recorded (in the project, or in memory without one); see
+    ``engine.pipeline.EDIT_KINDS`` for the kinds and their payloads."""
+
+    kind: str
+    payload: dict[str, Any]
+
+    @property
+    def text(self) -> str:
+        return edit_text(self.kind, self.payload)
+
+    @property
+    def edge_keys(self) -> list[EdgeKey]:
+        if self.kind == "edge_enabled":
+            return [(self.payload["source"], self.payload["target"])]
+        if self.kind == "edges_enabled":
+            return [(e["source"], e["target"]) for e in self.payload["edges"]]
+        return []
+
+
+def edit_text(kind: str, payload: dict[str, Any]) -> str:
+    """How an edit is named in the Undo/Redo menu."""
+    if payload.get("text"):
+        return str(payload["text"])
+    verb = "Enable" if payload.get("enabled") else "Disable"
+    if kind == "edge_enabled":
+        return f"{verb} edge {payload['source']} – {payload['target']}"
+    if kind == "edges_enabled":
+        return f"{verb} {len(payload['edges'])} edges"
+    if kind == "reference":
+        return f"Reference scan {payload.get('after', {}).get('reference_scan') or '(first scan)'}"
+    if kind == "stage_skipped":
+        return f"{'Skip' if payload.get('skipped') else 'Unskip'} {payload.get('stage')}"
+    if kind == "policy":
+        return "Change the disconnected-graph policy"
+    return f"Change {', '.join(payload.get('after', {})) or kind}"
 
 
 # ------------------------------------------------------------------------------------------- snapshots
@@ -349,13 +447,6 @@ class EdgeOverlay:
         return float(np.median(d)) if len(d) else None
 
 
-@dataclass
-class _Command:
-    text: str
-    redo: Callable[[], None]
-    undo: Callable[[], None]
-
-
 # ------------------------------------------------------------------------------------------- exports
 _EXPORT_API = ("ExportRequest", "export_alignment", "write_pose_tables")
 
@@ -395,6 +486,20 @@ def default_cache_dir(folder: Path) -> Path:
     return base / "sessions" / f"{Path(folder).name}-{digest}"
 
 
+def _remove_project_file(path: Path, overwrite: bool) -> None:
+    """Make room for a new project file at ``path`` (with its SQLite side files, which would otherwise be
+    taken for the new file's journal)."""
+    if path.exists() and not overwrite:
+        err = ProjectError(path, "already exists")
+        err.hint = "Choose another file name, or open that project (File > Open Project…)."
+        raise err
+    for p in (path, Path(f"{path}-wal"), Path(f"{path}-shm"), Path(f"{path}-journal")):
+        try:
+            p.unlink(missing_ok=True)
+        except OSError as exc:
+            raise ProjectError(path, f"cannot replace the existing file: {exc.strerror or exc}") from None
+
+
 def _edge_row(e: Edge, stage_order: Sequence[str]) -> EdgeRow:
     res = {s: dict(e.residuals[s]) for s in stage_order if s in e.residuals}
     res.update({s: dict(r) for s, r in e.residuals.items() if s not in res})
@@ -404,13 +509,6 @@ def _edge_row(e: Edge, stage_order: Sequence[str]) -> EdgeRow:
         metrics=dict(e.metrics), residuals=res, auto_disabled=bool(getattr(e, "auto_disabled", False)),
         disabled_reason=str(getattr(e, "disabled_reason", "") or ""), user_set=bool(getattr(e, "user_set", False)),
     )
-
-
-_EDGE_STATE = ("enabled", "user_set", "auto_disabled", "disabled_reason")
-
-
-def _edge_state(e: Edge) -> dict[str, Any]:
-    return {k: getattr(e, k) for k in _EDGE_STATE if hasattr(e, k)}
 
 
 # ------------------------------------------------------------------------------------------- session
@@ -433,8 +531,17 @@ class Session:
         self.selected_edge: EdgeKey | None = None
         self.selected_scan: str | None = None
         self._listeners: list[Listener] = []
-        self._undo: list[_Command] = []
-        self._redo: list[_Command] = []
+        #: the open project file (None: the work lives in memory only)
+        self.project: Project | None = None
+        #: when the project file was last written (``time.time()``), None without a project
+        self.saved_at: float | None = None
+        #: a project that could not be opened because its scans moved (relocate_project retries it)
+        self.pending_relocation: ScansMovedError | None = None
+        # in-memory history (no project): applied edits, and the undone ones (next redo last)
+        self._undo: list[EditRecord] = []
+        self._redo: list[EditRecord] = []
+        self._history_cache: tuple[list[EditRecord], list[EditRecord]] | None = None
+        self._history_lock = threading.Lock()
         self._lock = threading.Lock()
         self._busy: str | None = None
         self._token: CancelToken | None = None
@@ -541,9 +648,7 @@ class Session:
             work = self._work_dir_for(folder)
             pipeline = Pipeline(result.scans, cfg, work_dir=work)
             self._drop_pipeline()
-            self.folder, self.read_result, self.pipeline = folder, result, pipeline
-            pipeline.subscribe(self._on_pipeline_event)
-            pipeline.graph.subscribe(self._on_graph_event)
+            self._install(pipeline, folder, result)
             log.info(
                 "opened %s: %d scans, %d unreadable, %d other files (%.2f s); work files in %s",
                 folder, len(result.scans), len(result.errors), len(result.skipped), time.perf_counter() - t0, work,
@@ -552,8 +657,17 @@ class Session:
             "opened", folder=folder, scans=[s.name for s in result.scans], unreadable=list(result.errors),
             skipped=list(result.skipped),
         )
+        self._emit_project()
         self._emit_history()
         return result
+
+    def _install(self, pipeline: Any, folder: Path, result: FolderReadResult | None,
+                 project: Project | None = None) -> None:
+        self.folder, self.read_result, self.pipeline, self.project = folder, result, pipeline, project
+        self.pending_relocation = None
+        self.saved_at = time.time() if project is not None else None
+        pipeline.subscribe(self._on_pipeline_event)
+        pipeline.graph.subscribe(self._on_graph_event)
 
     def _work_dir_for(self, folder: Path) -> Path:
         if self._cache_dir is None:
@@ -566,12 +680,19 @@ class Session:
     def _drop_pipeline(self) -> None:
         if self.pipeline is not None:
             self.pipeline.graph.unsubscribe(self._on_graph_event)
+            self.pipeline.project = None
+        if self.project is not None:
+            log.info("closing project %s", self.project.path)
+            self.project.close()
+        self.project = None
+        self.saved_at = None
         self.pipeline = None
         self.folder = None
         self.read_result = None
         self.selected_edge = self.selected_scan = None
         self._undo.clear()
         self._redo.clear()
+        self._history_cache = None
         self._display_cache.clear()
         self._tree_cache.clear()
         self._residual_cache = None
@@ -579,22 +700,229 @@ class Session:
         self._pose_version += 1
 
     def close(self) -> None:
-        """Drop the loaded folder."""
+        """Drop the loaded folder (and close its project file: everything in it is saved already)."""
         if self._busy is not None:
             raise SessionBusyError("close the folder", self._busy)
         if self.pipeline is None:
             return
+        had_project = self.project is not None
         self._drop_pipeline()
         self._emit("closed")
+        if had_project:
+            self._emit_project()
         self._emit_history()
+
+    # ------------------------------------------------------------------------------------ projects
+    @property
+    def project_file(self) -> Path | None:
+        """The open project file (None: no project; the work is in memory only)."""
+        return self.project.path if self.project is not None else None
+
+    def _emit_project(self) -> None:
+        self._emit("project", path=self.project_file, folder=self.folder)
+        if self.project is not None:
+            self._mark_saved()
+
+    def _mark_saved(self) -> None:
+        """Every change is written to the project at once: announce it (the GUI shows "saved" and the time)."""
+        if self.project is None:
+            return
+        self.saved_at = time.time()
+        self._emit("saved", path=self.project.path, at=self.saved_at)
+
+    def new_project(self, path: str | Path, overwrite: bool = False) -> Path:
+        """Record the open folder's work in a new project file and keep it up to date from now on.
+
+        Everything is written: the scans (with their hashes), the config, the pose graph with the edge
+        states, the stages that are done with their results, the registered pairs (copied from the work
+        folder's pair cache, so opening the project registers nothing again) and the edits made so far (their
+        undo/redo history carries over). With a project already open this is :meth:`save_project_as`.
+        ``ProjectError`` when ``path`` exists and not ``overwrite``.
+        """
+        from engine.project import new_project
+
+        p = self._require_idle("create a project")
+        if self.project is not None:
+            return self.save_project_as(path, overwrite=overwrite)
+        assert self.folder is not None
+        path = Path(path)
+        with self._claim("creating the project"):
+            t0 = time.perf_counter()
+            _remove_project_file(path, overwrite)
+            try:
+                project = new_project(path, p, self.folder)
+            except (sqlite3.Error, OSError) as exc:
+                raise ProjectError(path, f"cannot create the project file: {exc}") from None
+            try:
+                pairs, missing = self._write_state(project)
+                # the in-memory history goes into the project: applied edits, then the undone ones (undone again)
+                undone = list(reversed(self._redo))
+                for rec in self._undo + undone:
+                    project.push_edit(rec.kind, rec.payload)
+                for _ in undone:
+                    project.undo_edit()
+            except BaseException:
+                p.project = None
+                project.close()
+                raise
+            self.project = project
+            self._undo.clear()
+            self._redo.clear()
+            log.info("new project %s for %s: %d stage results, %d pair results%s (%.2f s)", path, self.folder,
+                     sum(1 for st in p.status.values() if st == StageStatus.DONE), pairs,
+                     f", {missing} pairs not in the cache (registered again when needed)" if missing else "",
+                     time.perf_counter() - t0)
+        self._emit_project()
+        self._emit_history()
+        return path
+
+    def _write_state(self, project: Project) -> tuple[int, int]:
+        """Write what ``attach_project`` does not: the registered pairs and the finished stages' results.
+        Returns (pairs written, pairs missing from the pair cache)."""
+        from engine.cache import PairCache
+        from engine.stages.pairwise import PairwiseInputs, pair_key
+
+        p = self.pipeline
+        written = missing = 0
+        pw = p.results.get("pairwise")
+        if pw is not None and p.resolution is not None and p.status["pairwise"] == StageStatus.DONE:
+            cfg = p.config.pairwise
+            # the same keys and cache folder as Pipeline._run_pairwise uses
+            inputs = PairwiseInputs(scans=p.working, pairs=[], resolution=p.resolution,
+                                    fingerprints={n: i.fingerprint for n, i in p.info.items()}, seed=p.config.seed)
+            cache = PairCache(p.work_dir / "cache" / "pairwise") if cfg.cache else None
+            for r in getattr(pw, "results", []):
+                key = pair_key(inputs, cfg, r.source, r.target)
+                hit = cache.get(key) if cache is not None else None
+                if hit is None:
+                    missing += 1
+                    continue
+                project.put(key, hit)
+                written += 1
+        for stage in p.stages:
+            st = p.status[stage]
+            if st == StageStatus.DONE and stage in p.results:
+                project.save_stage(stage, "done", p.results[stage], None, p.graph)
+            elif st == StageStatus.FAILED:
+                err = p.errors.get(stage)
+                project.save_stage(stage, "failed", None, str(err) if err else None, p.graph)
+        return written, missing
+
+    def open_project(self, path: str | Path, progress: ProgressCallback | None = None) -> Path:
+        """Open a project file and restore its work: the scans (read again and prepared: seconds to
+        minutes, with progress and :meth:`cancel`) in their poses, the pose graph with the edge states, the
+        stage states and results, the config and the undo history. Nothing is registered again.
+
+        Raises :class:`ScansMovedError` (a ``ProjectError``, with ``problems``) when scan files moved or
+        changed: :meth:`relocate_project` retries; ``ProjectError`` for a file that is not a project or is
+        damaged. On any error the session keeps what it had open."""
+        return self._open_project(Path(path), None, progress)
+
+    def relocate_project(self, folder: str | Path, progress: ProgressCallback | None = None) -> Path:
+        """The scans of the project (the one that could not be opened because they moved, or the open one)
+        are now in ``folder``: point the project at it (scans recognised by their content) and open it.
+        :class:`ScansMovedError` names the scans still not found."""
+        if self.pending_relocation is not None:
+            path = self.pending_relocation.path
+        elif self.project is not None:
+            path = self.project.path
+        else:
+            raise NoProjectFileError("relocate scans")
+        return self._open_project(path, Path(folder), progress)
+
+    def _open_project(self, path: Path, relocate: Path | None, progress: ProgressCallback | None) -> Path:
+        from engine.project import Project, ScanProblem, load_pipeline
+
+        with self._claim("opening the project"):
+            token = CancelToken()
+            self._token = token
+            pr = CallbackProgress(self._progress_callback(progress), token=token)
+            t0 = time.perf_counter()
+            project = Project.open(path)
+            try:
+                if relocate is not None:
+                    records = project.scans()
+                    if not any((relocate / r.rel_path).is_file() for r in records):
+                        # none of them there: nothing is changed (the project keeps its folder)
+                        err = ScansMovedError(
+                            path, [ScanProblem(r.name, relocate / r.rel_path, "missing") for r in records], relocate
+                        )
+                        if self.pending_relocation is not None:
+                            self.pending_relocation = err
+                        raise err
+                    pr.start("relocating scans", None)
+                    left = project.relocate(relocate)
+                    log.info("project %s: scans relocated to %s (%d not found there)", path, relocate, len(left))
+                folder = project.scan_folder or path.parent
+                pr.start("reading scans", None)
+                try:
+                    pipeline = load_pipeline(project, work_dir=self._work_dir_for(folder), progress=pr)
+                except ProjectError as exc:
+                    problems = getattr(exc, "problems", None)
+                    if not problems:
+                        raise
+                    err = ScansMovedError(path, problems, folder)
+                    self.pending_relocation = err
+                    raise err from None
+                for stage, (status, _result, error) in project.stage_records().items():
+                    if status == "failed" and error and stage in pipeline.status:
+                        pipeline.errors[stage] = StageError(stage, error)
+            except BaseException:
+                project.close()
+                raise
+            finally:
+                self._token = None
+            self.pending_relocation = None
+            self._drop_pipeline()
+            self._install(pipeline, folder, None, project)
+            log.info("opened project %s: %d scans from %s, stages done: %s (%.2f s)", path, len(pipeline.info),
+                     folder, ", ".join(s for s in pipeline.stages if pipeline.status[s] == StageStatus.DONE)
+                     or "none", time.perf_counter() - t0)
+        self._emit("opened", folder=folder, scans=list(pipeline.info), unreadable=[], skipped=[], project=path)
+        self._emit_project()
+        self._emit_history()
+        return path
+
+    def save_project_as(self, path: str | Path, overwrite: bool = False) -> Path:
+        """Copy the project to ``path`` and go on there (the old file stays as it was). Without a project,
+        this is :meth:`new_project`. ``ProjectError`` when ``path`` exists and not ``overwrite``."""
+        p = self._require_idle("save the project")
+        if self.project is None:
+            return self.new_project(path, overwrite=overwrite)
+        path = Path(path)
+        if path.resolve() == self.project.path.resolve():
+            self._mark_saved()  # every change is saved already
+            return path
+        with self._claim("saving the project"):
+            _remove_project_file(path, overwrite)
+            try:
+                new = self.project.save_as(path)
+            except (sqlite3.Error, OSError) as exc:
+                raise ProjectError(path, f"cannot write the copy: {exc}") from None
+            old, self.project = self.project, new
+            p.attach_project(new, write_all=False)
+            old.close()
+            log.info("project saved as %s (was %s)", path, old.path)
+        self._emit_project()
+        self._emit_history()
+        return path
+
+    def close_project(self) -> None:
+        """Close the project and its folder (nothing to save: every change was written when it was made)."""
+        self.pending_relocation = None
+        self.close()
 
     # ----------------------------------------------------------------------------- engine -> session
     def _on_pipeline_event(self, event: str, info: dict[str, Any]) -> None:
-        if event == "stage_status":
+        if event == "edit":
+            self._on_edit_recorded(info["kind"], info["payload"])
+        elif event == "stage_status":
             stage = info["stage"]
             if info["status"] == StageStatus.RUNNING and stage not in self._stages_running:
                 self._stages_running.append(stage)
             self._emit("stage_status", stage=stage, status=info["status"], row=self.stage_row(stage))
+            if info["status"] != StageStatus.RUNNING:  # the pipeline wrote it to the project
+                self._mark_saved()
         elif event == "graph":
             graph = self.pipeline.graph
             graph.unsubscribe(self._on_graph_event)  # the pipeline hands its listeners to the new graph
@@ -748,67 +1076,122 @@ class Session:
         return rows[:n]
 
     # -------------------------------------------------------------------------------------- history
+    def _records(self) -> tuple[list[EditRecord], list[EditRecord]]:
+        """(applied edits in order, undone edits with the next redo first): the project's edit history when a
+        project is open (read once per change, in the thread that made it), else the in-memory one."""
+        with self._history_lock:
+            cached = self._history_cache
+            if cached is None:
+                if self.project is not None:
+                    applied: list[EditRecord] = []
+                    undone: list[EditRecord] = []
+                    for _seq, _ts, kind, payload, was_undone in self.project.edits():
+                        (undone if was_undone else applied).append(EditRecord(kind, payload))
+                    cached = (applied, undone)
+                else:
+                    cached = (list(self._undo), list(reversed(self._redo)))
+                self._history_cache = cached
+            return cached
+
     @property
     def can_undo(self) -> bool:
-        return bool(self._undo) and self._busy is None
+        return self._busy is None and bool(self._records()[0])
 
     @property
     def can_redo(self) -> bool:
-        return bool(self._redo) and self._busy is None
+        return self._busy is None and bool(self._records()[1])
 
     @property
     def undo_text(self) -> str:
-        return self._undo[-1].text if self._undo else ""
+        applied = self._records()[0]
+        return applied[-1].text if applied else ""
 
     @property
     def redo_text(self) -> str:
-        return self._redo[-1].text if self._redo else ""
+        undone = self._records()[1]
+        return undone[0].text if undone else ""
 
     @property
     def history(self) -> list[str]:
-        return [c.text for c in self._undo]
+        """The applied edits, oldest first (with a project: since it was created, across restarts)."""
+        return [r.text for r in self._records()[0]]
+
+    @property
+    def edit_records(self) -> tuple[list[EditRecord], list[EditRecord]]:
+        """(applied edits in order, undone edits with the next redo first)."""
+        applied, undone = self._records()
+        return list(applied), list(undone)
 
     def _emit_history(self) -> None:
-        self._emit("history", can_undo=bool(self._undo), can_redo=bool(self._redo),
+        self._history_cache = None
+        applied, undone = self._records()
+        self._emit("history", can_undo=bool(applied), can_redo=bool(undone),
                    undo_text=self.undo_text, redo_text=self.redo_text)
 
-    def _push(self, cmd: _Command) -> None:
-        cmd.redo()  # raises before anything is recorded
-        self._undo.append(cmd)
-        self._redo.clear()
-        log.info("edit: %s", cmd.text)
+    def _on_edit_recorded(self, kind: str, payload: dict[str, Any]) -> None:
+        # the pipeline recorded a user edit: it is in the project already, or it goes into the memory history
+        if self.pipeline is not None and self.pipeline.project is None:
+            self._undo.append(EditRecord(kind, payload))
+            self._redo.clear()
+        self._history_cache = None
+        log.info("edit: %s", edit_text(kind, payload))
+
+    def _edited(self) -> None:
         self._emit_history()
+        self._mark_saved()
+
+    def _announce(self, rec: EditRecord) -> None:
+        """The events of an edit that was undone or redone."""
+        if rec.edge_keys:
+            self._emit_edges(rec.edge_keys)
+            return
+        self._emit("config", config=self.pipeline.config)
+        if rec.kind == "reference":
+            self._emit("reference", reference=self.reference)
 
     def undo(self) -> str | None:
-        """Undo the last edit; returns its description (None if there was nothing to undo)."""
-        self._require_idle("undo")
-        if not self._undo:
+        """Undo the last edit; returns its description (None if there was nothing to undo). With a project
+        this is ``Pipeline.undo`` over the project's edit history, so it reaches back across restarts."""
+        p = self._require_idle("undo")
+        applied = self._records()[0]
+        if not applied:
             return None
-        cmd = self._undo.pop()
+        rec = applied[-1]
         try:
-            cmd.undo()
+            if p.project is not None:
+                p.undo()
+            else:
+                self._undo.pop()
+                p.apply_edit(rec.kind, rec.payload, undo=True)
+                self._redo.append(rec)
         except WednesdayError:
-            self._emit_history()  # the command no longer applies (e.g. its edge is gone): drop it
+            self._edited()  # the edit no longer applies (e.g. its edge is gone): it is dropped
             raise
-        self._redo.append(cmd)
-        log.info("undo: %s", cmd.text)
-        self._emit_history()
-        return cmd.text
+        log.info("undo: %s", rec.text)
+        self._announce(rec)
+        self._edited()
+        return rec.text
 
     def redo(self) -> str | None:
-        self._require_idle("redo")
-        if not self._redo:
+        p = self._require_idle("redo")
+        undone = self._records()[1]
+        if not undone:
             return None
-        cmd = self._redo.pop()
+        rec = undone[0]
         try:
-            cmd.redo()
+            if p.project is not None:
+                p.redo()
+            else:
+                self._redo.pop()
+                p.apply_edit(rec.kind, rec.payload, undo=False)
+                self._undo.append(rec)
         except WednesdayError:
-            self._emit_history()
+            self._edited()
             raise
-        self._undo.append(cmd)
-        log.info("redo: %s", cmd.text)
-        self._emit_history()
-        return cmd.text
+        log.info("redo: %s", rec.text)
+        self._announce(rec)
+        self._edited()
+        return rec.text
 
     # ---------------------------------------------------------------------------------------- edges
     def _edge(self, key: EdgeKey) -> Edge:
@@ -823,53 +1206,18 @@ class Session:
         return self.set_edges_enabled([key], enabled)
 
     def set_edges_enabled(self, keys: Iterable[EdgeKey], enabled: bool) -> list[str]:
-        """Enable or disable several edges as one undoable edit (all or nothing)."""
+        """Enable or disable several edges as one undoable edit (all or nothing); one edge goes through
+        ``Pipeline.set_edge_enabled``, several through ``Pipeline.set_edges_enabled`` (both record the edit
+        in the project)."""
         p = self._require_idle("change edges")
         edges = [self._edge(k) for k in keys]
         change = [e.key for e in edges if e.enabled != enabled]
         if not change:
             return list(p.left_out)
-        verb = "Enable" if enabled else "Disable"
-        text = f"{verb} edge {change[0][0]} – {change[0][1]}" if len(change) == 1 else f"{verb} {len(change)} edges"
-        before = {k: _edge_state(self._edge(k)) for k in change}  # restored exactly by undo
-
-        def redo() -> None:
-            self._set_enabled_many(change, enabled)
-            self._emit_edges(change)
-
-        def undo() -> None:
-            self._restore_edges(before)
-            self._emit_edges(change)
-
-        self._push(_Command(text, redo, undo))
+        p.set_edges_enabled(change, enabled)  # raises before anything changes or is recorded
+        self._emit_edges(change)
+        self._edited()
         return list(p.left_out)
-
-    def _set_enabled_many(self, keys: list[EdgeKey], enabled: bool) -> None:
-        p = self._require_idle("change edges")
-        if len(keys) == 1:
-            p.set_edge_enabled(keys[0][0], keys[0][1], enabled)
-            return
-        # Adapter: Pipeline.set_edge_enabled takes one edge; the graph changes several at once (all or
-        # nothing, connectivity checked once), then the same bookkeeping as the pipeline does for one.
-        p.left_out = p.graph.set_enabled_many(keys, enabled)
-        first = next((s for s in p.stages if s != "pairwise"), None)
-        if first is not None:
-            p.mark_stale(first)
-
-    def _restore_edges(self, states: dict[EdgeKey, dict[str, Any]]) -> None:
-        """Put edges back exactly as they were (an automatically disabled edge becomes automatic again)."""
-        p = self._require_idle("change edges")
-        restore = getattr(p, "restore_edge", None)
-        if restore is None:  # an engine without restore_edge: the user's decision is all it keeps
-            enabled = {k: bool(st["enabled"]) for k, st in states.items()}
-            for value in (True, False):  # enable first: restoring never passes through a split graph
-                keys = [k for k, v in enabled.items() if v == value]
-                if keys:
-                    self._set_enabled_many(keys, value)
-            return
-        order = sorted(states, key=lambda k: not states[k]["enabled"])  # enable first, then disable
-        for k in order:
-            restore(k[0], k[1], states[k])
 
     def toggle_edge(self, key: EdgeKey) -> bool:
         """Flip an edge; returns its new state."""
@@ -883,54 +1231,29 @@ class Session:
         p = self._require_idle("change the reference scan")
         if name is not None and name not in p.info:
             raise ConfigError(f"reference_scan {name!r} is not a scan of this folder")
-        old = p.config.reference_scan
-        if old == name:
-            return
-
-        def apply(value: str | None) -> None:
-            self._set_global_fields(reference_scan=value)
+        if p.edit_config({"reference_scan": name}, "reference", f"Reference scan {name or '(first scan)'}"):
+            self._emit("config", config=p.config)
             self._emit("reference", reference=self.reference)
-
-        self._push(_Command(f"Reference scan {name or '(first scan)'}", lambda: apply(name), lambda: apply(old)))
+            self._edited()
 
     def set_disconnected_policy(self, policy: str) -> None:
         """``error`` (stop when the graph splits) or ``largest_component`` (continue, leave the rest out)."""
         p = self._require_idle("change the disconnected-graph policy")
-        old = p.config.disconnected
-        if old == policy:
-            return
-        self._push(_Command(
-            "Continue with the largest group" if policy == "largest_component" else "Stop on a disconnected graph",
-            lambda: self._set_global_fields(disconnected=policy),
-            lambda: self._set_global_fields(disconnected=old),
-        ))
-
-    def _set_global_fields(self, **update: Any) -> None:
-        # Adapter: Pipeline.set_config treats reference_scan/disconnected as global changes and would mark
-        # pairwise stale too, although only the global stages read them. Apply them here and mark from the
-        # first global stage on, so pairwise registration is not repeated.
-        p = self._require_idle("change the configuration")
-        cfg = PipelineConfig.from_dict({**p.config.model_dump(), **update})
-        p.config = cfg
-        p.graph.disconnected = cfg.disconnected
-        first = next((s for s in p.stages if s != "pairwise"), None)
-        if first is not None:
-            p.mark_stale(first)
-        self._emit("config", config=cfg)
+        text = ("Continue with the largest group" if policy == "largest_component"
+                else "Stop on a disconnected graph")
+        if p.edit_config({"disconnected": policy}, "policy", text):
+            self._emit("config", config=p.config)
+            self._edited()
 
     # ------------------------------------------------------------------------------------- config
     def set_config(self, config: PipelineConfig, text: str = "Change parameters") -> None:
         """Replace the whole configuration (undoable); the stages whose section changed become stale."""
         p = self._require_idle("change parameters")
-        old = p.config
-        if config == old:
+        if config == p.config:
             return
-
-        def apply(cfg: PipelineConfig) -> None:
-            self._require_idle("change parameters").set_config(cfg)
-            self._emit("config", config=cfg)
-
-        self._push(_Command(text, lambda: apply(config), lambda: apply(old)))
+        if p.edit_config(config.model_dump(mode="json"), "parameters", text):
+            self._emit("config", config=p.config)
+            self._edited()
 
     def update_config(self, sections: dict[str, dict[str, Any]], text: str | None = None) -> PipelineConfig:
         """Change some config sections, e.g. ``{"rotation_averaging": {"kernel": "huber"}}`` (validated;
@@ -964,13 +1287,9 @@ class Session:
             return
         if stage == "pairwise" and skipped:
             raise ConfigError("pairwise registration cannot be skipped: every later stage needs its edges")
-
-        def apply(value: bool) -> None:
-            self._require_idle("skip a stage").set_stage_skipped(stage, value)
-            self._emit("config", config=self.pipeline.config)
-
-        self._push(_Command(f"{'Skip' if skipped else 'Unskip'} {stage}", lambda: apply(skipped),
-                            lambda: apply(not skipped)))
+        p.set_stage_skipped(stage, skipped, record=True, text=f"{'Skip' if skipped else 'Unskip'} {stage}")
+        self._emit("config", config=p.config)
+        self._edited()
 
     # ----------------------------------------------------------------------------------- selection
     def select_edge(self, key: EdgeKey | None) -> None:
@@ -1129,6 +1448,22 @@ class Session:
         from engine.outputs import write_results
 
         return write_results(self._require_idle("write results"), out_dir)
+
+    def write_report(self, out_dir: str | Path, pdf: bool = True, title: str | None = None) -> list[Path]:
+        """The registration report (``engine.report``): ``report.html`` and, with ``pdf``, ``report.pdf`` in
+        ``out_dir`` (seconds: per-scan residuals are computed; the session is busy meanwhile). ``ExportError``
+        when a file cannot be written (none is left half-written)."""
+        from engine.report import write_report
+
+        p = self._require_idle("write the report")
+        if title is None and self.project is not None:
+            title = f"Registration report: {self.project.path.stem} ({len(p.info)} scans)"
+        with self._claim("writing the report"):
+            t0 = time.perf_counter()
+            self._emit("progress", task="report", done=0, total=None, message="")
+            paths = write_report(p, out_dir, pdf=pdf, title=title)
+            log.info("report written: %s (%.1f s)", ", ".join(str(x) for x in paths), time.perf_counter() - t0)
+        return paths
 
     # ------------------------------------------------------------------------------ display helpers
     def display_cloud(self, name: str, max_points: int) -> DisplayCloud:

@@ -1,6 +1,8 @@
-"""``wednesday-gui [FOLDER] [--run] [--screenshot PNG]``: the desktop application.
+"""``wednesday-gui [FOLDER | PROJECT.wedproj] [--run] [--screenshot PNG]``: the desktop application.
 
-With ``--screenshot`` it opens FOLDER, runs the pipeline, selects the worst edge, waits until the 3D view
+A project file opens as a project (the scans in their poses, edge and stage states, the undo history); a
+folder opens as a new, unsaved alignment of its scans. With ``--screenshot`` it opens FOLDER (or PROJECT),
+runs the pipeline, selects the worst edge, waits until the 3D view
 has rendered points, saves a picture of the whole main window and exits (status 0 when all of that
 worked). Settings of such a run go to a temporary file, so the user's own are never touched.
 """
@@ -29,8 +31,9 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
         prog="wednesday-gui", description="Wednesday: align a folder of overlapping scans, inspect and prune the "
         "registration, export the result.",
     )
-    p.add_argument("folder", nargs="?", type=Path, help="scan folder to open")
-    p.add_argument("--run", action="store_true", help="run the pipeline once the folder is loaded")
+    p.add_argument("folder", nargs="?", type=Path, metavar="FOLDER|PROJECT",
+                   help="scan folder, or project file (.wedproj), to open")
+    p.add_argument("--run", action="store_true", help="run the pipeline (what is pending or stale) once loaded")
     p.add_argument("--screenshot", type=Path, metavar="PNG",
                    help="open FOLDER, run, save a screenshot of the main window once the 3D view has rendered, exit")
     p.add_argument("--config", "-c", type=Path, help="pipeline configuration (YAML, see `wednesday dump-config`)")
@@ -71,6 +74,7 @@ class ScreenshotTaker:
         c.interactive = False
         c.run_finished.connect(self._run_finished)
         c.open_failed.connect(self._open_failed)
+        c.project_failed.connect(self._open_failed)
         self._deadline = QtCore.QTimer()
         self._deadline.setSingleShot(True)
         self._deadline.timeout.connect(lambda: self._finish(f"timed out after {timeout:.0f} s", 3))

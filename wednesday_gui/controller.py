@@ -14,10 +14,19 @@ from PySide6 import QtCore, QtWidgets
 from engine.config import PipelineConfig
 from engine.errors import DisconnectedGraphError, StageError, WednesdayError
 from engine.graph import EdgeKey
-from engine.session import ExportOptions, ExportOutcome, RunOutcome, Session, StageOrderError
+from engine.session import (
+    PROJECT_SUFFIX,
+    ExportOptions,
+    ExportOutcome,
+    RunOutcome,
+    ScansMovedError,
+    Session,
+    StageOrderError,
+    looks_like_project,
+)
 from wednesday_gui import fmt
 from wednesday_gui.errors import Report, describe
-from wednesday_gui.settings import add_recent_folder
+from wednesday_gui.settings import add_recent_folder, add_recent_project
 from wednesday_gui.worker import JobRunner, SessionBridge
 
 log = logging.getLogger(__name__)
@@ -35,6 +44,14 @@ class Controller(QtCore.QObject):
     run_finished = QtCore.Signal(object)  # RunOutcome
     export_finished = QtCore.Signal(object)  # ExportOutcome
     busy_changed = QtCore.Signal(bool)
+    #: a project was created, opened (also after relocating its scans) or saved under another name (Path)
+    project_opened = QtCore.Signal(object)
+    #: a project could not be opened (the exception; a ScansMovedError comes with the relocate offer)
+    project_failed = QtCore.Signal(object)
+    #: the report was written (list of paths) or not (the exception)
+    report_finished = QtCore.Signal(object)
+
+    PROJECT_FILTER = f"Wednesday projects (*{PROJECT_SUFFIX});;All files (*)"
 
     def __init__(self, session: Session, settings: QtCore.QSettings, parent: QtWidgets.QWidget | None = None):
         super().__init__(parent)
@@ -113,8 +130,17 @@ class Controller(QtCore.QObject):
         return False
 
     # ---------------------------------------------------------------------------------------- folders
-    def open_folder(self, folder: str | Path, then_run: bool = False) -> bool:
-        """Read a folder in the worker thread; ``then_run``: run the pipeline once it is loaded."""
+    def open_path(self, path: str | Path, then_run: bool = False) -> bool:
+        """A project file opens as a project, anything else as a scan folder (a scan file: its folder)."""
+        path = Path(path)
+        if path.is_file() and looks_like_project(path):
+            return self.open_project(path, then_run=then_run)
+        return self.open_folder(path, then_run=then_run)
+
+    def open_folder(self, folder: str | Path, then_run: bool = False,
+                    then: Callable[[], Any] | None = None) -> bool:
+        """Read a folder in the worker thread; ``then_run``: run the pipeline once it is loaded; ``then``:
+        call this once it is loaded."""
         if self._busy_refusal():
             return False
         folder = Path(folder)
@@ -134,7 +160,9 @@ class Controller(QtCore.QObject):
             bad = self.session.unreadable
             if bad:
                 self._report_unreadable(bad)
-            if then_run:
+            if then is not None:
+                then()
+            elif then_run:
                 self.run("run_all")
 
         return self.runner.start(
@@ -160,10 +188,176 @@ class Controller(QtCore.QObject):
 
     def ask_open_folder(self) -> None:
         start = str(self.settings.value("lastDir", str(Path.home())))
-        folder = QtWidgets.QFileDialog.getExistingDirectory(self.window, "Open scan folder", start)
+        folder = self.choose_directory("Open scan folder", start)
         if folder:
             self.settings.setValue("lastDir", str(Path(folder).parent))
             self.open_folder(folder)
+
+    # ------------------------------------------------------------------------------- file choosers
+    # Every file dialog goes through these three (tests replace them to drive the workflows).
+    def choose_directory(self, title: str, start: str) -> str:
+        return QtWidgets.QFileDialog.getExistingDirectory(self.window, title, start)
+
+    def choose_open_file(self, title: str, start: str, filters: str) -> str:
+        return QtWidgets.QFileDialog.getOpenFileName(self.window, title, start, filters)[0]
+
+    def choose_save_file(self, title: str, start: str, filters: str) -> str:
+        """A file name to write (the dialog itself asks before replacing an existing file)."""
+        return QtWidgets.QFileDialog.getSaveFileName(self.window, title, start, filters)[0]
+
+    def _project_dir(self) -> str:
+        f = self.session.project_file
+        return str(f.parent if f is not None else self.settings.value("projectDir", str(Path.home())))
+
+    # -------------------------------------------------------------------------------------- projects
+    def _project_done(self, verb: str) -> Callable[[Any, BaseException | None], None]:
+        def done(result: Any, error: BaseException | None) -> None:
+            if error is not None:
+                self.show_error(error, f"{verb} the project")
+                return
+            path = Path(result)
+            add_recent_project(self.settings, path)
+            self.settings.setValue("projectDir", str(path.parent))
+            self.message.emit(f"Project {path.name}: every change is saved to it at once.", 10000)
+            self.project_opened.emit(path)
+
+        return done
+
+    def ask_new_project(self) -> None:
+        """New Project…: for the open folder, or first choose the scan folder."""
+        if self._busy_refusal():
+            return
+        folder: str | None = None
+        if not self.session.has_project:
+            start = str(self.settings.value("lastDir", str(Path.home())))
+            folder = self.choose_directory("New project: choose the scan folder", start)
+            if not folder:
+                return
+            self.settings.setValue("lastDir", str(Path(folder).parent))
+        base = Path(folder) if folder else self.session.folder
+        start = str(Path(self._project_dir()) / f"{base.name if base else 'project'}{PROJECT_SUFFIX}")
+        path = self.choose_save_file("New project", start, self.PROJECT_FILTER)
+        if not path:
+            return
+        if folder:
+            self.open_folder(folder, then=lambda: self.new_project(path))
+        else:
+            self.new_project(path)
+
+    @staticmethod
+    def _with_suffix(path: str | Path) -> Path:
+        path = Path(path)
+        return path if path.suffix else path.with_suffix(PROJECT_SUFFIX)
+
+    def new_project(self, path: str | Path) -> bool:
+        """Record the open folder's work (and from now on every change) in a new project file (replaced if it
+        exists: the file dialog has asked)."""
+        if self._busy_refusal():
+            return False
+        path = self._with_suffix(path)
+        self.message.emit(f"Creating project {path.name} …", 0)
+        return self.runner.start("creating the project", lambda: self.session.new_project(path, overwrite=True),
+                                 self._project_done("creating"))
+
+    def ask_open_project(self) -> None:
+        path = self.choose_open_file("Open project", self._project_dir(), self.PROJECT_FILTER)
+        if path:
+            self.open_project(path)
+
+    def open_project(self, path: str | Path, then_run: bool = False) -> bool:
+        """Open a project in the worker thread (its scans are read and prepared again, with progress). Moved
+        or changed scans: the message offers to relocate them."""
+        if self._busy_refusal():
+            return False
+        path = Path(path)
+        self.message.emit(f"Opening project {path.name} …", 0)
+        return self.runner.start(f"opening {path.name}", lambda: self.session.open_project(path),
+                                 self._opened_project(then_run))
+
+    def _opened_project(self, then_run: bool) -> Callable[[Any, BaseException | None], None]:
+        finish = self._project_done("opening")
+
+        def done(result: Any, error: BaseException | None) -> None:
+            if error is not None:
+                self.project_failed.emit(error)
+                fixes: list[Fix] = [("Open another project…", self.ask_open_project)]
+                if isinstance(error, ScansMovedError):
+                    fixes.insert(0, ("Relocate scans…", self.ask_relocate))
+                self.show_error(error, "opening the project", fixes)
+                return
+            finish(result, None)
+            if then_run:
+                self.run("run_all")
+
+        return done
+
+    def ask_relocate(self) -> None:
+        """Relocate Scans…: choose the folder that now holds the project's scans, then (re)open it."""
+        pending = self.session.pending_relocation
+        folder = pending.folder if pending is not None else self.session.folder
+        start = str(folder.parent if folder is not None else Path.home())
+        d = self.choose_directory("Relocate scans: the folder that now holds them", start)
+        if d:
+            self.relocate(d)
+
+    def relocate(self, folder: str | Path) -> bool:
+        if self._busy_refusal():
+            return False
+        folder = Path(folder)
+        self.message.emit(f"Looking for the scans in {folder} …", 0)
+        return self.runner.start("relocating the scans", lambda: self.session.relocate_project(folder),
+                                 self._opened_project(False))
+
+    def ask_save_project_as(self) -> None:
+        cur = self.session.project_file
+        start = str(cur) if cur is not None else str(Path(self._project_dir()) / f"project{PROJECT_SUFFIX}")
+        path = self.choose_save_file("Save project as", start, self.PROJECT_FILTER)
+        if path:
+            self.save_project_as(path)
+
+    def save_project_as(self, path: str | Path) -> bool:
+        if self._busy_refusal():
+            return False
+        path = self._with_suffix(path)
+        return self.runner.start("saving the project",
+                                 lambda: self.session.save_project_as(path, overwrite=True),
+                                 self._project_done("saving"))
+
+    def close_project(self) -> bool:
+        if self._busy_refusal():
+            return False
+        name = self.session.project_file.name if self.session.project_file else None
+        if not self._guard(self.session.close_project):
+            return False
+        self.message.emit(f"Closed {name} (everything was saved)." if name else "Closed.", 6000)
+        return True
+
+    def ask_write_report(self) -> None:
+        start = str(self.settings.value("reportDir", self._project_dir()))
+        d = self.choose_directory("Write the registration report into", start)
+        if d:
+            self.settings.setValue("reportDir", d)
+            self.write_report(d)
+
+    def write_report(self, out_dir: str | Path, pdf: bool = True) -> bool:
+        """The registration report (HTML, and PDF) in the worker thread."""
+        if self._busy_refusal():
+            return False
+        if not self.session.has_project:
+            self.show_error(WednesdayError("open a scan folder or a project before writing a report"))
+            return False
+        out_dir = Path(out_dir)
+        self.message.emit(f"Writing the report into {out_dir} …", 0)
+
+        def done(paths: Any, error: BaseException | None) -> None:
+            if error is not None:
+                self.show_error(error, "writing the report")
+                self.report_finished.emit(error)
+                return
+            self.message.emit(f"Wrote {', '.join(p.name for p in paths)} to {out_dir}", 10000)
+            self.report_finished.emit(list(paths))
+
+        return self.runner.start("writing the report", lambda: self.session.write_report(out_dir, pdf=pdf), done)
 
     # ------------------------------------------------------------------------------------------- runs
     def run(self, kind: str = "run_all", stage: str | None = None) -> bool:

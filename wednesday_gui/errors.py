@@ -14,6 +14,7 @@ from engine.errors import (
     EdgeError,
     ExportError,
     InvalidScanError,
+    ProjectError,
     ScanReadError,
     StageError,
     WednesdayError,
@@ -21,7 +22,9 @@ from engine.errors import (
 from engine.session import (
     ExportUnavailableError,
     NoProjectError,
+    NoProjectFileError,
     NotEnoughScansError,
+    ScansMovedError,
     SessionBusyError,
     StageOrderError,
 )
@@ -58,6 +61,22 @@ def describe(exc: BaseException, context: str = "") -> Report:
             f"{_groups(exc.components)}",
             hint,
         )
+    if isinstance(exc, ScansMovedError):
+        lines = [f"  {p.name}: {p.problem} ({p.path})" for p in exc.problems[:12]]
+        if len(exc.problems) > 12:
+            lines.append(f"  … {len(exc.problems) - 12} more")
+        where_was = f" in {exc.folder}" if exc.folder else ""
+        return Report(
+            "Scan files moved or changed",
+            f"{exc.path.name}: {len(exc.problems)} scan file(s) are not where the project expects them{where_was}"
+            " or their content changed:\n" + "\n".join(lines),
+            hint, "\n".join(f"{p.name}: {p.problem}: {p.path}" for p in exc.problems),
+        )
+    if isinstance(exc, ProjectError):
+        return Report(f"Project {exc.path.name}", f"{exc.path}\n\n{exc.reason}",
+                      hint or "Check the file (is it a Wednesday project?), or open another one.")
+    if isinstance(exc, NoProjectFileError):
+        return Report("No project open", str(exc), hint, warning=True)
     if isinstance(exc, NotEnoughScansError):
         details = "\n".join(f"{Path(e.path).name}: {e.reason}" for e in (exc.result.errors if exc.result else []))
         return Report("Not enough scans", str(exc), hint, details)

@@ -6,12 +6,13 @@ it only shows and edits; the session does the work."""
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 from typing import Any
 
 from PySide6 import QtCore, QtGui, QtWidgets
 
-from engine.session import Session
+from engine.session import PROJECT_SUFFIX, Session, looks_like_project
 from engine.stages.base import StageStatus
 from wednesday_gui import fmt
 from wednesday_gui.controller import Controller
@@ -21,7 +22,14 @@ from wednesday_gui.export_dialog import ExportDialog
 from wednesday_gui.graph_view import PoseGraphView
 from wednesday_gui.log_view import LogView
 from wednesday_gui.scan_list import ScanList
-from wednesday_gui.settings import clear_recent_folders, make_settings, recent_folders, sample_folder
+from wednesday_gui.settings import (
+    clear_recent_folders,
+    clear_recent_projects,
+    make_settings,
+    recent_folders,
+    recent_projects,
+    sample_folder,
+)
 from wednesday_gui.stage_panel import StagePanel
 from wednesday_gui.view3d import COLOR_MODES, SceneView
 
@@ -32,6 +40,9 @@ POINT_BUDGETS = {"0.5 million": 500_000, "1.5 million": 1_500_000, "3 million": 
 SHORTCUTS_HELP = """
 <table cellpadding='3'>
 <tr><td><b>Ctrl+O</b></td><td>open a scan folder (or drop one on the window)</td></tr>
+<tr><td><b>Ctrl+N</b>, <b>Ctrl+Shift+O</b></td><td>new project, open a project (every change is saved to it at
+once)</td></tr>
+<tr><td><b>Ctrl+Shift+S</b>, <b>Ctrl+W</b></td><td>save the project as, close the project</td></tr>
 <tr><td><b>F5</b></td><td>run all / re-optimise (only what is pending or stale)</td></tr>
 <tr><td><b>Shift+F5</b></td><td>run from the selected stage</td></tr>
 <tr><td><b>Ctrl+F5</b></td><td>run only the selected stage</td></tr>
@@ -103,8 +114,10 @@ class MainWindow(QtWidgets.QMainWindow):
         self.controller.message.connect(self._message)
         self.controller.busy_changed.connect(lambda _b: self._update_actions())
         self.controller.opened.connect(self._opened)
+        self.controller.project_opened.connect(lambda _p: self._update_title())
         self._update_actions()
         self._update_numbers()
+        self._update_saved()
         self.resize(1500, 950)
         if restore:
             self._restore()
@@ -145,6 +158,18 @@ class MainWindow(QtWidgets.QMainWindow):
         c = self.controller
         K = QtGui.QKeySequence.StandardKey  # noqa: N806
         self._action("open", "&Open folder…", c.ask_open_folder, K.Open, "Open a folder of scans")
+        self._action("new_project", "&New Project…", c.ask_new_project, K.New,
+                     "Record the open folder's work in a project file; from then on every change is saved at once")
+        self._action("open_project", "Open &Project…", c.ask_open_project, "Ctrl+Shift+O",
+                     "Open a project: scans in their poses, edge and stage states, undo history")
+        self._action("save_project_as", "Save Project &As…", c.ask_save_project_as, K.SaveAs,
+                     "Copy the project to another file and go on working there")
+        self._action("close_project", "&Close Project", c.close_project, K.Close,
+                     "Close the project (nothing to save: every change was saved when it was made)")
+        self._action("relocate", "Re&locate Scans…", c.ask_relocate, None,
+                     "The project's scans moved: choose the folder that now holds them (found by their content)")
+        self._action("report", "Write Re&port…", c.ask_write_report, "Ctrl+R",
+                     "Write the registration report (HTML and PDF): pose graph, edge table, residuals, timings")
         self._action("sample", "Open the &sample", self.open_sample, None,
                      "Open the bundled sample scans (five Kinect captures)")
         self._action("export", "&Export…", self.show_export, "Ctrl+E",
@@ -188,6 +213,16 @@ class MainWindow(QtWidgets.QMainWindow):
         mb = self.menuBar()
         a = self.actions
         f = mb.addMenu("&File")
+        self.file_menu = f
+        f.addAction(a["new_project"])
+        f.addAction(a["open_project"])
+        self.recent_projects_menu = f.addMenu("Recent pro&jects")
+        self.recent_projects_menu.setObjectName("recentProjectsMenu")
+        self.recent_projects_menu.aboutToShow.connect(self._fill_recent_projects)
+        f.addAction(a["save_project_as"])
+        f.addAction(a["close_project"])
+        f.addAction(a["relocate"])
+        f.addSeparator()
         f.addAction(a["open"])
         self.recent_menu = f.addMenu("Open &recent")
         self.recent_menu.setObjectName("recentMenu")
@@ -196,6 +231,7 @@ class MainWindow(QtWidgets.QMainWindow):
         f.addSeparator()
         f.addAction(a["export"])
         f.addAction(a["save_results"])
+        f.addAction(a["report"])
         f.addSeparator()
         f.addAction(a["quit"])
         e = mb.addMenu("&Edit")
@@ -277,7 +313,11 @@ class MainWindow(QtWidgets.QMainWindow):
         self.cancel_btn.setToolTip("Stop the running work (Esc); finished work is kept")
         self.cancel_btn.clicked.connect(self.controller.cancel)
         self.cancel_btn.setVisible(False)
+        self.saved = QtWidgets.QLabel("")
+        self.saved.setObjectName("savedIndicator")
+        self.saved.setTextFormat(QtCore.Qt.TextFormat.RichText)
         sb.addPermanentWidget(self.numbers)
+        sb.addPermanentWidget(self.saved)
         sb.addPermanentWidget(self.task)
         sb.addPermanentWidget(self.progress)
         sb.addPermanentWidget(self.cancel_btn)
@@ -312,10 +352,43 @@ class MainWindow(QtWidgets.QMainWindow):
             if not self.session.busy:
                 self._update_numbers()
             self._update_actions()
+        elif event in ("project", "saved"):
+            self._update_saved()
+            if event == "project":
+                self._update_title()
+                self._update_actions()
+        if event in ("opened", "closed"):
+            self._update_title()
+            self._update_saved()
 
     def _opened(self, folder: Path) -> None:
-        self.setWindowTitle(f"Wednesday — {folder.name}")
+        self._update_title()
         self._update_actions()
+
+    def _update_title(self) -> None:
+        s = self.session
+        if s.project_file is not None:
+            where = f" ({s.folder.name})" if s.folder is not None else ""
+            self.setWindowTitle(f"Wednesday — {s.project_file.name}{where} — {s.project_file.parent}")
+        elif s.folder is not None:
+            self.setWindowTitle(f"Wednesday — {s.folder.name}")
+        else:
+            self.setWindowTitle("Wednesday")
+
+    def _update_saved(self) -> None:
+        """The project indicator: every change is saved at once, so it says "saved" and when."""
+        s = self.session
+        if s.project_file is not None:
+            at = time.strftime("%H:%M:%S", time.localtime(s.saved_at or time.time()))
+            self.saved.setText(f"<span style='color:#1e8c3a'>✔ saved</span> {at}")
+            self.saved.setToolTip(f"Every change is saved at once to {s.project_file} (last write {at})")
+        elif s.has_project:
+            self.saved.setText("<span style='color:#d9822b'>not saved</span>")
+            self.saved.setToolTip("This folder's work is only in memory: File > New Project… keeps it (and every "
+                                  "later change) in a project file")
+        else:
+            self.saved.setText("")
+            self.saved.setToolTip("")
 
     def _message(self, text: str, timeout: int) -> None:
         self.statusBar().showMessage(text, timeout)
@@ -355,10 +428,13 @@ class MainWindow(QtWidgets.QMainWindow):
         a["redo"].setText(f"&Redo {s.redo_text}" if s.redo_text else "&Redo")
         a["undo"].setToolTip(f"Undo: {s.undo_text} (Ctrl+Z)" if s.undo_text else "Nothing to undo")
         a["redo"].setToolTip(f"Redo: {s.redo_text} (Ctrl+Shift+Z)" if s.redo_text else "Nothing to redo")
-        for k in ("run_all", "run_from", "run_one", "export", "save_results", "reference"):
+        for k in ("run_all", "run_from", "run_one", "export", "save_results", "reference", "report"):
             a[k].setEnabled(has and not busy)
-        for k in ("open", "sample"):
+        for k in ("open", "sample", "open_project", "new_project"):
             a[k].setEnabled(not busy)
+        a["save_project_as"].setEnabled(has and not busy)
+        a["close_project"].setEnabled(s.project_file is not None and not busy)
+        a["relocate"].setEnabled((s.project_file is not None or s.pending_relocation is not None) and not busy)
         a["sample"].setEnabled(not busy and sample_folder() is not None)
         a["cancel"].setEnabled(busy)
         sel = s.selected_edge is not None
@@ -375,7 +451,11 @@ class MainWindow(QtWidgets.QMainWindow):
 
     # ------------------------------------------------------------------------------------------ user
     def open_folder(self, folder: str | Path, run: bool = False) -> bool:
-        return self.controller.open_folder(folder, then_run=run)
+        """A scan folder, or a project file (``wednesday-gui PROJECT.wedproj``)."""
+        return self.controller.open_path(folder, then_run=run)
+
+    def open_project(self, path: str | Path, run: bool = False) -> bool:
+        return self.controller.open_project(path, then_run=run)
 
     def open_sample(self) -> None:
         folder = sample_folder()
@@ -395,6 +475,18 @@ class MainWindow(QtWidgets.QMainWindow):
             m.addAction("(none)").setEnabled(False)
         m.addSeparator()
         m.addAction("Clear list", lambda: clear_recent_folders(self.settings))
+
+    def _fill_recent_projects(self) -> None:
+        m = self.recent_projects_menu
+        m.clear()
+        items = recent_projects(self.settings)
+        for p in items:
+            act = m.addAction(str(p), lambda p=p: self.controller.open_project(p))
+            act.setEnabled(p.is_file() and not self.controller.busy)
+        if not items:
+            m.addAction("(none)").setEnabled(False)
+        m.addSeparator()
+        m.addAction("Clear list", lambda: clear_recent_projects(self.settings))
 
     def _run_selected(self, kind: str) -> None:
         stage = self.stage_panel.current_stage
@@ -486,6 +578,7 @@ class MainWindow(QtWidgets.QMainWindow):
     # ------------------------------------------------------------------------------ drag and drop
     @staticmethod
     def _dropped_folder(mime: QtCore.QMimeData) -> Path | None:
+        """The folder (or project file) dropped on the window; a scan file stands for its folder."""
         if not mime.hasUrls():
             return None
         for url in mime.urls():
@@ -494,7 +587,7 @@ class MainWindow(QtWidgets.QMainWindow):
                 if p.is_dir():
                     return p
                 if p.is_file():
-                    return p.parent
+                    return p if p.suffix.lower() == PROJECT_SUFFIX or looks_like_project(p) else p.parent
         return None
 
     def dragEnterEvent(self, ev: QtGui.QDragEnterEvent) -> None:  # noqa: N802
@@ -507,7 +600,7 @@ class MainWindow(QtWidgets.QMainWindow):
         folder = self._dropped_folder(ev.mimeData())
         if folder is not None:
             ev.acceptProposedAction()
-            self.open_folder(folder)
+            self.open_folder(folder)  # a project file opens as a project
 
     # --------------------------------------------------------------------------------- persistence
     def _restore(self) -> None:
@@ -538,4 +631,6 @@ class MainWindow(QtWidgets.QMainWindow):
         self.inspector.close_view()
         self.log_view.detach()
         self.controller.bridge.detach()
+        if self.session.project_file is not None and not self.session.busy:
+            self.session.close_project()  # everything is in the file already; this checkpoints and closes it
         super().closeEvent(ev)

@@ -1,4 +1,4 @@
-"""Persistent settings (window geometry, recent folders, view options) in QSettings.
+"""Persistent settings (window geometry, recent folders and projects, view options) in QSettings.
 
 ``WEDNESDAY_GUI_SETTINGS=/path/file.ini`` puts them in that file instead of the user's own settings (the
 tests and ``--screenshot`` runs use it, so they never touch the user's settings).
@@ -39,6 +39,24 @@ def add_recent_folder(settings: QtCore.QSettings, folder: Path) -> list[Path]:
 
 def clear_recent_folders(settings: QtCore.QSettings) -> None:
     settings.setValue("recent", [])
+
+
+def recent_projects(settings: QtCore.QSettings) -> list[Path]:
+    raw = settings.value("recentProjects", [])
+    if isinstance(raw, str):
+        raw = [raw]
+    return [Path(p) for p in (raw or []) if p]
+
+
+def add_recent_project(settings: QtCore.QSettings, path: Path) -> list[Path]:
+    path = Path(path).resolve()
+    items = ([path] + [p for p in recent_projects(settings) if p != path])[:MAX_RECENT]
+    settings.setValue("recentProjects", [str(p) for p in items])
+    return items
+
+
+def clear_recent_projects(settings: QtCore.QSettings) -> None:
+    settings.setValue("recentProjects", [])
 
 
 def sample_folder() -> Path | None:
