@@ -206,10 +206,15 @@ def run_dataset(ds: Dataset, weights: str | None, extra: dict | None) -> list[di
             t_d = r.seconds
             note = (f"{'accepted' if s['accepted'] else 'REJECTED'}: L {s['edge_loss_before']:.5g} -> "
                     f"{s['edge_loss_after']:.5g} (step {s['start_step']}, sigma {s['start_sigma']:.3g})")
+            if not s["accepted"]:
+                rep = evaluate(r.refined, gt, [5.0], ["2%"], size, units)
+                note += f"; the rejected poses: RE {rep.rotation_mean_deg:.4f} TE {rep.translation_mean:.5f}"
         record(method, q, q.poses(), secs, t_d, note)
         if method == "R+TR+TA":
             base_pipe, base_secs = q, secs
     if base_pipe is not None:
+        record("ground truth (reference: its edge loss)", base_pipe, {n: gt[n] for n in base_pipe.graph.included_names()},
+               0.0)
         for method, fn in (("R+TR+TA + direct edge-loss L-BFGS", direct_edge_loss),
                            ("R+TR+TA + multi-view p2plane ICP", multiview_icp)):
             t0 = time.perf_counter()

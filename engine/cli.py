@@ -474,6 +474,11 @@ def train_cmd(
     import importlib
 
     modules = {"odin": "engine.odin.train", "diffusion": "engine.diffusion.train"}
+    if model in ("--help", "-h"):
+        typer.echo("Usage: wednesday train {odin|diffusion} [OPTIONS]\n\n"
+                   "Train a model. `wednesday train odin --help` and `wednesday train diffusion --help` list the "
+                   "options of each.")
+        raise typer.Exit(0)
     if model not in modules:
         typer.secho(f"error: unknown model {model!r}; choose one of {', '.join(modules)}", fg=typer.colors.RED, err=True)
         raise typer.Exit(2)

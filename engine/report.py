@@ -504,6 +504,10 @@ def stage_rows(data: dict[str, Any]) -> list[list[str]]:
     rows = []
     for s in data["stages"]:
         summary = fmt(s["summary"]) if s["summary"] else ""
+        if s["stage"] == "diffusion_refinement" and s["summary"] and "accepted" in s["summary"]:
+            verdict = ("refinement ACCEPTED (lower edge loss)" if s["summary"]["accepted"]
+                       else "refinement NOT accepted: the previous poses were kept")
+            summary = f"{verdict}; {summary}"
         if s["error"]:
             summary = (summary + "; " if summary else "") + f"error: {s['error']}"
         rows.append([s["stage"], s["status"], fmt(s["seconds"], 3), summary])

@@ -55,6 +55,9 @@ def short_summary(stage: str, s: dict[str, Any], units: str) -> str:
         if stage == "translation_averaging":
             return (f"median residual {fmt.length(s['median_residual'], units)}, "
                     f"{s.get('truncated_edges', 0)} edges truncated")
+        if stage == "diffusion_refinement":
+            verdict = "accepted" if s["accepted"] else "NOT accepted (previous poses kept)"
+            return f"{verdict}: edge loss {s['edge_loss_before']:.4g} → {s['edge_loss_after']:.4g}"
     except (KeyError, TypeError, ValueError):
         pass
     items = [f"{k} {fmt.summary_value(v)}" for k, v in s.items() if isinstance(v, int | float)][:2]

@@ -2,10 +2,18 @@
 
 The previous stage's poses (relative to the reference scan, which fixes the gauge) are encoded
 (:mod:`engine.diffusion.encoding`), noised to an intermediate step ``start_step`` of the schedule with
-seeded noise, and denoised back to step 0 by the learned denoiser (:mod:`engine.diffusion.denoiser`,
-conditioned on per-scan features of the working scans, :mod:`engine.diffusion.features`), each reverse step
-from ``guidance_from_step`` on steered by the paper's edge loss ``L = sum_ij min(eps_ij, gamma)`` over the
-enabled edges (:mod:`engine.diffusion.guidance`). The stage refines; it does not re-solve.
+seeded noise (by default the step whose noise moves points by about half a voxel, well inside the truncation
+``gamma``), and denoised back to step 0 by the learned denoiser (:mod:`engine.diffusion.denoiser`,
+conditioned on per-scan features of the working scans, :mod:`engine.diffusion.features`) along the
+deterministic DDIM path (``eta`` = 0; 1 = ancestral DDPM sampling), each reverse step from
+``guidance_from_step`` on steered by the paper's edge loss ``L = sum_ij min(eps_ij, gamma)`` over the enabled
+edges (:mod:`engine.diffusion.guidance`). The stage refines; it does not re-solve.
+
+What to expect (bench/bench_diffusion.py, assets/diffusion/README.md): at the accuracy the earlier stages
+reach, ``L`` no longer ranks poses by their true accuracy -- on synthetic scenes with exact ground truth, and
+on both real datasets, the true poses score a *higher* ``L`` than the translation-averaging result -- so a
+refinement that lowers ``L`` from there is accepted by the rule below yet usually moves away from the truth.
+The stage is therefore not in the default stage list.
 
 Honesty: the stage reports ``L`` before and after (``summary["edge_loss_before"]`` / ``["edge_loss_after"]``).
 If the refined poses do not lower ``L``, the previous poses are kept and ``summary["accepted"]`` is False
@@ -80,6 +88,8 @@ class DiffusionResult(StageResult):
     """The refined poses (or the previous ones, when the refinement was not accepted) and the evidence."""
 
     poses: dict[str, np.ndarray] = field(default_factory=dict)
+    #: the refined poses, also when they were not accepted (for inspection)
+    refined: dict[str, np.ndarray] = field(default_factory=dict)
     accepted: bool = False
     reason: str = ""
     edge_loss_before: float = 0.0
@@ -156,7 +166,7 @@ def run(
         x0, trace = refine(
             model.schedule, denoise, x_start, ref, start, gen,
             guide=guide if config.guidance_scale > 0 else None,
-            guidance_from=config.guidance_from_step, loss=guide.value, check=check,
+            guidance_from=config.guidance_from_step, loss=guide.value, check=check, eta=config.eta,
         )
         progress.finish()
         rel = decode_np(x0.numpy(), scale)
@@ -175,7 +185,8 @@ def run(
         accepted, reason = False, f"edge loss not lowered ({L0:.6g} -> {L1:.6g}); the previous poses are kept"
     poses = {n: (P1[i] if accepted else P0[i]).copy() for i, n in enumerate(names)}
     res = DiffusionResult(
-        stage=NAME, seconds=tm["seconds"], poses=poses, accepted=accepted, reason=reason,
+        stage=NAME, seconds=tm["seconds"], poses=poses, refined={n: P1[i].copy() for i, n in enumerate(names)},
+        accepted=accepted, reason=reason,
         edge_loss_before=L0, edge_loss_after=L1,
         rmse_before={k: float(v) for k, v in zip(keys, r0, strict=True)},
         rmse_after={k: float(v) for k, v in zip(keys, r1, strict=True)},
@@ -198,6 +209,7 @@ def run(
         "start_step": start,
         "start_sigma": float(model.schedule.sigma[start]),
         "guidance_scale": config.guidance_scale,
+        "eta": config.eta,
         "max_rotation_change_deg": moved_r,
         "max_translation_change": moved_t,
         "features": model.features,

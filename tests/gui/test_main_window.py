@@ -355,3 +355,12 @@ def test_failed_stage_is_explained_with_fixes(ran_window, qtbot, monkeypatch: py
     with qtbot.waitSignal(w.controller.run_finished, timeout=300_000):
         w.actions["run_all"].trigger()
     assert set(stage_texts(w).values()) == {"done"}
+
+
+def test_stage_summary_says_whether_the_refinement_was_accepted() -> None:
+    from wednesday_gui.stage_panel import short_summary
+
+    no = short_summary("diffusion_refinement", {"accepted": False, "edge_loss_before": 2.27, "edge_loss_after": 2.5}, "m")
+    yes = short_summary("diffusion_refinement", {"accepted": True, "edge_loss_before": 2.27, "edge_loss_after": 2.1}, "m")
+    assert no == "NOT accepted (previous poses kept): edge loss 2.27 → 2.5"
+    assert yes == "accepted: edge loss 2.27 → 2.1"
