@@ -64,6 +64,8 @@ def variants(base: PipelineConfig) -> dict[str, PipelineConfig]:
         "spanning tree": cfg(stages=["pairwise", "spanning_tree"]),
         "R+TA": cfg(skip=["translation_reestimation"]),
         "R+TR+TA (Wednesday)": cfg(),
+        "R+TR+TA, TR without bias correction": cfg(
+            translation_reestimation={**d["translation_reestimation"], "bias_correction": False}),
         "Shonan+TR+TA": cfg(rotation_averaging={**ra, "method": "shonan"}),
     }
 

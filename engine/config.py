@@ -157,6 +157,10 @@ class TranslationReestimationConfig(_Section):
     epsilon_factor: float = Field(2.0, gt=0, description="inlier radius epsilon / voxel")
     max_zoom_levels: int = Field(20, ge=1, description="cells stop splitting at epsilon / 2**levels")
     max_work_pairs: int = Field(2_000_000, ge=1000, description="work limit per zoom level (cell, sphere) pairs")
+    bias_correction: bool = Field(
+        True, description="subtract the inliers' mean residual under the edge's own transform (the sampling "
+        "bias of nearest-neighbour correspondences) from the least-squares fit",
+    )
 
 
 class TranslationAveragingConfig(_Section):

@@ -678,6 +678,7 @@ class Pipeline:
             edges=[(e.source, e.target, e.source_points, e.target_points) for e in edges],
             rotations=self._rotations(),
             eps=self.config.translation_reestimation.epsilon_factor * self.resolution.voxel,
+            target_from_source={e.key: e.target_from_source for e in edges},
         )
         result = tr.run(inputs, self.config.translation_reestimation, progress)
         for e in edges:

@@ -119,7 +119,8 @@ def _chain_stages(graph: PoseGraph, voxel: float, reference: str | None = None) 
     weights = [max(rot.weights[e.key], 1e-3) for e in edges]
     disp = tr.run(
         tr.TranslationInputs(edges=[(e.source, e.target, e.source_points, e.target_points) for e in edges],
-                             rotations=R, eps=cfg.translation_reestimation.epsilon_factor * voxel),
+                             rotations=R, eps=cfg.translation_reestimation.epsilon_factor * voxel,
+                             target_from_source={e.key: e.target_from_source for e in edges}),
         cfg.translation_reestimation,
     )
     obs = [(e.source, e.target, disp.displacements.get(e.key, R[e.target] @ e.target_from_source[:3, 3]))

@@ -391,3 +391,40 @@ def test_run_deterministic():
     assert a.inliers == b.inliers
     for k in a.displacements:
         np.testing.assert_array_equal(a.displacements[k], b.displacements[k])
+
+
+def test_sampling_bias_of_the_correspondences_is_removed():
+    """Correspondences whose residuals under the edge's own transform have a mean ``b`` (nearest-neighbour
+    pairs on an unevenly sampled surface): without the correction the estimate is off by ``R_t b``; with it,
+    the edge's own translation comes back when the rotations agree with the edge, and with other rotations the
+    inliers' centroid stays matched."""
+    rng = np.random.default_rng(5)
+    R_s, R_t = random_rotation(rng), random_rotation(rng)
+    t_s, t_t = np.array([1.0, -2.0, 0.5]), np.array([0.3, 0.4, -1.0])
+    world_from = {"s": make_transform(R_s, t_s), "t": make_transform(R_t, t_t)}
+    T = np.linalg.inv(world_from["t"]) @ world_from["s"]  # target_from_source
+    xs = rng.uniform(-1, 1, (800, 3))
+    b = np.array([0.004, -0.003, 0.002])  # the sampling bias, in the target frame
+    xt = transform_points(T, xs) + b + rng.normal(0, 0.001, (800, 3))
+    xt[:80] += rng.uniform(-0.5, 0.5, (80, 3))  # outlier pairs
+    edges = [("s", "t", xs, xt)]
+    truth = t_s - t_t
+    plain = tr.run(tr.TranslationInputs(edges, {"s": R_s, "t": R_t}, eps=0.01), TranslationReestimationConfig())
+    np.testing.assert_allclose(plain.displacements[("s", "t")], truth + R_t @ b, atol=3e-4)
+    assert plain.summary["bias_corrected"] is False
+    inp = tr.TranslationInputs(edges, {"s": R_s, "t": R_t}, eps=0.01, target_from_source={("s", "t"): T})
+    fixed = tr.run(inp, TranslationReestimationConfig())
+    np.testing.assert_allclose(fixed.displacements[("s", "t")], truth, atol=1e-12)
+    assert fixed.summary["bias_corrected"] is True
+    off = tr.run(inp, TranslationReestimationConfig(bias_correction=False))
+    np.testing.assert_array_equal(off.displacements[("s", "t")], plain.displacements[("s", "t")])
+    # other global rotations: the inliers' centroid (in the edge's own alignment) stays matched
+    W = np.array([[np.cos(0.01), -np.sin(0.01), 0], [np.sin(0.01), np.cos(0.01), 0], [0, 0, 1]])
+    R_s2 = R_s @ W  # the source rotated by 0.57 degrees
+    res = tr.run(tr.TranslationInputs(edges, {"s": R_s2, "t": R_t}, eps=0.05, target_from_source={("s", "t"): T}),
+                 TranslationReestimationConfig())
+    d = res.displacements[("s", "t")]
+    inl = np.linalg.norm(tr.implied_displacements(xs, xt, R_s2, R_t) - d, axis=1) <= 0.05
+    c_src = xs[inl].mean(axis=0)
+    # the centroid of the source inliers, placed by the new rotation, lands where the edge put it
+    np.testing.assert_allclose(R_s2 @ c_src + d, R_t @ transform_points(T, c_src[None])[0], atol=1e-9)

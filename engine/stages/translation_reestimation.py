@@ -16,6 +16,15 @@ the ``d_k``. It is found globally optimally by a grid branch-and-bound:
    it touches; the count is then optimal;
 4. least squares on the inliers (their mean ``d_k``).
 
+Sampling bias (``bias_correction``, on by default): the stored correspondences are nearest-neighbour pairs
+under the edge's own transform ``target_from_source = (R_ts, t_ts)``, and on unevenly sampled surfaces their
+mean residual ``b = mean_k (x_t - R_ts x_s - t_ts)`` over the inliers is not zero (the pairwise
+point-to-plane ICP does not make it zero, nor should it). Where the global rotations agree with the edge,
+the mean of the inliers' ``d_k`` is ``R_t (t_ts + b)``, so the estimate carries ``R_t b`` as an error. The
+correction subtracts it: the result is then exactly the edge's own translation when the rotations agree,
+and otherwise that translation moved to keep the inliers' centroid matched under the new rotations. The
+inliers themselves are still chosen by maximum consensus, with no reference to the edge's transform.
+
 Only the first step looks at all correspondences, so the cost is linear in their number in practice.
 :func:`exhaustive_ransac` (one hypothesis per correspondence) is the reference it is compared with.
 """
@@ -325,6 +334,8 @@ class TranslationInputs:
     edges: list[tuple[str, str, np.ndarray, np.ndarray]]
     rotations: dict[str, np.ndarray]
     eps: float
+    #: each edge's own ``target_from_source`` (4x4), for the sampling-bias correction; None: no correction
+    target_from_source: dict[EdgeKey, np.ndarray] | None = None
 
 
 @dataclass
@@ -360,7 +371,12 @@ def run(
                 if solver is max_consensus_translation
                 else solver(dk, inputs.eps)
             )
-            out.displacements[key] = res.translation
+            d = res.translation
+            T = inputs.target_from_source.get(key) if inputs.target_from_source is not None else None
+            if config.bias_correction and T is not None and res.count > 0:
+                r = xt[res.inliers] - (xs[res.inliers] @ T[:3, :3].T + T[:3, 3])
+                d = d - inputs.rotations[tt] @ r.mean(axis=0)
+            out.displacements[key] = d
             out.inliers[key] = res.count
             if not res.certified and solver is max_consensus_translation:
                 out.uncertified.append(key)
@@ -376,6 +392,7 @@ def run(
         "median_inlier_ratio": float(np.median(ratios)) if ratios else 0.0,
         "total_inliers": int(sum(out.inliers.values())),
         "edges_not_certified_optimal": len(out.uncertified),
+        "bias_corrected": bool(config.bias_correction and inputs.target_from_source is not None),
     }
     log.info(
         "translation re-estimation (%s): %d edges, median inlier ratio %.3f (%.3f s)",
