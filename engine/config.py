@@ -107,6 +107,10 @@ class OdinMatcherConfig(_Section):
     icp: bool = Field(True, description="refine the network's poses with point-to-plane ICP")
     max_correspondences: int = Field(4000, ge=10, description="correspondences stored per edge")
     threads: int = Field(1, ge=0, description="torch threads per worker (0 = torch's default)")
+    min_score: float = Field(
+        0.2, description="ODIN edges need at least this verification score (on top of verification.min_score): "
+        "calibrated on self-made synthetic rooms, where it keeps 51 of 52 correct accepted edges and 1 of 6 wrong",
+    )
 
 
 class PairwiseConfig(_Section):

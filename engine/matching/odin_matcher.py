@@ -125,7 +125,8 @@ class _Candidate:
         return self.verdict.score if use_visibility else self.verdict.overlap
 
 
-def _decide(c: _Candidate, verification: VerificationConfig, use_visibility: bool) -> tuple[bool, str]:
+def _decide(c: _Candidate, verification: VerificationConfig, use_visibility: bool, min_score: float = 0.0
+            ) -> tuple[bool, str]:
     vd = c.verdict
     if vd.overlap < verification.min_overlap:
         return False, f"overlap {vd.overlap:.3f} < {verification.min_overlap}"
@@ -133,8 +134,9 @@ def _decide(c: _Candidate, verification: VerificationConfig, use_visibility: boo
         return False, f"free-space violation {vd.violation:.3f} > {verification.max_free_space_violation}"
     if c.support < verification.min_inliers:
         return False, f"correspondence support {c.support} < {verification.min_inliers}"
-    if c.score(use_visibility) < verification.min_score:
-        return False, f"score {c.score(use_visibility):.3f} < {verification.min_score}"
+    floor = max(verification.min_score, min_score)
+    if c.score(use_visibility) < floor:
+        return False, f"score {c.score(use_visibility):.3f} < {floor}"
     return True, "verified"
 
 
@@ -229,7 +231,8 @@ def register_pair(
         cands.append(_Candidate(T, vd, support(T), it))
     primary = max(cands, key=lambda c: (c.score(True), c.support))
     fallback = max(cands, key=lambda c: (c.score(False), c.support))
-    accepted, reason = _decide(primary, verification, use_visibility=True)
+    min_score = float(getattr(odin_section, "min_score", 0.0) or 0.0) if odin_section is not None else 0.0
+    accepted, reason = _decide(primary, verification, use_visibility=True, min_score=min_score)
     # the edge's correspondences: the network's, explained by the final pose
     thr = 2.0 * fv
     res = np.linalg.norm(transform_points(primary.T, final.source_points) - final.target_points, axis=1)
@@ -260,13 +263,13 @@ def register_pair(
     }
     alternatives: list[dict[str, Any]] = []
     if fallback is not primary:
-        ok_b, reason_b = _decide(fallback, verification, use_visibility=False)
+        ok_b, reason_b = _decide(fallback, verification, use_visibility=False, min_score=min_score)
         alternatives.append(
             {"selection": "overlap", "target_from_source": fallback.T.tolist(), **fallback.verdict.as_metrics(),
              "feature_support": fallback.support, "accepted": ok_b, "reason": reason_b}
         )
     else:
-        ok_b, reason_b = _decide(primary, verification, use_visibility=False)
+        ok_b, reason_b = _decide(primary, verification, use_visibility=False, min_score=min_score)
         metrics["accepted_without_free_space"] = ok_b
         metrics["reason_without_free_space"] = reason_b
     for c in cands:
