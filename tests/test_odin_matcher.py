@@ -83,13 +83,14 @@ def test_pairwise_stage_runs_the_odin_matcher(scans):
 def test_odin_score_floor_rejects_weak_edges():
     """ODIN edges need ``odin.min_score`` on top of the shared verification (its support counts are not on
     the classical scale, so a low-overlap wrong pose can pass the shared thresholds)."""
+    from engine.matching.decision import Candidate, decide
     from engine.verification import Verdict
 
     vd = Verdict(overlap_source=0.3, overlap_target=0.3, overlap=0.3, inlier_rmse=0.01, violation=0.01,
                  visible_support=500, score=0.15, accepted=True, reason="")
-    c = odin_matcher._Candidate(np.eye(4), vd, support=500, iteration=0)
+    c = Candidate(np.eye(4), vd, support=500, iteration=0)
     ver = VerificationConfig()
-    assert odin_matcher._decide(c, ver, use_visibility=True) == (True, "verified")
-    ok, reason = odin_matcher._decide(c, ver, use_visibility=True, min_score=0.2)
+    assert decide(c, ver, use_visibility=True) == (True, "verified")
+    ok, reason = decide(c, ver, use_visibility=True, min_score=0.2)
     assert not ok and reason == "score 0.150 < 0.2"
     assert PairwiseConfig().odin.min_score == 0.2

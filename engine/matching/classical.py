@@ -23,10 +23,11 @@ from scipy.spatial.distance import cdist
 
 from engine.config import ClassicalMatcherConfig, VerificationConfig
 from engine.geometry import invert, pose_errors, transform_points
+from engine.matching.decision import Candidate, judge
 from engine.matching.result import PairResult
 from engine.preprocess import WorkingScan
 from engine.resolution import Resolution
-from engine.verification import Verdict, verify
+from engine.verification import verify
 
 log = logging.getLogger(__name__)
 
@@ -167,30 +168,6 @@ def edge_correspondences(
     return source.fine[ok].copy(), target.fine[j[ok]].copy()
 
 
-@dataclass
-class _Candidate:
-    T: np.ndarray
-    verdict: Verdict
-    support: int
-    level: str
-
-    def score(self, use_visibility: bool) -> float:
-        return self.verdict.score if use_visibility else self.verdict.overlap
-
-
-def _decide(c: _Candidate, verification: VerificationConfig, use_visibility: bool) -> tuple[bool, str]:
-    vd = c.verdict
-    if vd.overlap < verification.min_overlap:
-        return False, f"overlap {vd.overlap:.3f} < {verification.min_overlap}"
-    if use_visibility and vd.violation is not None and vd.violation > verification.max_free_space_violation:
-        return False, f"free-space violation {vd.violation:.3f} > {verification.max_free_space_violation}"
-    if c.support < verification.min_inliers:
-        return False, f"feature support {c.support} < {verification.min_inliers}"
-    if c.score(use_visibility) < verification.min_score:
-        return False, f"score {c.score(use_visibility):.3f} < {verification.min_score}"
-    return True, "verified"
-
-
 def register_pair(
     source: WorkingScan,
     target: WorkingScan,
@@ -218,12 +195,12 @@ def register_pair(
     radius = config.ransac_distance_factor * v
     Hs, counts = sc2_hypotheses(S, T, thr=2.0 * v, inlier_thr=radius)
     cand = _distinct(Hs, counts, config.hypotheses, rot_deg=10.0, trans=3.0 * v)
-    coarse: list[_Candidate] = []
+    coarse: list[Candidate] = []
     for h in cand:
         Tc = _icp(source.coarse, target.coarse, target.coarse_normals, Hs[h],
                   config.icp_distance_factor * v, max(5, config.icp_iterations // 3))
         vd = verify(source, target, Tc, v, fv, verification, level="coarse")
-        coarse.append(_Candidate(Tc, vd, fm.support(source, target, Tc, radius), "coarse"))
+        coarse.append(Candidate(Tc, vd, fm.support(source, target, Tc, radius), "coarse"))
     base_metrics = {"feature_correspondences": len(S), "hypotheses": len(cand)}
     if not coarse:
         return PairResult(
@@ -242,17 +219,17 @@ def register_pair(
     # fine ICP + fine verification: the best two with the free-space check and the best by overlap alone
     by_vis = sorted(range(len(coarse)), key=lambda i: -coarse[i].score(True))[:2]
     by_ov = sorted(range(len(coarse)), key=lambda i: -coarse[i].score(False))[:1]
-    finals: dict[int, _Candidate] = {}
+    finals: dict[int, Candidate] = {}
     for i in dict.fromkeys(by_vis + by_ov):
         Tf = _icp(source.fine, target.fine, target.fine_normals, coarse[i].T,
                   config.icp_fine_distance_factor * v, config.icp_iterations)
         Tf = _icp(source.fine, target.fine, target.fine_normals, Tf,
                   config.icp_final_distance_factor * v, config.icp_iterations, robust=True)
         vd = verify(source, target, Tf, v, fv, verification, level="fine")
-        finals[i] = _Candidate(Tf, vd, fm.support(source, target, Tf, radius), "fine")
-    primary = max(finals.values(), key=lambda c: (c.score(True), c.support))
-    fallback = max(finals.values(), key=lambda c: (c.score(False), c.support))
-    accepted, reason = _decide(primary, verification, use_visibility=True)
+        finals[i] = Candidate(Tf, vd, fm.support(source, target, Tf, radius), "fine")
+    others = list(finals.values()) + [c for i, c in enumerate(coarse) if i not in finals]
+    j = judge(list(finals.values()), others, verification)
+    primary = j.primary
     src_pts, tgt_pts = edge_correspondences(source, target, primary.T, 2.0 * fv, config.max_correspondences, seed)
     metrics = {
         **primary.verdict.as_metrics(),
@@ -260,46 +237,20 @@ def register_pair(
         "feature_support": primary.support,
         "inlier_count": len(src_pts),
         "inlier_threshold": 2.0 * fv,
+        **j.metrics,
     }
-    alternatives = []
-    if fallback is not primary:
-        ok_b, reason_b = _decide(fallback, verification, use_visibility=False)
-        alternatives.append(
-            {"selection": "overlap", "target_from_source": fallback.T.tolist(), **fallback.verdict.as_metrics(),
-             "feature_support": fallback.support, "accepted": ok_b, "reason": reason_b}
-        )
-    else:
-        ok_b, reason_b = _decide(primary, verification, use_visibility=False)
-        metrics["accepted_without_free_space"] = ok_b
-        metrics["reason_without_free_space"] = reason_b
-    for c in list(finals.values()) + [c for i, c in enumerate(coarse) if i not in finals]:
-        if c is primary or c is fallback:
-            continue
-        alternatives.append(
-            {"selection": "other", "level": c.level, "target_from_source": c.T.tolist(),
-             **c.verdict.as_metrics(), "feature_support": c.support}
-        )
     return PairResult(
         source=source.name,
         target=target.name,
         method=METHOD,
         target_from_source=primary.T,
-        accepted=accepted,
-        reason=reason,
+        accepted=j.accepted,
+        reason=j.reason,
         source_points=src_pts,
         target_points=tgt_pts,
         metrics=metrics,
-        alternatives=alternatives,
+        alternatives=j.alternatives,
         seconds=time.perf_counter() - t0,
-    )
-
-
-def reverse(result: PairResult) -> PairResult:
-    """The same result seen from the other scan."""
-    return PairResult(
-        result.target, result.source, result.method, invert(result.target_from_source), result.accepted,
-        result.reason, result.target_points, result.source_points, dict(result.metrics),
-        result.alternatives, result.seconds,
     )
 
 

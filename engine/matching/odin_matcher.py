@@ -31,18 +31,18 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from engine.config import VerificationConfig
-from engine.geometry import invert, pose_errors, transform_points
+from engine.geometry import pose_errors, transform_points
+from engine.matching.decision import Candidate, judge
 from engine.matching.result import PairResult
 from engine.preprocess import WorkingScan
 from engine.resolution import Resolution
-from engine.verification import Verdict, verify
+from engine.verification import verify
 
 log = logging.getLogger(__name__)
 
@@ -112,32 +112,6 @@ def _icp(source: np.ndarray, target: np.ndarray, target_normals: np.ndarray, ini
         reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations),
     )
     return np.asarray(r.transformation).copy()
-
-
-@dataclass
-class _Candidate:
-    T: np.ndarray
-    verdict: Verdict
-    support: int
-    iteration: int
-
-    def score(self, use_visibility: bool) -> float:
-        return self.verdict.score if use_visibility else self.verdict.overlap
-
-
-def _decide(c: _Candidate, verification: VerificationConfig, use_visibility: bool, min_score: float = 0.0
-            ) -> tuple[bool, str]:
-    vd = c.verdict
-    if vd.overlap < verification.min_overlap:
-        return False, f"overlap {vd.overlap:.3f} < {verification.min_overlap}"
-    if use_visibility and vd.violation is not None and vd.violation > verification.max_free_space_violation:
-        return False, f"free-space violation {vd.violation:.3f} > {verification.max_free_space_violation}"
-    if c.support < verification.min_inliers:
-        return False, f"correspondence support {c.support} < {verification.min_inliers}"
-    floor = max(verification.min_score, min_score)
-    if c.score(use_visibility) < floor:
-        return False, f"score {c.score(use_visibility):.3f} < {floor}"
-    return True, "verified"
 
 
 def _distinct(hyps: list[tuple[np.ndarray, int, int]], limit: int, rot_deg: float, trans: float
@@ -221,18 +195,17 @@ def register_pair(
     def support(T: np.ndarray) -> int:
         return int((np.linalg.norm(transform_points(T, cs) - ct, axis=1) < radius).sum()) if len(cs) else 0
 
-    cands: list[_Candidate] = []
+    cands: list[Candidate] = []
     for H, _, it in cand:
         T = H
         if cfg.icp:
             T = _icp(source.coarse, target.coarse, target.coarse_normals, H, cfg.icp_distance_factor * v,
                      cfg.icp_iterations)
         vd = verify(source, target, T, v, fv, verification, level="fine")
-        cands.append(_Candidate(T, vd, support(T), it))
-    primary = max(cands, key=lambda c: (c.score(True), c.support))
-    fallback = max(cands, key=lambda c: (c.score(False), c.support))
+        cands.append(Candidate(T, vd, support(T), iteration=it))
     min_score = float(getattr(odin_section, "min_score", 0.0) or 0.0) if odin_section is not None else 0.0
-    accepted, reason = _decide(primary, verification, use_visibility=True, min_score=min_score)
+    j = judge(cands, cands, verification, min_score, support_name="correspondence support")
+    primary = j.primary
     # the edge's correspondences: the network's, explained by the final pose
     thr = 2.0 * fv
     res = np.linalg.norm(transform_points(primary.T, final.source_points) - final.target_points, axis=1)
@@ -260,40 +233,14 @@ def register_pair(
         "correspondence_confidence_min": float(conf.min()) if len(conf) else None,
         "correspondence_confidence_max": float(conf.max()) if len(conf) else None,
         "odin_selected_iteration": primary.iteration,
+        **j.metrics,
     }
-    alternatives: list[dict[str, Any]] = []
-    if fallback is not primary:
-        ok_b, reason_b = _decide(fallback, verification, use_visibility=False, min_score=min_score)
-        alternatives.append(
-            {"selection": "overlap", "target_from_source": fallback.T.tolist(), **fallback.verdict.as_metrics(),
-             "feature_support": fallback.support, "accepted": ok_b, "reason": reason_b}
-        )
-    else:
-        ok_b, reason_b = _decide(primary, verification, use_visibility=False, min_score=min_score)
-        metrics["accepted_without_free_space"] = ok_b
-        metrics["reason_without_free_space"] = reason_b
-    for c in cands:
-        if c is primary or c is fallback:
-            continue
-        alternatives.append(
-            {"selection": "other", "level": "fine", "target_from_source": c.T.tolist(),
-             **c.verdict.as_metrics(), "feature_support": c.support}
-        )
-    log.debug("odin %s -> %s: %s (%s), %.2f s", source.name, target.name, accepted, reason, time.perf_counter() - t0)
+    log.debug("odin %s -> %s: %s (%s), %.2f s", source.name, target.name, j.accepted, j.reason, time.perf_counter() - t0)
     return PairResult(
         source=source.name, target=target.name, method=METHOD, target_from_source=primary.T,
-        accepted=accepted, reason=reason, source_points=src_pts, target_points=tgt_pts, metrics=metrics,
-        alternatives=alternatives, seconds=time.perf_counter() - t0,
+        accepted=j.accepted, reason=j.reason, source_points=src_pts, target_points=tgt_pts, metrics=metrics,
+        alternatives=j.alternatives, seconds=time.perf_counter() - t0,
     )
 
 
-def reverse(result: PairResult) -> PairResult:
-    """The same result seen from the other scan."""
-    return PairResult(
-        result.target, result.source, result.method, invert(result.target_from_source), result.accepted,
-        result.reason, result.target_points, result.source_points, dict(result.metrics),
-        result.alternatives, result.seconds,
-    )
-
-
-__all__ = ["METHOD", "get_model", "register_pair", "reverse"]
+__all__ = ["METHOD", "get_model", "register_pair"]
