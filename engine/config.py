@@ -6,8 +6,9 @@ The config actually used is written next to every result (``OUT_DIR/config.yaml`
 
 from __future__ import annotations
 
+from dataclasses import fields
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -23,6 +24,20 @@ STAGE_NAMES: tuple[str, ...] = (
     "translation_averaging",
     "diffusion_refinement",
 )
+
+
+_D = TypeVar("_D")
+
+
+def dataclass_from_dict(cls: type[_D], data: dict[str, Any], what: str, tuples: bool = False) -> _D:
+    """A settings dataclass from a mapping (e.g. read back from a weights file), refusing unknown keys with
+    a :class:`ConfigError` that names ``what`` they are settings of; ``tuples``: lists become tuples."""
+    known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+    bad = sorted(set(data) - known)
+    if bad:
+        raise ConfigError(f"unknown {what} settings {bad}")
+    values = {k: tuple(v) if tuples and isinstance(v, list) else v for k, v in data.items()}
+    return cls(**values)
 
 
 class _Section(BaseModel):

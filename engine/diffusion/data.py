@@ -21,13 +21,13 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
 
-from engine.config import ClassicalMatcherConfig, ResolutionConfig
+from engine.config import ClassicalMatcherConfig, ResolutionConfig, dataclass_from_dict
 from engine.diffusion.features import FeatureExtractor, scan_features
 from engine.errors import ConfigError
 from engine.geometry import make_transform, random_rotation, transform_points
@@ -61,12 +61,7 @@ class DataRecipe:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> DataRecipe:
-        names = {f.name for f in fields(cls)}
-        bad = sorted(set(data) - names)
-        if bad:
-            raise ConfigError(f"unknown data recipe settings {bad}")
-        conv: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
-        return cls(**conv)
+        return dataclass_from_dict(cls, data, "data recipe", tuples=True)
 
 
 @dataclass

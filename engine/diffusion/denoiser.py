@@ -18,14 +18,14 @@ sqrt(sigma^2 + s_d^2)`` and ``s_d`` the data spread. The reference token's outpu
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import torch
 from torch import nn
 
+from engine.config import dataclass_from_dict
 from engine.diffusion.encoding import POSE_DIM
-from engine.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -57,11 +57,7 @@ class DenoiserConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> DenoiserConfig:
-        names = {f.name for f in fields(cls)}
-        bad = sorted(set(data) - names)
-        if bad:
-            raise ConfigError(f"unknown denoiser settings {bad}")
-        return cls(**data)
+        return dataclass_from_dict(cls, data, "denoiser")
 
 
 def sinusoidal(u: torch.Tensor, dim: int) -> torch.Tensor:

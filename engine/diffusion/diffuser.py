@@ -28,11 +28,12 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import torch
 
+from engine.config import dataclass_from_dict
 from engine.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -51,11 +52,7 @@ class ScheduleConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ScheduleConfig:
-        names = {f.name for f in fields(cls)}
-        bad = sorted(set(data) - names)
-        if bad:
-            raise ConfigError(f"unknown schedule settings {bad}")
-        return cls(**data)
+        return dataclass_from_dict(cls, data, "schedule")
 
 
 class NoiseSchedule:

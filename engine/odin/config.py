@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
+from engine.config import dataclass_from_dict
 from engine.errors import ConfigError
 
 
@@ -86,12 +87,7 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
-        known = {f.name for f in fields(cls)}
-        bad = sorted(set(data) - known)
-        if bad:
-            raise ConfigError(f"unknown ODIN model settings {bad}")
-        conv = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
-        return cls(**conv)
+        return dataclass_from_dict(cls, data, "ODIN model", tuples=True)
 
 
 @dataclass(frozen=True)

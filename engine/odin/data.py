@@ -31,14 +31,14 @@ import logging
 import time
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from engine.config import ClassicalMatcherConfig, ResolutionConfig
+from engine.config import ClassicalMatcherConfig, ResolutionConfig, dataclass_from_dict
 from engine.errors import ConfigError
 from engine.geometry import invert, make_transform, so3_exp, transform_points
 from engine.odin.config import LossConfig, ModelConfig
@@ -86,11 +86,7 @@ class DataRecipe:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> DataRecipe:
-        known = {f.name for f in fields(cls)}
-        bad = sorted(set(d) - known)
-        if bad:
-            raise ConfigError(f"unknown data recipe settings {bad}")
-        return cls(**d)
+        return dataclass_from_dict(cls, d, "data recipe")
 
 
 @dataclass

@@ -23,7 +23,7 @@ import math
 import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +31,7 @@ import numpy as np
 import torch
 import yaml
 
+from engine.config import dataclass_from_dict
 from engine.errors import ConfigError, WednesdayError
 from engine.geometry import pose_errors
 from engine.odin.config import InferenceConfig, LossConfig, ModelConfig
@@ -67,14 +68,7 @@ class TrainSettings:
 
 
 def _section(cls: type, data: dict[str, Any] | None) -> Any:
-    data = dict(data or {})
-    names = {f.name for f in fields(cls)}
-    bad = sorted(set(data) - names)
-    if bad:
-        raise ConfigError(f"unknown {cls.__name__} settings {bad}")
-    if cls is ModelConfig:
-        return ModelConfig.from_dict(data)
-    return cls(**data)
+    return dataclass_from_dict(cls, dict(data or {}), cls.__name__, tuples=cls is ModelConfig)
 
 
 @dataclass
