@@ -21,16 +21,6 @@ from engine.io import read_folder
 from engine.pipeline import Pipeline
 from engine.project import _SCHEMA_V1, SCHEMA_VERSION, Project, load_pipeline, new_project
 from engine.stages.base import StageStatus
-from engine.synthetic import make_dataset, save_dataset
-
-
-@pytest.fixture(scope="module")
-def scan_folder(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("proj") / "scans"
-    # random placement with large overlaps: all 6 pairs register, so edges can be disabled
-    ds = make_dataset(kind="room", n_scans=4, seed=3, points_per_scan=5000, overlap="random", overlap_range=(0.5, 0.9))
-    save_dataset(ds, d)
-    return d
 
 
 def _config() -> PipelineConfig:

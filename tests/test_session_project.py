@@ -14,20 +14,10 @@ from engine.errors import DisconnectedGraphError, ProjectError
 from engine.project import Project
 from engine.session import NoProjectFileError, ScansMovedError, Session, edit_text, looks_like_project
 from engine.stages.base import StageStatus
-from engine.synthetic import make_dataset, save_dataset
 
 pytestmark = pytest.mark.slow
 
 GLOBAL = ["spanning_tree", "rotation_averaging", "translation_reestimation", "translation_averaging"]
-
-
-@pytest.fixture(scope="module")
-def scan_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    d = tmp_path_factory.mktemp("sp") / "scans"
-    # large random overlaps: every pair registers, so edges can be disabled without splitting the graph
-    ds = make_dataset(kind="room", n_scans=4, seed=3, points_per_scan=5000, overlap="random", overlap_range=(0.5, 0.9))
-    save_dataset(ds, d)
-    return d
 
 
 def _config() -> PipelineConfig:

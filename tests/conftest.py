@@ -1,0 +1,19 @@
+"""Fixtures shared by several test modules."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from engine.synthetic import make_dataset, save_dataset
+
+
+@pytest.fixture(scope="module")
+def scan_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Four synthetic room scans in a folder, placed at random with large overlaps: every pair registers, so
+    edges can be disabled without splitting the graph."""
+    d = tmp_path_factory.mktemp("scans") / "scans"
+    ds = make_dataset(kind="room", n_scans=4, seed=3, points_per_scan=5000, overlap="random", overlap_range=(0.5, 0.9))
+    save_dataset(ds, d)
+    return d
