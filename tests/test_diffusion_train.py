@@ -23,13 +23,17 @@ KINECT = SHARED / "pcl_pairwise_kinect_captures_noGT"
 
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory) -> Path:
-    """Training data of a tiny recipe, built once (2 synthetic sets, 1 crop set when the Kinect captures exist)."""
+    """Training data of a tiny recipe, built once (3 synthetic sets and 1 crop set, or 4 synthetic sets without the Kinect captures)."""
     return tmp_path_factory.mktemp("diffusion-data")
 
 
 def _args(out: Path, data: Path, *extra: str) -> list[str]:
-    crops = ["--crop-sets", "1", "--crop-folder", str(KINECT)] if KINECT.is_dir() else ["--crop-sets", "0"]
-    return ["--out", str(out), "--data", str(data), "--synthetic-sets", "3", *crops, "--points-per-scan", "3000",
+    # 4 sets in all (training needs at least 4): 3 synthetic + 1 crop set, or 4 synthetic without the captures
+    if KINECT.is_dir():
+        sets = ["--synthetic-sets", "3", "--crop-sets", "1", "--crop-folder", str(KINECT)]
+    else:
+        sets = ["--synthetic-sets", "4", "--crop-sets", "0"]
+    return ["--out", str(out), "--data", str(data), *sets, "--points-per-scan", "3000",
             "--steps", "12", "--batch", "4", "--d-model", "16", "--layers", "1", "--heads", "2", "--ffn", "32",
             "--warmup", "2", "--validate-every", "6", "--log-every", "3", "--checkpoint-every", "4",
             "--no-progress", *extra]

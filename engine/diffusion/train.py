@@ -189,7 +189,7 @@ def train(args: argparse.Namespace) -> Path:
     bar.close()
     data_seconds = time.perf_counter() - t_data
     if len(sets) < 4:
-        raise ConfigError(f"only {len(sets)} training sets")
+        raise ConfigError(f"only {len(sets)} training sets; at least 4 are needed (some are held out for validation)")
     order = np.random.default_rng([args.seed, 7]).permutation(len(sets))
     n_val = max(1, int(round(args.validation_fraction * len(sets))))
     val_sets = [sets[i] for i in order[:n_val]]
