@@ -31,7 +31,7 @@ def scan_fingerprint(scan: Scan) -> str:
     """Content hash of a scan's name and coordinates."""
     h = hashlib.sha256()
     h.update(scan.name.encode())
-    h.update(np.ascontiguousarray(scan.points).view(np.uint8))
+    h.update(np.ascontiguousarray(scan.points).tobytes())
     return h.hexdigest()[:32]
 
 
@@ -83,7 +83,7 @@ def save_working_scan(ws: WorkingScan, path: str | Path) -> None:
         meta["depth_width"] = ws.depth_map.width
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     with atomic_open(path, "wb") as fh:
-        np.savez(fh, **arrays)
+        np.savez(fh, **arrays)  # type: ignore[arg-type]
 
 
 def load_working_scan(path: str | Path) -> WorkingScan:

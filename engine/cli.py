@@ -158,9 +158,9 @@ def align(
             from engine.project import new_project
 
             if project.exists():
-                err = ProjectError(project, "already exists")
-                err.hint = f"continue it with `wednesday resume {project}`, or choose another file"
-                raise err
+                perr = ProjectError(project, "already exists")
+                perr.hint = f"continue it with `wednesday resume {project}`, or choose another file"
+                raise perr
             new_project(project, pipe, scan_folder)
             log.info("recording into project %s", project)
     except WednesdayError as exc:

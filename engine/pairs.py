@@ -72,14 +72,13 @@ def select_pairs(
         add(a, b)
     with_prior = [i for i, s in enumerate(scans) if s.prior is not None]
     if config.use_priors and len(with_prior) > 1:
-        P = np.stack([scans[i].prior[:3, 3] for i in with_prior])
+        P = np.stack([np.asarray(scans[i].prior)[:3, 3] for i in with_prior])
         dist = np.linalg.norm(P[:, None] - P[None], axis=2)
         np.fill_diagonal(dist, np.inf)
         for a, i in enumerate(with_prior):
             for b in np.argsort(dist[a], kind="stable")[:k]:
                 add(i, with_prior[int(b)])
-    pairs = sorted(chosen)
-    out = [(names[j], names[i]) for i, j in pairs]
+    out = [(names[j], names[i]) for i, j in sorted(chosen)]
     out.sort(key=lambda p: (order[p[1]], order[p[0]]))
     desc = (
         f"{len(out)} of {n * (n - 1) // 2} pairs by shape similarity (k={k}), scan order"

@@ -132,7 +132,7 @@ def prepare_scan(
     pc_f = _normals(fine, config.normal_radius_factor * fv)
     n_f = _orient(pc_f, range_image, centre)
     if with_features:
-        feat = o3d.pipelines.registration.compute_fpfh_feature(
+        feat = o3d.pipelines.registration.compute_fpfh_feature(  # type: ignore[call-arg]
             pc_c, o3d.geometry.KDTreeSearchParamHybrid(radius=config.feature_radius_factor * v, max_nn=100)
         )
         features = np.asarray(feat.data).T.astype(np.float32).copy()

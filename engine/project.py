@@ -158,7 +158,7 @@ class Project:
         conn.execute("PRAGMA synchronous=FULL")
         conn.execute("PRAGMA foreign_keys=ON")
         # isolation_level=None: we open transactions explicitly (see _tx)
-        conn.isolation_level = ""
+        conn.isolation_level = ""  # type: ignore[assignment]
         return conn
 
     def close(self) -> None:
@@ -509,12 +509,12 @@ def load_pipeline(project: Project, work_dir: str | Path | None = None, progress
     for stage, (status, result, _error) in records_by_stage.items():
         if stage not in pipe.status or stage == "pairwise":
             continue
-        st = StageStatus(status) if status in StageStatus._value2member_map_ else StageStatus.STALE
-        if st == StageStatus.RUNNING:
-            st = StageStatus.STALE  # interrupted: it will run again
-        if st == StageStatus.DONE and result is None:
-            st = StageStatus.STALE
-        pipe.status[stage] = st
+        status_ = StageStatus(status) if status in StageStatus._value2member_map_ else StageStatus.STALE
+        if status_ == StageStatus.RUNNING:
+            status_ = StageStatus.STALE  # interrupted: it will run again
+        if status_ == StageStatus.DONE and result is None:
+            status_ = StageStatus.STALE
+        pipe.status[stage] = status_
         if result is not None:
             pipe.results[stage] = result
     project.save_graph(pipe.graph)

@@ -124,6 +124,7 @@ def drop_invalid_points(scan_name: str, arrays: dict[str, np.ndarray | None]) ->
     ``arrays['points']`` must be ``(N, 3)``. Returns the filtered arrays and the number dropped.
     """
     pts = arrays["points"]
+    assert pts is not None, "points are required"
     good = np.isfinite(pts).all(axis=1)
     dropped = int(good.size - int(good.sum()))
     if dropped == 0:

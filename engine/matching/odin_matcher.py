@@ -93,7 +93,7 @@ def _fpfh(ws: WorkingScan, voxel: float) -> np.ndarray:
     c = ClassicalMatcherConfig()
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ws.coarse))
     pc.normals = o3d.utility.Vector3dVector(ws.coarse_normals)
-    feat = o3d.pipelines.registration.compute_fpfh_feature(
+    feat = o3d.pipelines.registration.compute_fpfh_feature(  # type: ignore[call-arg]
         pc, o3d.geometry.KDTreeSearchParamHybrid(radius=c.feature_radius_factor * voxel, max_nn=100)
     )
     return np.asarray(feat.data).T.astype(np.float32)

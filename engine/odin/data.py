@@ -33,7 +33,7 @@ from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -44,6 +44,9 @@ from engine.geometry import invert, make_transform, so3_exp, transform_points
 from engine.odin.config import LossConfig, ModelConfig
 from engine.odin.losses import patch_overlap_matrix
 from engine.odin.model import PreparedPair, network_transform, prepare_pair
+
+if TYPE_CHECKING:
+    from engine.synthetic import DatasetKind
 
 log = logging.getLogger(__name__)
 
@@ -123,7 +126,7 @@ def _synthetic(
     from engine.synthetic import make_dataset
 
     ds = make_dataset(
-        kind, n_scans=n_scans, seed=seed, overlap="random", points_per_scan=recipe.points_per_scan,
+        cast("DatasetKind", kind), n_scans=n_scans, seed=seed, overlap="random", points_per_scan=recipe.points_per_scan,
         noise=recipe.noise, outlier_fraction=recipe.outlier_fraction,
     )
     res = choose_resolution([s.points for s in ds.scans], ResolutionConfig(), seed)

@@ -140,7 +140,7 @@ def decide_free_space(results: list[PairResult], config: PairwiseConfig, voxel: 
             edges.append(TreeEdge(r.source, r.target, T, 1.0))
             viol[(r.source, r.target)] = m.get("free_space_violation")
     cyc = triangle_consistency(edges, 5.0, 3.0 * voxel)
-    vals = [viol[k] for k, (c, _) in cyc.items() if c > 0 and viol.get(k) is not None]
+    vals = [float(v) for k, (c, _) in cyc.items() if c > 0 and (v := viol.get(k)) is not None]
     if not any(v is not None for v in viol.values()) and not vals:
         return False, "off (no scan is a range image from its origin)"
     if len(vals) < 3:
