@@ -122,3 +122,41 @@ def open3d_full_recipe(scans: dict[str, np.ndarray], voxel: float, cache: str | 
                                 reg.GlobalOptimizationConvergenceCriteria(), option)
     poses = {nm: np.asarray(pg.nodes[k].pose).copy() for k, nm in enumerate(names)}
     return poses, t_pairs + (time.perf_counter() - t1)
+
+
+
+def ground_truth_started_edges(pipeline: Pipeline, gt: dict[str, np.ndarray], seed: int = 0) -> Pipeline:
+    """A diagnostic, not a method: a branch of ``pipeline`` in which every candidate pair is registered
+    as if the matcher's global registration were perfect. Each pair gets the matcher's own fine ICP (the
+    same two passes, thresholds and working copies) started from the ground-truth relative pose, is
+    verified and decided by the matcher's own rules (with the free-space check where the pairwise stage
+    used it), and is enabled exactly when it is accepted, with fresh correspondences.
+
+    Pairs that do not overlap stay rejected: their ground-truth pose is never an edge (it would hand the
+    global stages the answer). Running the global stages on the result shows what they reach when only
+    the local refinement, the verification and the data limit the edges."""
+    from engine.geometry import invert
+    from engine.matching.classical import _icp, edge_correspondences, feature_matches
+    from engine.matching.decision import Candidate, decide
+    from engine.verification import verify
+
+    cfg = pipeline.config.pairwise.classical
+    vcfg = pipeline.config.pairwise.verification
+    v, fv = pipeline.resolution.voxel, pipeline.resolution.fine_voxel
+    other = pipeline.branch(pipeline.config)
+    use_fs = any(e.metrics.get("free_space_check") for e in other.graph.edges)
+    for e in other.graph.edges:
+        s, t = pipeline.working[e.source], pipeline.working[e.target]
+        T = invert(gt[e.target]) @ gt[e.source]
+        T = _icp(s.fine, t.fine, t.fine_normals, T, cfg.icp_fine_distance_factor * v, cfg.icp_iterations)
+        T = _icp(s.fine, t.fine, t.fine_normals, T, cfg.icp_final_distance_factor * v, cfg.icp_iterations, robust=True)
+        verdict = verify(s, t, T, v, fv, vcfg, level="fine")
+        fm = feature_matches(s, t, cfg.max_correspondences // 4)
+        cand = Candidate(T, verdict, fm.support(s, t, T, cfg.ransac_distance_factor * v), "fine")
+        accepted, reason = decide(cand, vcfg, use_fs)
+        e.target_from_source = T
+        e.accepted = e.enabled = accepted
+        e.reason = reason
+        e.auto_disabled = False
+        e.source_points, e.target_points = edge_correspondences(s, t, T, 2.0 * fv, cfg.max_correspondences, seed)
+    return other

@@ -25,9 +25,11 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.baselines import open3d_full_recipe, open3d_multiway  # noqa: E402
+from bench.baselines import ground_truth_started_edges, open3d_full_recipe, open3d_multiway  # noqa: E402
 from bench.common import (  # noqa: E402
     RESULTS,
     Dataset,
@@ -41,7 +43,7 @@ from bench.common import (  # noqa: E402
 from engine.config import PipelineConfig  # noqa: E402
 from engine.errors import WednesdayError  # noqa: E402
 from engine.evaluation import evaluate, load_poses, scene_size_of  # noqa: E402
-from engine.geometry import transform_points  # noqa: E402
+from engine.geometry import invert, pose_errors, transform_points  # noqa: E402
 from engine.io import read_folder  # noqa: E402
 from engine.pipeline import Pipeline  # noqa: E402
 from engine.stages.translation_reestimation import (  # noqa: E402
@@ -70,7 +72,16 @@ def variants(base: PipelineConfig) -> dict[str, PipelineConfig]:
     }
 
 
-def run_dataset(ds: Dataset, workers: int, full_recipe: bool = True) -> tuple[list[dict], list[dict]]:
+def edge_accuracy(dataset: str, label: str, pipe: Pipeline, gt: dict) -> dict:
+    """Mean/median error against the ground truth of the enabled edges' own transforms."""
+    err = np.array([pose_errors(e.target_from_source, invert(gt[e.target]) @ gt[e.source])
+                    for e in pipe.graph.enabled_edges()])
+    return {"dataset": dataset, "edges": label, "n": len(err),
+            "re_mean": float(err[:, 0].mean()), "re_med": float(np.median(err[:, 0])),
+            "te_mean": float(err[:, 1].mean()), "te_med": float(np.median(err[:, 1]))}
+
+
+def run_dataset(ds: Dataset, workers: int, full_recipe: bool = True) -> tuple[list[dict], list[dict], list[dict]]:
     folder = read_folder(ds.folder)
     gt, units = load_poses(ds.gt_path)
     scans = [s for s in folder.scans if s.name in gt]
@@ -112,6 +123,17 @@ def run_dataset(ds: Dataset, workers: int, full_recipe: bool = True) -> tuple[li
         record(method, q.poses(), times)
         if method == "spanning tree":
             tree_pipe = q
+    # diagnostic floor: the same global stages on edges ICP-refined from the ground truth
+    oracle = ground_truth_started_edges(pipe, gt, base.seed)
+    oracle.run()
+    times = {s: oracle.results[s].seconds for s in oracle.stages if s in oracle.results}
+    record("R+TR+TA on GT-started edges (diagnostic)", oracle.poses(), times,
+           note=f"every pair: the matcher's ICP from the GT pose, verified; {len(oracle.graph.enabled_edges())} accepted")
+    final = pipe.branch(base)
+    final.run()
+    edge_rows = [edge_accuracy(ds.name, "Wednesday: accepted by the matcher", pipe, gt),
+                 edge_accuracy(ds.name, "Wednesday: enabled after R+TR+TA", final, gt),
+                 edge_accuracy(ds.name, "the matcher's ICP from GT, accepted", oracle, gt)]
     # Open3D multiway recipe from the same spanning-tree poses
     try:
         ref = tree_pipe._reference()
@@ -158,7 +180,7 @@ def run_dataset(ds: Dataset, workers: int, full_recipe: bool = True) -> tuple[li
         "bnb_inliers": n_bnb / max(n_edges, 1), "ransac_inliers": n_rs / max(n_edges, 1),
         "edges_fewer_inliers": worse,
     }
-    return rows, [micro]
+    return rows, [micro], edge_rows
 
 
 def main() -> int:
@@ -176,11 +198,12 @@ def main() -> int:
     if not datasets:
         log.error("no dataset to run")
         return 1
-    rows, micro = [], []
+    rows, micro, edges = [], [], []
     for ds in datasets:
-        r, m = run_dataset(ds, args.workers, not args.no_full_recipe)
+        r, m, e = run_dataset(ds, args.workers, not args.no_full_recipe)
         rows += r
         micro += m
+        edges += e
     # ratios against the Open3D recipes on the same dataset
     for r in rows:
         for tag, prefix in (("same", "Open3D multiway"), ("full", "Open3D full")):
@@ -206,6 +229,10 @@ def main() -> int:
         ("ransac_inliers", "RANSAC inliers/edge", ".1f"), ("edges_fewer_inliers", "edges BnB<RANSAC", "d"),
     ]
     mtext = table(micro, mcols)
+    ecols = [("dataset", "dataset", ""), ("edges", "edges", ""), ("n", "enabled", "d"),
+             ("re_mean", "RE mean deg", ".3f"), ("re_med", "RE med", ".3f"),
+             ("te_mean", "TE mean", ".4f"), ("te_med", "TE med", ".4f")]
+    etext = table(edges, ecols)
     stage_lines = []
     for r in rows:
         if "times" in r:
@@ -218,12 +245,19 @@ def main() -> int:
         "'3 stages': rotation averaging + translation re-estimation + translation averaging.\n\n```\n"
         + text + "\n```\n\n"
         "## Translation re-estimation vs exhaustive RANSAC (real edges, global rotations)\n\n```\n" + mtext + "\n```\n\n"
+        "## Pairwise edge accuracy (each edge's own transform against the ground truth)\n\n"
+        "The last row per dataset is a diagnostic that uses the ground truth: every candidate pair registered "
+        "by the matcher's own ICP started at the ground-truth pose, then verified and decided by the matcher's "
+        "rules (non-overlapping pairs stay rejected). Its edges converge this far from the ground truth, so the "
+        "geometric optimum of a pair and the ground truth disagree by about that much; the row 'R+TR+TA on "
+        "GT-started edges' in the first table shows what the global stages reach from such edges.\n\n```\n"
+        + etext + "\n```\n\n"
         "## Stage times\n\n```\n" + "\n".join(stage_lines) + "\n```\n"
     )
     print(report)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(report)
-    (args.out.with_suffix(".json")).write_text(json.dumps({"rows": rows, "micro": micro}, indent=1, default=str))
+    (args.out.with_suffix(".json")).write_text(json.dumps({"rows": rows, "micro": micro, "edges": edges}, indent=1, default=str))
     return 0
 
 
