@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from helpers import SAMPLE
 
 from engine.synthetic import make_dataset, save_dataset
 
@@ -17,3 +18,13 @@ def scan_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
     ds = make_dataset(kind="room", n_scans=4, seed=3, points_per_scan=5000, overlap="random", overlap_range=(0.5, 0.9))
     save_dataset(ds, d)
     return d
+
+
+@pytest.fixture(scope="session")
+def sample_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The shipped sample; a small synthetic room when a checkout lacks it."""
+    if any(SAMPLE.glob("*.pcd")):
+        return SAMPLE
+    folder = tmp_path_factory.mktemp("synthetic")
+    save_dataset(make_dataset(kind="room", n_scans=4, seed=3, points_per_scan=8000), folder)
+    return folder

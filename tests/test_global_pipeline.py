@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 import pytest
+from helpers import GLOBAL
 
 from engine.config import PipelineConfig
 from engine.errors import DisconnectedGraphError
@@ -38,7 +39,7 @@ from engine.synthetic import PoseGraphProblem, make_pose_graph_problem
 
 log = logging.getLogger(__name__)
 
-GLOBAL_STAGES = ["spanning_tree", "rotation_averaging", "translation_reestimation", "translation_averaging"]
+GLOBAL_STAGES = GLOBAL
 VOXEL = 0.1  # eps = 0.2 (re-estimation), soft-L1 scale 0.2, truncation 2.0, triangle tolerance 0.3
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import GLOBAL, REPO, SAMPLE, removable_edge
 
 from engine.errors import ConfigError, DisconnectedGraphError, ScanReadError
 from engine.session import (
@@ -27,27 +28,12 @@ from engine.session import (
 )
 from engine.stages.base import StageStatus
 
-REPO = Path(__file__).resolve().parents[1]
-SAMPLE = REPO / "assets" / "sample"
-GLOBAL = ["spanning_tree", "rotation_averaging", "translation_reestimation", "translation_averaging"]
-
 pytestmark = pytest.mark.slow
 
 
-def sample_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The shipped sample; a small synthetic room if it is not there (a partial checkout)."""
-    if any(SAMPLE.glob("*.pcd")):
-        return SAMPLE
-    from engine.synthetic import make_dataset, save_dataset
-
-    folder = tmp_path_factory.mktemp("synthetic")
-    save_dataset(make_dataset(kind="room", n_scans=4, seed=3, points_per_scan=8000), folder)
-    return folder
-
-
 @pytest.fixture(scope="module")
-def folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return sample_folder(tmp_path_factory)
+def folder(sample_folder: Path) -> Path:
+    return sample_folder
 
 
 class Recorder:
@@ -84,21 +70,6 @@ def ran(folder: Path, cache_dir: Path) -> tuple[Session, Recorder]:
     out = s.run_all()
     assert out.ok, out.error
     return s, rec
-
-
-def connected_free_edge(s: Session):
-    """An enabled edge that can be disabled without splitting the graph (the worst such edge)."""
-    from engine.errors import DisconnectedGraphError
-
-    for row in s.worst_edges(100):
-        try:
-            s.set_edge_enabled(row.key, False)
-        except DisconnectedGraphError:
-            continue
-        s.undo()
-        s._redo.clear()
-        return row
-    pytest.skip("every edge is a bridge")
 
 
 # ------------------------------------------------------------------------------------------- loading
@@ -179,7 +150,7 @@ def test_worst_edges_are_sorted_by_global_residual(ran: tuple[Session, Recorder]
 
 def test_disable_worst_edge_then_reoptimise_without_pairwise(ran: tuple[Session, Recorder]) -> None:
     s, rec = ran
-    row = connected_free_edge(s)
+    row = removable_edge(s)
     pairwise_seconds = s.stage_row("pairwise").seconds
     before = s.poses()
     rec.clear()

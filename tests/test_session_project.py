@@ -8,16 +8,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import removable_edge
 
 from engine.config import PipelineConfig
-from engine.errors import DisconnectedGraphError, ProjectError
+from engine.errors import ProjectError
 from engine.project import Project
 from engine.session import NoProjectFileError, ScansMovedError, Session, edit_text, looks_like_project
 from engine.stages.base import StageStatus
 
 pytestmark = pytest.mark.slow
 
-GLOBAL = ["spanning_tree", "rotation_averaging", "translation_reestimation", "translation_averaging"]
 
 
 def _config() -> PipelineConfig:
@@ -51,15 +51,7 @@ def ran_session(scan_folder: Path, tmp_path_factory: pytest.TempPathFactory) -> 
 
 
 def _removable_edge(s: Session) -> tuple[str, str]:
-    for row in s.worst_edges(100):
-        try:
-            s.set_edge_enabled(row.key, False)
-        except DisconnectedGraphError:
-            continue
-        s.undo()
-        s._redo.clear()  # the probe leaves no redo behind (memory history)
-        s._history_cache = None
-        return row.key
+    return removable_edge(s).key
     pytest.fail("every edge is a bridge")
 
 

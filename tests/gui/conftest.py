@@ -64,18 +64,6 @@ def isolated_settings(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path
     mp.undo()
 
 
-@pytest.fixture(scope="session")
-def sample_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The shipped sample; a small synthetic room when a checkout lacks it."""
-    if any(SAMPLE.glob("*.pcd")):
-        return SAMPLE
-    from engine.synthetic import make_dataset, save_dataset
-
-    folder = tmp_path_factory.mktemp("synthetic")
-    save_dataset(make_dataset(kind="room", n_scans=4, seed=3, points_per_scan=8000), folder)
-    return folder
-
-
 @pytest.fixture(scope="module")
 def ran_window(qapp, sample_folder: Path, request: pytest.FixtureRequest):  # noqa: ANN001, ANN201
     """One main window on the sample that has run the whole pipeline (shared by a module's tests)."""

@@ -7,6 +7,15 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 
 
+def stage_texts(w) -> dict[str, str]:  # noqa: ANN001
+    """Stage name -> the status text the stage panel shows."""
+    from PySide6 import QtCore
+
+    t = w.stage_panel.table
+    return {t.topLevelItem(i).data(0, QtCore.Qt.ItemDataRole.UserRole): t.topLevelItem(i).text(1)
+            for i in range(t.topLevelItemCount())}
+
+
 def make_window(qapp, budget: int = 400_000, cache_dir: Path | None = None, restore: bool = False):  # noqa: ANN001, ANN201
     from engine.session import Session
     from wednesday_gui.main_window import MainWindow

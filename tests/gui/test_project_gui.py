@@ -16,19 +16,12 @@ import pytest
 pytest.importorskip("PySide6.QtWidgets", reason="GUI tests need PySide6 (pip install -r requirements/gui.txt)")
 pytest.importorskip("pyvistaqt", reason="GUI tests need pyvistaqt (pip install -r requirements/gui.txt)")
 
-from gui_helpers import REPO, close_window, make_window  # noqa: E402
-from PySide6 import QtCore, QtGui  # noqa: E402
+from gui_helpers import REPO, close_window, make_window, stage_texts  # noqa: E402
+from helpers import GLOBAL  # noqa: E402
+from PySide6 import QtGui  # noqa: E402
 
 from engine.session import ScansMovedError, Session  # noqa: E402
 from engine.stages.base import StageStatus  # noqa: E402
-
-GLOBAL = ["spanning_tree", "rotation_averaging", "translation_reestimation", "translation_averaging"]
-
-
-def stage_texts(w) -> dict[str, str]:  # noqa: ANN001
-    t = w.stage_panel.table
-    return {t.topLevelItem(i).data(0, QtCore.Qt.ItemDataRole.UserRole): t.topLevelItem(i).text(1)
-            for i in range(t.topLevelItemCount())}
 
 
 def removable_edge(s: Session) -> tuple[str, str]:
