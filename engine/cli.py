@@ -256,13 +256,19 @@ def eval_cmd(
         list[str] | None, typer.Option("--trans", help="Translation threshold(s): absolute, or '2%' of scene size.")
     ] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Where to write eval.json (default: next to POSES).")] = None,
+    benchmark_log: Annotated[
+        list[Path] | None,
+        typer.Option("--benchmark-log", help="A 3DMatch-style gt.log (with its gt.info beside it): also report "
+                     "the errors over its non-consecutive pairs that register (RMSE <= 0.2), the multiview "
+                     "protocol of the 3DMatch literature. Repeatable."),
+    ] = None,
 ) -> None:
     """Relative-pose errors over all scan pairs and registration recall."""
     _setup_logging(False)
     import json
 
     from engine.errors import WednesdayError
-    from engine.evaluation import evaluate, load_poses, scene_size_of
+    from engine.evaluation import evaluate, evaluate_benchmark_pairs, load_poses, scene_size_of
     from engine.fileio import atomic_write_json
     from engine.geometry import transform_points
 
@@ -283,13 +289,17 @@ def eval_cmd(
                 if size:
                     log.info("scene size %.4g from %s (the estimate); pass --scans for the GT one", size, summary)
         report = evaluate(est, ref, rot or [5.0], trans, size, units)
+        bench = [evaluate_benchmark_pairs(est, p) for p in benchmark_log or []]
     except WednesdayError as exc:
         _fail(exc)
         return
-    for line in report.lines():
+    for line in report.lines() + [ln for b in bench for ln in b.lines()]:
         typer.echo(line)
     dest = out or poses.parent / "eval.json"
-    atomic_write_json(dest, report.to_dict())
+    data = report.to_dict()
+    if bench:
+        data["benchmark_pairs"] = [b.to_dict() for b in bench]
+    atomic_write_json(dest, data)
     typer.echo(f"written: {dest}")
 
 

@@ -136,3 +136,115 @@ def scene_size_of(points_world: list[np.ndarray]) -> float:
     allp = np.concatenate([p for p in points_world if len(p)], axis=0)
     lo, hi = np.percentile(allp, [1, 99], axis=0)
     return float(np.linalg.norm(hi - lo))
+
+
+# ------------------------------------------------------------------ 3DMatch benchmark-pairs protocol
+@dataclass
+class BenchmarkPairsReport:
+    """Multiway errors under the 3DMatch benchmark protocol (as used by the multiview registration
+    literature on 3DMatch): only the pairs of the benchmark's ``gt.log`` (overlap > 30 %), by default
+    without consecutive fragments; a pair is *registered* when the RMSE approximation of the Redwood
+    protocol (``gt.info`` covariance) is at most ``rmse_threshold``; errors are averaged over the
+    registered pairs."""
+
+    log: str
+    pairs: int
+    registered: int
+    recall: float
+    rotation_mean_deg: float
+    rotation_median_deg: float
+    translation_mean: float
+    translation_median: float
+    missing: list[str] = field(default_factory=list)
+    rmse_threshold: float = 0.2
+    nonconsecutive: bool = True
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def lines(self) -> list[str]:
+        kind = "non-consecutive " if self.nonconsecutive else ""
+        return [
+            f"benchmark pairs ({Path(self.log).name}): {self.pairs} {kind}pairs, {self.registered} registered "
+            f"(RMSE <= {self.rmse_threshold:g}): recall {self.recall:.3f}",
+            f"  over the registered pairs: rotation error mean {self.rotation_mean_deg:.3f} deg, median "
+            f"{self.rotation_median_deg:.3f} deg; translation error mean {self.translation_mean:.4f}, median "
+            f"{self.translation_median:.4f}",
+        ] + ([f"  missing from the estimate: {self.missing}"] if self.missing else [])
+
+
+def _numeric_blocks(path: Path, rows: int) -> list[tuple[int, int, np.ndarray]]:
+    """``i j n`` header lines each followed by ``rows`` numeric rows (the 3DMatch .log / .info layout)."""
+    try:
+        lines = [ln.split() for ln in path.read_text().splitlines() if ln.strip()]
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"cannot read benchmark file: {exc}", path) from None
+    if len(lines) % (rows + 1):
+        raise ConfigError(f"expected blocks of 1 + {rows} lines, got {len(lines)} lines", path)
+    out = []
+    for k in range(0, len(lines), rows + 1):
+        try:
+            i, j = int(lines[k][0]), int(lines[k][1])
+            M = np.array([[float(x) for x in r] for r in lines[k + 1 : k + 1 + rows]])
+        except (ValueError, IndexError):
+            raise ConfigError(f"malformed block at line {k + 1}", path) from None
+        if M.shape != (rows, rows if rows == 6 else 4) or not np.isfinite(M).all():
+            raise ConfigError(f"block at line {k + 1}: expected a finite {rows}-row matrix", path)
+        out.append((i, j, M))
+    return out
+
+
+def _redwood_rmse2(error: np.ndarray, info: np.ndarray) -> float:
+    """The Redwood/3DMatch approximation of the squared RMSE of a pose error ``error`` (4x4) under the
+    pair's 6x6 information matrix (translation, then the quaternion's vector part with w >= 0)."""
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(error[:3, :3]).as_quat()  # x, y, z, w
+    if q[3] < 0:
+        q = -q
+    e = np.concatenate([error[:3, 3], q[:3]])
+    return float(e @ info @ e / (info[0, 0] + 1e-6))
+
+
+def evaluate_benchmark_pairs(
+    estimate: dict[str, np.ndarray],
+    log_path: str | Path,
+    info_path: str | Path | None = None,
+    name_pattern: str = "cloud_bin_{}",
+    nonconsecutive: bool = True,
+    rmse_threshold: float = 0.2,
+) -> BenchmarkPairsReport:
+    """Errors of ``estimate`` over the pairs of a 3DMatch ``gt.log`` (relative poses ``inv(T_i) T_j``,
+    the log's convention); ``info_path`` defaults to the ``.info`` beside the log. Scans are matched to
+    fragment indices by ``name_pattern`` on the file stem."""
+    log_path = Path(log_path)
+    info_path = Path(info_path) if info_path is not None else log_path.with_suffix(".info")
+    gt_pairs = _numeric_blocks(log_path, 4)
+    infos = {(i, j): M for i, j, M in _numeric_blocks(info_path, 6)}
+    by_stem = {Path(n).stem: n for n in estimate}
+    errs: list[tuple[bool, float, float]] = []
+    missing: set[str] = set()
+    for i, j, M in gt_pairs:
+        if nonconsecutive and abs(i - j) <= 1:
+            continue
+        a, b = name_pattern.format(i), name_pattern.format(j)
+        if a not in by_stem or b not in by_stem:
+            missing.update(x for x in (a, b) if x not in by_stem)
+            errs.append((False, 180.0, float("inf")))
+            continue
+        if (i, j) not in infos:
+            raise ConfigError(f"pair {i} {j} of {log_path.name} has no information matrix", info_path)
+        E = invert(estimate[by_stem[a]]) @ estimate[by_stem[b]]
+        ok = _redwood_rmse2(invert(M) @ E, infos[(i, j)]) <= rmse_threshold**2
+        r, t = pose_errors(E, M)
+        errs.append((ok, r, t))
+    good = [(r, t) for ok, r, t in errs if ok]
+    R = np.array([g[0] for g in good]) if good else np.array([np.nan])
+    T = np.array([g[1] for g in good]) if good else np.array([np.nan])
+    return BenchmarkPairsReport(
+        log=str(log_path), pairs=len(errs), registered=len(good),
+        recall=len(good) / len(errs) if errs else 0.0,
+        rotation_mean_deg=float(R.mean()), rotation_median_deg=float(np.median(R)),
+        translation_mean=float(T.mean()), translation_median=float(np.median(T)),
+        missing=sorted(missing), rmse_threshold=rmse_threshold, nonconsecutive=nonconsecutive,
+    )

@@ -1,0 +1,104 @@
+"""Pose evaluation: all-pairs errors and the 3DMatch benchmark-pairs protocol, on synthetic poses with
+known errors, and the protocol's files read as the benchmark writes them."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from engine.errors import ConfigError
+from engine.evaluation import evaluate, evaluate_benchmark_pairs
+from engine.geometry import invert, make_transform, so3_exp
+
+
+def _poses(n: int, seed: int) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return {f"cloud_bin_{i}.ply": make_transform(so3_exp(rng.normal(size=3)), rng.normal(size=3)) for i in range(n)}
+
+
+def _write_benchmark(folder: Path, gt: dict[str, np.ndarray], pairs: list[tuple[int, int]]) -> Path:
+    """gt.log / gt.info in the 3DMatch layout: ``i j n`` then the 4x4 ``inv(T_i) T_j``; the information
+    matrix of a pair with unit point spread (identity rotation block scaled, as the benchmark's)."""
+    n = len(gt)
+    log, info = [], []
+    for i, j in pairs:
+        M = invert(gt[f"cloud_bin_{i}.ply"]) @ gt[f"cloud_bin_{j}.ply"]
+        log.append(f"{i}\t {j}\t {n}\t")
+        log += ["\t".join(f"{v: .8e}" for v in row) for row in M]
+        info.append(f"{i}\t {j}\t {n}\t")
+        I6 = np.diag([1000.0, 1000.0, 1000.0, 400.0, 400.0, 400.0])
+        info += ["\t".join(f"{v: .8e}" for v in row) for row in I6]
+    (folder / "gt.log").write_text("\n".join(log) + "\n")
+    (folder / "gt.info").write_text("\n".join(info) + "\n")
+    return folder / "gt.log"
+
+
+def test_all_pairs_errors_are_frame_free_and_exact() -> None:
+    gt = _poses(5, 0)
+    G = make_transform(so3_exp(np.array([0.3, -0.2, 1.0])), np.array([5.0, -1.0, 2.0]))
+    moved = {k: G @ T for k, T in gt.items()}  # another world frame: no error
+    rep = evaluate(moved, gt)
+    assert rep.pairs == 10 and rep.rotation_max_deg < 1e-6 and rep.translation_max < 1e-9
+    # one scan rotated by 2 degrees about its own origin: the 4 pairs with it have exactly 2 degrees
+    bad = dict(moved)
+    bad["cloud_bin_3.ply"] = moved["cloud_bin_3.ply"] @ make_transform(so3_exp(np.radians([0.0, 0.0, 2.0])), np.zeros(3))
+    rep = evaluate(bad, gt)
+    errs = sorted(e.rotation_deg for e in rep.errors)
+    assert errs[-4:] == pytest.approx([2.0] * 4, abs=1e-6) and max(errs[:-4]) < 1e-6
+
+
+def test_benchmark_pairs_protocol(tmp_path: Path) -> None:
+    gt = _poses(6, 1)
+    log = _write_benchmark(tmp_path, gt, [(0, 1), (0, 2), (1, 3), (2, 5), (3, 4)])
+    rep = evaluate_benchmark_pairs(gt, log)
+    # consecutive pairs (0,1) and (3,4) are not counted
+    assert (rep.pairs, rep.registered, rep.recall) == (3, 3, 1.0)
+    assert rep.rotation_mean_deg < 1e-5 and rep.translation_mean < 1e-6  # the files hold 9 digits
+    assert evaluate_benchmark_pairs(gt, log, nonconsecutive=False).pairs == 5
+
+    est = dict(gt)
+    # scan 5 off by 1 cm: RMSE^2 = 1000 * 1e-4 / 1000 = (1 cm)^2, registered, TE 1 cm on pair (2, 5)
+    est["cloud_bin_5.ply"] = gt["cloud_bin_5.ply"] @ make_transform(np.eye(3), np.array([0.0, 0.01, 0.0]))
+    # scan 3 off by 30 cm: not registered, so left out of the error means
+    est["cloud_bin_3.ply"] = gt["cloud_bin_3.ply"] @ make_transform(np.eye(3), np.array([0.3, 0.0, 0.0]))
+    rep = evaluate_benchmark_pairs(est, log)
+    assert (rep.pairs, rep.registered) == (3, 2)
+    assert rep.recall == pytest.approx(2 / 3)
+    assert rep.translation_mean == pytest.approx(0.005, abs=1e-6)  # (0 + 1 cm) / 2
+    # a scan missing from the estimate counts as not registered, and is named
+    del est["cloud_bin_2.ply"]
+    rep = evaluate_benchmark_pairs(est, log)
+    assert rep.missing == ["cloud_bin_2"] and rep.registered == 0
+
+
+def test_benchmark_files_with_errors_name_the_file(tmp_path: Path) -> None:
+    gt = _poses(4, 2)
+    log = _write_benchmark(tmp_path, gt, [(0, 2)])
+    (tmp_path / "gt.info").write_text("0 2 4\n1 2 3\n")
+    with pytest.raises(ConfigError, match="gt.info"):
+        evaluate_benchmark_pairs(gt, log)
+    (tmp_path / "gt.log").write_text("0 2 4\n1 0 0 x\n0 1 0 0\n0 0 1 0\n0 0 0 1\n")
+    with pytest.raises(ConfigError, match="gt.log"):
+        evaluate_benchmark_pairs(gt, log)
+    with pytest.raises(ConfigError, match="nothing.log"):
+        evaluate_benchmark_pairs(gt, tmp_path / "nothing.log")
+
+
+def test_eval_command_reports_the_benchmark_pairs(tmp_path: Path) -> None:
+    gt = _poses(5, 3)
+    log = _write_benchmark(tmp_path, gt, [(0, 2), (1, 4)])
+    (tmp_path / "gt.json").write_text(json.dumps({"world_from_scan": {k: v.tolist() for k, v in gt.items()}}))
+    (tmp_path / "poses.json").write_text(json.dumps(
+        {"scans": [{"name": k, "world_from_scan": v.tolist()} for k, v in gt.items()]}))
+    out = subprocess.run(
+        [sys.executable, "-m", "engine.cli", "eval", str(tmp_path / "poses.json"), "--gt", str(tmp_path / "gt.json"),
+         "--scene-size", "10", "--benchmark-log", str(log)], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "2 non-consecutive pairs, 2 registered" in out.stdout
+    rep = json.loads((tmp_path / "eval.json").read_text())
+    assert rep["benchmark_pairs"][0]["recall"] == 1.0
