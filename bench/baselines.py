@@ -52,7 +52,8 @@ def open3d_multiway(pipeline: Pipeline, initial: dict[str, np.ndarray], referenc
     return poses, time.perf_counter() - t0
 
 
-def open3d_full_recipe(scans: dict[str, np.ndarray], voxel: float, cache: str | None = None) -> tuple[dict[str, np.ndarray], float]:
+def open3d_full_recipe(scans: dict[str, np.ndarray], voxel: float, cache: str | None = None,
+                       odometry: str = "name-order") -> tuple[dict[str, np.ndarray], float]:
     """The standard Open3D multiway recipe end to end, with its own pairwise registration.
 
     As in the Open3D multiway / reconstruction-system tutorials: voxel downsampling, normals (radius 2v),
@@ -62,6 +63,10 @@ def open3d_full_recipe(scans: dict[str, np.ndarray], voxel: float, cache: str | 
     odometry edges that chain the initial poses, all other pairs are uncertain loop closures; then
     ``global_optimization`` (Levenberg-Marquardt, line process, edge prune threshold 0.25). Returns the poses
     and the wall time (pairwise included). ``cache``: an .npz path to reuse the pairwise part.
+
+    ``odometry="spanning-tree"`` is a variant for unordered scans: no pair is certain, and the initial
+    poses chain the maximum spanning tree of the pairs weighted by their correspondence counts (the
+    information matrices' first entry), so one wrong consecutive pair cannot break the whole result.
     """
     import os
 
@@ -107,14 +112,20 @@ def open3d_full_recipe(scans: dict[str, np.ndarray], voxel: float, cache: str | 
                      info=[pair_T[k][1] for k in keys], seconds=t_pairs)
     t1 = time.perf_counter()
     pg = reg.PoseGraph()
-    odo = np.eye(4)
-    pg.nodes.append(reg.PoseGraphNode(odo.copy()))
-    for i in range(n - 1):
-        T, _ = pair_T[(i, i + 1)]  # maps scan i+1 into scan i
-        odo = odo @ T
-        pg.nodes.append(reg.PoseGraphNode(odo.copy()))
+    if odometry == "name-order":
+        certain = {(i, i + 1) for i in range(n - 1)}
+        init = [np.eye(4)]
+        for i in range(n - 1):
+            init.append(init[-1] @ pair_T[(i, i + 1)][0])  # T maps scan i+1 into scan i
+    elif odometry == "spanning-tree":
+        certain = set()
+        init = _spanning_tree_poses(n, pair_T)
+    else:
+        raise ValueError(f"unknown odometry {odometry!r}")
+    for P in init:
+        pg.nodes.append(reg.PoseGraphNode(P.copy()))
     for (i, j), (T, info) in sorted(pair_T.items()):
-        pg.edges.append(reg.PoseGraphEdge(j, i, T, info, uncertain=(j != i + 1)))
+        pg.edges.append(reg.PoseGraphEdge(j, i, T, info, uncertain=(i, j) not in certain))
     option = reg.GlobalOptimizationOption(max_correspondence_distance=0.5 * voxel, edge_prune_threshold=0.25,
                                           preference_loop_closure=1.0, reference_node=0)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
@@ -123,6 +134,29 @@ def open3d_full_recipe(scans: dict[str, np.ndarray], voxel: float, cache: str | 
     poses = {nm: np.asarray(pg.nodes[k].pose).copy() for k, nm in enumerate(names)}
     return poses, t_pairs + (time.perf_counter() - t1)
 
+
+
+def _spanning_tree_poses(n: int, pair_T: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]:
+    """Poses (scan 0 = identity) chained along the maximum spanning tree of the pairs (Prim), weighted by
+    each pair's correspondence count; scans the tree does not reach keep the identity."""
+    poses: list[np.ndarray | None] = [None] * n
+    poses[0] = np.eye(4)
+    while True:
+        best = None
+        for (i, j), (T, info) in pair_T.items():
+            if (poses[i] is None) == (poses[j] is None):
+                continue
+            w = float(info[0, 0])
+            if best is None or w > best[0]:
+                best = (w, i, j, T)
+        if best is None:
+            break
+        _, i, j, T = best  # T maps scan j into scan i
+        if poses[j] is None:
+            poses[j] = poses[i] @ T
+        else:
+            poses[i] = poses[j] @ np.linalg.inv(T)
+    return [np.eye(4) if P is None else P for P in poses]
 
 
 def ground_truth_started_edges(pipeline: Pipeline, gt: dict[str, np.ndarray], seed: int = 0) -> Pipeline:

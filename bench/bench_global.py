@@ -42,7 +42,7 @@ from bench.common import (  # noqa: E402
 )
 from engine.config import PipelineConfig  # noqa: E402
 from engine.errors import WednesdayError  # noqa: E402
-from engine.evaluation import evaluate, load_poses, scene_size_of  # noqa: E402
+from engine.evaluation import evaluate, evaluate_benchmark_pairs, load_poses, scene_size_of  # noqa: E402
 from engine.geometry import invert, pose_errors, transform_points  # noqa: E402
 from engine.io import read_folder  # noqa: E402
 from engine.pipeline import Pipeline  # noqa: E402
@@ -53,6 +53,8 @@ from engine.stages.translation_reestimation import (  # noqa: E402
 )
 
 GLOBAL = ["rotation_averaging", "translation_reestimation", "translation_averaging"]
+#: benchmark pair lists (3DMatch layout) that a dataset folder may carry: protocol tag -> subfolder
+BENCHMARK_LOGS = {"3dm": "benchmark_3DMatch", "3dlo": "benchmark_3DLoMatch"}
 
 
 def variants(base: PipelineConfig) -> dict[str, PipelineConfig]:
@@ -100,10 +102,18 @@ def run_dataset(ds: Dataset, workers: int, full_recipe: bool = True) -> tuple[li
     n_workers = workers or (os.cpu_count() or 1)
     t_pair_compute = sum(r.seconds for r in pw.results) / n_workers
 
+    logs = {tag: ds.folder / sub / "gt.log" for tag, sub in BENCHMARK_LOGS.items()
+            if (ds.folder / sub / "gt.log").is_file()}
+
     def record(method: str, poses: dict, stage_times: dict[str, float], note: str = "") -> None:
         rep = evaluate(poses, gt, [5.0], ["2%"], size, units)
         three = sum(stage_times.get(s, 0.0) for s in GLOBAL)
-        rows.append({
+        protocol = {}
+        for tag, log_path in logs.items():
+            b = evaluate_benchmark_pairs(poses, log_path)
+            protocol.update({f"{tag}_re": b.rotation_mean_deg, f"{tag}_te": b.translation_mean,
+                             f"{tag}_rr": b.recall, f"{tag}_n": b.pairs})
+        rows.append({**protocol,
             "dataset": ds.name, "method": method,
             "re_mean": rep.rotation_mean_deg, "re_med": rep.rotation_median_deg,
             "te_mean": rep.translation_mean, "te_med": rep.translation_median,
@@ -148,6 +158,10 @@ def run_dataset(ds: Dataset, workers: int, full_recipe: bool = True) -> tuple[li
             pts = {s.name: s.points for s in scans}
             poses, secs = open3d_full_recipe(pts, pipe.resolution.voxel, cache=str(work / "open3d_pairs.npz"))
             record("Open3D full recipe (own RANSAC+ICP pairs)", poses, {"open3d_total": secs})
+            poses, secs = open3d_full_recipe(pts, pipe.resolution.voxel, cache=str(work / "open3d_pairs.npz"),
+                                             odometry="spanning-tree")
+            record("Open3D full recipe, spanning-tree start", poses, {"open3d_total": secs},
+                   note="no certain edges; initial poses from the max spanning tree")
         except Exception as exc:
             rows.append({"dataset": ds.name, "method": "Open3D full recipe", "note": f"failed: {exc}"})
     # translation re-estimation micro-benchmark on the real edges (rotations from rotation averaging)
@@ -223,6 +237,13 @@ def main() -> int:
         ("global_share", "3 stages/pairwise", ".4f"), ("note", "note", ""),
     ]
     text = table(rows, cols)
+    prows = [r for r in rows if "3dm_re" in r]
+    pcols = [("dataset", "dataset", ""), ("method", "method", "")]
+    for tag, label in (("3dm", "3DMatch"), ("3dlo", "3DLoMatch")):
+        pcols += [(f"{tag}_re", f"{label} RE", ".3f"), (f"{tag}_te", f"{label} TE", ".4f"), (f"{tag}_rr", f"{label} RR", ".3f")]
+    ptext = table(prows, pcols) if prows else ""
+    pairs_n = ", ".join(f"{r['dataset']}: {r.get('3dm_n', 0)} 3DMatch and {r.get('3dlo_n', 0)} 3DLoMatch pairs"
+                        for r in {r["dataset"]: r for r in prows}.values())
     mcols = [
         ("dataset", "dataset", ""), ("edges", "edges", "d"), ("bnb_s", "BnB s", ".4f"), ("ransac_s", "RANSAC s", ".4f"),
         ("speedup", "speed-up", ".1f"), ("bnb_inliers", "BnB inliers/edge", ".1f"),
@@ -244,7 +265,13 @@ def main() -> int:
         "RANSAC+ICP pairs. 'pairwise s': the pairwise stage's compute time (sum of per-pair times / workers); "
         "'3 stages': rotation averaging + translation re-estimation + translation averaging.\n\n```\n"
         + text + "\n```\n\n"
-        "## Translation re-estimation vs exhaustive RANSAC (real edges, global rotations)\n\n```\n" + mtext + "\n```\n\n"
+        + ("## The 3DMatch multiview protocol (benchmark pairs only)\n\n"
+           "The protocol of the multiview registration literature on 3DMatch: only the non-consecutive pairs of the "
+           "benchmark's gt.log (3DMatch: overlap > 30 %; 3DLoMatch: 10-30 %), a pair counting as registered when "
+           "the Redwood RMSE approximation under gt.info is at most 0.2 m (RR), errors (RE deg, TE m) averaged over "
+           f"the registered pairs ({pairs_n}). The table above averages over all pairs instead.\n\n```\n"
+           + ptext + "\n```\n\n" if prows else "")
+        + "## Translation re-estimation vs exhaustive RANSAC (real edges, global rotations)\n\n```\n" + mtext + "\n```\n\n"
         "## Pairwise edge accuracy (each edge's own transform against the ground truth)\n\n"
         "The last row per dataset is a diagnostic that uses the ground truth: every candidate pair registered "
         "by the matcher's own ICP started at the ground-truth pose, then verified and decided by the matcher's "
