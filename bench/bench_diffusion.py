@@ -32,7 +32,17 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import RESULTS, Dataset, log, real_datasets, setup_logging, stopwatch, table  # noqa: E402
+from bench.common import (  # noqa: E402
+    RESULTS,
+    Dataset,
+    log,
+    protocol_metrics,
+    protocol_section,
+    real_datasets,
+    setup_logging,
+    stopwatch,
+    table,
+)
 from engine.config import PipelineConfig  # noqa: E402
 from engine.diffusion.guidance import EdgeLoss, so3_exp  # noqa: E402
 from engine.errors import WednesdayError  # noqa: E402
@@ -181,6 +191,7 @@ def run_dataset(ds: Dataset, weights: str | None, extra: dict | None) -> list[di
         names = q.graph.included_names()
         L, _ = _edge_loss(q, names)
         rows.append({
+            **protocol_metrics(ds.folder, poses),
             "dataset": ds.name, "method": method,
             "re_mean": rep.rotation_mean_deg, "re_med": rep.rotation_median_deg,
             "te_mean": rep.translation_mean, "te_med": rep.translation_median,
@@ -268,7 +279,8 @@ def main() -> int:
         "# Diffusion refinement benchmark\n\nErrors over all pairs of scans (relative poses from absolute poses); "
         "recall at 5 deg / 2% of the scene size; translations in metres. `edge loss L` is the paper's truncated "
         "edge loss of the result (gamma = 3 voxels). `global s`: wall time of all global stages of the variant "
-        "(baselines: R+TR+TA plus the refinement); `refine s`: the refinement alone.\n\n```\n" + text + "\n```\n"
+        "(baselines: R+TR+TA plus the refinement); `refine s`: the refinement alone.\n\n```\n" + text + "\n```\n\n"
+        + protocol_section(rows)
     )
     if extra:
         report += f"\ndiffusion_refinement overrides: {extra}\n"

@@ -34,6 +34,8 @@ from bench.common import (  # noqa: E402
     RESULTS,
     Dataset,
     log,
+    protocol_metrics,
+    protocol_section,
     real_datasets,
     setup_logging,
     stopwatch,
@@ -42,7 +44,7 @@ from bench.common import (  # noqa: E402
 )
 from engine.config import PipelineConfig  # noqa: E402
 from engine.errors import WednesdayError  # noqa: E402
-from engine.evaluation import evaluate, evaluate_benchmark_pairs, load_poses, scene_size_of  # noqa: E402
+from engine.evaluation import evaluate, load_poses, scene_size_of  # noqa: E402
 from engine.geometry import invert, pose_errors, transform_points  # noqa: E402
 from engine.io import read_folder  # noqa: E402
 from engine.pipeline import Pipeline  # noqa: E402
@@ -53,8 +55,6 @@ from engine.stages.translation_reestimation import (  # noqa: E402
 )
 
 GLOBAL = ["rotation_averaging", "translation_reestimation", "translation_averaging"]
-#: benchmark pair lists (3DMatch layout) that a dataset folder may carry: protocol tag -> subfolder
-BENCHMARK_LOGS = {"3dm": "benchmark_3DMatch", "3dlo": "benchmark_3DLoMatch"}
 
 
 def variants(base: PipelineConfig) -> dict[str, PipelineConfig]:
@@ -102,18 +102,10 @@ def run_dataset(ds: Dataset, workers: int, full_recipe: bool = True) -> tuple[li
     n_workers = workers or (os.cpu_count() or 1)
     t_pair_compute = sum(r.seconds for r in pw.results) / n_workers
 
-    logs = {tag: ds.folder / sub / "gt.log" for tag, sub in BENCHMARK_LOGS.items()
-            if (ds.folder / sub / "gt.log").is_file()}
-
     def record(method: str, poses: dict, stage_times: dict[str, float], note: str = "") -> None:
         rep = evaluate(poses, gt, [5.0], ["2%"], size, units)
         three = sum(stage_times.get(s, 0.0) for s in GLOBAL)
-        protocol = {}
-        for tag, log_path in logs.items():
-            b = evaluate_benchmark_pairs(poses, log_path)
-            protocol.update({f"{tag}_re": b.rotation_mean_deg, f"{tag}_te": b.translation_mean,
-                             f"{tag}_rr": b.recall, f"{tag}_n": b.pairs})
-        rows.append({**protocol,
+        rows.append({**protocol_metrics(ds.folder, poses),
             "dataset": ds.name, "method": method,
             "re_mean": rep.rotation_mean_deg, "re_med": rep.rotation_median_deg,
             "te_mean": rep.translation_mean, "te_med": rep.translation_median,
@@ -237,13 +229,6 @@ def main() -> int:
         ("global_share", "3 stages/pairwise", ".4f"), ("note", "note", ""),
     ]
     text = table(rows, cols)
-    prows = [r for r in rows if "3dm_re" in r]
-    pcols = [("dataset", "dataset", ""), ("method", "method", "")]
-    for tag, label in (("3dm", "3DMatch"), ("3dlo", "3DLoMatch")):
-        pcols += [(f"{tag}_re", f"{label} RE", ".3f"), (f"{tag}_te", f"{label} TE", ".4f"), (f"{tag}_rr", f"{label} RR", ".3f")]
-    ptext = table(prows, pcols) if prows else ""
-    pairs_n = ", ".join(f"{r['dataset']}: {r.get('3dm_n', 0)} 3DMatch and {r.get('3dlo_n', 0)} 3DLoMatch pairs"
-                        for r in {r["dataset"]: r for r in prows}.values())
     mcols = [
         ("dataset", "dataset", ""), ("edges", "edges", "d"), ("bnb_s", "BnB s", ".4f"), ("ransac_s", "RANSAC s", ".4f"),
         ("speedup", "speed-up", ".1f"), ("bnb_inliers", "BnB inliers/edge", ".1f"),
@@ -265,12 +250,7 @@ def main() -> int:
         "RANSAC+ICP pairs. 'pairwise s': the pairwise stage's compute time (sum of per-pair times / workers); "
         "'3 stages': rotation averaging + translation re-estimation + translation averaging.\n\n```\n"
         + text + "\n```\n\n"
-        + ("## The 3DMatch multiview protocol (benchmark pairs only)\n\n"
-           "The protocol of the multiview registration literature on 3DMatch: only the non-consecutive pairs of the "
-           "benchmark's gt.log (3DMatch: overlap > 30 %; 3DLoMatch: 10-30 %), a pair counting as registered when "
-           "the Redwood RMSE approximation under gt.info is at most 0.2 m (RR), errors (RE deg, TE m) averaged over "
-           f"the registered pairs ({pairs_n}). The table above averages over all pairs instead.\n\n```\n"
-           + ptext + "\n```\n\n" if prows else "")
+        + protocol_section(rows)
         + "## Translation re-estimation vs exhaustive RANSAC (real edges, global rotations)\n\n```\n" + mtext + "\n```\n\n"
         "## Pairwise edge accuracy (each edge's own transform against the ground truth)\n\n"
         "The last row per dataset is a diagnostic that uses the ground truth: every candidate pair registered "

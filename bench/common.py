@@ -111,3 +111,44 @@ def setup_logging(verbose: bool = False) -> None:
 
 def mean_or_nan(v: list[float]) -> float:
     return float(np.mean(v)) if v else float("nan")
+
+
+#: benchmark pair lists (3DMatch layout) that a dataset folder may carry: protocol tag -> (subfolder, label)
+BENCHMARK_LOGS = {"3dm": ("benchmark_3DMatch", "3DMatch"), "3dlo": ("benchmark_3DLoMatch", "3DLoMatch")}
+
+
+def protocol_metrics(folder: Path, poses: dict[str, np.ndarray]) -> dict[str, float]:
+    """The 3DMatch multiview protocol for every benchmark pair list the dataset folder carries
+    (:func:`engine.evaluation.evaluate_benchmark_pairs`), as ``{tag}_re/_te/_rr/_n`` keys."""
+    from engine.evaluation import evaluate_benchmark_pairs
+
+    out: dict[str, float] = {}
+    for tag, (sub, _) in BENCHMARK_LOGS.items():
+        log_path = folder / sub / "gt.log"
+        if log_path.is_file():
+            b = evaluate_benchmark_pairs(poses, log_path)
+            out.update({f"{tag}_re": b.rotation_mean_deg, f"{tag}_te": b.translation_mean,
+                        f"{tag}_rr": b.recall, f"{tag}_n": b.pairs})
+    return out
+
+
+def protocol_section(rows: list[dict]) -> str:
+    """A markdown section with the protocol columns of the rows that have them ('' when none has)."""
+    prows = [r for r in rows if any(f"{tag}_re" in r for tag in BENCHMARK_LOGS)]
+    if not prows:
+        return ""
+    cols = [("dataset", "dataset", ""), ("method", "method", "")]
+    for tag, (_, label) in BENCHMARK_LOGS.items():
+        cols += [(f"{tag}_re", f"{label} RE", ".3f"), (f"{tag}_te", f"{label} TE", ".4f"), (f"{tag}_rr", f"{label} RR", ".3f")]
+    counts = ", ".join(
+        f"{r['dataset']}: " + " and ".join(f"{int(r[f'{t}_n'])} {lab}" for t, (_, lab) in BENCHMARK_LOGS.items() if f"{t}_n" in r)
+        + " pairs"
+        for r in {r["dataset"]: r for r in prows}.values())
+    return (
+        "## The 3DMatch multiview protocol (benchmark pairs only)\n\n"
+        "The protocol of the multiview registration literature on 3DMatch: only the non-consecutive pairs of the "
+        "benchmark's gt.log (3DMatch: overlap > 30 %; 3DLoMatch: 10-30 %), a pair counting as registered when the "
+        "Redwood RMSE approximation under gt.info is at most 0.2 m (RR), errors (RE deg, TE m) averaged over the "
+        f"registered pairs ({counts}). The first table averages over all pairs instead.\n\n```\n"
+        + table(prows, cols) + "\n```\n\n"
+    )
