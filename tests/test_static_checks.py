@@ -22,7 +22,7 @@ def _tool(name: str) -> str:
 
 
 def test_ruff_is_clean() -> None:
-    out = subprocess.run([_tool("ruff"), "check", "engine", "wednesday_gui", "bench", "tests"],
+    out = subprocess.run([_tool("ruff"), "check", "engine", "wednesday_gui", "tests", "bench", "assets"],
                          cwd=REPO, capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
 
