@@ -160,16 +160,20 @@ class BenchmarkPairsReport:
     nonconsecutive: bool = True
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """As JSON-ready values: the error means are null when no pair registered."""
+        return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in asdict(self).items()}
 
     def lines(self) -> list[str]:
         kind = "non-consecutive " if self.nonconsecutive else ""
+        errors = (
+            f"  over the registered pairs: rotation error mean {self.rotation_mean_deg:.3f} deg, median "
+            f"{self.rotation_median_deg:.3f} deg; translation error mean {self.translation_mean:.4f}, median "
+            f"{self.translation_median:.4f}" if self.registered else "  no pair registered: no error means"
+        )
         return [
             f"benchmark pairs ({Path(self.log).name}): {self.pairs} {kind}pairs, {self.registered} registered "
             f"(RMSE <= {self.rmse_threshold:g}): recall {self.recall:.3f}",
-            f"  over the registered pairs: rotation error mean {self.rotation_mean_deg:.3f} deg, median "
-            f"{self.rotation_median_deg:.3f} deg; translation error mean {self.translation_mean:.4f}, median "
-            f"{self.translation_median:.4f}",
+            errors,
         ] + ([f"  missing from the estimate: {self.missing}"] if self.missing else [])
 
 

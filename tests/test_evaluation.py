@@ -74,6 +74,9 @@ def test_benchmark_pairs_protocol(tmp_path: Path) -> None:
     del est["cloud_bin_2.ply"]
     rep = evaluate_benchmark_pairs(est, log)
     assert rep.missing == ["cloud_bin_2"] and rep.registered == 0
+    assert rep.to_dict()["rotation_mean_deg"] is None  # no registered pair: no mean, and valid JSON
+    assert "no pair registered" in rep.lines()[1]
+    json.dumps(rep.to_dict(), allow_nan=False)
 
 
 def test_benchmark_files_with_errors_name_the_file(tmp_path: Path) -> None:
