@@ -170,7 +170,7 @@ def ground_truth_started_edges(pipeline: Pipeline, gt: dict[str, np.ndarray], se
     global stages the answer). Running the global stages on the result shows what they reach when only
     the local refinement, the verification and the data limit the edges."""
     from engine.geometry import invert
-    from engine.matching.classical import _icp, edge_correspondences, feature_matches
+    from engine.matching.classical import edge_correspondences, feature_matches, refine_fine
     from engine.matching.decision import Candidate, decide
     from engine.verification import verify
 
@@ -181,9 +181,7 @@ def ground_truth_started_edges(pipeline: Pipeline, gt: dict[str, np.ndarray], se
     use_fs = any(e.metrics.get("free_space_check") for e in other.graph.edges)
     for e in other.graph.edges:
         s, t = pipeline.working[e.source], pipeline.working[e.target]
-        T = invert(gt[e.target]) @ gt[e.source]
-        T = _icp(s.fine, t.fine, t.fine_normals, T, cfg.icp_fine_distance_factor * v, cfg.icp_iterations)
-        T = _icp(s.fine, t.fine, t.fine_normals, T, cfg.icp_final_distance_factor * v, cfg.icp_iterations, robust=True)
+        T = refine_fine(s, t, invert(gt[e.target]) @ gt[e.source], v, cfg)
         verdict = verify(s, t, T, v, fv, vcfg, level="fine")
         fm = feature_matches(s, t, cfg.max_correspondences // 4)
         cand = Candidate(T, verdict, fm.support(s, t, T, cfg.ransac_distance_factor * v), "fine")

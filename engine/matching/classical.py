@@ -135,8 +135,8 @@ def _distinct(Hs: np.ndarray, counts: np.ndarray, limit: int, rot_deg: float, tr
     return keep
 
 
-def _icp(source_pts: np.ndarray, target_pts: np.ndarray, target_normals: np.ndarray, init: np.ndarray,
-         max_dist: float, iterations: int, robust: bool = False) -> np.ndarray:
+def point_to_plane_icp(source_pts: np.ndarray, target_pts: np.ndarray, target_normals: np.ndarray, init: np.ndarray,
+                       max_dist: float, iterations: int, robust: bool = False) -> np.ndarray:
     """Point-to-plane ICP (open3d); ``robust`` adds a Tukey kernel at half the distance threshold."""
     import open3d as o3d
 
@@ -154,6 +154,16 @@ def _icp(source_pts: np.ndarray, target_pts: np.ndarray, target_normals: np.ndar
         reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations),
     )
     return np.asarray(r.transformation).copy()
+
+
+def refine_fine(source: WorkingScan, target: WorkingScan, T: np.ndarray, voxel: float,
+                config: ClassicalMatcherConfig) -> np.ndarray:
+    """The matcher's fine refinement of ``T`` (target_from_source) on the fine working copies: point-to-plane
+    ICP at ``icp_fine_distance_factor`` voxels, then with a Tukey kernel at ``icp_final_distance_factor``."""
+    T = point_to_plane_icp(source.fine, target.fine, target.fine_normals, T,
+                           config.icp_fine_distance_factor * voxel, config.icp_iterations)
+    return point_to_plane_icp(source.fine, target.fine, target.fine_normals, T,
+                              config.icp_final_distance_factor * voxel, config.icp_iterations, robust=True)
 
 
 def edge_correspondences(
@@ -197,8 +207,8 @@ def register_pair(
     cand = _distinct(Hs, counts, config.hypotheses, rot_deg=10.0, trans=3.0 * v)
     coarse: list[Candidate] = []
     for h in cand:
-        Tc = _icp(source.coarse, target.coarse, target.coarse_normals, Hs[h],
-                  config.icp_distance_factor * v, max(5, config.icp_iterations // 3))
+        Tc = point_to_plane_icp(source.coarse, target.coarse, target.coarse_normals, Hs[h],
+                                config.icp_distance_factor * v, max(5, config.icp_iterations // 3))
         vd = verify(source, target, Tc, v, fv, verification, level="coarse")
         coarse.append(Candidate(Tc, vd, fm.support(source, target, Tc, radius), "coarse"))
     base_metrics = {"feature_correspondences": len(S), "hypotheses": len(cand)}
@@ -221,10 +231,7 @@ def register_pair(
     by_ov = sorted(range(len(coarse)), key=lambda i: -coarse[i].score(False))[:1]
     finals: dict[int, Candidate] = {}
     for i in dict.fromkeys(by_vis + by_ov):
-        Tf = _icp(source.fine, target.fine, target.fine_normals, coarse[i].T,
-                  config.icp_fine_distance_factor * v, config.icp_iterations)
-        Tf = _icp(source.fine, target.fine, target.fine_normals, Tf,
-                  config.icp_final_distance_factor * v, config.icp_iterations, robust=True)
+        Tf = refine_fine(source, target, coarse[i].T, v, config)
         vd = verify(source, target, Tf, v, fv, verification, level="fine")
         finals[i] = Candidate(Tf, vd, fm.support(source, target, Tf, radius), "fine")
     others = list(finals.values()) + [c for i, c in enumerate(coarse) if i not in finals]
@@ -254,4 +261,5 @@ def register_pair(
     )
 
 
-__all__ = ["METHOD", "register_pair", "kabsch", "sc2_hypotheses", "feature_matches"]
+__all__ = ["METHOD", "register_pair", "kabsch", "sc2_hypotheses", "feature_matches", "point_to_plane_icp",
+           "refine_fine", "edge_correspondences"]

@@ -38,6 +38,7 @@ import numpy as np
 
 from engine.config import VerificationConfig
 from engine.geometry import pose_errors, transform_points
+from engine.matching.classical import edge_correspondences, point_to_plane_icp
 from engine.matching.decision import Candidate, judge
 from engine.matching.result import PairResult
 from engine.preprocess import WorkingScan
@@ -97,21 +98,6 @@ def _fpfh(ws: WorkingScan, voxel: float) -> np.ndarray:
         pc, o3d.geometry.KDTreeSearchParamHybrid(radius=c.feature_radius_factor * voxel, max_nn=100)
     )
     return np.asarray(feat.data).T.astype(np.float32)
-
-
-def _icp(source: np.ndarray, target: np.ndarray, target_normals: np.ndarray, init: np.ndarray,
-         max_dist: float, iterations: int) -> np.ndarray:
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
-    s = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source))
-    t = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target))
-    t.normals = o3d.utility.Vector3dVector(target_normals)
-    r = reg.registration_icp(
-        s, t, max_dist, init, reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=0.5 * max_dist)),
-        reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations),
-    )
-    return np.asarray(r.transformation).copy()
 
 
 def _distinct(hyps: list[tuple[np.ndarray, int, int]], limit: int, rot_deg: float, trans: float
@@ -199,8 +185,8 @@ def register_pair(
     for H, _, it in cand:
         T = H
         if cfg.icp:
-            T = _icp(source.coarse, target.coarse, target.coarse_normals, H, cfg.icp_distance_factor * v,
-                     cfg.icp_iterations)
+            T = point_to_plane_icp(source.coarse, target.coarse, target.coarse_normals, H,
+                                   cfg.icp_distance_factor * v, cfg.icp_iterations, robust=True)
         vd = verify(source, target, T, v, fv, verification, level="fine")
         cands.append(Candidate(T, vd, support(T), iteration=it))
     min_score = float(getattr(odin_section, "min_score", 0.0) or 0.0) if odin_section is not None else 0.0
@@ -217,8 +203,6 @@ def register_pair(
         src_pts, tgt_pts = final.source_points[ok].copy(), final.target_points[ok].copy()
         corr_source = "odin"
     else:
-        from engine.matching.classical import edge_correspondences
-
         src_pts, tgt_pts = edge_correspondences(source, target, primary.T, thr, cfg.max_correspondences, seed)
         corr_source = "nearest-neighbour"
     metrics: dict[str, Any] = {
