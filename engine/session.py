@@ -1152,43 +1152,32 @@ class Session:
     def undo(self) -> str | None:
         """Undo the last edit; returns its description (None if there was nothing to undo). With a project
         this is ``Pipeline.undo`` over the project's edit history, so it reaches back across restarts."""
-        p = self._require_idle("undo")
-        applied = self._records()[0]
-        if not applied:
+        return self._step(undo=True)
+
+    def redo(self) -> str | None:
+        return self._step(undo=False)
+
+    def _step(self, undo: bool) -> str | None:
+        """One undo or redo: of the project's history through the pipeline, else of the in-memory stacks."""
+        p = self._require_idle("undo" if undo else "redo")
+        applied, undone = self._records()
+        if not (applied if undo else undone):
             return None
-        rec = applied[-1]
+        rec = applied[-1] if undo else undone[0]
         try:
-            if p.project is not None:
+            if p.project is not None and undo:
                 p.undo()
+            elif p.project is not None:
+                p.redo()
             else:
-                self._undo.pop()
-                p.apply_edit(rec.kind, rec.payload, undo=True)
-                self._redo.append(rec)
+                src, dst = (self._undo, self._redo) if undo else (self._redo, self._undo)
+                src.pop()
+                p.apply_edit(rec.kind, rec.payload, undo=undo)
+                dst.append(rec)
         except WednesdayError:
             self._edited()  # the edit no longer applies (e.g. its edge is gone): it is dropped
             raise
-        log.info("undo: %s", rec.text)
-        self._announce(rec)
-        self._edited()
-        return rec.text
-
-    def redo(self) -> str | None:
-        p = self._require_idle("redo")
-        undone = self._records()[1]
-        if not undone:
-            return None
-        rec = undone[0]
-        try:
-            if p.project is not None:
-                p.redo()
-            else:
-                self._redo.pop()
-                p.apply_edit(rec.kind, rec.payload, undo=False)
-                self._undo.append(rec)
-        except WednesdayError:
-            self._edited()
-            raise
-        log.info("redo: %s", rec.text)
+        log.info("%s: %s", "undo" if undo else "redo", rec.text)
         self._announce(rec)
         self._edited()
         return rec.text
