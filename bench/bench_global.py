@@ -55,6 +55,7 @@ from engine.stages.translation_reestimation import (  # noqa: E402
 )
 
 GLOBAL = ["rotation_averaging", "translation_reestimation", "translation_averaging"]
+WEDNESDAY = "R+TR+TA (Wednesday)"
 
 
 def variants(base: PipelineConfig) -> dict[str, PipelineConfig]:
@@ -67,7 +68,7 @@ def variants(base: PipelineConfig) -> dict[str, PipelineConfig]:
     return {
         "spanning tree": cfg(stages=["pairwise", "spanning_tree"]),
         "R+TA": cfg(skip=["translation_reestimation"]),
-        "R+TR+TA (Wednesday)": cfg(),
+        WEDNESDAY: cfg(),
         "R+TR+TA, TR without bias correction": cfg(
             translation_reestimation={**d["translation_reestimation"], "bias_correction": False}),
         "Shonan+TR+TA": cfg(rotation_averaging={**ra, "method": "shonan"}),
@@ -105,7 +106,8 @@ def run_dataset(ds: Dataset, workers: int, full_recipe: bool = True) -> tuple[li
     def record(method: str, poses: dict, stage_times: dict[str, float], note: str = "") -> None:
         rep = evaluate(poses, gt, [5.0], ["2%"], size, units)
         three = sum(stage_times.get(s, 0.0) for s in GLOBAL)
-        rows.append({**protocol_metrics(ds.folder, poses),
+        rows.append({
+            **protocol_metrics(ds.folder, poses),
             "dataset": ds.name, "method": method,
             "re_mean": rep.rotation_mean_deg, "re_med": rep.rotation_median_deg,
             "te_mean": rep.translation_mean, "te_med": rep.translation_median,
@@ -114,6 +116,10 @@ def run_dataset(ds: Dataset, workers: int, full_recipe: bool = True) -> tuple[li
             "t_pairwise": t_pair_compute, "times": stage_times, "note": note,
         })
 
+    def stage_times(q: Pipeline) -> dict[str, float]:
+        return {s: q.results[s].seconds for s in q.stages if s in q.results}
+
+    ran: dict[str, Pipeline] = {}
     for method, cfg in variants(base).items():
         q = pipe.branch(cfg)
         try:
@@ -121,23 +127,20 @@ def run_dataset(ds: Dataset, workers: int, full_recipe: bool = True) -> tuple[li
         except WednesdayError as exc:
             rows.append({"dataset": ds.name, "method": method, "note": f"failed: {exc}"[:120]})
             continue
-        times = {s: q.results[s].seconds for s in q.stages if s in q.results}
-        record(method, q.poses(), times)
-        if method == "spanning tree":
-            tree_pipe = q
+        record(method, q.poses(), stage_times(q))
+        ran[method] = q
     # diagnostic floor: the same global stages on edges ICP-refined from the ground truth
     oracle = ground_truth_started_edges(pipe, gt, base.seed)
     oracle.run()
-    times = {s: oracle.results[s].seconds for s in oracle.stages if s in oracle.results}
-    record("R+TR+TA on GT-started edges (diagnostic)", oracle.poses(), times,
+    record("R+TR+TA on GT-started edges (diagnostic)", oracle.poses(), stage_times(oracle),
            note=f"every pair: the matcher's ICP from the GT pose, verified; {len(oracle.graph.enabled_edges())} accepted")
-    final = pipe.branch(base)
-    final.run()
-    edge_rows = [edge_accuracy(ds.name, "Wednesday: accepted by the matcher", pipe, gt),
-                 edge_accuracy(ds.name, "Wednesday: enabled after R+TR+TA", final, gt),
-                 edge_accuracy(ds.name, "the matcher's ICP from GT, accepted", oracle, gt)]
+    edge_rows = [edge_accuracy(ds.name, "Wednesday: accepted by the matcher", pipe, gt)]
+    if WEDNESDAY in ran:
+        edge_rows.append(edge_accuracy(ds.name, "Wednesday: enabled after R+TR+TA", ran[WEDNESDAY], gt))
+    edge_rows.append(edge_accuracy(ds.name, "the matcher's ICP from GT, accepted", oracle, gt))
     # Open3D multiway recipe from the same spanning-tree poses
     try:
+        tree_pipe = ran["spanning tree"]
         ref = tree_pipe._reference()
         poses, secs = open3d_multiway(tree_pipe, tree_pipe.poses(), ref)
         times = {"spanning_tree": tree_pipe.results["spanning_tree"].seconds, "open3d_global_optimization": secs}
