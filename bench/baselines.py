@@ -76,12 +76,6 @@ def open3d_full_recipe(scans: dict[str, np.ndarray], voxel: float, cache: str | 
     t0 = time.perf_counter()
     names = sorted(scans)
     n = len(names)
-    pcs, feats = [], []
-    for nm in names:
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scans[nm])).voxel_down_sample(voxel)
-        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
-        pcs.append(pc)
-        feats.append(reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)))
     pair_T: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
     if cache and os.path.isfile(cache):
         z = np.load(cache)
@@ -89,6 +83,12 @@ def open3d_full_recipe(scans: dict[str, np.ndarray], voxel: float, cache: str | 
             pair_T[(int(z["i"][k]), int(z["j"][k]))] = (z["T"][k], z["info"][k])
         t_pairs = float(z["seconds"])
     else:
+        pcs, feats = [], []
+        for nm in names:
+            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scans[nm])).voxel_down_sample(voxel)
+            pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
+            pcs.append(pc)
+            feats.append(reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)))
         o3d.utility.random.seed(0)
         for i in range(n):
             for j in range(i + 1, n):

@@ -192,7 +192,7 @@ def _numeric_blocks(path: Path, rows: int) -> list[tuple[int, int, np.ndarray]]:
             M = np.array([[float(x) for x in r] for r in lines[k + 1 : k + 1 + rows]])
         except (ValueError, IndexError):
             raise ConfigError(f"malformed block at line {k + 1}", path) from None
-        if M.shape != (rows, rows if rows == 6 else 4) or not np.isfinite(M).all():
+        if M.shape != (rows, rows) or not np.isfinite(M).all():
             raise ConfigError(f"block at line {k + 1}: expected a finite {rows}-row matrix", path)
         out.append((i, j, M))
     return out
