@@ -77,8 +77,8 @@ class Edge:
             )
         if not (np.isfinite(self.source_points).all() and np.isfinite(self.target_points).all()):
             raise EdgeError(self.source, self.target, "correspondences contain NaN or inf")
-        if not self.accepted:
-            self.enabled = False
+        if not self.accepted and not self.user_set:
+            self.enabled = False  # a rejected pair is off unless the user overrode the verification
 
     @property
     def key(self) -> EdgeKey:
@@ -87,6 +87,16 @@ class Edge:
     @property
     def num_correspondences(self) -> int:
         return int(self.source_points.shape[0])
+
+    def copy_as(self, **changes: Any) -> Edge:
+        """A copy of the edge (arrays and dicts copied) with ``changes`` applied."""
+        import dataclasses
+
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        fields.update(target_from_source=self.target_from_source.copy(), metrics=dict(self.metrics),
+                      residuals={s: dict(r) for s, r in self.residuals.items()})
+        fields.update(changes)
+        return Edge(**fields)
 
     def other(self, name: str) -> str:
         return self.target if name == self.source else self.source
@@ -305,7 +315,7 @@ class PoseGraph:
     def record_residuals(self, stage: str) -> None:
         """Store every edge's consistency with the current poses under ``stage``."""
         for e in self._edges.values():
-            if e.accepted:
+            if e.accepted or e.enabled:  # enabled: also a rejected pair the user put into the graph
                 e.residuals[stage] = self.edge_consistency(e)
         self._emit("edges_changed", stage=stage)
 
@@ -315,11 +325,7 @@ class PoseGraph:
         for n, node in self.nodes.items():
             g.nodes[n] = Node(n, node.world_from_scan.copy(), node.included, node.num_points)
         for k, e in self._edges.items():
-            g._edges[k] = Edge(
-                e.source, e.target, e.target_from_source.copy(), e.method, e.source_points, e.target_points,
-                dict(e.metrics), e.accepted, e.reason, e.enabled, e.weight,
-                {s: dict(r) for s, r in e.residuals.items()}, e.user_set, e.auto_disabled, e.disabled_reason,
-            )
+            g._edges[k] = e.copy_as()
         return g
 
     def validate(self) -> None:

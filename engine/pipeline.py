@@ -27,7 +27,7 @@ import numpy as np
 
 from engine.cache import save_working_scan, scan_fingerprint
 from engine.config import STAGE_NAMES, PipelineConfig
-from engine.errors import Cancelled, ConfigError, StageError, WednesdayError
+from engine.errors import Cancelled, ConfigError, EdgeError, StageError, WednesdayError
 from engine.geometry import make_transform
 from engine.graph import PoseGraph
 from engine.pairs import select_pairs
@@ -45,8 +45,10 @@ Listener = Callable[[str, dict[str, Any]], None]
 CONFIG_EDIT_KINDS: tuple[str, ...] = ("parameters", "reference", "policy")
 #: every kind of user edit the pipeline records in a project and can undo/redo. Payloads:
 #: ``edge_enabled`` {source, target, enabled, before: edge state}; ``edges_enabled`` {enabled, edges: [{source,
-#: target, before}]}; the config kinds {before, after, text}; ``stage_skipped`` {stage, skipped, text}
-EDIT_KINDS: tuple[str, ...] = ("edge_enabled", "edges_enabled", *CONFIG_EDIT_KINDS, "stage_skipped")
+#: target, before}]}; the config kinds {before, after, text}; ``stage_skipped`` {stage, skipped, text};
+#: ``edge_by_hand`` {source, target, before, after: hand alignment records or None (the pairwise stage's own
+#: result), before_state, after_state: edge states or None (no edge)}
+EDIT_KINDS: tuple[str, ...] = ("edge_enabled", "edges_enabled", *CONFIG_EDIT_KINDS, "stage_skipped", "edge_by_hand")
 
 _EDGE_STATE = ("enabled", "user_set", "auto_disabled", "disabled_reason")
 
@@ -76,6 +78,17 @@ class ScanInfo:
 
 
 _UNIT_FACTORS = {1000.0: "mm vs m", 100.0: "cm vs m", 3.28084: "ft vs m", 39.3701: "in vs m"}
+
+
+def _flipped(result: Any) -> Any:
+    """A PairResult the other way round (target into source)."""
+    import dataclasses
+
+    from engine.geometry import invert
+
+    return dataclasses.replace(result, source=result.target, target=result.source,
+                               target_from_source=invert(result.target_from_source),
+                               source_points=result.target_points, target_points=result.source_points)
 
 
 def check_units(scans: list[Scan], factor: float = 30.0) -> None:
@@ -152,6 +165,8 @@ class Pipeline:
         self.results: dict[str, StageResult] = {}
         self.errors: dict[str, WednesdayError] = {}
         self.left_out: list[str] = []
+        #: pairs aligned by hand: the alignment record per edge key (engine.manual.record_of)
+        self.hand: dict[tuple[str, str], dict[str, Any]] = {}
         self._listeners: list[Listener] = []
         #: an open engine.project.Project that records every result and change (None: not persisted)
         self.project: Any | None = None
@@ -167,6 +182,8 @@ class Pipeline:
         if write_all:
             project.save_config(self.config)
             project.save_graph(self.graph)
+            for key, record in self.hand.items():
+                project.save_hand(key, record)
             project.save_statuses({s: st.value for s, st in self.status.items()})
 
     # ------------------------------------------------------------------ events
@@ -352,6 +369,12 @@ class Pipeline:
         elif kind == "stage_skipped":
             skipped = bool(p["skipped"])
             self.set_stage_skipped(p["stage"], not skipped if undo else skipped)
+        elif kind == "edge_by_hand":
+            key = (p["source"], p["target"])
+            if undo:
+                self.put_hand_record(key, p["before"], p["before_state"])
+            else:
+                self.put_hand_record(key, p["after"], p["after_state"])
         else:
             from engine.errors import ProjectError
 
@@ -375,6 +398,96 @@ class Pipeline:
             self.project.save_edge(edge)
         self.mark_stale("spanning_tree")
         self._emit("edges", keys=[(source, target)])
+        return self.left_out
+
+    # ------------------------------------------------------------ hand alignment
+    def _pairwise_result(self, key: tuple[str, str]) -> Any | None:
+        pw = self.results.get("pairwise")
+        for r in getattr(pw, "results", None) or []:
+            if (r.source, r.target) == key:
+                return r
+        return None
+
+    def set_edge_by_hand(self, result: Any) -> list[str]:
+        """Make a hand alignment (``engine.manual.align_pair``) the edge of its pair, enabled as the user's
+        decision, whatever the verification says (an undoable ``edge_by_hand`` edit). A pair without a
+        candidate edge gets one. The global stages become stale. Raises ``DisconnectedGraphError`` (nothing
+        changes) only in the odd case that replacing the edge splits the graph."""
+        from engine.manual import record_of
+
+        if self.graph.has_edge(result.target, result.source) and not self.graph.has_edge(result.source, result.target):
+            result = _flipped(result)
+        key = (result.source, result.target)
+        old = self.graph._edges.get(key)
+        before_state = _edge_state(old) if old is not None else None
+        after_state = _user_state(True)
+        before = self.hand.get(key)
+        self.put_hand_record(key, record_of(result), after_state)
+        self._record_edit("edge_by_hand", {"source": key[0], "target": key[1], "before": before,
+                                           "after": self.hand[key], "before_state": before_state,
+                                           "after_state": after_state})
+        return self.left_out
+
+    def revert_hand(self, source: str, target: str) -> list[str]:
+        """Give a pair aligned by hand its pairwise result back (an undoable ``edge_by_hand`` edit). A pair
+        that had no candidate edge keeps its edge, rejected and disabled (edges are never deleted)."""
+        e = self.graph.edge(source, target)
+        if e.key not in self.hand:
+            raise EdgeError(source, target, "was not aligned by hand")
+        before_state = _edge_state(e)
+        before = self.hand[e.key]
+        self.put_hand_record(e.key, None, None)
+        self._record_edit("edge_by_hand", {"source": e.source, "target": e.target, "before": before, "after": None,
+                                           "before_state": before_state,
+                                           "after_state": _edge_state(self.graph.edge(*e.key))})
+        return self.left_out
+
+    def put_hand_record(self, key: tuple[str, str], record: dict[str, Any] | None,
+                        state: dict[str, Any] | None = None, save: bool = True) -> list[str]:
+        """Make the pair ``key`` (in the graph's orientation) the hand alignment ``record`` (None: its
+        pairwise result, or, without one, a rejected and disabled edge) with the edge ``state`` (None: the
+        user's enabled state for a record, the automatic decision otherwise). Connectivity is rechecked; on
+        failure nothing changes. The edge is always rebuilt from the record (``engine.manual.result_of``), so
+        setting it, redoing it and reopening its project give the same edge to the last bit."""
+        from engine.manual import result_of
+
+        key = (str(key[0]), str(key[1]))
+        old = self.graph._edges.get(key)
+        if record is not None:
+            edge = result_of(self, record).to_edge()
+            edge.user_set = True
+        else:
+            auto = self._pairwise_result(key)
+            if auto is not None:
+                edge = auto.to_edge()
+            elif old is not None:
+                edge = old.copy_as(accepted=False, enabled=False, user_set=False, auto_disabled=False,
+                                   disabled_reason="", reason="no pairwise result: the hand alignment was undone")
+            else:
+                edge = None
+        if edge is not None:
+            if state is not None:
+                edge.enabled, edge.user_set = bool(state["enabled"]), bool(state["user_set"])
+                edge.auto_disabled, edge.disabled_reason = bool(state["auto_disabled"]), str(state["disabled_reason"])
+            elif record is not None:
+                edge.enabled = True
+            self.graph.add_edge(edge, replace=True)
+        try:
+            self.left_out = self.graph.check_connectivity(context="after aligning a pair by hand")
+        except WednesdayError:
+            if old is not None:
+                self.graph.add_edge(old, replace=True)
+            self.graph.check_connectivity()
+            raise
+        if record is None:
+            self.hand.pop(key, None)
+        else:
+            self.hand[key] = record
+        if self.project is not None and save:
+            self.project.save_hand(key, record)
+            self.project.save_graph(self.graph)
+        self.mark_stale("spanning_tree")
+        self._emit("edges", keys=[key])
         return self.left_out
 
     def undo(self) -> bool:
@@ -526,18 +639,26 @@ class Pipeline:
             pair_description=desc,
         )
         result = pairwise.run(inputs, self.config.pairwise, progress)
-        # keep the user's edge decisions across re-runs
-        previous = {e.key: e.enabled for e in self.graph.edges if e.accepted}
-        user_off = {k for k, en in previous.items() if not en}
+        # keep the user's edge decisions across re-runs (disabled edges, and rejected pairs enabled by hand)
+        user = {e.key: (e.enabled, e.disabled_reason) for e in self.graph.edges if e.user_set}
+        from engine.manual import result_of
         graph = PoseGraph(self.info, disconnected=self.config.disconnected)
         for n, node in self.graph.nodes.items():
             graph.nodes[n].world_from_scan = node.world_from_scan
             graph.nodes[n].num_points = node.num_points
         for r in result.results:
-            e = r.to_edge()
-            if e.key in user_off:
-                e.enabled = False
+            hand = self.hand.get((r.source, r.target))
+            e = result_of(self, hand).to_edge() if hand is not None else r.to_edge()
+            if e.key in user:
+                e.enabled, e.disabled_reason = user[e.key]
+                e.user_set = True
             graph.add_edge(e)
+        for key, record in self.hand.items():  # hand alignments of pairs that are not candidates
+            if not graph.has_edge(*key):
+                e = result_of(self, record).to_edge()
+                e.enabled, e.disabled_reason = user.get(key, (True, ""))
+                e.user_set = True
+                graph.add_edge(e)
         graph._listeners = self.graph._listeners
         self.graph = graph
         self._emit("graph", graph=graph)
@@ -731,6 +852,7 @@ class Pipeline:
         other.status = dict(self.status)
         other.results = dict(self.results)
         other.errors = dict(self.errors)
+        other.hand = dict(self.hand)
         other._listeners = []
         if config is not None:
             other.config = config

@@ -34,7 +34,7 @@ from engine.matching.result import PairResult
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 # Version 1: the first release's layout (edge states without the automatic-check columns).
 _SCHEMA_V1 = """
@@ -65,7 +65,13 @@ def _migrate_1_to_2(conn: sqlite3.Connection) -> None:
     conn.execute("UPDATE edges SET user_set = 1 WHERE enabled = 0")
 
 
-_MIGRATIONS = {1: _migrate_1_to_2}
+def _migrate_2_to_3(conn: sqlite3.Connection) -> None:
+    # pairs the user aligned by hand: the alignment record (engine.manual.record_of) per pair
+    conn.execute("CREATE TABLE hand_edges (source TEXT NOT NULL, target TEXT NOT NULL, record TEXT NOT NULL, "
+                 "PRIMARY KEY (source, target))")
+
+
+_MIGRATIONS = {1: _migrate_1_to_2, 2: _migrate_2_to_3}
 
 
 @dataclass
@@ -113,7 +119,8 @@ class Project:
         with conn:
             conn.executescript(_SCHEMA_V1)
             conn.execute("INSERT INTO meta VALUES ('schema_version', '1')")
-            _MIGRATIONS[1](conn)
+            for version in range(1, SCHEMA_VERSION):
+                _MIGRATIONS[version](conn)
             now = str(time.time())
             conn.executemany(
                 "INSERT OR REPLACE INTO meta VALUES (?, ?)",
@@ -390,6 +397,16 @@ class Project:
                  edge.source, edge.target),
             )
 
+    def save_hand(self, key: tuple[str, str], record: dict[str, Any] | None) -> None:
+        """Store the hand alignment of a pair (None: the pair has none any more)."""
+        with self._tx() as c:
+            c.execute("DELETE FROM hand_edges WHERE source = ? AND target = ?", key)
+            if record is not None:
+                c.execute("INSERT INTO hand_edges VALUES (?, ?, ?)", (*key, json.dumps(record)))
+
+    def hand_records(self) -> dict[tuple[str, str], dict[str, Any]]:
+        return {(r[0], r[1]): json.loads(r[2]) for r in self._conn.execute("SELECT * FROM hand_edges")}
+
     def graph_state(self) -> tuple[dict[str, tuple[np.ndarray, bool]], dict[tuple[str, str], dict[str, Any]]]:
         nodes = {
             r[0]: (np.array(json.loads(r[1])), bool(r[2])) for r in self._conn.execute("SELECT * FROM nodes")
@@ -495,6 +512,8 @@ def load_pipeline(project: Project, work_dir: str | Path | None = None, progress
         pipe.project = project
         pipe.run_stage("pairwise", progress)
     pipe.project = project
+    for key, record in project.hand_records().items():
+        pipe.put_hand_record(key, record, save=False)
     for n, (T, included) in nodes.items():
         if n in pipe.graph.nodes:
             pipe.graph.nodes[n].world_from_scan = T
@@ -502,7 +521,8 @@ def load_pipeline(project: Project, work_dir: str | Path | None = None, progress
     for key, st in edges.items():
         if pipe.graph.has_edge(*key):
             e = pipe.graph.edge(*key)
-            e.enabled = st["enabled"] and e.accepted
+            # a rejected pair is enabled only by the user's override of the verification
+            e.enabled = st["enabled"] and (e.accepted or st["user_set"])
             e.weight, e.residuals = st["weight"], st["residuals"]
             e.metrics.update(st["metrics"])
             e.user_set, e.auto_disabled, e.disabled_reason = st["user_set"], st["auto_disabled"], st["disabled_reason"]

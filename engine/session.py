@@ -206,7 +206,7 @@ class EditRecord:
 
     @property
     def edge_keys(self) -> list[EdgeKey]:
-        if self.kind == "edge_enabled":
+        if self.kind in ("edge_enabled", "edge_by_hand"):
             return [(self.payload["source"], self.payload["target"])]
         if self.kind == "edges_enabled":
             return [(e["source"], e["target"]) for e in self.payload["edges"]]
@@ -226,6 +226,9 @@ def edit_text(kind: str, payload: dict[str, Any]) -> str:
         return f"Reference scan {payload.get('after', {}).get('reference_scan') or '(first scan)'}"
     if kind == "stage_skipped":
         return f"{'Skip' if payload.get('skipped') else 'Unskip'} {payload.get('stage')}"
+    if kind == "edge_by_hand":
+        pair = f"{payload['source']} – {payload['target']}"
+        return f"Align {pair} by hand" if payload.get("after") else f"Give {pair} its pairwise result back"
     if kind == "policy":
         return "Change the disconnected-graph policy"
     return f"Change {', '.join(payload.get('after', {})) or kind}"
@@ -255,6 +258,11 @@ class EdgeRow:
     user_set: bool = False
 
     @property
+    def by_hand(self) -> bool:
+        """The edge is the user's hand alignment of the pair (``engine.manual``)."""
+        return self.method.startswith("hand-")
+
+    @property
     def key(self) -> EdgeKey:
         return (self.source, self.target)
 
@@ -270,9 +278,10 @@ class EdgeRow:
 
     @property
     def why(self) -> str:
-        """The reason behind the state (verification's reason for a rejected edge)."""
+        """The reason behind the state (verification's reason for a rejected edge; for a rejected pair the
+        user enabled, that it overrides the verification)."""
         if not self.accepted:
-            return self.reason
+            return f"override: verification rejected it ({self.reason})" if self.enabled else self.reason
         return self.disabled_reason if not self.enabled else ""
 
     def metric(self, name: str) -> float | None:
@@ -1064,7 +1073,7 @@ class Session:
     def worst_edges(self, n: int = 5, metric: str = "inlier_rmse", enabled_only: bool = True) -> list[EdgeRow]:
         """The ``n`` edges that agree least with the global poses (largest ``metric`` at the latest stage that
         recorded residuals; before the global stages, the largest pairwise fit RMSE)."""
-        rows = [r for r in self.edge_rows() if r.accepted and (r.enabled or not enabled_only)]
+        rows = [r for r in self.edge_rows() if r.enabled or (r.accepted and not enabled_only)]
 
         def value(r: EdgeRow) -> float:
             v = r.residual(metric)
@@ -1213,6 +1222,40 @@ class Session:
         e = self._edge(key)
         self.set_edge_enabled(e.key, not e.enabled)
         return e.enabled
+
+    # ------------------------------------------------------------------------------ hand alignment
+    def preview_hand_alignment(self, key: EdgeKey, **options: Any) -> Any:
+        """A hand alignment of the pair ``key`` (``engine.manual.align_pair``'s options: ``source_picks``,
+        ``target_picks``, ``start``, ``matrix``, ``refine``), computed but not applied: a PairResult whose
+        metrics show its overlap, RMSE and what the verification would say."""
+        from engine.manual import align_pair
+
+        p = self._require_idle("align a pair by hand")
+        with self._claim("align a pair by hand"):
+            return align_pair(p, key[0], key[1], **options)
+
+    def set_hand_alignment(self, result: Any) -> EdgeRow:
+        """Make a hand alignment (from :meth:`preview_hand_alignment`) the edge of its pair, enabled (an
+        undoable edit); the global stages become stale. Returns the edge's row."""
+        p = self._require_idle("align a pair by hand")
+        p.set_edge_by_hand(result)
+        e = p.graph.edge(result.source, result.target)
+        self._emit_edges([e.key])
+        self._edited()
+        return _edge_row(e, p.stages)
+
+    def align_pair_by_hand(self, key: EdgeKey, **options: Any) -> EdgeRow:
+        """:meth:`preview_hand_alignment`, then :meth:`set_hand_alignment`."""
+        return self.set_hand_alignment(self.preview_hand_alignment(key, **options))
+
+    def revert_hand_alignment(self, key: EdgeKey) -> EdgeRow:
+        """Give a pair aligned by hand its pairwise result back (undoable)."""
+        p = self._require_idle("give a pair its pairwise result back")
+        p.revert_hand(*key)
+        e = p.graph.edge(*key)
+        self._emit_edges([e.key])
+        self._edited()
+        return _edge_row(e, p.stages)
 
     # ------------------------------------------------------------------------ reference and globals
     def set_reference(self, name: str | None) -> None:

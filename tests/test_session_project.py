@@ -408,3 +408,43 @@ def test_pipeline_undo_redo_of_every_kind_after_a_restart(scan_folder: Path, tmp
     assert free.edit_config({"seed": 5}) and not free.undo()
     free.apply_edit("parameters", {"before": {"seed": 0}, "after": {"seed": 5}}, undo=True)
     assert free.config.seed == 0
+
+
+def test_a_rejected_pair_enabled_by_hand_is_kept_everywhere(tmp_path: Path) -> None:
+    """Enabling a pair that verification rejected is the user's override: it is used, gets residuals, can be
+    the worst edge, and survives a branch, a pairwise re-run, a project reopen and undo/redo."""
+    from engine.synthetic import make_dataset, save_dataset
+
+    folder = tmp_path / "chain"
+    save_dataset(make_dataset(kind="room", n_scans=5, seed=5, points_per_scan=5000, overlap="chain",
+                              overlap_range=(0.4, 0.8)), folder)
+    s = Session(_config(), cache_dir=tmp_path / "cache")
+    s.open_folder(folder)
+    assert s.run_all().ok
+    rejected = [r for r in s.edge_rows() if not r.accepted]
+    assert rejected, "the chain has no rejected pair"
+    key = rejected[0].key
+    s.set_edge_enabled(key, True)
+    assert s.run_all().ok
+    row = next(r for r in s.edge_rows() if r.key == key)
+    assert row.enabled and row.state == "enabled" and row.why.startswith("override: verification rejected it")
+    assert "translation_averaging" in row.residuals
+    assert key in [r.key for r in s.worst_edges(100)]
+    assert s.pipeline.branch().graph.edge(*key).enabled
+
+    # a pairwise re-run keeps the user's decision
+    s.pipeline.run_stage("pairwise")
+    e = s.pipeline.graph.edge(*key)
+    assert e.enabled and e.user_set and not e.accepted
+
+    path = s.new_project(tmp_path / "override.wedproj")
+    s.close()
+    s2 = _session(tmp_path)
+    s2.open_project(path)
+    e = s2.pipeline.graph.edge(*key)
+    assert e.enabled and e.user_set and not e.accepted
+    assert s2.undo() is not None
+    assert not s2.pipeline.graph.edge(*key).enabled
+    assert s2.redo() is not None
+    assert s2.pipeline.graph.edge(*key).enabled
+    s2.close()

@@ -65,6 +65,8 @@ def load_results_graph(results_dir: str | Path) -> Any:
                     accepted=bool(e.get("accepted", True)), reason=e.get("reason", ""),
                     enabled=bool(e.get("enabled", True)), weight=float(e.get("weight", 1.0)),
                     residuals={k: dict(v) for k, v in (e.get("residuals") or {}).items()},
+                    user_set=bool(e.get("user_set", False)),
+                    disabled_reason=str(e.get("disabled_reason") or ""),
                 )
             )
         except (WednesdayError, KeyError, TypeError, ValueError) as exc:

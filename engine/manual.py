@@ -1,0 +1,179 @@
+"""Aligning one pair of scans by hand, where the automatic result is wrong or missing.
+
+Two starting points are offered, both refined by the matcher's own fine ICP unless the user says not to:
+
+* **picked point pairs**: at least three points picked on the source scan and the same physical points
+  on the target scan (not all on one line); the least-squares rigid fit of the pairs (Kabsch) is the start;
+* **the current global poses**: the relative pose the pose graph gives the two scans now, for a pair that
+  the global stages already put roughly in place but that pairwise registration rejected or got wrong.
+
+The result is a :class:`~engine.matching.result.PairResult` that the pipeline puts into the graph as the
+user's edge for that pair (``Pipeline.set_edge_by_hand``). It carries the fine verification's metrics, so
+the user sees the overlap and RMSE of what they made, but it is accepted whatever the verification says:
+the user decided. Its correspondences come from the same nearest-neighbour rule as the matchers' edges.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import numpy as np
+
+from engine.errors import EdgeError
+from engine.geometry import invert, pose_errors, transform_points
+
+log = logging.getLogger(__name__)
+
+#: how a hand alignment started
+START_PICKS = "point-pairs"
+START_POSES = "global-poses"
+START_MATRIX = "matrix"
+STARTS = (START_PICKS, START_POSES, START_MATRIX)
+
+
+def fit_point_pairs(source_points: Any, target_points: Any, *, source: str = "source",
+                    target: str = "target") -> tuple[np.ndarray, np.ndarray]:
+    """The rigid transform ``target_from_source`` that best maps picked source points onto the picked target
+    points (least squares, Kabsch), and each pair's residual distance after the fit.
+
+    Raises ``EdgeError`` (naming the scans) for fewer than three pairs, unequal counts, NaN/inf, or picks
+    that do not fix a rotation (all on one line, or all the same point).
+    """
+    S = np.asarray(source_points, dtype=np.float64).reshape(-1, 3)
+    T = np.asarray(target_points, dtype=np.float64).reshape(-1, 3)
+    if S.shape != T.shape:
+        raise EdgeError(source, target, f"{len(S)} points picked on the source but {len(T)} on the target")
+    if len(S) < 3:
+        raise EdgeError(source, target, f"{len(S)} point pairs picked; at least 3 are needed")
+    if not (np.isfinite(S).all() and np.isfinite(T).all()):
+        raise EdgeError(source, target, "a picked point is NaN or inf")
+    cs, ct = S.mean(axis=0), T.mean(axis=0)
+    A, B = S - cs, T - ct
+    scale = max(float(np.abs(A).max()), float(np.abs(B).max()), 1e-300)
+    for name, M in (("source", A), ("target", B)):
+        sv = np.linalg.svd(M / scale, compute_uv=False)
+        if sv[1] < 1e-6 * max(sv[0], 1e-300) or sv[0] < 1e-9:
+            err = EdgeError(source, target, f"the points picked on the {name} lie on one line; they do not fix "
+                            "a rotation")
+            err.hint = "Pick at least three points that span a triangle, spread over the overlap."
+            raise err
+    U, _, Vt = np.linalg.svd(A.T @ B)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])
+    R = Vt.T @ D @ U.T
+    out = np.eye(4)
+    out[:3, :3] = R
+    out[:3, 3] = ct - R @ cs
+    residuals = np.linalg.norm(transform_points(out, S) - T, axis=1)
+    return out, residuals
+
+
+def align_pair(
+    pipeline: Any,
+    source: str,
+    target: str,
+    *,
+    source_picks: Any = None,
+    target_picks: Any = None,
+    start: str | None = None,
+    matrix: Any = None,
+    refine: bool = True,
+) -> Any:
+    """Align ``source`` into ``target`` by hand (see the module text); returns a PairResult.
+
+    ``start`` is ``point-pairs`` (needs ``source_picks`` and ``target_picks``, points in each scan's own
+    frame), ``global-poses`` or ``matrix`` (``matrix`` is the 4x4 ``target_from_source`` to start from); by
+    default the picks when given, else the global poses. ``refine`` runs the matcher's fine ICP from the
+    start. Nothing in the pipeline changes.
+    """
+    from engine.matching.classical import edge_correspondences, refine_fine
+    from engine.matching.result import PairResult
+    from engine.verification import verify
+
+    t0 = time.perf_counter()
+    for n in (source, target):
+        if n not in pipeline.info:
+            raise EdgeError(source, target, f"{n!r} is not a scan of this folder")
+    if source == target:
+        raise EdgeError(source, target, "a pair needs two different scans")
+    if start is None:
+        start = START_PICKS if source_picks is not None else START_POSES
+    if start not in STARTS:
+        raise EdgeError(source, target, f"unknown start {start!r} (one of {', '.join(STARTS)})")
+    pipeline.prepare()
+    s, t = pipeline.working[source], pipeline.working[target]
+    res = pipeline.resolution
+    cfg = pipeline.config.pairwise.classical
+    metrics: dict[str, Any] = {"hand_start": start, "hand_refined": bool(refine)}
+    if start == START_PICKS:
+        if source_picks is None or target_picks is None:
+            raise EdgeError(source, target, "point pairs start: pick points on both scans")
+        T0, resid = fit_point_pairs(source_picks, target_picks, source=source, target=target)
+        metrics["picked_pairs"] = len(resid)
+        metrics["picks_rmse"] = float(np.sqrt(np.mean(resid**2)))
+    elif start == START_POSES:
+        g = pipeline.graph
+        T0 = invert(g.pose(target)) @ g.pose(source)
+    else:
+        from engine.geometry import validate_transform
+
+        if matrix is None:
+            raise EdgeError(source, target, "matrix start: no matrix given")
+        T0 = validate_transform(np.asarray(matrix, dtype=np.float64), name=f"start of {source} -> {target}")
+    T = refine_fine(s, t, T0, res.voxel, cfg) if refine else np.asarray(T0, dtype=np.float64)
+    if refine:
+        rot, trans = pose_errors(T, T0)
+        metrics["icp_rotation_deg"], metrics["icp_translation"] = rot, trans
+    verdict = verify(s, t, T, res.voxel, res.fine_voxel, pipeline.config.pairwise.verification, level="fine")
+    src_pts, tgt_pts = edge_correspondences(s, t, T, 2.0 * res.fine_voxel, cfg.max_correspondences,
+                                            pipeline.config.seed)
+    metrics.update(verdict.as_metrics())
+    metrics.update({"inlier_count": len(src_pts), "inlier_threshold": 2.0 * res.fine_voxel,
+                    "verification": "accepted" if verdict.accepted else f"rejected: {verdict.reason}"})
+    how = {START_PICKS: "picked point pairs", START_POSES: "the global poses", START_MATRIX: "a given matrix"}[start]
+    reason = f"aligned by hand from {how}" + (" + ICP" if refine else "")
+    if not verdict.accepted:
+        log.warning("hand alignment %s -> %s: verification would reject it (%s); kept as the user's edge",
+                    source, target, verdict.reason)
+    return PairResult(
+        source=source, target=target, method=f"hand-{start}" + ("+icp" if refine else ""),
+        target_from_source=T, accepted=True, reason=reason, source_points=src_pts, target_points=tgt_pts,
+        metrics=metrics, seconds=time.perf_counter() - t0,
+    )
+
+
+def record_of(result: Any) -> dict[str, Any]:
+    """The JSON record of a hand alignment (the project stores it; the correspondences are recomputed)."""
+    return {
+        "source": result.source, "target": result.target, "method": result.method,
+        "target_from_source": np.asarray(result.target_from_source).tolist(), "reason": result.reason,
+        "metrics": {k: v for k, v in result.metrics.items() if isinstance(v, bool | int | float | str) or v is None},
+    }
+
+
+def result_of(pipeline: Any, record: dict[str, Any]) -> Any:
+    """The PairResult of a stored hand alignment record; its correspondences come again from the same
+    deterministic nearest-neighbour rule (so a reopened project gives the same edge)."""
+    from engine.geometry import validate_transform
+    from engine.matching.classical import edge_correspondences
+    from engine.matching.result import PairResult
+
+    source, target = str(record["source"]), str(record["target"])
+    for n in (source, target):
+        if n not in pipeline.info:
+            raise EdgeError(source, target, f"{n!r} is not a scan of this folder")
+    T = validate_transform(np.asarray(record["target_from_source"], dtype=np.float64),
+                           name=f"hand alignment {source} -> {target}")
+    pipeline.prepare()
+    res = pipeline.resolution
+    src_pts, tgt_pts = edge_correspondences(pipeline.working[source], pipeline.working[target], T,
+                                            2.0 * res.fine_voxel, pipeline.config.pairwise.classical.max_correspondences,
+                                            pipeline.config.seed)
+    return PairResult(source=source, target=target, method=str(record.get("method", "hand")), target_from_source=T,
+                      accepted=True, reason=str(record.get("reason", "aligned by hand")), source_points=src_pts,
+                      target_points=tgt_pts, metrics=dict(record.get("metrics") or {}))
+
+
+__all__ = ["fit_point_pairs", "align_pair", "record_of", "result_of", "STARTS", "START_PICKS", "START_POSES",
+           "START_MATRIX"]
