@@ -475,6 +475,37 @@ class Controller(QtCore.QObject):
         self.message.emit(f"Edge {a} – {b} {verb}{extra}. Global stages are stale: press F5 to re-optimise.", 0)
         return True
 
+    def align_pair_by_hand(self, key: EdgeKey, **options: Any) -> Any:
+        """Align a pair by hand (``Session.align_pair_by_hand``) and say what came out; None on an error
+        (shown). The ICP of one pair takes a fraction of a second, so it runs here."""
+        a, b = key
+        QtWidgets.QApplication.setOverrideCursor(QtCore.Qt.CursorShape.WaitCursor)
+        try:
+            row = self.session.align_pair_by_hand(key, **options)
+        except WednesdayError as exc:
+            row = None
+            error = exc
+        finally:
+            QtWidgets.QApplication.restoreOverrideCursor()
+        if row is None:
+            self.show_error(error, f"aligning {a} – {b} by hand")
+            return None
+        verdict = str(row.metrics.get("verification", ""))
+        verdict = "verification accepts it" if verdict == "accepted" else verdict.replace(
+            "rejected:", "verification would reject it:")
+        self.message.emit(
+            f"{a} – {b} aligned by hand: overlap {fmt.fraction(row.overlap)}, RMSE "
+            f"{fmt.length(row.fit_rmse, self.session.units)}; {verdict}. Global stages are stale: press F5 to "
+            "re-optimise.", 0)
+        return row
+
+    def revert_hand_alignment(self, key: EdgeKey) -> bool:
+        ok = self._guard(lambda: self.session.revert_hand_alignment(key), f"giving {key[0]} – {key[1]} its pairwise "
+                         "result back")
+        if ok:
+            self.message.emit(f"{key[0]} – {key[1]}: the pairwise result is back. Press F5 to re-optimise.", 0)
+        return ok
+
     def toggle_edge(self, key: EdgeKey) -> bool:
         try:
             row = self.session.edge_row(key)

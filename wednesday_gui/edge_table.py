@@ -179,7 +179,7 @@ class EdgeTableModel(QtCore.QAbstractTableModel):
             h = QtCore.Qt.AlignmentFlag.AlignRight if c.align_right else QtCore.Qt.AlignmentFlag.AlignLeft
             return int(h | QtCore.Qt.AlignmentFlag.AlignVCenter)
         if role == QtCore.Qt.ItemDataRole.ForegroundRole:
-            if not r.accepted:
+            if not r.accepted and not r.enabled:
                 return QtGui.QColor("#9a9a9a")
             if r.auto_disabled and not r.enabled:
                 return QtGui.QColor("#b5651d")
@@ -260,6 +260,8 @@ class EdgeFilterProxy(QtCore.QSortFilterProxyModel):
 
 class EdgeTable(QtWidgets.QWidget):
     """The table with its filter bar. Selecting a row selects the edge in the session."""
+
+    hand_align_requested = QtCore.Signal(object)  # the edge key to align by hand
 
     def __init__(self, controller: Controller, parent: QtWidgets.QWidget | None = None):
         super().__init__(parent)
@@ -353,11 +355,14 @@ class EdgeTable(QtWidgets.QWidget):
             self.view.setColumnWidth(c, min(self.view.columnWidth(c), 150))
         n = len(rows)
         en = sum(r.enabled for r in rows)
-        rej = sum(not r.accepted for r in rows)
+        rej = sum(not r.accepted and not r.enabled for r in rows)
+        over = sum(r.enabled and not r.accepted for r in rows)
         auto = sum(r.accepted and not r.enabled and r.auto_disabled for r in rows)
-        self.legend.setText(f"{en} on · {n - en - rej} off" + (f" ({auto} auto)" if auto else "") + f" · {rej} rejected")
-        self.legend.setToolTip(f"{en} edges enabled, {n - en - rej} disabled ({auto} of them by the spanning tree's "
-                               f"consistency check), {rej} pairs rejected by pairwise verification")
+        self.legend.setText(f"{en} on" + (f" ({over} override)" if over else "") + f" · {n - en - rej} off"
+                            + (f" ({auto} auto)" if auto else "") + f" · {rej} rejected")
+        self.legend.setToolTip(f"{en} edges enabled ({over} of them rejected pairs enabled by hand), {n - en - rej} "
+                               f"disabled ({auto} of them by the spanning tree's consistency check), {rej} pairs "
+                               "rejected by pairwise verification")
         self.show_selection(selected)
         self._update_buttons()
 
@@ -436,6 +441,14 @@ class EdgeTable(QtWidgets.QWidget):
             a = m.addAction("Enable edge" if r.accepted else "Enable rejected edge (override verification)",
                             lambda: self.controller.set_edge_enabled(r.key, True))
         a.setEnabled(idle)
+        h = m.addAction("Align by hand…", lambda: self.hand_align_requested.emit(r.key))
+        h.setEnabled(idle)
+        h = m.addAction("Align from the global poses (ICP)",
+                        lambda: self.controller.align_pair_by_hand(r.key, start="global-poses"))
+        h.setEnabled(idle)
+        if r.by_hand:
+            h = m.addAction("Give back the pairwise result", lambda: self.controller.revert_hand_alignment(r.key))
+            h.setEnabled(idle)
         m.addSeparator()
         for name in (r.source, r.target):
             b = m.addAction(f"Set {fmt.short_name(name)} as reference",

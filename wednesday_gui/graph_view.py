@@ -281,7 +281,7 @@ class PoseGraphView(QtWidgets.QWidget):
             return
         show_rejected = self.rejected_box.isChecked()
         for r in self.rows:
-            if not r.accepted and not show_rejected:
+            if not r.accepted and not r.enabled and not show_rejected:
                 continue
             a, b = self._positions.get(r.source), self._positions.get(r.target)
             if a is None or b is None:
@@ -326,7 +326,7 @@ class PoseGraphView(QtWidgets.QWidget):
             r = rows.get(key, it.row)
             it.row = r
             val = r.global_rmse if r.global_rmse is not None else r.fit_rmse
-            if not r.accepted:
+            if not r.accepted and not r.enabled:
                 color = QtGui.QColor("#c0c0c0")
             elif not r.enabled:
                 color = QtGui.QColor("#d08a3c" if r.auto_disabled else "#8a8a8a")
@@ -338,8 +338,8 @@ class PoseGraphView(QtWidgets.QWidget):
             pen.setCosmetic(True)
             pen.setWidthF(width)
             pen.setCapStyle(QtCore.Qt.PenCapStyle.RoundCap)
-            if not r.accepted:
-                pen.setStyle(QtCore.Qt.PenStyle.DotLine)
+            if not r.accepted:  # rejected; enabled, it is the user's override of the verification
+                pen.setStyle(QtCore.Qt.PenStyle.DashDotLine if r.enabled else QtCore.Qt.PenStyle.DotLine)
             elif not r.enabled:
                 pen.setStyle(QtCore.Qt.PenStyle.DashLine)
             it.setPen(pen)

@@ -12,6 +12,8 @@ from typing import Any
 
 from PySide6 import QtCore, QtGui, QtWidgets
 
+from engine.errors import WednesdayError
+from engine.graph import EdgeKey
 from engine.session import PROJECT_SUFFIX, Session, looks_like_project
 from engine.stages.base import StageStatus
 from wednesday_gui import fmt
@@ -20,6 +22,7 @@ from wednesday_gui.edge_inspector import EdgeInspector
 from wednesday_gui.edge_table import EdgeTable
 from wednesday_gui.export_dialog import ExportDialog
 from wednesday_gui.graph_view import PoseGraphView
+from wednesday_gui.hand_align import HandAlignDialog
 from wednesday_gui.log_view import LogView
 from wednesday_gui.scan_list import ScanList
 from wednesday_gui.settings import (
@@ -104,6 +107,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.scan_list.zoom_requested.connect(lambda n: self.scene.zoom_to([n]))
         self.inspector.zoom_requested.connect(self.scene.zoom_to)
         self.inspector.show_pair_requested.connect(self._show_only)
+        self.edge_table.hand_align_requested.connect(self.show_hand_align)
 
         self._build_actions()
         self._build_menus()
@@ -193,6 +197,11 @@ class MainWindow(QtWidgets.QMainWindow):
                      "Disable the selected edge (the global stages become stale)")
         self._action("enable_edge", "E&nable selected edge", lambda: self._edge_enabled(True), "Ins",
                      "Enable the selected edge")
+        self._action("hand_align", "Align selected pair by &hand…", lambda: self.show_hand_align(), "Ctrl+H",
+                     "Pick the same points on the two scans of the selected edge (or start from the global "
+                     "poses); ICP refines, and the result becomes the pair's edge")
+        self._action("hand_revert", "Give the selected pair its pairwise result back", self._revert_hand, None,
+                     "Undo the hand alignment of the selected edge (the pairwise result comes back)")
         self._action("reference", "Selected scan as &reference", self._reference_from_selection, None,
                      "Fix the frame to the selected scan (or the selected edge's target)")
         for i, (mode, label) in enumerate(COLOR_MODES.items()):
@@ -238,7 +247,7 @@ class MainWindow(QtWidgets.QMainWindow):
         for k in ("undo", "redo"):
             e.addAction(a[k])
         e.addSeparator()
-        for k in ("worst", "disable_edge", "enable_edge", "reference"):
+        for k in ("worst", "disable_edge", "enable_edge", "hand_align", "hand_revert", "reference"):
             e.addAction(a[k])
         r = mb.addMenu("&Run")
         for k in ("run_all", "run_from", "run_one", "cancel"):
@@ -440,6 +449,14 @@ class MainWindow(QtWidgets.QMainWindow):
         sel = s.selected_edge is not None
         a["disable_edge"].setEnabled(sel and not busy)
         a["enable_edge"].setEnabled(sel and not busy)
+        a["hand_align"].setEnabled(sel and not busy)
+        by_hand = False
+        if sel and has:
+            try:
+                by_hand = s.edge_row(s.selected_edge).by_hand
+            except WednesdayError:
+                by_hand = False
+        a["hand_revert"].setEnabled(by_hand and not busy)
         a["worst"].setEnabled(has)
         p = s.pipeline
         label = "&Run all"
@@ -538,6 +555,26 @@ class MainWindow(QtWidgets.QMainWindow):
     def set_point_budget(self, n: int) -> None:
         self.settings.setValue("pointBudget", n)
         self.scene.set_point_budget(n)
+
+    def show_hand_align(self, key: EdgeKey | None = None) -> HandAlignDialog | None:
+        """The hand alignment dialog for ``key`` (default: the selected edge)."""
+        key = key or self.session.selected_edge
+        if key is None:
+            self._message("Select an edge (a pair of scans) to align by hand.", 5000)
+            return None
+        try:
+            dlg = HandAlignDialog(self.controller, key, self)
+        except WednesdayError as exc:
+            self.controller.show_error(exc, "opening the hand alignment")
+            return None
+        dlg.setAttribute(QtCore.Qt.WidgetAttribute.WA_DeleteOnClose)
+        dlg.show()
+        self.hand_dialog = dlg
+        return dlg
+
+    def _revert_hand(self) -> None:
+        if self.session.selected_edge is not None:
+            self.controller.revert_hand_alignment(self.session.selected_edge)
 
     def show_export(self) -> ExportDialog:
         dlg = ExportDialog(self.controller, self)

@@ -393,7 +393,7 @@ class SceneView(QtWidgets.QWidget):
         voxel = self.session.voxel
         sel = self.session.selected_edge
         for r in self.rows:
-            if not r.accepted:
+            if not r.accepted and not r.enabled:
                 continue
             a, b = pos[r.source], pos[r.target]
             if np.linalg.norm(a - b) < 1e-9:

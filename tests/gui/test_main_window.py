@@ -357,3 +357,68 @@ def test_stage_summary_says_whether_the_refinement_was_accepted() -> None:
     yes = short_summary("diffusion_refinement", {"accepted": True, "edge_loss_before": 2.27, "edge_loss_after": 2.1}, "m")
     assert no == "NOT accepted (previous poses kept): edge loss 2.27 → 2.5"
     assert yes == "accepted: edge loss 2.27 → 2.1"
+
+
+def test_align_a_pair_by_hand_from_picks(ran_window, qtbot, tmp_path: Path) -> None:  # noqa: ANN001
+    """The hand alignment dialog: picks on both views with their live fit, Apply makes the pair's edge (drawn,
+    undoable, revertible); a failed apply keeps the dialog and its picks."""
+    from engine.geometry import pose_errors, transform_points
+
+    w = ran_window
+    s = w.session
+    key = s.worst_edges(1)[0].key
+    w.controller.select_edge(key)
+    edge_T = s.pipeline.graph.edge(*key).target_from_source.copy()
+    w.actions["hand_align"].trigger()
+    dlg = w.hand_dialog
+    qtbot.waitExposed(dlg)
+    assert not dlg.apply_picks.isEnabled()
+    # a right click on the middle of a view picks a point of that scan
+    view = dlg.views["source"]
+    view.render()
+    cx, cy = (int(v) // 2 for v in view.window_size)
+    view.iren._mouse_right_button_click(cx, cy)
+    assert len(dlg.picks["source"]) == 1
+    src = s.pipeline.working[key[0]].fine
+    assert np.linalg.norm(src - dlg.picks["source"][0], axis=1).min() < 0.05  # on the scan, in its frame
+    dlg.clear_picks()
+    # picks a user would make: four points of the source and where the edge puts them in the target
+    pts = s.pipeline.working[key[0]].fine
+    chosen = pts[np.linspace(0, len(pts) - 1, 4).astype(int)]
+    for p in chosen:
+        dlg.add_pick("source", p)
+        dlg.add_pick("target", transform_points(edge_T, p[None])[0])
+    dlg.add_pick("source", pts[7])
+    assert not dlg.apply_picks.isEnabled()  # an unpaired pick
+    dlg.remove_last_pick()
+    assert dlg.apply_picks.isEnabled() and dlg.table.rowCount() == 4
+    assert dlg.fit_label.text().startswith("4 pairs: fit RMS 0.0")
+    dlg.grab().save(str(tmp_path / "hand_dialog.png"))
+    with qtbot.waitSignal(dlg.finished, timeout=10_000):
+        dlg.apply_picks.click()
+    row = s.edge_row(key)
+    assert row.by_hand and row.enabled and row.method == "hand-point-pairs+icp"
+    assert pose_errors(s.pipeline.graph.edge(*key).target_from_source, edge_T)[0] < 0.5
+    assert "aligned by hand" in w.statusBar().currentMessage()
+    assert w.actions["undo"].text().startswith("&Undo Align ")
+    assert w.actions["hand_revert"].isEnabled()
+    w.actions["hand_revert"].trigger()
+    assert not s.edge_row(key).by_hand
+    np.testing.assert_allclose(s.pipeline.graph.edge(*key).target_from_source, edge_T, atol=1e-12)
+
+    # too few picks: the error is shown and the dialog stays open with its picks
+    dlg = w.show_hand_align(key)
+    assert dlg is not None
+    for p in chosen[:2]:
+        dlg.add_pick("source", p)
+        dlg.add_pick("target", p)
+    assert not dlg.apply(start="point-pairs")
+    assert dlg.isVisible() and len(dlg.picks["source"]) == 2
+    assert "2 point pairs picked; at least 3" in w.controller.last_box.informativeText()
+    w.controller.last_box.close()
+    dlg.reject()
+    w.actions["undo"].trigger()  # the revert
+    w.actions["undo"].trigger()  # the hand alignment
+    assert not s.edge_row(key).by_hand
+    with qtbot.waitSignal(w.controller.run_finished, timeout=300_000):
+        w.actions["run_all"].trigger()
