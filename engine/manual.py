@@ -49,8 +49,7 @@ def fit_point_pairs(source_points: Any, target_points: Any, *, source: str = "so
         raise EdgeError(source, target, f"{len(S)} point pairs picked; at least 3 are needed")
     if not (np.isfinite(S).all() and np.isfinite(T).all()):
         raise EdgeError(source, target, "a picked point is NaN or inf")
-    cs, ct = S.mean(axis=0), T.mean(axis=0)
-    A, B = S - cs, T - ct
+    A, B = S - S.mean(axis=0), T - T.mean(axis=0)
     scale = max(float(np.abs(A).max()), float(np.abs(B).max()), 1e-300)
     for name, M in (("source", A), ("target", B)):
         sv = np.linalg.svd(M / scale, compute_uv=False)
@@ -59,14 +58,22 @@ def fit_point_pairs(source_points: Any, target_points: Any, *, source: str = "so
                             "a rotation")
             err.hint = "Pick at least three points that span a triangle, spread over the overlap."
             raise err
-    U, _, Vt = np.linalg.svd(A.T @ B)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])
-    R = Vt.T @ D @ U.T
+    from engine.matching.classical import kabsch
+
+    R, t = kabsch(S, T)
     out = np.eye(4)
-    out[:3, :3] = R
-    out[:3, 3] = ct - R @ cs
+    out[:3, :3], out[:3, 3] = R, t
     residuals = np.linalg.norm(transform_points(out, S) - T, axis=1)
     return out, residuals
+
+
+def _correspondences(pipeline: Any, source: str, target: str, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The edge correspondences of a hand alignment: the matchers' nearest-neighbour rule and threshold."""
+    from engine.matching.classical import edge_correspondences
+
+    fv = pipeline.resolution.fine_voxel
+    return edge_correspondences(pipeline.working[source], pipeline.working[target], T, 2.0 * fv,
+                                pipeline.config.pairwise.classical.max_correspondences, pipeline.config.seed)
 
 
 def align_pair(
@@ -87,7 +94,7 @@ def align_pair(
     default the picks when given, else the global poses. ``refine`` runs the matcher's fine ICP from the
     start. Nothing in the pipeline changes.
     """
-    from engine.matching.classical import edge_correspondences, refine_fine
+    from engine.matching.classical import refine_fine
     from engine.matching.result import PairResult
     from engine.verification import verify
 
@@ -126,8 +133,7 @@ def align_pair(
         rot, trans = pose_errors(T, T0)
         metrics["icp_rotation_deg"], metrics["icp_translation"] = rot, trans
     verdict = verify(s, t, T, res.voxel, res.fine_voxel, pipeline.config.pairwise.verification, level="fine")
-    src_pts, tgt_pts = edge_correspondences(s, t, T, 2.0 * res.fine_voxel, cfg.max_correspondences,
-                                            pipeline.config.seed)
+    src_pts, tgt_pts = _correspondences(pipeline, source, target, T)
     metrics.update(verdict.as_metrics())
     metrics.update({"inlier_count": len(src_pts), "inlier_threshold": 2.0 * res.fine_voxel,
                     "verification": "accepted" if verdict.accepted else f"rejected: {verdict.reason}"})
@@ -156,7 +162,6 @@ def result_of(pipeline: Any, record: dict[str, Any]) -> Any:
     """The PairResult of a stored hand alignment record; its correspondences come again from the same
     deterministic nearest-neighbour rule (so a reopened project gives the same edge)."""
     from engine.geometry import validate_transform
-    from engine.matching.classical import edge_correspondences
     from engine.matching.result import PairResult
 
     source, target = str(record["source"]), str(record["target"])
@@ -166,10 +171,7 @@ def result_of(pipeline: Any, record: dict[str, Any]) -> Any:
     T = validate_transform(np.asarray(record["target_from_source"], dtype=np.float64),
                            name=f"hand alignment {source} -> {target}")
     pipeline.prepare()
-    res = pipeline.resolution
-    src_pts, tgt_pts = edge_correspondences(pipeline.working[source], pipeline.working[target], T,
-                                            2.0 * res.fine_voxel, pipeline.config.pairwise.classical.max_correspondences,
-                                            pipeline.config.seed)
+    src_pts, tgt_pts = _correspondences(pipeline, source, target, T)
     return PairResult(source=source, target=target, method=str(record.get("method", "hand")), target_from_source=T,
                       accepted=True, reason=str(record.get("reason", "aligned by hand")), source_points=src_pts,
                       target_points=tgt_pts, metrics=dict(record.get("metrics") or {}))

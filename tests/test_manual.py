@@ -86,6 +86,14 @@ def _session(tmp: Path, **pairwise: object) -> Session:
     return Session(cfg, cache_dir=tmp / "cache")
 
 
+def _ran(tmp: Path, folder: Path, **pairwise: object) -> Session:
+    """A session on ``folder`` that has run every stage."""
+    s = _session(tmp, **pairwise)
+    s.open_folder(folder)
+    assert s.run_all().ok
+    return s
+
+
 def _gt_edge(gt: dict[str, np.ndarray], key: tuple[str, str]) -> np.ndarray:
     return invert(gt[key[1]]) @ gt[key[0]]
 
@@ -104,9 +112,7 @@ def _picks(session: Session, gt: dict[str, np.ndarray], key: tuple[str, str], no
 
 def test_a_pair_aligned_from_picked_points(chain: tuple, tmp_path: Path) -> None:  # type: ignore[type-arg]
     folder, gt, overlap = chain
-    s = _session(tmp_path)
-    s.open_folder(folder)
-    assert s.run_all().ok
+    s = _ran(tmp_path, folder)
     key = _rejected_overlapping(s, overlap)
     before_T = s.pipeline.graph.edge(*key).target_from_source.copy()
     src, tgt = _picks(s, gt, key, noise=s.voxel)
@@ -177,9 +183,7 @@ def test_a_pair_aligned_from_picked_points(chain: tuple, tmp_path: Path) -> None
 
 def test_a_pair_aligned_from_the_global_poses_and_given_back(chain: tuple, tmp_path: Path) -> None:  # type: ignore[type-arg]
     folder, gt, overlap = chain
-    s = _session(tmp_path)
-    s.open_folder(folder)
-    assert s.run_all().ok
+    s = _ran(tmp_path, folder)
     key = _rejected_overlapping(s, overlap)
     r = s.align_pair_by_hand(key, start="global-poses")
     assert r.method == "hand-global-poses+icp" and r.reason == "aligned by hand from the global poses + ICP"
@@ -196,9 +200,7 @@ def test_a_pair_aligned_from_the_global_poses_and_given_back(chain: tuple, tmp_p
 
 def test_a_pair_that_was_no_candidate_gets_an_edge(chain: tuple, tmp_path: Path) -> None:  # type: ignore[type-arg]
     folder, gt, overlap = chain
-    s = _session(tmp_path, strategy="knn", neighbours=1, spatial_rounds=0, use_priors=False)
-    s.open_folder(folder)
-    assert s.run_all().ok
+    s = _ran(tmp_path, folder, strategy="knn", neighbours=1, spatial_rounds=0, use_priors=False)
     names = s.scan_names
     pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:] if not s.pipeline.graph.has_edge(a, b)]
     assert pairs, "knn with one neighbour left no pair out"

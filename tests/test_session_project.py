@@ -52,7 +52,6 @@ def ran_session(scan_folder: Path, tmp_path_factory: pytest.TempPathFactory) -> 
 
 def _removable_edge(s: Session) -> tuple[str, str]:
     return removable_edge(s).key
-    pytest.fail("every edge is a bridge")
 
 
 def _state(s: Session) -> dict:
