@@ -59,18 +59,23 @@ def main_callback(
     """Wednesday: multiway point cloud mosaicking."""
 
 
-def _setup_logging(verbose: bool, log_file: Path | None = None) -> None:
+def _setup_logging(verbose: bool, log_file: Path | None = None, level: int = logging.INFO,
+                   stderr: bool = False) -> None:
+    """Log to the console at ``level`` (DEBUG with ``verbose``), to stderr when ``stderr`` (commands whose
+    stdout is their result), and everything to ``log_file``."""
     root = logging.getLogger()
     root.setLevel(logging.DEBUG)
     for h in list(root.handlers):
         root.removeHandler(h)
     try:
+        from rich.console import Console
         from rich.logging import RichHandler
 
-        console: logging.Handler = RichHandler(show_path=False, show_time=False, markup=False)
+        console: logging.Handler = RichHandler(show_path=False, show_time=False, markup=False,
+                                               console=Console(stderr=True) if stderr else None)
     except ImportError:  # pragma: no cover
         console = logging.StreamHandler(sys.stderr)
-    console.setLevel(logging.DEBUG if verbose else logging.INFO)
+    console.setLevel(logging.DEBUG if verbose else level)
     root.addHandler(console)
     if log_file is not None:
         log_file.parent.mkdir(parents=True, exist_ok=True)
@@ -499,6 +504,17 @@ def train_cmd(
         typer.secho(f"error: training for {model!r} is not available ({exc})", fg=typer.colors.RED, err=True)
         raise typer.Exit(1) from None
     raise typer.Exit(int(mod.main(list(ctx.args)) or 0))
+
+
+# Inspecting and correcting a project (engine.cli_edit): `wednesday edges`, `wednesday edit ...`
+def _register_edit_commands() -> None:
+    from engine.cli_edit import edges_cmd, edit_app
+
+    app.command("edges")(edges_cmd)
+    app.add_typer(edit_app, name="edit")
+
+
+_register_edit_commands()
 
 
 def main() -> None:

@@ -112,6 +112,17 @@ class ExportError(WednesdayError):
         super().__init__(f"cannot export {self.path}: {reason}")
 
 
+class InputFileError(WednesdayError):
+    """A file the user handed in besides the scans (picked point pairs, a transform) cannot be used."""
+
+    def __init__(self, path: str | Path, reason: str, line: int | None = None):
+        self.path = Path(path)
+        self.reason = reason
+        self.line = line
+        where = f"{self.path}, line {line}" if line is not None else str(self.path)
+        super().__init__(f"{where}: {reason}")
+
+
 class ProjectError(WednesdayError):
     """A project file cannot be opened, migrated or written."""
 

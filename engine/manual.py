@@ -15,13 +15,17 @@ the user decided. Its correspondences come from the same nearest-neighbour rule 
 
 from __future__ import annotations
 
+import json
 import logging
+import re
 import time
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from engine.errors import EdgeError
+from engine.errors import EdgeError, InputFileError
 from engine.geometry import invert, pose_errors, transform_points
 
 log = logging.getLogger(__name__)
@@ -149,6 +153,124 @@ def align_pair(
     )
 
 
+# ----------------------------------------------------------------------------------- files of picks
+#: the columns of a point-pairs file
+PAIR_COLUMNS = ("source_x", "source_y", "source_z", "target_x", "target_y", "target_z")
+_SPLIT = re.compile(r"[,;\s]+")
+_NAME = re.compile(r"#\s*(?P<side>source|target)\s*:\s*(?P<name>.+?)\s*$")
+
+
+@dataclass(frozen=True)
+class PointPairs:
+    """Points picked on two scans, row ``k`` of each the same physical point, each in its scan's own frame
+    and units. ``source`` / ``target`` are the scan names the file states, if it states them."""
+
+    source_points: np.ndarray
+    target_points: np.ndarray
+    source: str | None = None
+    target: str | None = None
+
+    def for_pair(self, source: str, target: str, path: str | Path = "point pairs") -> tuple[np.ndarray, np.ndarray]:
+        """The picks as ``(points on source, points on target)``: swapped when the file names the pair the
+        other way round; ``InputFileError`` when it names another pair."""
+        if self.source is None or self.target is None or (self.source, self.target) == (source, target):
+            return self.source_points, self.target_points
+        if (self.source, self.target) == (target, source):
+            return self.target_points, self.source_points
+        raise InputFileError(path, f"the picks are for {self.source} -> {self.target}, not {source} -> {target}")
+
+
+def read_point_pairs(path: str | Path) -> PointPairs:
+    """Read picked point pairs: one pair per line, six numbers (source x y z, then target x y z) separated by
+    commas, semicolons, tabs or spaces. Blank lines and ``#`` comments are skipped, and so is a header line
+    of column names. Comments ``# source: NAME`` and ``# target: NAME`` (what :func:`write_point_pairs`
+    writes) name the scans. ``InputFileError`` names the file and the line of anything else."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(path, f"cannot read it ({getattr(exc, 'strerror', None) or exc})") from None
+    rows: list[list[float]] = []
+    names: dict[str, str] = {}
+    header_seen = False
+    for no, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line:
+            continue
+        if line.startswith("#"):
+            m = _NAME.match(line)
+            if m:
+                names.setdefault(m["side"], m["name"])
+            continue
+        fields = [f for f in _SPLIT.split(line) if f]
+        try:
+            values = [float(f) for f in fields]
+        except ValueError:
+            if not rows and not header_seen:  # a header of column names
+                header_seen = True
+                continue
+            raise InputFileError(path, f"not a number in {line!r}", line=no) from None
+        if len(values) != 6:
+            raise InputFileError(path, f"{len(values)} numbers; a point pair is 6 (source x y z, target x y z)",
+                                 line=no)
+        if not np.isfinite(values).all():
+            raise InputFileError(path, "a coordinate is NaN or inf", line=no)
+        rows.append(values)
+    if len(rows) < 3:
+        raise InputFileError(path, f"{len(rows)} point pairs; at least 3 are needed")
+    a = np.asarray(rows, dtype=np.float64)
+    return PointPairs(a[:, :3], a[:, 3:], names.get("source"), names.get("target"))
+
+
+def write_point_pairs(path: str | Path, source_points: Any, target_points: Any, source: str, target: str) -> Path:
+    """Write picked point pairs in the layout :func:`read_point_pairs` reads (atomically)."""
+    from engine.fileio import atomic_write_text
+
+    S = np.asarray(source_points, dtype=np.float64).reshape(-1, 3)
+    T = np.asarray(target_points, dtype=np.float64).reshape(-1, 3)
+    if S.shape != T.shape:
+        raise EdgeError(source, target, f"{len(S)} points picked on the source but {len(T)} on the target")
+    lines = ["# Wednesday point pairs: each row one physical point, on each scan in its own frame and units",
+             f"# source: {source}", f"# target: {target}", ",".join(PAIR_COLUMNS)]
+    lines += [",".join(repr(float(v)) for v in (*p, *q)) for p, q in zip(S, T, strict=True)]
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return Path(path)
+
+
+def read_transform(path: str | Path) -> np.ndarray:
+    """A 4x4 ``target_from_source`` from a file: JSON (a 4x4 list, or an object with a
+    ``target_from_source`` entry) or text with 16 numbers (12 for the top three rows). ``InputFileError``
+    names the file when it holds no such matrix; ``InvalidTransformError`` when it is not rigid."""
+    from engine.geometry import validate_transform
+
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(path, f"cannot read it ({getattr(exc, 'strerror', None) or exc})") from None
+    values: Any
+    if text.lstrip().startswith(("{", "[")):
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise InputFileError(path, f"not valid JSON ({exc.msg})", line=exc.lineno) from None
+        values = data.get("target_from_source") if isinstance(data, dict) else data
+        if values is None:
+            raise InputFileError(path, "no 'target_from_source' entry")
+    else:
+        lines = [ln.split("#", 1)[0] for ln in text.splitlines()]
+        values = [f for ln in lines for f in _SPLIT.split(ln.strip()) if f]
+    try:
+        M = np.asarray(values, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise InputFileError(path, "the matrix holds something that is not a number") from None
+    if M.size == 12:
+        M = np.concatenate([M, [0.0, 0.0, 0.0, 1.0]])
+    if M.size != 16:
+        raise InputFileError(path, f"{M.size} numbers; a 4x4 matrix has 16")
+    return validate_transform(M.reshape(4, 4), name=str(path))
+
+
 def record_of(result: Any) -> dict[str, Any]:
     """The JSON record of a hand alignment (the project stores it; the correspondences are recomputed)."""
     return {
@@ -177,5 +299,6 @@ def result_of(pipeline: Any, record: dict[str, Any]) -> Any:
                       target_points=tgt_pts, metrics=dict(record.get("metrics") or {}))
 
 
-__all__ = ["fit_point_pairs", "align_pair", "record_of", "result_of", "STARTS", "START_PICKS", "START_POSES",
+__all__ = ["fit_point_pairs", "align_pair", "record_of", "result_of", "PointPairs", "read_point_pairs",
+           "write_point_pairs", "read_transform", "PAIR_COLUMNS", "STARTS", "START_PICKS", "START_POSES",
            "START_MATRIX"]
