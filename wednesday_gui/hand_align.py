@@ -5,6 +5,7 @@ fit of the picks as they are made; Apply makes the result the pair's edge (an un
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -13,7 +14,7 @@ from pyvistaqt import QtInteractor
 
 from engine.errors import WednesdayError
 from engine.graph import EdgeKey
-from engine.manual import START_PICKS, START_POSES, fit_point_pairs
+from engine.manual import START_PICKS, START_POSES, fit_point_pairs, read_point_pairs, write_point_pairs
 from wednesday_gui import fmt
 from wednesday_gui.controller import Controller
 from wednesday_gui.view3d import BACKGROUND, BACKGROUND_TOP
@@ -79,6 +80,15 @@ class HandAlignDialog(QtWidgets.QDialog):
         self.undo_pick.clicked.connect(self.remove_last_pick)
         self.clear = QtWidgets.QPushButton("Clear picks")
         self.clear.clicked.connect(self.clear_picks)
+        self.save = QtWidgets.QPushButton("Save picks…")
+        self.save.setObjectName("handSavePicks")
+        self.save.setToolTip("Write the picked pairs to a CSV (`wednesday edit align --picks` reads it)")
+        self.save.clicked.connect(self._ask_save)
+        self.load = QtWidgets.QPushButton("Load picks…")
+        self.load.setObjectName("handLoadPicks")
+        self.load.setToolTip("Read picked pairs from a CSV: source x y z, target x y z per line, each in its "
+                             "scan's own frame")
+        self.load.clicked.connect(self._ask_load)
         self.from_poses = QtWidgets.QPushButton("Apply from the global poses")
         self.from_poses.setObjectName("handFromPoses")
         self.from_poses.setToolTip("Start from where the global poses put the two scans now (no picks needed)")
@@ -89,7 +99,7 @@ class HandAlignDialog(QtWidgets.QDialog):
         cancel = QtWidgets.QPushButton("Close")
         cancel.clicked.connect(self.reject)
         buttons = QtWidgets.QHBoxLayout()
-        for w in (self.undo_pick, self.clear, self.refine):
+        for w in (self.undo_pick, self.clear, self.save, self.load, self.refine):
             buttons.addWidget(w)
         buttons.addStretch(1)
         for w in (self.from_poses, self.apply_picks, cancel):
@@ -125,6 +135,36 @@ class HandAlignDialog(QtWidgets.QDialog):
     def clear_picks(self) -> None:
         self.picks = {"source": [], "target": []}
         self._refresh()
+
+    def save_picks(self, path: str | Path) -> Path:
+        """Write the complete pairs to ``path`` (the layout ``engine.manual.read_point_pairs`` reads)."""
+        S, T = self.pairs()
+        return write_point_pairs(path, S, T, source=self.key[0], target=self.key[1])
+
+    def load_picks(self, path: str | Path) -> bool:
+        """Replace the picks by the pairs in ``path`` (swapped when the file names the pair the other way
+        round). An unreadable file, or one for another pair, is shown and the picks stay as they were."""
+        try:
+            S, T = read_point_pairs(path).for_pair(self.key[0], self.key[1], path)
+        except WednesdayError as exc:
+            self.controller.show_error(exc, f"loading picks for {self.key[0]} – {self.key[1]}")
+            return False
+        self.picks = {"source": list(S), "target": list(T)}
+        self._refresh()
+        return True
+
+    def _ask_save(self) -> None:
+        path, _ = QtWidgets.QFileDialog.getSaveFileName(self, "Save picks", "picks.csv", "CSV (*.csv);;All files (*)")
+        if path:
+            try:
+                self.save_picks(path)
+            except (WednesdayError, OSError) as exc:
+                self.controller.show_error(exc, f"saving picks to {path}")
+
+    def _ask_load(self) -> None:
+        path, _ = QtWidgets.QFileDialog.getOpenFileName(self, "Load picks", "", "CSV or text (*.csv *.txt);;All files (*)")
+        if path:
+            self.load_picks(path)
 
     def pairs(self) -> tuple[np.ndarray, np.ndarray]:
         n = min(len(self.picks["source"]), len(self.picks["target"]))
@@ -162,6 +202,7 @@ class HandAlignDialog(QtWidgets.QDialog):
         self.apply_picks.setEnabled(len(S) >= 3 and len(self.picks["source"]) == len(self.picks["target"]))
         self.undo_pick.setEnabled(bool(self.picks["source"] or self.picks["target"]))
         self.clear.setEnabled(bool(self.picks["source"] or self.picks["target"]))
+        self.save.setEnabled(len(S) > 0)
 
     # ------------------------------------------------------------------------------------------ apply
     def apply(self, start: str) -> bool:

@@ -393,6 +393,18 @@ def test_align_a_pair_by_hand_from_picks(ran_window, qtbot, tmp_path: Path) -> N
     dlg.remove_last_pick()
     assert dlg.apply_picks.isEnabled() and dlg.table.rowCount() == 4
     assert dlg.fit_label.text().startswith("4 pairs: fit RMS 0.0")
+    # the picks go to a file and come back from it (the file `wednesday edit align --picks` reads)
+    saved = [np.array(dlg.picks[side]) for side in ("source", "target")]
+    dlg.save_picks(tmp_path / "picks.csv")
+    dlg.clear_picks()
+    assert dlg.load_picks(tmp_path / "picks.csv")
+    for side, before in zip(("source", "target"), saved, strict=True):
+        np.testing.assert_array_equal(np.array(dlg.picks[side]), before)
+    (tmp_path / "bad.csv").write_text("1 2 3 4 5 6\n1 2 3\n")
+    assert not dlg.load_picks(tmp_path / "bad.csv")
+    assert "line 2: 3 numbers" in w.controller.last_box.text() + w.controller.last_box.informativeText()
+    w.controller.last_box.close()
+    assert len(dlg.picks["source"]) == 4 and dlg.apply_picks.isEnabled()
     dlg.grab().save(str(tmp_path / "hand_dialog.png"))
     with qtbot.waitSignal(dlg.finished, timeout=10_000):
         dlg.apply_picks.click()
