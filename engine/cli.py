@@ -183,33 +183,36 @@ def _run_and_write(pipe, out: Path, export_formats: list[str], per_scan: bool, q
     progress = TqdmProgress(disable=quiet)
     code = 0
     try:
-        pipe.run(progress)
-    except KeyboardInterrupt:
-        progress.finish()
-        typer.secho("cancelled: results of the finished stages are kept", fg=typer.colors.YELLOW, err=True)
-        code = 130
-    except Cancelled:
-        code = 130
-    except WednesdayError as exc:
-        progress.finish()
-        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-        if getattr(exc, "hint", ""):
-            typer.secho(f"hint: {exc.hint}", fg=typer.colors.YELLOW, err=True)
-        code = 1
+        try:
+            pipe.run(progress)
+        except KeyboardInterrupt:
+            progress.finish()
+            typer.secho("cancelled: results of the finished stages are kept", fg=typer.colors.YELLOW, err=True)
+            code = 130
+        except Cancelled:
+            code = 130
+        except WednesdayError as exc:
+            progress.finish()
+            typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+            if getattr(exc, "hint", ""):
+                typer.secho(f"hint: {exc.hint}", fg=typer.colors.YELLOW, err=True)
+            code = 1
+        finally:
+            progress.finish()
+        paths = write_results(pipe, out)
+        code = _export_and_report(pipe, out, code, export_formats, per_scan, quiet)
+        for s in pipe.stages:
+            res = pipe.results.get(s)
+            secs = f"{res.seconds:8.2f} s" if res is not None else " " * 10
+            log.info("  %-26s %-8s %s", s, pipe.status[s].value, secs)
+        typer.echo(f"poses: {paths['poses']}")
+        typer.echo(f"graph: {paths['graph']}")
+        typer.echo(f"config: {paths['config']}")
+        if pipe.project is not None:
+            typer.echo(f"project: {pipe.project.path}")
     finally:
-        progress.finish()
-    paths = write_results(pipe, out)
-    code = _export_and_report(pipe, out, code, export_formats, per_scan, quiet)
-    for s in pipe.stages:
-        res = pipe.results.get(s)
-        secs = f"{res.seconds:8.2f} s" if res is not None else " " * 10
-        log.info("  %-26s %-8s %s", s, pipe.status[s].value, secs)
-    typer.echo(f"poses: {paths['poses']}")
-    typer.echo(f"graph: {paths['graph']}")
-    typer.echo(f"config: {paths['config']}")
-    if pipe.project is not None:
-        typer.echo(f"project: {pipe.project.path}")
-        pipe.project.close()
+        if pipe.project is not None:
+            pipe.project.close()  # and its lock
     raise typer.Exit(code)
 
 
@@ -235,11 +238,15 @@ def resume(
     try:
         export_formats = _export_formats(export)
         proj = Project.open(project)
-        if relocate is not None:
-            left = proj.relocate(relocate)
-            for p in left:
-                typer.secho(f"warning: {p.name}: {p.problem} at {p.path}", fg=typer.colors.YELLOW, err=True)
-        pipe = load_pipeline(proj, work_dir=out, progress=TqdmProgress(disable=quiet))
+        try:
+            if relocate is not None:
+                left = proj.relocate(relocate)
+                for p in left:
+                    typer.secho(f"warning: {p.name}: {p.problem} at {p.path}", fg=typer.colors.YELLOW, err=True)
+            pipe = load_pipeline(proj, work_dir=out, progress=TqdmProgress(disable=quiet))
+        except BaseException:
+            proj.close()  # and its lock
+            raise
     except WednesdayError as exc:
         _fail(exc)
         return
@@ -429,7 +436,7 @@ def export_cmd(
             from engine.export import export_alignment
             from engine.project import Project, load_pipeline
 
-            with Project.open(results) as proj:
+            with Project.open(results, lock=False) as proj:  # exporting changes nothing the user made
                 pipe = load_pipeline(proj, work_dir=Path(tempfile.mkdtemp(prefix="wednesday-export-")))
                 files = export_alignment(pipe, req, progress)
                 files += write_pose_tables(pipe.graph, dest)

@@ -78,16 +78,17 @@ def _progress_callback(quiet: bool) -> Callable[[str, int, int | None, str], Non
 
 
 @contextmanager
-def open_session(project: Path, quiet: bool = True) -> Iterator[Any]:
+def open_session(project: Path, quiet: bool = True, lock: bool = True) -> Iterator[Any]:
     """A :class:`Session` on ``project`` (its work files beside the project, where ``resume`` keeps them),
-    closed afterwards. Every edit made through it is written to the project when it is made."""
+    closed afterwards. Every edit made through it is written to the project when it is made; ``lock=False``
+    (looking only) leaves the project to a GUI that has it open."""
     from engine.session import Session
 
     work = project.with_name(project.stem + "_results")
     session = Session(cache_dir=lambda _folder: work)
     cb = _progress_callback(quiet)
     try:
-        session.open_project(project, progress=cb)
+        session.open_project(project, progress=cb, lock=lock)
     finally:
         cb.finish()  # type: ignore[attr-defined]
     try:
@@ -169,7 +170,7 @@ def edges_cmd(
             _usage(f"unknown edge state(s) {bad}; known: {', '.join(STATES)}")
         if sort not in ("worst", "weight", "overlap", "name"):
             _usage(f"unknown sort {sort!r}; one of worst, weight, overlap, name")
-        with open_session(project) as session:
+        with open_session(project, lock=False) as session:
             rows = session.edge_rows()
             units = session.units
             n_scans = len(session.scan_names)
@@ -431,7 +432,7 @@ def history_cmd(project: ProjectArg, verbose: Verbose = False) -> None:
     from engine.session import EditRecord
 
     try:  # the history needs no scans: read it from the file alone
-        with Project.open(project) as proj:
+        with Project.open(project, lock=False) as proj:
             edits = proj.edits()
     except WednesdayError as exc:
         _fail(exc)

@@ -130,3 +130,16 @@ class ProjectError(WednesdayError):
         self.path = Path(path)
         self.reason = reason
         super().__init__(f"project {self.path}: {reason}")
+
+
+class ProjectLockedError(ProjectError):
+    """The project is open for writing in another running Wednesday (its lock file names that program)."""
+
+    def __init__(self, path: str | Path, holder: dict[str, object], lock_path: str | Path):
+        self.holder = dict(holder)
+        self.lock_path = Path(lock_path)
+        who = f"pid {holder.get('pid', '?')} on {holder.get('host', '?')}"
+        since = holder.get("since_text")
+        super().__init__(path, f"open in another Wednesday ({who}{', since ' + str(since) if since else ''})")
+        self.hint = (f"Close the project there first. If that program is no longer running, delete {self.lock_path} "
+                     "and open the project again.")

@@ -10,14 +10,25 @@ process at any moment therefore loses at most the stage that was running; the da
 half-written (SQLite's atomic commit). ``PRAGMA integrity_check`` runs on every open.
 
 Schema versions are migrated forward on open (see ``_MIGRATIONS``); a file from a newer engine is refused.
+
+One writer at a time: a project opened for writing holds a lock file beside it (``NAME.wedproj.lock``, naming
+the process, host and time). A second Wednesday that tries to open it for writing gets
+``ProjectLockedError`` naming the holder, so two programs never record diverging edits into one history.
+A lock left by a process that is gone (same host) is taken over with a warning. Inside one process the
+lock is shared (reopening the open project works). Readers that change nothing the user made (the edge
+listing, the history, exports) open with ``lock=False``.
 """
 
 from __future__ import annotations
 
+import atexit
+import getpass
 import json
 import logging
 import os
+import socket
 import sqlite3
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -28,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from engine import __version__
-from engine.errors import ProjectError
+from engine.errors import ProjectError, ProjectLockedError
 from engine.fileio import file_sha256
 from engine.matching.result import PairResult
 
@@ -74,6 +85,130 @@ def _migrate_2_to_3(conn: sqlite3.Connection) -> None:
 _MIGRATIONS = {1: _migrate_1_to_2, 2: _migrate_2_to_3}
 
 
+# ----------------------------------------------------------------------------------------- the lock
+#: projects this process holds the lock of: resolved path -> number of open Project objects
+_HELD: dict[Path, int] = {}
+_HELD_GUARD = threading.Lock()
+
+
+def lock_path_of(path: str | Path) -> Path:
+    """The lock file of a project: beside it, ``NAME.lock``."""
+    path = Path(path)
+    return path.with_name(path.name + ".lock")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    except OSError:
+        return True
+    return True
+
+
+def _held_elsewhere(holder: dict[str, Any]) -> bool:
+    """Whether the lock's holder is another process that may still run (any process on another host)."""
+    if holder.get("host") != socket.gethostname():
+        return True
+    pid = holder.get("pid")
+    if not isinstance(pid, int) or pid <= 0:
+        return False  # not a lock this program wrote: stale
+    return pid != os.getpid() and _pid_alive(pid)
+
+
+def _read_lock(lock: Path) -> dict[str, Any] | None:
+    try:
+        data = json.loads(lock.read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def _acquire(path: Path) -> bool:
+    """Take the project's lock for this process (shared within it). Returns False when the folder takes no
+    lock file (read-only media: the project opens without one, with a warning). ``ProjectLockedError`` when
+    another running process holds it."""
+    key = path.resolve()
+    with _HELD_GUARD:
+        if key in _HELD:
+            _HELD[key] += 1
+            return True
+        lock = lock_path_of(path)
+        me = {"pid": os.getpid(), "host": socket.gethostname(), "user": _user(), "since": time.time(),
+              "since_text": time.strftime("%Y-%m-%d %H:%M:%S"), "project": str(key)}
+        for _attempt in range(2):
+            try:
+                fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                holder = _read_lock(lock)
+                if holder is not None and _held_elsewhere(holder):
+                    raise ProjectLockedError(path, holder, lock) from None
+                log.warning("project %s: taking over the lock %s left by %s", path, lock,
+                            f"pid {holder.get('pid')}, which is no longer running" if holder else "an unreadable file")
+                try:
+                    lock.unlink()
+                except FileNotFoundError:
+                    pass
+                except OSError as exc:
+                    raise ProjectError(path, f"cannot replace the stale lock {lock}: {exc.strerror or exc}") from None
+                continue
+            except OSError as exc:
+                log.warning("project %s: no lock file (%s); another program could open it for writing too", path,
+                            exc.strerror or exc)
+                return False
+            with os.fdopen(fd, "w") as fh:
+                json.dump(me, fh)
+            _HELD[key] = 1
+            return True
+        raise ProjectError(path, f"cannot take the lock {lock}")
+
+
+def check_not_locked(path: str | Path) -> None:
+    """``ProjectLockedError`` when another running process holds ``path``'s lock (nothing is taken)."""
+    path = Path(path)
+    lock = lock_path_of(path)
+    holder = _read_lock(lock)
+    if holder is not None and path.resolve() not in _HELD and _held_elsewhere(holder):
+        raise ProjectLockedError(path, holder, lock)
+
+
+def _release(path: Path) -> None:
+    key = path.resolve()
+    with _HELD_GUARD:
+        n = _HELD.get(key, 0)
+        if n > 1:
+            _HELD[key] = n - 1
+            return
+        _HELD.pop(key, None)
+        if n == 0:
+            return
+        lock = lock_path_of(path)
+        holder = _read_lock(lock)
+        if holder is not None and holder.get("pid") == os.getpid() and holder.get("host") == socket.gethostname():
+            try:
+                lock.unlink()
+            except OSError as exc:
+                log.warning("project %s: cannot remove its lock %s: %s", path, lock, exc.strerror or exc)
+
+
+@atexit.register
+def _release_all() -> None:
+    """At interpreter exit, remove the lock files this process still holds (a project nobody closed)."""
+    for key in list(_HELD):
+        _HELD[key] = 1
+        _release(key)
+
+
+def _user() -> str:
+    try:
+        return getpass.getuser()
+    except (KeyError, OSError):  # no user name in this environment
+        return ""
+
+
 @dataclass
 class ScanRecord:
     name: str
@@ -100,21 +235,36 @@ class ScanProblem:
 class Project:
     """An open project file. Use :meth:`create` or :meth:`open`."""
 
-    def __init__(self, path: str | Path, conn: sqlite3.Connection):
+    def __init__(self, path: str | Path, conn: sqlite3.Connection, locked: bool = False):
         self.path = Path(path)
         self._conn = conn
+        #: this object holds (a share of) the project's lock; released by :meth:`close`
+        self.locked = locked
+        self._closed = False
 
     # ---------------------------------------------------------------- opening
     @classmethod
     def create(cls, path: str | Path, overwrite: bool = False) -> Project:
         path = Path(path)
-        if path.exists():
-            if not overwrite:
-                raise ProjectError(path, "already exists")
-            path.unlink()
-            for suffix in ("-wal", "-shm"):
-                Path(str(path) + suffix).unlink(missing_ok=True)
+        if path.exists() and not overwrite:
+            raise ProjectError(path, "already exists")
         path.parent.mkdir(parents=True, exist_ok=True)
+        locked = _acquire(path)  # before anything is replaced: the old file may be open elsewhere
+        try:
+            if path.exists():
+                path.unlink()
+                for suffix in ("-wal", "-shm"):
+                    Path(str(path) + suffix).unlink(missing_ok=True)
+            project = cls._create(path)
+        except BaseException:
+            if locked:
+                _release(path)
+            raise
+        project.locked = locked
+        return project
+
+    @classmethod
+    def _create(cls, path: Path) -> Project:
         conn = cls._connect(path)
         with conn:
             conn.executescript(_SCHEMA_V1)
@@ -130,10 +280,24 @@ class Project:
         return cls(path, conn)
 
     @classmethod
-    def open(cls, path: str | Path) -> Project:
+    def open(cls, path: str | Path, lock: bool = True) -> Project:
+        """Open a project; for writing (``lock``, the default) it takes the project's lock first
+        (``ProjectLockedError`` when another running Wednesday has it open for writing)."""
         path = Path(path)
         if not path.is_file():
             raise ProjectError(path, "no such project file")
+        locked = _acquire(path) if lock else False
+        try:
+            project = cls._open(path)
+        except BaseException:
+            if locked:
+                _release(path)
+            raise
+        project.locked = locked
+        return project
+
+    @classmethod
+    def _open(cls, path: Path) -> Project:
         try:
             conn = cls._connect(path)
             ok = conn.execute("PRAGMA integrity_check").fetchone()[0]
@@ -169,11 +333,17 @@ class Project:
         return conn
 
     def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
         try:
             self._conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
         except sqlite3.Error:
             pass
         self._conn.close()
+        if self.locked:
+            self.locked = False
+            _release(self.path)
 
     def __enter__(self) -> Project:
         return self
@@ -191,19 +361,30 @@ class Project:
             raise ProjectError(self.path, f"database error: {exc}") from exc
 
     def save_as(self, new_path: str | Path) -> Project:
-        """Copy the whole project (consistently, with SQLite's backup API) and return the new one."""
+        """Copy the whole project (consistently, with SQLite's backup API) and return the new one, which holds
+        the new path's lock (``ProjectLockedError``, nothing written, when another program has that file open)."""
         new_path = Path(new_path)
         if new_path.resolve() == self.path.resolve():
             return self
-        tmp = new_path.with_name(f".{new_path.name}.tmp")
-        tmp.unlink(missing_ok=True)
-        dst = sqlite3.connect(str(tmp))
+        locked = _acquire(new_path)
         try:
-            self._conn.backup(dst)
-        finally:
-            dst.close()
-        os.replace(tmp, new_path)
-        return Project.open(new_path)
+            tmp = new_path.with_name(f".{new_path.name}.tmp")
+            tmp.unlink(missing_ok=True)
+            dst = sqlite3.connect(str(tmp))
+            try:
+                self._conn.backup(dst)
+            finally:
+                dst.close()
+            os.replace(tmp, new_path)
+            for suffix in ("-wal", "-shm"):
+                Path(str(new_path) + suffix).unlink(missing_ok=True)
+            project = Project._open(new_path)
+        except BaseException:
+            if locked:
+                _release(new_path)
+            raise
+        project.locked = locked
+        return project
 
     def meta(self) -> dict[str, str]:
         return dict(self._conn.execute("SELECT key, value FROM meta").fetchall())

@@ -498,10 +498,13 @@ def default_cache_dir(folder: Path) -> Path:
 def _remove_project_file(path: Path, overwrite: bool) -> None:
     """Make room for a new project file at ``path`` (with its SQLite side files, which would otherwise be
     taken for the new file's journal)."""
+    from engine.project import check_not_locked
+
     if path.exists() and not overwrite:
         err = ProjectError(path, "already exists")
         err.hint = "Choose another file name, or open that project (File > Open Project…)."
         raise err
+    check_not_locked(path)  # another program has that project open: it is not replaced
     for p in (path, Path(f"{path}-wal"), Path(f"{path}-shm"), Path(f"{path}-journal")):
         try:
             p.unlink(missing_ok=True)
@@ -817,15 +820,17 @@ class Session:
                 project.save_stage(stage, "failed", None, str(err) if err else None, p.graph)
         return written, missing
 
-    def open_project(self, path: str | Path, progress: ProgressCallback | None = None) -> Path:
+    def open_project(self, path: str | Path, progress: ProgressCallback | None = None, *, lock: bool = True) -> Path:
         """Open a project file and restore its work: the scans (read again and prepared: seconds to
         minutes, with progress and :meth:`cancel`) in their poses, the pose graph with the edge states, the
         stage states and results, the config and the undo history. Nothing is registered again.
 
         Raises :class:`ScansMovedError` (a ``ProjectError``, with ``problems``) when scan files moved or
         changed: :meth:`relocate_project` retries; ``ProjectError`` for a file that is not a project or is
-        damaged. On any error the session keeps what it had open."""
-        return self._open_project(Path(path), None, progress)
+        damaged; ``ProjectLockedError`` when another running Wednesday has it open. On any error the session
+        keeps what it had open. ``lock=False`` opens it without the project's lock, only to look at it (the
+        command-line edge listing): make no edits through such a session."""
+        return self._open_project(Path(path), None, progress, lock=lock)
 
     def relocate_project(self, folder: str | Path, progress: ProgressCallback | None = None) -> Path:
         """The scans of the project (the one that could not be opened because they moved, or the open one)
@@ -839,7 +844,8 @@ class Session:
             raise NoProjectFileError("relocate scans")
         return self._open_project(path, Path(folder), progress)
 
-    def _open_project(self, path: Path, relocate: Path | None, progress: ProgressCallback | None) -> Path:
+    def _open_project(self, path: Path, relocate: Path | None, progress: ProgressCallback | None,
+                      lock: bool = True) -> Path:
         from engine.project import Project, ScanProblem, load_pipeline
 
         with self._claim("opening the project"):
@@ -847,7 +853,7 @@ class Session:
             self._token = token
             pr = CallbackProgress(self._progress_callback(progress), token=token)
             t0 = time.perf_counter()
-            project = Project.open(path)
+            project = Project.open(path, lock=lock)
             try:
                 if relocate is not None:
                     records = project.scans()

@@ -294,3 +294,39 @@ def test_reference_and_a_missing_project(cli, aligned: tuple, tmp_path: Path) ->
     assert "reference_scan 'nope' is not a scan" in cli("edit", "reference", project, "nope", code=1)
     out = cli("edges", tmp_path / "missing.wedproj", code=1)
     assert "no such project file" in out
+
+
+def test_a_project_open_in_another_program_is_listed_but_not_edited(cli, aligned: tuple, tmp_path: Path) -> None:  # type: ignore[no-untyped-def,type-arg]
+    import os
+    import subprocess
+    import sys
+
+    project = _copy(aligned[0], tmp_path)
+    hold = "import sys\nfrom engine.project import Project\np = Project.open(sys.argv[1])\nprint('ready', flush=True)\n" \
+           "sys.stdin.read()\np.close()\n"
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen([sys.executable, "-c", hold, str(project)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            text=True, env=env)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+        rows = _rows_unlocked(project)
+        enabled = [k for k, r in rows.items() if r.enabled]
+        key = next(k for k in enabled if _connected([j for j in enabled if j != k]))
+        out = cli("edit", "disable", project, *key, code=1)
+        assert f"open in another Wednesday (pid {proc.pid}" in out and "hint: Close the project there first" in out
+        assert "5 scans" in cli("edges", project)  # looking needs no lock
+        assert cli("edit", "history", project).strip() == "no edits"
+        proc.communicate("", timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert f"disabled {key[0]} - {key[1]}" in cli("edit", "disable", project, *key)
+
+
+def _rows_unlocked(project: Path) -> dict[tuple[str, str], object]:
+    s = Session(cache_dir=project.parent / "cache")
+    s.open_project(project, lock=False)
+    try:
+        return {r.key: r for r in s.edge_rows()}
+    finally:
+        s.close()

@@ -1,0 +1,135 @@
+"""One writer per project: the lock file beside a project, held by another process, left by a dead one, shared
+inside one process; what refuses to replace a project another program has open."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from helpers import SAMPLE
+
+from engine.errors import ProjectError, ProjectLockedError
+from engine.project import Project, lock_path_of
+from engine.session import Session
+
+_HOLD = """
+import sys
+from engine.project import Project
+p = Project.open(sys.argv[1])
+print("ready", flush=True)
+sys.stdin.read()
+p.close()
+"""
+
+
+@pytest.fixture
+def project(tmp_path: Path) -> Path:
+    path = tmp_path / "site.wedproj"
+    Project.create(path).close()
+    assert not lock_path_of(path).exists()  # closed: the lock is gone
+    return path
+
+
+@pytest.fixture
+def held(project: Path) -> Iterator[subprocess.Popen]:  # type: ignore[type-arg]
+    """Another process that has ``project`` open for writing."""
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen([sys.executable, "-c", _HOLD, str(project)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            text=True, env=env)
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+    yield proc
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait(timeout=30)
+
+
+def test_a_project_open_elsewhere_is_refused_for_writing(project: Path, held: subprocess.Popen) -> None:  # type: ignore[type-arg]
+    with pytest.raises(ProjectLockedError, match=f"open in another Wednesday \\(pid {held.pid} on ") as info:
+        Project.open(project)
+    assert str(lock_path_of(project)) in info.value.hint
+    assert info.value.holder["pid"] == held.pid
+    with Project.open(project, lock=False) as p:  # looking is fine
+        assert p.meta()["schema_version"]
+    # nothing replaces it either: a new project at that path, or a copy saved over it
+    before = project.read_bytes()
+    with pytest.raises(ProjectLockedError):
+        Project.create(project, overwrite=True)
+    other = project.with_name("other.wedproj")
+    with Project.create(other) as p, pytest.raises(ProjectLockedError):
+        p.save_as(project)
+    s = Session(cache_dir=project.parent / "cache")
+    s.open_folder(SAMPLE)
+    with pytest.raises(ProjectLockedError):
+        s.new_project(project, overwrite=True)  # the GUI's New Project… / Save Project As… over it
+    s.close()
+    assert project.read_bytes() == before
+    # once the other program closes it, it opens
+    held.communicate("", timeout=30)
+    assert held.returncode == 0 and not lock_path_of(project).exists()
+    with Project.open(project) as p:
+        assert p.locked and json.loads(lock_path_of(project).read_text())["pid"] == os.getpid()
+    assert not lock_path_of(project).exists()
+
+
+def test_a_lock_left_by_a_killed_process_is_taken_over(project: Path, held: subprocess.Popen,  # type: ignore[type-arg]
+                                                       caplog: pytest.LogCaptureFixture) -> None:
+    os.kill(held.pid, signal.SIGKILL)
+    held.wait(timeout=30)
+    assert json.loads(lock_path_of(project).read_text())["pid"] == held.pid  # it could not clean up
+    with caplog.at_level(logging.WARNING, logger="engine.project"), Project.open(project) as p:
+        assert p.locked
+        assert json.loads(lock_path_of(project).read_text())["pid"] == os.getpid()
+    assert f"pid {held.pid}, which is no longer running" in caplog.text
+    assert not lock_path_of(project).exists()
+
+
+def test_the_lock_is_shared_inside_one_process(project: Path) -> None:
+    a = Project.open(project)
+    b = Project.open(project)  # e.g. the GUI reopening the open project
+    a.close()
+    assert lock_path_of(project).exists()  # b still holds it
+    a.close()  # closing twice releases nothing more
+    assert lock_path_of(project).exists()
+    b.close()
+    assert not lock_path_of(project).exists()
+
+
+def test_locks_from_another_host_and_unreadable_locks(project: Path, caplog: pytest.LogCaptureFixture) -> None:
+    lock = lock_path_of(project)
+    lock.write_text(json.dumps({"pid": 1, "host": socket.gethostname() + "-elsewhere", "since_text": "yesterday"}))
+    with pytest.raises(ProjectLockedError, match="elsewhere, since yesterday"):
+        Project.open(project)
+    lock.write_text("{not json")
+    with caplog.at_level(logging.WARNING, logger="engine.project"), Project.open(project) as p:
+        assert p.locked
+    assert "an unreadable file" in caplog.text
+    assert not lock.exists()
+
+
+def test_a_folder_that_takes_no_lock_file_opens_without_one(project: Path, caplog: pytest.LogCaptureFixture,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    real_open = os.open
+
+    def refusing(path, flags, *args):  # type: ignore[no-untyped-def]  # read-only media (root ignores chmod)
+        if str(path).endswith(".lock"):
+            raise PermissionError(13, "Permission denied")
+        return real_open(path, flags, *args)
+
+    monkeypatch.setattr(os, "open", refusing)
+    with caplog.at_level(logging.WARNING, logger="engine.project"), Project.open(project) as p:
+        assert not p.locked
+    assert "no lock file (Permission denied)" in caplog.text
+
+
+def test_a_missing_project_is_not_locked(tmp_path: Path) -> None:
+    with pytest.raises(ProjectError, match="no such project file"):
+        Project.open(tmp_path / "none.wedproj")
+    assert not lock_path_of(tmp_path / "none.wedproj").exists()
