@@ -436,7 +436,7 @@ def export_cmd(
             from engine.export import export_alignment
             from engine.project import Project, load_pipeline
 
-            with Project.open(results, lock=False) as proj:  # exporting changes nothing the user made
+            with Project.open(results, read_only=True) as proj:  # a snapshot: exporting writes nothing to it
                 pipe = load_pipeline(proj, work_dir=Path(tempfile.mkdtemp(prefix="wednesday-export-")))
                 files = export_alignment(pipe, req, progress)
                 files += write_pose_tables(pipe.graph, dest)

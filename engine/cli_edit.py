@@ -78,17 +78,17 @@ def _progress_callback(quiet: bool) -> Callable[[str, int, int | None, str], Non
 
 
 @contextmanager
-def open_session(project: Path, quiet: bool = True, lock: bool = True) -> Iterator[Any]:
+def open_session(project: Path, quiet: bool = True, read_only: bool = False) -> Iterator[Any]:
     """A :class:`Session` on ``project`` (its work files beside the project, where ``resume`` keeps them),
-    closed afterwards. Every edit made through it is written to the project when it is made; ``lock=False``
-    (looking only) leaves the project to a GUI that has it open."""
+    closed afterwards. Every edit made through it is written to the project when it is made; ``read_only``
+    works on a snapshot of it instead (looking only, also while a GUI has it open)."""
     from engine.session import Session
 
     work = project.with_name(project.stem + "_results")
     session = Session(cache_dir=lambda _folder: work)
     cb = _progress_callback(quiet)
     try:
-        session.open_project(project, progress=cb, lock=lock)
+        session.open_project(project, progress=cb, read_only=read_only)
     finally:
         cb.finish()  # type: ignore[attr-defined]
     try:
@@ -137,7 +137,16 @@ def _fmt(v: float | None, spec: str) -> str:
     return "-" if v is None else format(v, spec)
 
 
-def _after_edit(session: Any, project: Path) -> None:
+def _edit_count(session: Any) -> int:
+    return len(session.edit_records[0])
+
+
+def _after_edit(session: Any, project: Path, edits_before: int | None = None) -> None:
+    """What an edit left: the graph's state, the stale stages, how to undo. With ``edits_before`` (the number
+    of applied edits before the command), an edit that recorded nothing says so instead."""
+    if edits_before is not None and _edit_count(session) == edits_before:
+        typer.echo("nothing changed")
+        return
     stale = [r.name for r in session.stage_rows() if r.status.value == "stale"]
     numbers = session.global_numbers()
     typer.echo(f"enabled edges: {numbers.enabled_edges}, groups of connected scans: {numbers.components}"
@@ -170,7 +179,7 @@ def edges_cmd(
             _usage(f"unknown edge state(s) {bad}; known: {', '.join(STATES)}")
         if sort not in ("worst", "weight", "overlap", "name"):
             _usage(f"unknown sort {sort!r}; one of worst, weight, overlap, name")
-        with open_session(project, lock=False) as session:
+        with open_session(project, read_only=True) as session:
             rows = session.edge_rows()
             units = session.units
             n_scans = len(session.scan_names)
@@ -213,15 +222,20 @@ def edges_cmd(
     if limit is not None and len(rows) > limit:
         typer.echo(f"... {len(rows) - limit} more (--limit)")
     if csv_path is not None:
+        from engine.errors import ExportError
         from engine.fileio import atomic_open
 
-        with atomic_open(csv_path, "w") as fh:
-            w = csv.writer(fh)
-            w.writerow(["source", "target", "state", "weight", "overlap", "inliers", "fit_rmse", "global_rmse",
-                        "rotation_deg", "translation", "method", "why", "units"])
-            for r in rows:
-                w.writerow([r.source, r.target, _state(r), r.weight, r.overlap, r.inliers, r.fit_rmse, r.global_rmse,
-                            r.residual("rotation_deg"), r.residual("translation"), r.method, r.why, units])
+        try:
+            with atomic_open(csv_path, "w") as fh:
+                w = csv.writer(fh)
+                w.writerow(["source", "target", "state", "weight", "overlap", "inliers", "fit_rmse", "global_rmse",
+                            "rotation_deg", "translation", "method", "why", "units"])
+                for r in rows:
+                    w.writerow([r.source, r.target, _state(r), r.weight, r.overlap, r.inliers, r.fit_rmse,
+                                r.global_rmse, r.residual("rotation_deg"), r.residual("translation"), r.method, r.why,
+                                units])
+        except OSError as exc:
+            _fail(ExportError(csv_path, exc.strerror or str(exc)))
         typer.echo(f"written: {csv_path}")
 
 
@@ -235,6 +249,7 @@ def _set_enabled(project: Path, scans: list[str], enabled: bool, verbose: bool) 
         with open_session(project) as session:
             keys = [_edge_key(session, a, b) for a, b in pairs]
             before = {k: session.edge_row(k).enabled for k in keys}
+            count = _edit_count(session)
             left_out = session.set_edges_enabled(keys, enabled)
             verb = "enabled" if enabled else "disabled"
             for k in keys:
@@ -245,7 +260,7 @@ def _set_enabled(project: Path, scans: list[str], enabled: bool, verbose: bool) 
             if left_out:
                 typer.secho(f"warning: the graph split; left out: {', '.join(left_out)}", fg=typer.colors.YELLOW,
                             err=True)
-            _after_edit(session, project)
+            _after_edit(session, project, count)
     except WednesdayError as exc:
         _fail(exc)
 
@@ -371,11 +386,10 @@ def reference_cmd(
 
     try:
         with open_session(project) as session:
-            before = session.reference
+            count = _edit_count(session)
             session.set_reference(name)
-            after = session.reference
-            typer.echo(f"reference: {after}" + (" (unchanged)" if after == before and name is not None else ""))
-            _after_edit(session, project)
+            typer.echo(f"reference: {session.reference}")
+            _after_edit(session, project, count)
     except WednesdayError as exc:
         _fail(exc)
 
@@ -432,7 +446,7 @@ def history_cmd(project: ProjectArg, verbose: Verbose = False) -> None:
     from engine.session import EditRecord
 
     try:  # the history needs no scans: read it from the file alone
-        with Project.open(project, lock=False) as proj:
+        with Project.open(project, read_only=True) as proj:
             edits = proj.edits()
     except WednesdayError as exc:
         _fail(exc)

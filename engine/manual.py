@@ -171,20 +171,31 @@ class PointPairs:
     target: str | None = None
 
     def for_pair(self, source: str, target: str, path: str | Path = "point pairs") -> tuple[np.ndarray, np.ndarray]:
-        """The picks as ``(points on source, points on target)``: swapped when the file names the pair the
-        other way round; ``InputFileError`` when it names another pair."""
-        if self.source is None or self.target is None or (self.source, self.target) == (source, target):
+        """The picks as ``(points on source, points on target)``: swapped when the names the file states
+        (one or both) say the pair the other way round; ``InputFileError`` when they name another pair."""
+        named = (self.source, self.target)
+        if all(n is None or n == want for n, want in zip(named, (source, target), strict=True)):
             return self.source_points, self.target_points
-        if (self.source, self.target) == (target, source):
+        if all(n is None or n == want for n, want in zip(named, (target, source), strict=True)):
             return self.target_points, self.source_points
-        raise InputFileError(path, f"the picks are for {self.source} -> {self.target}, not {source} -> {target}")
+        said = f"{self.source or '?'} -> {self.target or '?'}"
+        raise InputFileError(path, f"the picks are for {said}, not {source} -> {target}")
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def read_point_pairs(path: str | Path) -> PointPairs:
     """Read picked point pairs: one pair per line, six numbers (source x y z, then target x y z) separated by
     commas, semicolons, tabs or spaces. Blank lines and ``#`` comments are skipped, and so is a header line
-    of column names. Comments ``# source: NAME`` and ``# target: NAME`` (what :func:`write_point_pairs`
-    writes) name the scans. ``InputFileError`` names the file and the line of anything else."""
+    of column names (a first line with no number in it). Comments ``# source: NAME`` and ``# target: NAME``
+    (what :func:`write_point_pairs` writes) name the scans. A file may hold fewer than the three pairs an
+    alignment needs (picks saved to go on with later); the fit says so. ``InputFileError`` names the file and the line of anything else."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8-sig")
@@ -206,7 +217,7 @@ def read_point_pairs(path: str | Path) -> PointPairs:
         try:
             values = [float(f) for f in fields]
         except ValueError:
-            if not rows and not header_seen:  # a header of column names
+            if not rows and not header_seen and not any(_is_number(f) for f in fields):  # column names
                 header_seen = True
                 continue
             raise InputFileError(path, f"not a number in {line!r}", line=no) from None
@@ -216,8 +227,8 @@ def read_point_pairs(path: str | Path) -> PointPairs:
         if not np.isfinite(values).all():
             raise InputFileError(path, "a coordinate is NaN or inf", line=no)
         rows.append(values)
-    if len(rows) < 3:
-        raise InputFileError(path, f"{len(rows)} point pairs; at least 3 are needed")
+    if not rows:
+        raise InputFileError(path, "no point pairs in it")
     a = np.asarray(rows, dtype=np.float64)
     return PointPairs(a[:, :3], a[:, 3:], names.get("source"), names.get("target"))
 

@@ -16,12 +16,13 @@ the process, host and time). A second Wednesday that tries to open it for writin
 ``ProjectLockedError`` naming the holder, so two programs never record diverging edits into one history.
 A lock left by a process that is gone (same host) is taken over with a warning. Inside one process the
 lock is shared (reopening the open project works). Readers that change nothing the user made (the edge
-listing, the history, exports) open with ``lock=False``.
+listing, the history, exports) open a read-only snapshot (``Project.open(path, read_only=True)``).
 """
 
 from __future__ import annotations
 
 import atexit
+import errno
 import getpass
 import json
 import logging
@@ -86,37 +87,34 @@ _MIGRATIONS = {1: _migrate_1_to_2, 2: _migrate_2_to_3}
 
 
 # ----------------------------------------------------------------------------------------- the lock
-#: projects this process holds the lock of: resolved path -> number of open Project objects
-_HELD: dict[Path, int] = {}
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - not a POSIX system
+    fcntl = None  # type: ignore[assignment]
+
+
+@dataclass
+class _Hold:
+    """This process's hold on one project's lock: the open lock file (its ``flock`` is the lock) and how many
+    open Project objects share it."""
+
+    fd: int
+    lock: Path
+    count: int = 1
+
+
+#: projects this process holds the lock of, by resolved path
+_HELD: dict[Path, _Hold] = {}
 _HELD_GUARD = threading.Lock()
+#: errors of a folder that takes no lock file at all (read-only media, no write permission): the project
+#: opens without a lock, with a warning; any other error refuses the project
+_NO_LOCK_ERRNOS = (errno.EROFS, errno.EACCES, errno.EPERM)
 
 
 def lock_path_of(path: str | Path) -> Path:
     """The lock file of a project: beside it, ``NAME.lock``."""
-    path = Path(path)
+    path = Path(path).resolve()
     return path.with_name(path.name + ".lock")
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # alive, another user's
-        return True
-    except OSError:
-        return True
-    return True
-
-
-def _held_elsewhere(holder: dict[str, Any]) -> bool:
-    """Whether the lock's holder is another process that may still run (any process on another host)."""
-    if holder.get("host") != socket.gethostname():
-        return True
-    pid = holder.get("pid")
-    if not isinstance(pid, int) or pid <= 0:
-        return False  # not a lock this program wrote: stale
-    return pid != os.getpid() and _pid_alive(pid)
 
 
 def _read_lock(lock: Path) -> dict[str, Any] | None:
@@ -127,78 +125,94 @@ def _read_lock(lock: Path) -> dict[str, Any] | None:
     return data if isinstance(data, dict) else None
 
 
-def _acquire(path: Path) -> bool:
-    """Take the project's lock for this process (shared within it). Returns False when the folder takes no
-    lock file (read-only media: the project opens without one, with a warning). ``ProjectLockedError`` when
-    another running process holds it."""
-    key = path.resolve()
+def _holder_of(lock: Path) -> dict[str, Any]:
+    return _read_lock(lock) or {"pid": "?", "host": "?"}
+
+
+def _acquire(path: Path) -> Path | None:
+    """Take the project's lock for this process (shared by its Project objects): an exclusive ``flock`` on
+    the lock file, which the kernel drops when the holder dies, so a crashed program leaves no lock that
+    counts. Returns the resolved key, or None when the folder takes no lock file (the project opens without
+    one, with a warning). ``ProjectLockedError`` names the other process that holds it."""
+    key = Path(path).resolve()
+    lock = lock_path_of(key)
     with _HELD_GUARD:
-        if key in _HELD:
-            _HELD[key] += 1
-            return True
-        lock = lock_path_of(path)
-        me = {"pid": os.getpid(), "host": socket.gethostname(), "user": _user(), "since": time.time(),
-              "since_text": time.strftime("%Y-%m-%d %H:%M:%S"), "project": str(key)}
-        for _attempt in range(2):
+        hold = _HELD.get(key)
+        if hold is not None:
+            hold.count += 1
+            return key
+        if fcntl is None:  # pragma: no cover
+            log.warning("project %s: no project lock on this platform", path)
+            return None
+        for _attempt in range(20):
             try:
-                fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            except FileExistsError:
-                holder = _read_lock(lock)
-                if holder is not None and _held_elsewhere(holder):
-                    raise ProjectLockedError(path, holder, lock) from None
-                log.warning("project %s: taking over the lock %s left by %s", path, lock,
-                            f"pid {holder.get('pid')}, which is no longer running" if holder else "an unreadable file")
-                try:
-                    lock.unlink()
-                except FileNotFoundError:
-                    pass
-                except OSError as exc:
-                    raise ProjectError(path, f"cannot replace the stale lock {lock}: {exc.strerror or exc}") from None
+                fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+            except OSError as exc:
+                if exc.errno in _NO_LOCK_ERRNOS:
+                    log.warning("project %s: no lock file (%s); another program could open it for writing too",
+                                path, exc.strerror or exc)
+                    return None
+                raise ProjectError(path, f"cannot create its lock file {lock}: {exc.strerror or exc}") from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                os.close(fd)
+                if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                    raise ProjectLockedError(path, _holder_of(lock), lock) from None
+                raise ProjectError(path, f"cannot lock {lock}: {exc.strerror or exc}") from None
+            # the file may have been removed (and re-created) by its last holder between open and flock
+            try:
+                same = os.fstat(fd).st_ino == os.stat(lock).st_ino
+            except FileNotFoundError:
+                same = False
+            if not same:
+                os.close(fd)
                 continue
-            except OSError as exc:
-                log.warning("project %s: no lock file (%s); another program could open it for writing too", path,
-                            exc.strerror or exc)
-                return False
-            with os.fdopen(fd, "w") as fh:
-                json.dump(me, fh)
-            _HELD[key] = 1
-            return True
-        raise ProjectError(path, f"cannot take the lock {lock}")
-
-
-def check_not_locked(path: str | Path) -> None:
-    """``ProjectLockedError`` when another running process holds ``path``'s lock (nothing is taken)."""
-    path = Path(path)
-    lock = lock_path_of(path)
-    holder = _read_lock(lock)
-    if holder is not None and path.resolve() not in _HELD and _held_elsewhere(holder):
-        raise ProjectLockedError(path, holder, lock)
-
-
-def _release(path: Path) -> None:
-    key = path.resolve()
-    with _HELD_GUARD:
-        n = _HELD.get(key, 0)
-        if n > 1:
-            _HELD[key] = n - 1
-            return
-        _HELD.pop(key, None)
-        if n == 0:
-            return
-        lock = lock_path_of(path)
-        holder = _read_lock(lock)
-        if holder is not None and holder.get("pid") == os.getpid() and holder.get("host") == socket.gethostname():
+            old = _read_lock(lock)
+            if old and old.get("pid") != os.getpid():
+                log.info("project %s: lock file of pid %s on %s was left behind; taken over", path, old.get("pid"),
+                         old.get("host"))
+            me = {"pid": os.getpid(), "host": socket.gethostname(), "user": _user(), "since": time.time(),
+                  "since_text": time.strftime("%Y-%m-%d %H:%M:%S"), "project": str(key)}
             try:
-                lock.unlink()
-            except OSError as exc:
-                log.warning("project %s: cannot remove its lock %s: %s", path, lock, exc.strerror or exc)
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, json.dumps(me).encode(), 0)
+            except OSError as exc:  # the lock holds; only its description is missing
+                log.warning("project %s: cannot describe the lock in %s: %s", path, lock, exc.strerror or exc)
+            _HELD[key] = _Hold(fd, lock)
+            return key
+        raise ProjectError(path, f"cannot take the lock {lock}: it keeps being replaced")
+
+
+def _refuse_open_here(path: Path) -> None:
+    """``ProjectError`` when this program has ``path`` open for writing (it must not be replaced)."""
+    if Path(path).resolve() in _HELD:
+        err = ProjectError(path, "is open in this program; it cannot be replaced while it is open")
+        err.hint = "Choose another file name."
+        raise err
+
+
+def _release(key: Path) -> None:
+    with _HELD_GUARD:
+        hold = _HELD.get(key)
+        if hold is None:
+            return
+        hold.count -= 1
+        if hold.count > 0:
+            return
+        del _HELD[key]
+        try:
+            hold.lock.unlink()  # while still holding it: a waiting opener re-checks the file (see _acquire)
+        except OSError as exc:
+            log.warning("project %s: cannot remove its lock file %s: %s", key, hold.lock, exc.strerror or exc)
+        os.close(hold.fd)
 
 
 @atexit.register
 def _release_all() -> None:
-    """At interpreter exit, remove the lock files this process still holds (a project nobody closed)."""
-    for key in list(_HELD):
-        _HELD[key] = 1
+    """At interpreter exit, remove the lock files of projects nobody closed (the kernel drops the locks)."""
+    for key, hold in list(_HELD.items()):
+        hold.count = 1
         _release(key)
 
 
@@ -235,99 +249,142 @@ class ScanProblem:
 class Project:
     """An open project file. Use :meth:`create` or :meth:`open`."""
 
-    def __init__(self, path: str | Path, conn: sqlite3.Connection, locked: bool = False):
+    def __init__(self, path: str | Path, conn: sqlite3.Connection, lock_key: Path | None = None,
+                 read_only: bool = False):
         self.path = Path(path)
         self._conn = conn
-        #: this object holds (a share of) the project's lock; released by :meth:`close`
-        self.locked = locked
+        #: the resolved path whose lock this object holds a share of (released by :meth:`close`)
+        self._lock_key = lock_key
+        #: a snapshot in memory (:meth:`open` with ``read_only``): nothing reaches the file
+        self.read_only = read_only
         self._closed = False
+
+    @property
+    def locked(self) -> bool:
+        """This object holds (a share of) the project's lock."""
+        return self._lock_key is not None
 
     # ---------------------------------------------------------------- opening
     @classmethod
     def create(cls, path: str | Path, overwrite: bool = False) -> Project:
+        """A new, empty project at ``path`` (``overwrite``: replacing the file there, which must not be open
+        for writing in this or another program)."""
         path = Path(path)
         if path.exists() and not overwrite:
             raise ProjectError(path, "already exists")
+        _refuse_open_here(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        locked = _acquire(path)  # before anything is replaced: the old file may be open elsewhere
+        key = _acquire(path)  # before anything is replaced: the old file may be open elsewhere
         try:
-            if path.exists():
-                path.unlink()
-                for suffix in ("-wal", "-shm"):
-                    Path(str(path) + suffix).unlink(missing_ok=True)
-            project = cls._create(path)
+            for p in (path, Path(f"{path}-wal"), Path(f"{path}-shm"), Path(f"{path}-journal")):
+                try:
+                    p.unlink(missing_ok=True)
+                except OSError as exc:
+                    raise ProjectError(path, f"cannot replace the existing file: {exc.strerror or exc}") from None
+            conn = cls._connect(path)
+            try:
+                with conn:
+                    conn.executescript(_SCHEMA_V1)
+                    conn.execute("INSERT INTO meta VALUES ('schema_version', '1')")
+                    for version in range(1, SCHEMA_VERSION):
+                        _MIGRATIONS[version](conn)
+                    now = str(time.time())
+                    conn.executemany(
+                        "INSERT OR REPLACE INTO meta VALUES (?, ?)",
+                        [("schema_version", str(SCHEMA_VERSION)), ("created", now), ("modified", now),
+                         ("engine_version", __version__)],
+                    )
+            except BaseException:
+                conn.close()
+                raise
         except BaseException:
-            if locked:
-                _release(path)
+            if key is not None:
+                _release(key)
             raise
-        project.locked = locked
-        return project
+        return cls(path, conn, key)
 
     @classmethod
-    def _create(cls, path: Path) -> Project:
-        conn = cls._connect(path)
-        with conn:
-            conn.executescript(_SCHEMA_V1)
-            conn.execute("INSERT INTO meta VALUES ('schema_version', '1')")
-            for version in range(1, SCHEMA_VERSION):
-                _MIGRATIONS[version](conn)
-            now = str(time.time())
-            conn.executemany(
-                "INSERT OR REPLACE INTO meta VALUES (?, ?)",
-                [("schema_version", str(SCHEMA_VERSION)), ("created", now), ("modified", now),
-                 ("engine_version", __version__)],
-            )
-        return cls(path, conn)
+    def open(cls, path: str | Path, read_only: bool = False) -> Project:
+        """Open a project for writing: it takes the project's lock first (``ProjectLockedError`` when another
+        running Wednesday has it open for writing).
 
-    @classmethod
-    def open(cls, path: str | Path, lock: bool = True) -> Project:
-        """Open a project; for writing (``lock``, the default) it takes the project's lock first
-        (``ProjectLockedError`` when another running Wednesday has it open for writing)."""
+        ``read_only``: take a consistent snapshot of the file into memory instead, without the lock, for
+        reading while another program may be writing (the edge listing, the history, exports). Everything
+        works on the snapshot as usual, but nothing reaches the file (not even a schema migration)."""
         path = Path(path)
         if not path.is_file():
             raise ProjectError(path, "no such project file")
-        locked = _acquire(path) if lock else False
-        try:
-            project = cls._open(path)
-        except BaseException:
-            if locked:
-                _release(path)
-            raise
-        project.locked = locked
-        return project
-
-    @classmethod
-    def _open(cls, path: Path) -> Project:
+        if read_only:
+            return cls._finish_open(path, cls._snapshot(path), None, read_only=True)
+        key = _acquire(path)
         try:
             conn = cls._connect(path)
-            ok = conn.execute("PRAGMA integrity_check").fetchone()[0]
-        except sqlite3.DatabaseError as exc:
-            raise ProjectError(path, f"not a project file or damaged ({exc})") from None
-        if ok != "ok":
-            raise ProjectError(path, f"damaged database: {ok}")
+        except BaseException:
+            if key is not None:
+                _release(key)
+            raise
+        return cls._finish_open(path, conn, key)
+
+    @classmethod
+    def _snapshot(cls, path: Path) -> sqlite3.Connection:
+        """The project's database copied into memory (SQLite's backup API: a consistent state, even while
+        another connection writes)."""
+        mem = sqlite3.connect(":memory:", isolation_level=None, check_same_thread=False)
         try:
-            row = conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+            src = sqlite3.connect(f"file:{path.resolve()}?mode=ro", uri=True, timeout=30.0)
+            try:
+                src.backup(mem)
+            finally:
+                src.close()
         except sqlite3.DatabaseError as exc:
-            raise ProjectError(path, f"not a Wednesday project ({exc})") from None
-        if row is None:
-            raise ProjectError(path, "not a Wednesday project (no schema version)")
-        version = int(row[0])
-        if version > SCHEMA_VERSION:
-            raise ProjectError(path, f"written by a newer version (schema {version} > {SCHEMA_VERSION})")
-        while version < SCHEMA_VERSION:
-            log.info("migrating project %s from schema %d to %d", path, version, version + 1)
-            with conn:
-                _MIGRATIONS[version](conn)
-                version += 1
-                conn.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(version),))
-        return cls(path, conn)
+            mem.close()
+            raise ProjectError(path, f"not a project file or damaged ({exc})") from None
+        mem.execute("PRAGMA foreign_keys=ON")
+        mem.isolation_level = ""  # type: ignore[assignment]
+        return mem
+
+    @classmethod
+    def _finish_open(cls, path: Path, conn: sqlite3.Connection, key: Path | None, read_only: bool = False) -> Project:
+        """Check and migrate an opened database; on any error the connection and the lock are let go."""
+        try:
+            try:
+                ok = conn.execute("PRAGMA integrity_check").fetchone()[0]
+            except sqlite3.DatabaseError as exc:
+                raise ProjectError(path, f"not a project file or damaged ({exc})") from None
+            if ok != "ok":
+                raise ProjectError(path, f"damaged database: {ok}")
+            try:
+                row = conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+            except sqlite3.DatabaseError as exc:
+                raise ProjectError(path, f"not a Wednesday project ({exc})") from None
+            if row is None:
+                raise ProjectError(path, "not a Wednesday project (no schema version)")
+            version = int(row[0])
+            if version > SCHEMA_VERSION:
+                raise ProjectError(path, f"written by a newer version (schema {version} > {SCHEMA_VERSION})")
+            while version < SCHEMA_VERSION:
+                log.info("migrating project %s from schema %d to %d%s", path, version, version + 1,
+                         " (in the read-only snapshot)" if read_only else "")
+                with conn:
+                    _MIGRATIONS[version](conn)
+                    version += 1
+                    conn.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(version),))
+        except BaseException:
+            conn.close()
+            if key is not None:
+                _release(key)
+            raise
+        return cls(path, conn, key, read_only=read_only)
 
     @staticmethod
     def _connect(path: Path) -> sqlite3.Connection:
-        conn = sqlite3.connect(str(path), timeout=30.0, isolation_level=None, check_same_thread=False)
-        conn.execute("PRAGMA journal_mode=WAL")
-        conn.execute("PRAGMA synchronous=FULL")
-        conn.execute("PRAGMA foreign_keys=ON")
+        try:
+            conn = sqlite3.connect(str(path), timeout=30.0, isolation_level=None, check_same_thread=False)
+            conn.execute("PRAGMA journal_mode=WAL")
+            conn.execute("PRAGMA synchronous=FULL")
+            conn.execute("PRAGMA foreign_keys=ON")
+        except sqlite3.DatabaseError as exc:
+            raise ProjectError(path, f"not a project file or damaged ({exc})") from None
         # isolation_level=None: we open transactions explicitly (see _tx)
         conn.isolation_level = ""  # type: ignore[assignment]
         return conn
@@ -336,14 +393,15 @@ class Project:
         if self._closed:
             return
         self._closed = True
-        try:
-            self._conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
-        except sqlite3.Error:
-            pass
+        if not self.read_only:
+            try:
+                self._conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+            except sqlite3.Error:
+                pass
         self._conn.close()
-        if self.locked:
-            self.locked = False
-            _release(self.path)
+        if self._lock_key is not None:
+            key, self._lock_key = self._lock_key, None
+            _release(key)
 
     def __enter__(self) -> Project:
         return self
@@ -362,11 +420,13 @@ class Project:
 
     def save_as(self, new_path: str | Path) -> Project:
         """Copy the whole project (consistently, with SQLite's backup API) and return the new one, which holds
-        the new path's lock (``ProjectLockedError``, nothing written, when another program has that file open)."""
+        the new path's lock. ``ProjectLockedError`` (nothing written) when another program has that file open,
+        ``ProjectError`` when this program has it open."""
         new_path = Path(new_path)
         if new_path.resolve() == self.path.resolve():
             return self
-        locked = _acquire(new_path)
+        _refuse_open_here(new_path)
+        key = _acquire(new_path)
         try:
             tmp = new_path.with_name(f".{new_path.name}.tmp")
             tmp.unlink(missing_ok=True)
@@ -375,16 +435,19 @@ class Project:
                 self._conn.backup(dst)
             finally:
                 dst.close()
+            for suffix in ("-wal", "-shm", "-journal"):  # the old file's journal must not meet the new file
+                Path(f"{new_path}{suffix}").unlink(missing_ok=True)
             os.replace(tmp, new_path)
-            for suffix in ("-wal", "-shm"):
-                Path(str(new_path) + suffix).unlink(missing_ok=True)
-            project = Project._open(new_path)
+            conn = self._connect(new_path)
+        except OSError as exc:
+            if key is not None:
+                _release(key)
+            raise ProjectError(new_path, f"cannot write the copy: {exc.strerror or exc}") from None
         except BaseException:
-            if locked:
-                _release(new_path)
+            if key is not None:
+                _release(key)
             raise
-        project.locked = locked
-        return project
+        return Project._finish_open(new_path, conn, key)
 
     def meta(self) -> dict[str, str]:
         return dict(self._conn.execute("SELECT key, value FROM meta").fetchall())
@@ -645,8 +708,13 @@ class Project:
 def new_project(path: str | Path, pipeline: Any, folder: str | Path, overwrite: bool = False) -> Project:
     """Create a project for a pipeline built from ``folder`` and attach it (everything is written now)."""
     project = Project.create(path, overwrite=overwrite)
-    project.set_scans(folder, list(pipeline.info.values()))
-    pipeline.attach_project(project)
+    try:
+        project.set_scans(folder, list(pipeline.info.values()))
+        pipeline.attach_project(project)
+    except BaseException:
+        pipeline.project = None
+        project.close()  # and its lock
+        raise
     return project
 
 

@@ -495,21 +495,14 @@ def default_cache_dir(folder: Path) -> Path:
     return base / "sessions" / f"{Path(folder).name}-{digest}"
 
 
-def _remove_project_file(path: Path, overwrite: bool) -> None:
-    """Make room for a new project file at ``path`` (with its SQLite side files, which would otherwise be
-    taken for the new file's journal)."""
-    from engine.project import check_not_locked
-
+def _check_new_project_path(path: Path, overwrite: bool) -> None:
+    """``ProjectError`` (with a hint) when a file is at ``path`` and the user did not say to replace it. The
+    replacing itself happens under the path's lock (``Project.create`` / ``Project.save_as``), so a project
+    another program has open is never replaced."""
     if path.exists() and not overwrite:
         err = ProjectError(path, "already exists")
         err.hint = "Choose another file name, or open that project (File > Open Project…)."
         raise err
-    check_not_locked(path)  # another program has that project open: it is not replaced
-    for p in (path, Path(f"{path}-wal"), Path(f"{path}-shm"), Path(f"{path}-journal")):
-        try:
-            p.unlink(missing_ok=True)
-        except OSError as exc:
-            raise ProjectError(path, f"cannot replace the existing file: {exc.strerror or exc}") from None
 
 
 def _edge_row(e: Edge, stage_order: Sequence[str]) -> EdgeRow:
@@ -760,9 +753,9 @@ class Session:
         path = Path(path)
         with self._claim("creating the project"):
             t0 = time.perf_counter()
-            _remove_project_file(path, overwrite)
+            _check_new_project_path(path, overwrite)
             try:
-                project = new_project(path, p, self.folder)
+                project = new_project(path, p, self.folder, overwrite=overwrite)
             except (sqlite3.Error, OSError) as exc:
                 raise ProjectError(path, f"cannot create the project file: {exc}") from None
             try:
@@ -820,7 +813,8 @@ class Session:
                 project.save_stage(stage, "failed", None, str(err) if err else None, p.graph)
         return written, missing
 
-    def open_project(self, path: str | Path, progress: ProgressCallback | None = None, *, lock: bool = True) -> Path:
+    def open_project(self, path: str | Path, progress: ProgressCallback | None = None, *,
+                     read_only: bool = False) -> Path:
         """Open a project file and restore its work: the scans (read again and prepared: seconds to
         minutes, with progress and :meth:`cancel`) in their poses, the pose graph with the edge states, the
         stage states and results, the config and the undo history. Nothing is registered again.
@@ -828,9 +822,9 @@ class Session:
         Raises :class:`ScansMovedError` (a ``ProjectError``, with ``problems``) when scan files moved or
         changed: :meth:`relocate_project` retries; ``ProjectError`` for a file that is not a project or is
         damaged; ``ProjectLockedError`` when another running Wednesday has it open. On any error the session
-        keeps what it had open. ``lock=False`` opens it without the project's lock, only to look at it (the
-        command-line edge listing): make no edits through such a session."""
-        return self._open_project(Path(path), None, progress, lock=lock)
+        keeps what it had open. ``read_only`` works on a snapshot of the file in memory, without its lock (the
+        command-line edge listing, while a GUI may have it open): nothing done in the session reaches the file."""
+        return self._open_project(Path(path), None, progress, read_only=read_only)
 
     def relocate_project(self, folder: str | Path, progress: ProgressCallback | None = None) -> Path:
         """The scans of the project (the one that could not be opened because they moved, or the open one)
@@ -845,7 +839,7 @@ class Session:
         return self._open_project(path, Path(folder), progress)
 
     def _open_project(self, path: Path, relocate: Path | None, progress: ProgressCallback | None,
-                      lock: bool = True) -> Path:
+                      read_only: bool = False) -> Path:
         from engine.project import Project, ScanProblem, load_pipeline
 
         with self._claim("opening the project"):
@@ -853,7 +847,7 @@ class Session:
             self._token = token
             pr = CallbackProgress(self._progress_callback(progress), token=token)
             t0 = time.perf_counter()
-            project = Project.open(path, lock=lock)
+            project = Project.open(path, read_only=read_only)
             try:
                 if relocate is not None:
                     records = project.scans()
@@ -909,7 +903,7 @@ class Session:
             self._mark_saved()  # every change is saved already
             return path
         with self._claim("saving the project"):
-            _remove_project_file(path, overwrite)
+            _check_new_project_path(path, overwrite)
             try:
                 new = self.project.save_as(path)
             except (sqlite3.Error, OSError) as exc:

@@ -53,8 +53,8 @@ def test_point_pairs_without_names_in_other_separators(tmp_path: Path) -> None:
     ("1 2 3 4 5 6\n1 2 3 4 5\n1 2 3 4 5 6\n", r"line 2: 5 numbers; a point pair is 6"),
     ("1 2 3 4 5 6\n1 2 3 4 5 x\n1 2 3 4 5 6\n", r"line 2: not a number in '1 2 3 4 5 x'"),
     ("1 2 3 4 5 6\n1 2 3 4 5 6\n1 2 inf 4 5 6\n", r"line 3: a coordinate is NaN or inf"),
-    ("1 2 3 4 5 6\n1 2 3 4 5 6\n", r"2 point pairs; at least 3"),
-    ("", r"0 point pairs"),
+    ("1,2,3,4,5,6x\n1 2 3 4 5 6\n", r"line 1: not a number in '1,2,3,4,5,6x'"),  # not a header: it has numbers
+    ("# only a comment\n", r"no point pairs in it"),
 ])
 def test_bad_point_pair_files_name_the_file_and_line(tmp_path: Path, text: str, match: str) -> None:
     p = tmp_path / "bad.csv"
@@ -218,7 +218,10 @@ def test_disable_undo_redo_and_resume(cli, aligned: tuple, tmp_path: Path) -> No
     assert f"disabled {key[0]} - {key[1]}" in out
     assert "stale: spanning_tree, rotation_averaging, translation_reestimation, translation_averaging" in out
     assert not _rows(project)[key].enabled
-    assert "1" in cli("edit", "history", project).split()[0]
+    history = cli("edit", "history", project).splitlines()
+    assert len(history) == 1 and history[0].split()[0] == "1" and history[0].endswith(f"Disable edge {key[0]} – {key[1]}")
+    assert "nothing changed" in cli("edit", "disable", project, *key)  # already disabled: no edit recorded
+    assert len(cli("edit", "history", project).splitlines()) == 1
     out = cli("resume", project, "-q", "-o", tmp_path / "res")
     after = _rows(project)
     assert not after[key].enabled and after[key].why == "disabled by the user"
@@ -267,7 +270,8 @@ def test_align_a_rejected_pair_from_a_picks_file(cli, aligned: tuple, tmp_path: 
     assert rot < 1.0 and trans < voxel, (rot, trans)
     assert e.residuals["translation_averaging"]["rotation_deg"] < 1.0
     s.close()
-    assert "by-hand" in cli("edges", project, "--state", "by-hand")
+    listed = [ln.split()[:3] for ln in cli("edges", project, "--state", "by-hand").splitlines()]
+    assert [key[0], key[1], "by-hand"] in listed and sum(r[2:3] == ["by-hand"] for r in listed) == 1
     out = cli("edit", "give-back", project, key[1], key[0])
     assert f"{key[0]} - {key[1]}: the pairwise result again" in out
     assert not _rows(project)[key].by_hand
@@ -314,8 +318,10 @@ def test_a_project_open_in_another_program_is_listed_but_not_edited(cli, aligned
         key = next(k for k in enabled if _connected([j for j in enabled if j != k]))
         out = cli("edit", "disable", project, *key, code=1)
         assert f"open in another Wednesday (pid {proc.pid}" in out and "hint: Close the project there first" in out
-        assert "5 scans" in cli("edges", project)  # looking needs no lock
+        before = _file_state(project)
+        assert "5 scans" in cli("edges", project)  # looking needs no lock, and writes nothing
         assert cli("edit", "history", project).strip() == "no edits"
+        assert _file_state(project) == before
         proc.communicate("", timeout=30)
     finally:
         if proc.poll() is None:
@@ -323,9 +329,18 @@ def test_a_project_open_in_another_program_is_listed_but_not_edited(cli, aligned
     assert f"disabled {key[0]} - {key[1]}" in cli("edit", "disable", project, *key)
 
 
+def _file_state(project: Path) -> tuple:  # type: ignore[type-arg]
+    """The project's database bytes and its write-ahead log's (what any write would change)."""
+    import hashlib
+
+    wal = Path(f"{project}-wal")
+    return (hashlib.sha256(project.read_bytes()).hexdigest(),
+            hashlib.sha256(wal.read_bytes()).hexdigest() if wal.exists() else None)
+
+
 def _rows_unlocked(project: Path) -> dict[tuple[str, str], object]:
     s = Session(cache_dir=project.parent / "cache")
-    s.open_project(project, lock=False)
+    s.open_project(project, read_only=True)
     try:
         return {r.key: r for r in s.edge_rows()}
     finally:

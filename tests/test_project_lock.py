@@ -7,7 +7,6 @@ import json
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -56,7 +55,7 @@ def test_a_project_open_elsewhere_is_refused_for_writing(project: Path, held: su
         Project.open(project)
     assert str(lock_path_of(project)) in info.value.hint
     assert info.value.holder["pid"] == held.pid
-    with Project.open(project, lock=False) as p:  # looking is fine
+    with Project.open(project, read_only=True) as p:  # looking is fine
         assert p.meta()["schema_version"]
     # nothing replaces it either: a new project at that path, or a copy saved over it
     before = project.read_bytes()
@@ -84,10 +83,10 @@ def test_a_lock_left_by_a_killed_process_is_taken_over(project: Path, held: subp
     os.kill(held.pid, signal.SIGKILL)
     held.wait(timeout=30)
     assert json.loads(lock_path_of(project).read_text())["pid"] == held.pid  # it could not clean up
-    with caplog.at_level(logging.WARNING, logger="engine.project"), Project.open(project) as p:
-        assert p.locked
+    with caplog.at_level(logging.INFO, logger="engine.project"), Project.open(project) as p:
+        assert p.locked  # the kernel dropped the dead process's lock: the file alone does not count
         assert json.loads(lock_path_of(project).read_text())["pid"] == os.getpid()
-    assert f"pid {held.pid}, which is no longer running" in caplog.text
+    assert f"lock file of pid {held.pid}" in caplog.text and "taken over" in caplog.text
     assert not lock_path_of(project).exists()
 
 
@@ -102,16 +101,44 @@ def test_the_lock_is_shared_inside_one_process(project: Path) -> None:
     assert not lock_path_of(project).exists()
 
 
-def test_locks_from_another_host_and_unreadable_locks(project: Path, caplog: pytest.LogCaptureFixture) -> None:
+def test_an_unreadable_lock_file_that_nobody_holds_is_taken_over(project: Path) -> None:
     lock = lock_path_of(project)
-    lock.write_text(json.dumps({"pid": 1, "host": socket.gethostname() + "-elsewhere", "since_text": "yesterday"}))
-    with pytest.raises(ProjectLockedError, match="elsewhere, since yesterday"):
-        Project.open(project)
     lock.write_text("{not json")
-    with caplog.at_level(logging.WARNING, logger="engine.project"), Project.open(project) as p:
-        assert p.locked
-    assert "an unreadable file" in caplog.text
+    with Project.open(project) as p:
+        assert p.locked and json.loads(lock.read_text())["pid"] == os.getpid()
     assert not lock.exists()
+
+
+def test_saving_over_a_project_open_here_or_elsewhere_is_refused(project: Path, held: subprocess.Popen,  # type: ignore[type-arg]
+                                                                 tmp_path: Path) -> None:
+    s = Session(cache_dir=tmp_path / "cache")
+    s.open_folder(SAMPLE)
+    s.new_project(tmp_path / "mine.wedproj")
+    before = project.read_bytes()
+    with pytest.raises(ProjectLockedError, match=f"pid {held.pid}"):
+        s.save_project_as(project, overwrite=True)  # Save Project As… over the other program's project
+    assert project.read_bytes() == before
+    assert s.project is not None and s.project.path == tmp_path / "mine.wedproj"
+    other = Project.create(tmp_path / "other.wedproj")  # open in this process
+    with pytest.raises(ProjectError, match="is open in this program"):
+        s.save_project_as(tmp_path / "other.wedproj", overwrite=True)
+    with pytest.raises(ProjectError, match="is open in this program"):
+        Project.create(tmp_path / "other.wedproj", overwrite=True)
+    assert other.meta()["schema_version"]
+    other.close()
+    s.close()
+    assert not lock_path_of(tmp_path / "mine.wedproj").exists()
+
+
+def test_a_read_only_snapshot_writes_nothing(project: Path, held: subprocess.Popen) -> None:  # type: ignore[type-arg]
+    before = project.read_bytes()
+    with Project.open(project, read_only=True) as p:
+        assert p.read_only and not p.locked
+        p.push_edit("reference", {"after": {"reference_scan": "x"}})  # works on the snapshot ...
+        assert len(p.edits()) == 1
+    assert project.read_bytes() == before  # ... and never reaches the file
+    with Project.open(project, read_only=True) as p:
+        assert p.edits() == []
 
 
 def test_a_folder_that_takes_no_lock_file_opens_without_one(project: Path, caplog: pytest.LogCaptureFixture,
