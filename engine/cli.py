@@ -112,6 +112,9 @@ def align(
     pairwise: Annotated[str | None, typer.Option("--pairwise", help="Pairwise matcher: classical or odin.")] = None,
     workers: Annotated[int | None, typer.Option("--workers", help="Worker processes (0 = all cores).")] = None,
     reference: Annotated[str | None, typer.Option("--reference", help="Scan that fixes the frame.")] = None,
+    exclude: Annotated[
+        list[str] | None, typer.Option("--exclude", help="Leave this scan out of the alignment (repeatable).")
+    ] = None,
     largest_component: Annotated[
         bool, typer.Option("--largest-component", help="Continue with the largest connected group of scans.")
     ] = False,
@@ -142,6 +145,8 @@ def align(
             updates["reference_scan"] = reference
         if largest_component:
             updates["disconnected"] = "largest_component"
+        if exclude:
+            updates["excluded_scans"] = list(dict.fromkeys([*cfg.excluded_scans, *exclude]))
         if updates:
             cfg = cfg.from_dict({**cfg.model_dump(), **updates})
         if pairwise is not None or workers is not None:

@@ -13,6 +13,7 @@ re-optimises (pairwise results are reused).
     wednesday edit align PROJECT A B --matrix F    ... from a 4x4 target_from_source (+ ICP)
     wednesday edit give-back PROJECT A B           give a pair aligned by hand its pairwise result back
     wednesday edit reference PROJECT NAME          the scan that fixes the frame
+    wednesday edit exclude / include PROJECT A ... leave scans out of the alignment, or bring them back
     wednesday edit undo / redo PROJECT [--steps N]
     wednesday edit history PROJECT
 """
@@ -42,7 +43,7 @@ ProjectArg = Annotated[Path, typer.Argument(help="Project file written by `align
 Verbose = Annotated[bool, typer.Option("--verbose", "-v")]
 
 #: edge states as `wednesday edges --state` names them (``EdgeRow.state`` plus the user's overrides)
-STATES = ("enabled", "override", "by-hand", "disabled", "auto-disabled", "rejected")
+STATES = ("enabled", "unused", "override", "by-hand", "disabled", "auto-disabled", "rejected")
 
 
 def _setup_logging(verbose: bool) -> None:
@@ -126,6 +127,8 @@ def _edge_key(session: Any, a: str, b: str) -> tuple[str, str]:
 
 
 def _state(row: Any) -> str:
+    if row.enabled and row.left_out_ends:
+        return "unused"
     if row.by_hand:
         return "by-hand" if row.enabled else "by-hand, disabled"
     if row.enabled and not row.accepted:
@@ -191,8 +194,9 @@ def edges_cmd(
     if state:
         rows = [r for r in rows if _state(r).split(",")[0] in state]
     keys: dict[str, Callable[[Any], Any]] = {
-        "worst": lambda r: (not r.enabled, -(r.global_rmse if r.global_rmse is not None else r.fit_rmse or 0.0)),
-        "weight": lambda r: (not r.enabled, r.weight),
+        "worst": lambda r: (not r.enabled, bool(r.left_out_ends),
+                            -(r.global_rmse if r.global_rmse is not None else r.fit_rmse or 0.0)),
+        "weight": lambda r: (not r.enabled, bool(r.left_out_ends), r.weight),
         "overlap": lambda r: -(r.overlap or 0.0),
         "name": lambda r: r.key,
     }
@@ -283,6 +287,45 @@ def enable_cmd(
 ) -> None:
     """Enable edges (one undoable edit); a pair that verification rejected is enabled as your override."""
     _set_enabled(project, scans, True, verbose)
+
+
+def _set_excluded(project: Path, scans: list[str], excluded: bool, verbose: bool) -> None:
+    _setup_logging(verbose)
+    from engine.errors import WednesdayError
+
+    try:
+        with open_session(project) as session:
+            count = _edit_count(session)
+            left_out = session.set_scans_excluded(scans, excluded)
+            for n in scans:
+                typer.echo(f"{'left out' if excluded else 'brought back'}: {n}")
+            if left_out:
+                typer.secho(f"warning: not connected to the rest, also left out: {', '.join(left_out)}",
+                            fg=typer.colors.YELLOW, err=True)
+            _after_edit(session, project, count)
+    except WednesdayError as exc:
+        _fail(exc)
+
+
+@edit_app.command("exclude")
+def exclude_cmd(
+    project: ProjectArg,
+    scans: Annotated[list[str], typer.Argument(help="The scans to leave out.")],
+    verbose: Verbose = False,
+) -> None:
+    """Leave scans out of the alignment (undoable): their pair results stay, their edges go unused, and
+    exports skip them. Refused, with nothing changed, when the other scans would split."""
+    _set_excluded(project, scans, True, verbose)
+
+
+@edit_app.command("include")
+def include_cmd(
+    project: ProjectArg,
+    scans: Annotated[list[str], typer.Argument(help="The scans to bring back.")],
+    verbose: Verbose = False,
+) -> None:
+    """Bring scans that were left out back into the alignment (undoable)."""
+    _set_excluded(project, scans, False, verbose)
 
 
 @edit_app.command("align")

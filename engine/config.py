@@ -221,6 +221,10 @@ class PipelineConfig(_Section):
     seed: int = 0
     reference_scan: str | None = Field(None, description="scan whose pose fixes the gauge; null = the first")
     disconnected: Literal["error", "largest_component"] = "error"
+    excluded_scans: list[str] = Field(
+        default_factory=list,
+        description="scans left out of the alignment by the user (kept in the project, their pairs unused)",
+    )
     units_check: bool = Field(True, description="refuse a scan whose size is off by a units-like factor")
     skip: list[str] = Field(default_factory=list, description="stages to skip (their input passes through)")
     stages: list[str] = Field(

@@ -120,10 +120,14 @@ class PoseGraph:
     listeners registered with :meth:`subscribe` (the session model and the GUI use them).
     """
 
-    def __init__(self, names: Iterable[str] = (), disconnected: DisconnectedPolicy = "error"):
+    def __init__(self, names: Iterable[str] = (), disconnected: DisconnectedPolicy = "error",
+                 excluded: Iterable[str] = ()):
         self.nodes: dict[str, Node] = {}
         self._edges: dict[EdgeKey, Edge] = {}
         self.disconnected: DisconnectedPolicy = disconnected
+        #: scans the user left out (config ``excluded_scans``): never included, their edges unused, and
+        #: connectivity is that of the other scans
+        self.excluded: set[str] = set(excluded)
         self._listeners: list[GraphListener] = []
         for n in names:
             self.add_node(n)
@@ -144,7 +148,7 @@ class PoseGraph:
         if name in self.nodes:
             raise EdgeError(name, name, f"duplicate scan name {name!r}")
         pose = np.eye(4) if world_from_scan is None else validate_transform(world_from_scan, f"pose of {name!r}")
-        node = Node(name=name, world_from_scan=pose, num_points=num_points)
+        node = Node(name=name, world_from_scan=pose, num_points=num_points, included=name not in self.excluded)
         self.nodes[name] = node
         return node
 
@@ -240,8 +244,9 @@ class PoseGraph:
 
     # ----------------------------------------------------------- connectivity
     def components(self, edges: Iterable[Edge] | None = None) -> list[list[str]]:
-        """Connected components over the given edges (default: enabled edges), largest first."""
-        parent = {n: n for n in self.nodes}
+        """Connected components of the scans the user did not leave out, over the given edges (default:
+        enabled edges), largest first."""
+        parent = {n: n for n in self.nodes if n not in self.excluded}
 
         def find(x: str) -> str:
             while parent[x] != x:
@@ -251,11 +256,13 @@ class PoseGraph:
 
         use = [e for e in self._edges.values() if e.enabled] if edges is None else list(edges)
         for e in use:
+            if e.source not in parent or e.target not in parent:
+                continue
             ra, rb = find(e.source), find(e.target)
             if ra != rb:
                 parent[ra] = rb
         groups: dict[str, list[str]] = {}
-        for n in self.nodes:
+        for n in parent:
             groups.setdefault(find(n), []).append(n)
         order = {n: i for i, n in enumerate(self.nodes)}
         comps = [sorted(g, key=order.__getitem__) for g in groups.values()]
@@ -268,8 +275,8 @@ class PoseGraph:
     def check_connectivity(self, context: str = "") -> list[str]:
         """Apply the disconnected-graph policy; return the names of scans left out (possibly none)."""
         comps = self.components()
-        for node in self.nodes.values():
-            node.included = True
+        for n, node in self.nodes.items():
+            node.included = n not in self.excluded
         if len(comps) <= 1:
             return []
         if self.disconnected == "error":
@@ -321,7 +328,7 @@ class PoseGraph:
 
     # ------------------------------------------------------------------ misc
     def copy(self) -> PoseGraph:
-        g = PoseGraph(disconnected=self.disconnected)
+        g = PoseGraph(disconnected=self.disconnected, excluded=self.excluded)
         for n, node in self.nodes.items():
             g.nodes[n] = Node(n, node.world_from_scan.copy(), node.included, node.num_points)
         for k, e in self._edges.items():

@@ -43,7 +43,10 @@ def poses_document(graph: PoseGraph, units: str = "m") -> dict[str, Any]:
     return {
         "convention": POSE_CONVENTION,
         "units": units,
-        "scans": [{"name": n, "world_from_scan": node.world_from_scan.tolist()} for n, node in graph.nodes.items()],
+        # ``included`` false: the scan is not in the alignment (left out by the user, or not connected), and its
+        # pose is the last one it had
+        "scans": [{"name": n, "world_from_scan": node.world_from_scan.tolist(), "included": node.included}
+                  for n, node in graph.nodes.items()],
     }
 
 
@@ -80,7 +83,8 @@ def graph_document(graph: PoseGraph) -> dict[str, Any]:
     return {
         "convention": EDGE_CONVENTION,
         "scans": [
-            {"name": n, "included": node.included, "num_points": node.num_points} for n, node in graph.nodes.items()
+            {"name": n, "included": node.included, "excluded": n in graph.excluded, "num_points": node.num_points}
+            for n, node in graph.nodes.items()
         ],
         "edges": [edge_document(e) for e in graph.edges],
     }
@@ -124,6 +128,7 @@ def write_results(pipeline: Any, out_dir: str | Path) -> dict[str, Path]:
         "scene_size": scene_size(pipeline),
         "final_stage": pipeline.final_stage(),
         "left_out_scans": pipeline.left_out,
+        "excluded_scans": list(pipeline.config.excluded_scans),
         "edges": {
             "candidates": len(pipeline.graph.edges),
             "accepted": sum(e.accepted for e in pipeline.graph.edges),

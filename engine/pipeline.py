@@ -42,7 +42,7 @@ log = logging.getLogger(__name__)
 Listener = Callable[[str, dict[str, Any]], None]
 
 #: the config edits a user makes (payload: the changed top-level fields ``before``/``after``, ``text``)
-CONFIG_EDIT_KINDS: tuple[str, ...] = ("parameters", "reference", "policy")
+CONFIG_EDIT_KINDS: tuple[str, ...] = ("parameters", "reference", "policy", "scans_excluded")
 #: every kind of user edit the pipeline records in a project and can undo/redo. Payloads:
 #: ``edge_enabled`` {source, target, enabled, before: edge state}; ``edges_enabled`` {enabled, edges: [{source,
 #: target, before}]}; the config kinds {before, after, text}; ``stage_skipped`` {stage, skipped, text};
@@ -124,6 +124,17 @@ def check_units(scans: list[Scan], factor: float = 30.0) -> None:
             raise err
 
 
+
+def _check_excluded(config: PipelineConfig, names: list[str]) -> None:
+    """``ConfigError`` when ``excluded_scans`` names a scan that is not in the folder, or leaves fewer than
+    two scans to align."""
+    unknown = [n for n in config.excluded_scans if n not in names]
+    if unknown:
+        raise ConfigError(f"excluded_scans: {', '.join(map(repr, unknown))} is not a scan of this folder")
+    left = len(set(names) - set(config.excluded_scans))
+    if left < 2:
+        raise ConfigError(f"excluded_scans leaves {left} scan(s) to align; at least two are needed")
+
 class Pipeline:
     """Holds the scans, the pose graph and the state of every stage of one alignment."""
 
@@ -154,7 +165,8 @@ class Pipeline:
             )
         self._pending_scans: list[Scan] | None = list(scans)
         self.work_dir = Path(work_dir) if work_dir is not None else Path(tempfile.mkdtemp(prefix="wednesday-"))
-        self.graph = PoseGraph(names, disconnected=self.config.disconnected)
+        _check_excluded(self.config, names)
+        self.graph = PoseGraph(names, disconnected=self.config.disconnected, excluded=self.config.excluded_scans)
         for s in scans:
             if s.world_from_scan_prior is not None:
                 self.graph.nodes[s.name].world_from_scan = s.world_from_scan_prior.copy()
@@ -223,18 +235,34 @@ class Pipeline:
         """Replace the config; the first stage whose inputs changed, and every later one, become stale.
 
         The seed and the resolution feed pairwise registration; the reference scan, the disconnected-graph
-        policy and the stage sections feed the global stages from the spanning tree on.
+        policy, the scans left out and the stage sections feed the global stages from the spanning tree on.
+        Leaving out scans rechecks connectivity first: when the rest would split under the ``error`` policy,
+        ``DisconnectedGraphError`` is raised and nothing changes.
         """
         old = self.config
+        exclusion_changed = set(config.excluded_scans) != self.graph.excluded
+        if exclusion_changed:
+            _check_excluded(config, list(self.info))
+            before = set(self.graph.excluded)
+            self.graph.excluded = set(config.excluded_scans)
+            try:
+                self.left_out = self.graph.check_connectivity(context="after leaving out scans")
+            except WednesdayError:
+                self.graph.excluded = before  # nothing changes
+                self.graph.check_connectivity()
+                raise
         self.config = config
         self.graph.disconnected = config.disconnected
         if self.project is not None:
             self.project.save_config(config)
+            if exclusion_changed:
+                self.project.save_graph(self.graph)  # the included flags
         first: str | None = None
         if old.resolution != config.resolution or old.seed != config.seed:
             first = "pairwise"
         else:
-            graph_level = (old.reference_scan, old.disconnected) != (config.reference_scan, config.disconnected)
+            graph_level = ((old.reference_scan, old.disconnected, sorted(old.excluded_scans))
+                           != (config.reference_scan, config.disconnected, sorted(config.excluded_scans)))
             for s in self.stages:
                 if getattr(old, s) != getattr(config, s) or (graph_level and s == "spanning_tree"):
                     first = s
@@ -642,7 +670,7 @@ class Pipeline:
         # keep the user's edge decisions across re-runs (disabled edges, and rejected pairs enabled by hand)
         user = {e.key: (e.enabled, e.disabled_reason) for e in self.graph.edges if e.user_set}
         from engine.manual import result_of
-        graph = PoseGraph(self.info, disconnected=self.config.disconnected)
+        graph = PoseGraph(self.info, disconnected=self.config.disconnected, excluded=self.config.excluded_scans)
         for n, node in self.graph.nodes.items():
             graph.nodes[n].world_from_scan = node.world_from_scan
             graph.nodes[n].num_points = node.num_points
@@ -855,8 +883,12 @@ class Pipeline:
         other.hand = dict(self.hand)
         other._listeners = []
         if config is not None:
+            _check_excluded(config, list(self.info))
             other.config = config
             other.graph.disconnected = config.disconnected
+            if set(config.excluded_scans) != other.graph.excluded:
+                other.graph.excluded = set(config.excluded_scans)
+                other.left_out = other.graph.check_connectivity(context="after leaving out scans")
             other._apply_skips()
         for s in other.stages[1:]:
             if other.status[s] != StageStatus.SKIPPED:

@@ -256,6 +256,8 @@ class EdgeRow:
     disabled_reason: str = ""
     #: the user decided this edge's state (automatic checks leave it alone)
     user_set: bool = False
+    #: its scans that are not in the alignment (left out by the user, or not connected): the edge is unused
+    left_out_ends: tuple[str, ...] = ()
 
     @property
     def by_hand(self) -> bool:
@@ -280,6 +282,8 @@ class EdgeRow:
     def why(self) -> str:
         """The reason behind the state (verification's reason for a rejected edge; for a rejected pair the
         user enabled, that it overrides the verification)."""
+        if self.enabled and self.left_out_ends:
+            return f"unused: {' and '.join(self.left_out_ends)} left out of the alignment"
         if not self.accepted:
             return f"override: verification rejected it ({self.reason})" if self.enabled else self.reason
         return self.disabled_reason if not self.enabled else ""
@@ -346,6 +350,8 @@ class ScanRow:
     has_colors: bool
     has_intensity: bool
     units: str
+    #: the user left it out of the alignment (``excluded_scans``); ``included`` is then False too
+    excluded: bool = False
 
 
 @dataclass(frozen=True)
@@ -505,7 +511,7 @@ def _check_new_project_path(path: Path, overwrite: bool) -> None:
         raise err
 
 
-def _edge_row(e: Edge, stage_order: Sequence[str]) -> EdgeRow:
+def _edge_row(e: Edge, stage_order: Sequence[str], graph: Any = None) -> EdgeRow:
     res = {s: dict(e.residuals[s]) for s in stage_order if s in e.residuals}
     res.update({s: dict(r) for s, r in e.residuals.items() if s not in res})
     return EdgeRow(
@@ -513,6 +519,7 @@ def _edge_row(e: Edge, stage_order: Sequence[str]) -> EdgeRow:
         reason=e.reason, weight=float(e.weight), correspondences=e.num_correspondences,
         metrics=dict(e.metrics), residuals=res, auto_disabled=bool(getattr(e, "auto_disabled", False)),
         disabled_reason=str(getattr(e, "disabled_reason", "") or ""), user_set=bool(getattr(e, "user_set", False)),
+        left_out_ends=tuple(n for n in e.key if graph is not None and not graph.nodes[n].included),
     )
 
 
@@ -969,11 +976,12 @@ class Session:
         if self.pipeline is None:
             return []
         order = self.pipeline.stages
-        return [_edge_row(e, order) for e in self.pipeline.graph.edges]
+        graph = self.pipeline.graph
+        return [_edge_row(e, order, graph) for e in graph.edges]
 
     def edge_row(self, key: EdgeKey) -> EdgeRow:
         p = self._require("look at an edge")
-        return _edge_row(p.graph.edge(*key), p.stages)
+        return _edge_row(p.graph.edge(*key), p.stages, p.graph)
 
     def stage_row(self, stage: str) -> StageRow:
         p = self._require("look at a stage")
@@ -1001,6 +1009,7 @@ class Session:
                 included=p.graph.nodes[n].included, is_reference=n == ref,
                 has_colors=scan is not None and scan.colors is not None,
                 has_intensity=scan is not None and scan.intensity is not None, units=info.units,
+                excluded=n in p.graph.excluded,
             ))
         return rows
 
@@ -1042,7 +1051,7 @@ class Session:
             return GlobalNumbers(None, None, None, 0, 0, 0, 0, (), None, None, (), "m")
         p = self.pipeline
         rows = self.edge_rows()
-        used = [r for r in rows if r.enabled]
+        used = [r for r in rows if r.enabled and not r.left_out_ends]
         stage = None
         for s in reversed(p.stages):
             if any(s in r.residuals for r in used):
@@ -1073,7 +1082,8 @@ class Session:
     def worst_edges(self, n: int = 5, metric: str = "inlier_rmse", enabled_only: bool = True) -> list[EdgeRow]:
         """The ``n`` edges that agree least with the global poses (largest ``metric`` at the latest stage that
         recorded residuals; before the global stages, the largest pairwise fit RMSE)."""
-        rows = [r for r in self.edge_rows() if r.enabled or (r.accepted and not enabled_only)]
+        rows = [r for r in self.edge_rows()
+                if (r.enabled and not r.left_out_ends) or (r.accepted and not enabled_only)]
 
         def value(r: EdgeRow) -> float:
             v = r.residual(metric)
@@ -1157,6 +1167,8 @@ class Session:
         self._emit("config", config=self.pipeline.config)
         if rec.kind == "reference":
             self._emit("reference", reference=self.reference)
+        elif rec.kind == "scans_excluded":
+            self._emit_edges(None)
 
     def undo(self) -> str | None:
         """Undo the last edit; returns its description (None if there was nothing to undo). With a project
@@ -1242,7 +1254,7 @@ class Session:
         e = p.graph.edge(result.source, result.target)
         self._emit_edges([e.key])
         self._edited()
-        return _edge_row(e, p.stages)
+        return _edge_row(e, p.stages, p.graph)
 
     def align_pair_by_hand(self, key: EdgeKey, **options: Any) -> EdgeRow:
         """:meth:`preview_hand_alignment`, then :meth:`set_hand_alignment`."""
@@ -1255,7 +1267,7 @@ class Session:
         e = p.graph.edge(*key)
         self._emit_edges([e.key])
         self._edited()
-        return _edge_row(e, p.stages)
+        return _edge_row(e, p.stages, p.graph)
 
     # ------------------------------------------------------------------------ reference and globals
     def set_reference(self, name: str | None) -> None:
@@ -1267,6 +1279,30 @@ class Session:
             self._emit("config", config=p.config)
             self._emit("reference", reference=self.reference)
             self._edited()
+
+    def set_scans_excluded(self, names: Iterable[str], excluded: bool) -> list[str]:
+        """Leave scans out of the alignment (``excluded``) or bring them back, as one undoable edit. Their
+        pair results stay; their edges are unused while they are out. The global stages become stale.
+        ``DisconnectedGraphError`` (nothing changes) when the other scans would split under the ``error``
+        policy, ``ConfigError`` for an unknown scan or fewer than two scans left. Returns the scans left out
+        because they are not connected (``largest_component``)."""
+        p = self._require_idle("leave scans out" if excluded else "bring scans back")
+        names = list(names)
+        for n in names:
+            if n not in p.info:
+                raise ConfigError(f"{n!r} is not a scan of this folder")
+        now = set(p.config.excluded_scans)
+        new = (now | set(names)) if excluded else (now - set(names))
+        if new == now:
+            return list(p.left_out)
+        order = [n for n in p.info if n in new]
+        who = names[0] if len(names) == 1 else f"{len(names)} scans"
+        text = f"Leave {who} out" if excluded else f"Bring {who} back"
+        if p.edit_config({"excluded_scans": order}, "scans_excluded", text):
+            self._emit("config", config=p.config)
+            self._emit_edges(None)
+            self._edited()
+        return list(p.left_out)
 
     def set_disconnected_policy(self, policy: str) -> None:
         """``error`` (stop when the graph splits) or ``largest_component`` (continue, leave the rest out)."""

@@ -4,6 +4,7 @@ files it reads: picked point pairs and 4x4 transforms (engine.manual)."""
 from __future__ import annotations
 
 import csv
+import json
 import logging
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -163,15 +164,16 @@ def _rows(project: Path) -> dict[tuple[str, str], object]:
         s.close()
 
 
-def _connected(edges: list[tuple[str, str]]) -> bool:
-    """Whether ``edges`` connect the scans they touch (and the five of the chain)."""
-    seen, todo = set(), ["scan_000.ply"]
+def _connected(edges: list[tuple[str, str]], names: list[str] | None = None) -> bool:
+    """Whether ``edges`` connect ``names`` (default: the five scans of the chain)."""
+    names = names or [f"scan_{i:03d}.ply" for i in range(5)]
+    seen, todo = set(), [names[0]]
     while todo:
         n = todo.pop()
         if n not in seen:
             seen.add(n)
             todo += [b if a == n else a for a, b in edges if n in (a, b)]
-    return len(seen) == 5
+    return seen >= set(names)
 
 
 def test_edges_lists_every_edge_worst_first_and_as_csv(cli, aligned: tuple, tmp_path: Path) -> None:  # type: ignore[no-untyped-def,type-arg]
@@ -345,3 +347,38 @@ def _rows_unlocked(project: Path) -> dict[tuple[str, str], object]:
         return {r.key: r for r in s.edge_rows()}
     finally:
         s.close()
+
+
+def test_exclude_and_include_scans(cli, aligned: tuple, tmp_path: Path) -> None:  # type: ignore[no-untyped-def,type-arg]
+    project = _copy(aligned[0], tmp_path)
+    rows = _rows(project)
+    names = sorted({n for k in rows for n in k})
+    enabled = [k for k, r in rows.items() if r.enabled]
+    out = next(n for n in reversed(names) if _connected([k for k in enabled if n not in k], names=[m for m in names if m != n]))
+    text = cli("edit", "exclude", project, out)
+    assert f"left out: {out}" in text and "stale: spanning_tree" in text
+    lines = cli("edges", project, "--state", "unused").splitlines()
+    head = next(i for i, ln in enumerate(lines) if ln.startswith("source"))
+    listed = [ln.split()[:3] for ln in lines[head + 1:]]
+    assert listed and all(out in r[:2] and r[2] == "unused" for r in listed)
+    assert len(listed) == sum(rows[k].enabled for k in rows if out in k)
+    assert "nothing changed" in cli("edit", "exclude", project, out)
+    assert f"Leave {out} out" in cli("edit", "history", project)
+    cli("resume", project, "-q", "-o", tmp_path / "res")
+    poses = json.loads((tmp_path / "res" / "poses.json").read_text())
+    assert {s["name"]: s["included"] for s in poses["scans"]}[out] is False
+    assert f"brought back: {out}" in cli("edit", "include", project, out)
+    assert "Missing argument" in cli("edit", "include", project, code=2)
+    assert "'nope' is not a scan" in cli("edit", "exclude", project, "nope", code=1)
+
+
+def test_align_with_a_scan_left_out(cli, aligned: tuple, tmp_path: Path) -> None:  # type: ignore[no-untyped-def,type-arg]
+    project = aligned[0]
+    folder = project.parent / "chain"
+    names = sorted(p.name for p in folder.glob("*.ply"))
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("pairwise:\n  workers: 1\n")
+    cli("align", folder, "-o", tmp_path / "out", "-c", cfg, "-q", "--exclude", names[-1])
+    scans = {s["name"]: s for s in json.loads((tmp_path / "out" / "poses.json").read_text())["scans"]}
+    assert scans[names[-1]]["included"] is False and all(scans[n]["included"] for n in names[:-1])
+    assert f"- {names[-1]}" in (tmp_path / "out" / "config.yaml").read_text()

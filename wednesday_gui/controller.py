@@ -536,6 +536,15 @@ class Controller(QtCore.QObject):
             self.message.emit(f"Reference scan: {name}. Global stages are stale: press F5 to re-optimise.", 0)
         return ok
 
+    def set_scans_excluded(self, names: list[str], excluded: bool) -> bool:
+        """Leave scans out of the alignment or bring them back (undoable); errors are shown."""
+        ok = self._guard(lambda: self.session.set_scans_excluded(names, excluded))
+        if ok:
+            what = ", ".join(names)
+            self.message.emit(f"{'Left out' if excluded else 'Brought back'}: {what}. Global stages are stale: press "
+                              "F5 to re-optimise.", 0)
+        return ok
+
     def set_skipped(self, stage: str, skipped: bool) -> bool:
         return self._guard(lambda: self.session.set_skipped(stage, skipped))
 

@@ -358,7 +358,9 @@ class EdgeTable(QtWidgets.QWidget):
         rej = sum(not r.accepted and not r.enabled for r in rows)
         over = sum(r.enabled and not r.accepted for r in rows)
         auto = sum(r.accepted and not r.enabled and r.auto_disabled for r in rows)
-        self.legend.setText(f"{en} on" + (f" ({over} override)" if over else "") + f" · {n - en - rej} off"
+        unused = sum(r.enabled and bool(r.left_out_ends) for r in rows)
+        self.legend.setText(f"{en} on" + (f" ({over} override)" if over else "")
+                            + (f" ({unused} unused: scan left out)" if unused else "") + f" · {n - en - rej} off"
                             + (f" ({auto} auto)" if auto else "") + f" · {rej} rejected")
         self.legend.setToolTip(f"{en} edges enabled ({over} of them rejected pairs enabled by hand), {n - en - rej} "
                                f"disabled ({auto} of them by the spanning tree's consistency check), {rej} pairs "

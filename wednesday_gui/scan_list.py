@@ -1,5 +1,5 @@
 """The scans: visibility checkbox, colour, point count, reference marker; selecting one selects it in the
-session, the context menu fixes the reference."""
+session, the context menu fixes the reference or leaves the scan out of the alignment."""
 
 from __future__ import annotations
 
@@ -101,9 +101,13 @@ class ScanList(QtWidgets.QWidget):
                 flags.append("RGB")
             if r.has_intensity:
                 flags.append("I")
+            if r.excluded:
+                flags.append("out")
             it.setText(2, " ".join(flags))
+            left = ("left out by you: its edges are unused (right-click to bring it back)" if r.excluded
+                    else "left out: not connected to the largest group")
             tips = ["reference scan (fixes the frame)" if r.is_reference else "",
-                    "" if r.included else "left out: not connected to the largest group",
+                    "" if r.included else left,
                     "has colours" if r.has_colors else "", "has intensity" if r.has_intensity else ""]
             it.setToolTip(2, "\n".join(t for t in tips if t) or "")
             font = it.font(0)
@@ -162,6 +166,15 @@ class ScanList(QtWidgets.QWidget):
         ref = m.addAction("Set as reference scan", lambda: self.controller.set_reference(name))
         ref.setToolTip("This scan keeps its pose (its prior, or the identity); the others are placed relative to it")
         ref.setEnabled(not self.session.busy and self.session.reference != name)
+        row = next((r for r in self.session.scan_rows() if r.name == name), None)
+        if row is not None and row.excluded:
+            out = m.addAction("Bring back into the alignment",
+                              lambda: self.controller.set_scans_excluded([name], False))
+        else:
+            out = m.addAction("Leave out of the alignment", lambda: self.controller.set_scans_excluded([name], True))
+            out.setToolTip("Its pair results stay; its edges go unused and exports skip it (undoable)")
+        out.setEnabled(not self.session.busy)
+        m.addSeparator()
         m.addAction("Show only this scan", lambda: self.set_all_visible(True, only=name))
         m.addAction("Show all scans", lambda: self.set_all_visible(True))
         m.addAction("Zoom to scan", lambda: self.zoom_requested.emit(name))

@@ -272,6 +272,27 @@ def test_parameters_form_skip_and_reference(ran_window, qtbot) -> None:  # noqa:
         w.actions["run_all"].trigger()
     assert set(stage_texts(w).values()) == {"done"}
 
+    # leave a scan out of the alignment from the same menu, re-optimise without it, bring it back
+    out = s.scan_names[-1]
+    item = next(w.scan_list.tree.topLevelItem(i) for i in range(w.scan_list.tree.topLevelItemCount())
+                if w.scan_list.tree.topLevelItem(i).text(0) == out)
+    next(a for a in w.scan_list.context_menu(out).actions() if a.text() == "Leave out of the alignment").trigger()
+    row = next(r for r in s.scan_rows() if r.name == out)
+    assert row.excluded and not row.included
+    assert item.font(0).strikeOut() and "left out by you" in item.toolTip(2)
+    assert "unused: scan left out" in w.edge_table.legend.text()
+    assert w.actions["undo"].text().startswith(f"&Undo Leave {out} out")
+    pose = s.poses()[out].copy()
+    with qtbot.waitSignal(w.controller.run_finished, timeout=300_000) as blocker:
+        w.actions["run_all"].trigger()
+    assert "pairwise" not in blocker.args[0].stages_run
+    np.testing.assert_array_equal(s.poses()[out], pose)
+    next(a for a in w.scan_list.context_menu(out).actions() if a.text() == "Bring back into the alignment").trigger()
+    assert next(r for r in s.scan_rows() if r.name == out).included and not item.font(0).strikeOut()
+    with qtbot.waitSignal(w.controller.run_finished, timeout=300_000):
+        w.actions["run_all"].trigger()
+    assert set(stage_texts(w).values()) == {"done"}
+
 
 def test_view_options(ran_window, qtbot) -> None:  # noqa: ANN001
     w = ran_window
