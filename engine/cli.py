@@ -312,6 +312,14 @@ def eval_cmd(
         return
     for line in report.lines() + [ln for b in bench for ln in b.lines()]:
         typer.echo(line)
+    try:
+        outside = [str(d["name"]) for d in json.loads(poses.read_text()).get("scans", [])
+                   if isinstance(d, dict) and d.get("included") is False and d.get("name") in ref]
+    except (OSError, ValueError, AttributeError):
+        outside = []
+    if outside:
+        typer.secho(f"note: {len(outside)} scan(s) were not in the alignment ({', '.join(outside)}); they count "
+                    "with their last poses", fg=typer.colors.YELLOW, err=True)
     dest = out or poses.parent / "eval.json"
     data = report.to_dict()
     if bench:

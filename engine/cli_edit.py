@@ -127,7 +127,7 @@ def _edge_key(session: Any, a: str, b: str) -> tuple[str, str]:
 
 
 def _state(row: Any) -> str:
-    if row.enabled and row.left_out_ends:
+    if row.enabled and not row.used:
         return "unused"
     if row.by_hand:
         return "by-hand" if row.enabled else "by-hand, disabled"
@@ -194,9 +194,8 @@ def edges_cmd(
     if state:
         rows = [r for r in rows if _state(r).split(",")[0] in state]
     keys: dict[str, Callable[[Any], Any]] = {
-        "worst": lambda r: (not r.enabled, bool(r.left_out_ends),
-                            -(r.global_rmse if r.global_rmse is not None else r.fit_rmse or 0.0)),
-        "weight": lambda r: (not r.enabled, bool(r.left_out_ends), r.weight),
+        "worst": lambda r: (not r.enabled, not r.used, -(r.global_rmse if r.global_rmse is not None else r.fit_rmse or 0.0)),
+        "weight": lambda r: (not r.enabled, not r.used, r.weight),
         "overlap": lambda r: -(r.overlap or 0.0),
         "name": lambda r: r.key,
     }

@@ -138,8 +138,12 @@ class ProjectLockedError(ProjectError):
     def __init__(self, path: str | Path, holder: dict[str, object], lock_path: str | Path):
         self.holder = dict(holder)
         self.lock_path = Path(lock_path)
-        who = f"pid {holder.get('pid', '?')} on {holder.get('host', '?')}"
-        since = holder.get("since_text")
-        super().__init__(path, f"open in another Wednesday ({who}{', since ' + str(since) if since else ''})")
+        if holder.get("pid") in (None, "?"):
+            who = "its lock file does not say which"
+        else:
+            who = f"pid {holder.get('pid')} on {holder.get('host', '?')}"
+            if holder.get("since_text"):
+                who += f", since {holder['since_text']}"
+        super().__init__(path, f"open in another Wednesday ({who})")
         self.hint = (f"Close the project there first. If that program is no longer running, delete {self.lock_path} "
                      "and open the project again.")

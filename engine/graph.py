@@ -320,8 +320,12 @@ class PoseGraph:
         return out
 
     def record_residuals(self, stage: str) -> None:
-        """Store every edge's consistency with the current poses under ``stage``."""
+        """Store every edge's consistency with the current poses under ``stage``. An edge with a scan outside
+        the alignment gets none, and loses what it had (the scan's pose is no longer solved)."""
         for e in self._edges.values():
+            if not (self.nodes[e.source].included and self.nodes[e.target].included):
+                e.residuals.clear()
+                continue
             if e.accepted or e.enabled:  # enabled: also a rejected pair the user put into the graph
                 e.residuals[stage] = self.edge_consistency(e)
         self._emit("edges_changed", stage=stage)

@@ -134,6 +134,10 @@ def _check_excluded(config: PipelineConfig, names: list[str]) -> None:
     left = len(set(names) - set(config.excluded_scans))
     if left < 2:
         raise ConfigError(f"excluded_scans leaves {left} scan(s) to align; at least two are needed")
+    if config.reference_scan is not None and config.reference_scan in config.excluded_scans:
+        err = ConfigError(f"{config.reference_scan!r} is the reference scan (it fixes the frame); it cannot be left out")
+        err.hint = "Make another scan the reference first (scan list > Set as reference scan), or none."
+        raise err
 
 class Pipeline:
     """Holds the scans, the pose graph and the state of every stage of one alignment."""
@@ -154,7 +158,7 @@ class Pipeline:
             raise WednesdayError(f"duplicate scan names: {dup}")
         self.config = config or PipelineConfig()
         if self.config.units_check:
-            check_units(scans)
+            check_units([s for s in scans if s.name not in self.config.excluded_scans])
         self.scans: dict[str, Scan] = {s.name: s for s in scans} if keep_scans else {}
         self.info: dict[str, ScanInfo] = {}
         for s in scans:
@@ -243,12 +247,15 @@ class Pipeline:
         exclusion_changed = set(config.excluded_scans) != self.graph.excluded
         if exclusion_changed:
             _check_excluded(config, list(self.info))
-            before = set(self.graph.excluded)
-            self.graph.excluded = set(config.excluded_scans)
+            ref = self._reference()
+            if ref in config.excluded_scans:
+                log.info("%s is left out: the frame is now fixed by the first scan in the alignment", ref)
+            before = (set(self.graph.excluded), self.graph.disconnected)
+            self.graph.excluded, self.graph.disconnected = set(config.excluded_scans), config.disconnected
             try:
                 self.left_out = self.graph.check_connectivity(context="after leaving out scans")
             except WednesdayError:
-                self.graph.excluded = before  # nothing changes
+                self.graph.excluded, self.graph.disconnected = before  # nothing changes
                 self.graph.check_connectivity()
                 raise
         self.config = config

@@ -109,6 +109,8 @@ _HELD_GUARD = threading.Lock()
 #: errors of a folder that takes no lock file at all (read-only media, no write permission): the project
 #: opens without a lock, with a warning; any other error refuses the project
 _NO_LOCK_ERRNOS = (errno.EROFS, errno.EACCES, errno.EPERM)
+#: ``flock`` errors of a file system without locks (some FUSE and SMB mounts): opened without a lock, warned
+_NO_FLOCK_ERRNOS = (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL)
 
 
 def lock_path_of(path: str | Path) -> Path:
@@ -126,14 +128,29 @@ def _read_lock(lock: Path) -> dict[str, Any] | None:
 
 
 def _holder_of(lock: Path) -> dict[str, Any]:
-    return _read_lock(lock) or {"pid": "?", "host": "?"}
+    return _read_lock(lock) or {}
+
+
+def _open_lock_file(lock: Path) -> int | None:
+    """The lock file opened for ``flock``: for writing (created if needed), else for reading when it exists
+    but belongs to another user (a shared folder). None when the folder takes no lock file at all."""
+    try:
+        return os.open(lock, os.O_RDWR | os.O_CREAT, 0o664)
+    except OSError as exc:
+        if exc.errno not in _NO_LOCK_ERRNOS:
+            raise
+        try:
+            return os.open(lock, os.O_RDONLY)  # flock needs no write access
+        except OSError:
+            return None
 
 
 def _acquire(path: Path) -> Path | None:
     """Take the project's lock for this process (shared by its Project objects): an exclusive ``flock`` on
     the lock file, which the kernel drops when the holder dies, so a crashed program leaves no lock that
-    counts. Returns the resolved key, or None when the folder takes no lock file (the project opens without
-    one, with a warning). ``ProjectLockedError`` names the other process that holds it."""
+    counts. Returns the resolved key, or None when the folder takes no lock file or its file system no
+    locks (the project opens without one, with a warning). ``ProjectLockedError`` names the other process
+    that holds it."""
     key = Path(path).resolve()
     lock = lock_path_of(key)
     with _HELD_GUARD:
@@ -146,39 +163,49 @@ def _acquire(path: Path) -> Path | None:
             return None
         for _attempt in range(20):
             try:
-                fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+                fd = _open_lock_file(lock)
             except OSError as exc:
-                if exc.errno in _NO_LOCK_ERRNOS:
-                    log.warning("project %s: no lock file (%s); another program could open it for writing too",
-                                path, exc.strerror or exc)
-                    return None
                 raise ProjectError(path, f"cannot create its lock file {lock}: {exc.strerror or exc}") from None
+            if fd is None:
+                log.warning("project %s: no lock file can be made beside it; another program could open it for "
+                            "writing too", path)
+                return None
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError as exc:
                 os.close(fd)
                 if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
                     raise ProjectLockedError(path, _holder_of(lock), lock) from None
+                if exc.errno in _NO_FLOCK_ERRNOS:
+                    log.warning("project %s: its file system takes no locks (%s); another program could open it "
+                                "for writing too", path, exc.strerror or exc)
+                    return None
                 raise ProjectError(path, f"cannot lock {lock}: {exc.strerror or exc}") from None
             # the file may have been removed (and re-created) by its last holder between open and flock
             try:
                 same = os.fstat(fd).st_ino == os.stat(lock).st_ino
-            except FileNotFoundError:
+            except OSError as exc:
+                if exc.errno != errno.ENOENT:
+                    os.close(fd)
+                    raise ProjectError(path, f"cannot check its lock file {lock}: {exc.strerror or exc}") from None
                 same = False
             if not same:
                 os.close(fd)
                 continue
             old = _read_lock(lock)
-            if old and old.get("pid") != os.getpid():
-                log.info("project %s: lock file of pid %s on %s was left behind; taken over", path, old.get("pid"),
-                         old.get("host"))
+            if old and old.get("host") not in (None, socket.gethostname()):
+                log.warning("project %s: its lock file names pid %s on %s. If that program still has it open, this "
+                            "file system does not share locks between the two machines", path, old.get("pid"),
+                            old.get("host"))
+            elif old and old.get("pid") != os.getpid():
+                log.info("project %s: lock file of pid %s was left behind; taken over", path, old.get("pid"))
             me = {"pid": os.getpid(), "host": socket.gethostname(), "user": _user(), "since": time.time(),
                   "since_text": time.strftime("%Y-%m-%d %H:%M:%S"), "project": str(key)}
             try:
                 os.ftruncate(fd, 0)
                 os.pwrite(fd, json.dumps(me).encode(), 0)
             except OSError as exc:  # the lock holds; only its description is missing
-                log.warning("project %s: cannot describe the lock in %s: %s", path, lock, exc.strerror or exc)
+                log.info("project %s: cannot describe the lock in %s: %s", path, lock, exc.strerror or exc)
             _HELD[key] = _Hold(fd, lock)
             return key
         raise ProjectError(path, f"cannot take the lock {lock}: it keeps being replaced")
@@ -202,7 +229,10 @@ def _release(key: Path) -> None:
             return
         del _HELD[key]
         try:
-            hold.lock.unlink()  # while still holding it: a waiting opener re-checks the file (see _acquire)
+            if os.stat(hold.lock).st_ino == os.fstat(hold.fd).st_ino:  # our file, not one put there since
+                hold.lock.unlink()  # while still holding it: a waiting opener re-checks the file (see _acquire)
+        except FileNotFoundError:
+            pass
         except OSError as exc:
             log.warning("project %s: cannot remove its lock file %s: %s", key, hold.lock, exc.strerror or exc)
         os.close(hold.fd)
@@ -331,7 +361,7 @@ class Project:
         another connection writes)."""
         mem = sqlite3.connect(":memory:", isolation_level=None, check_same_thread=False)
         try:
-            src = sqlite3.connect(f"file:{path.resolve()}?mode=ro", uri=True, timeout=30.0)
+            src = sqlite3.connect(path.resolve().as_uri() + "?mode=ro", uri=True, timeout=30.0)
             try:
                 src.backup(mem)
             finally:
@@ -766,7 +796,8 @@ def load_pipeline(project: Project, work_dir: str | Path | None = None, progress
     for n, (T, included) in nodes.items():
         if n in pipe.graph.nodes:
             pipe.graph.nodes[n].world_from_scan = T
-            pipe.graph.nodes[n].included = included
+            # a scan the config leaves out is never included (whatever an interrupted save left in the table)
+            pipe.graph.nodes[n].included = included and n not in pipe.graph.excluded
     for key, st in edges.items():
         if pipe.graph.has_edge(*key):
             e = pipe.graph.edge(*key)

@@ -269,11 +269,17 @@ class EdgeRow:
         return (self.source, self.target)
 
     @property
+    def used(self) -> bool:
+        """Enabled, with both scans in the alignment: the global stages use it."""
+        return self.enabled and not self.left_out_ends
+
+    @property
     def state(self) -> str:
-        """``enabled``, ``disabled`` (by the user), ``auto-disabled`` (by a global consistency check) or
-        ``rejected`` (by pairwise verification)."""
+        """``enabled``, ``unused`` (enabled, but a scan of it is left out of the alignment), ``disabled`` (by
+        the user), ``auto-disabled`` (by a global consistency check) or ``rejected`` (by pairwise
+        verification)."""
         if self.enabled:
-            return "enabled"
+            return "unused" if self.left_out_ends else "enabled"
         if not self.accepted:
             return "rejected"
         return "auto-disabled" if self.auto_disabled else "disabled"
@@ -1051,7 +1057,7 @@ class Session:
             return GlobalNumbers(None, None, None, 0, 0, 0, 0, (), None, None, (), "m")
         p = self.pipeline
         rows = self.edge_rows()
-        used = [r for r in rows if r.enabled and not r.left_out_ends]
+        used = [r for r in rows if r.used]
         stage = None
         for s in reversed(p.stages):
             if any(s in r.residuals for r in used):
@@ -1082,8 +1088,7 @@ class Session:
     def worst_edges(self, n: int = 5, metric: str = "inlier_rmse", enabled_only: bool = True) -> list[EdgeRow]:
         """The ``n`` edges that agree least with the global poses (largest ``metric`` at the latest stage that
         recorded residuals; before the global stages, the largest pairwise fit RMSE)."""
-        rows = [r for r in self.edge_rows()
-                if (r.enabled and not r.left_out_ends) or (r.accepted and not enabled_only)]
+        rows = [r for r in self.edge_rows() if r.used or (r.accepted and not enabled_only and not r.left_out_ends)]
 
         def value(r: EdgeRow) -> float:
             v = r.residual(metric)
@@ -1165,10 +1170,9 @@ class Session:
             self._emit_edges(rec.edge_keys)
             return
         self._emit("config", config=self.pipeline.config)
+        self._emit_edges(None)  # a config edit can change which edges are used (excluded_scans)
         if rec.kind == "reference":
             self._emit("reference", reference=self.reference)
-        elif rec.kind == "scans_excluded":
-            self._emit_edges(None)
 
     def undo(self) -> str | None:
         """Undo the last edit; returns its description (None if there was nothing to undo). With a project
@@ -1275,6 +1279,10 @@ class Session:
         p = self._require_idle("change the reference scan")
         if name is not None and name not in p.info:
             raise ConfigError(f"reference_scan {name!r} is not a scan of this folder")
+        if name is not None and name in p.config.excluded_scans:
+            err = ConfigError(f"{name!r} is left out of the alignment; it cannot be the reference scan")
+            err.hint = "Bring it back into the alignment first."
+            raise err
         if p.edit_config({"reference_scan": name}, "reference", f"Reference scan {name or '(first scan)'}"):
             self._emit("config", config=p.config)
             self._emit("reference", reference=self.reference)

@@ -76,6 +76,9 @@ def test_a_scan_left_out_and_brought_back(chain: tuple, tmp_path: Path) -> None:
     assert s.global_numbers().enabled_edges == used_before - sum(r.enabled for r in mine)
     assert all(out not in r.key for r in s.worst_edges(100))
     assert s.run_all().ok
+    mine = [r for r in s.edge_rows() if out in r.key]
+    assert all(r.residuals == {} and not r.used for r in mine)  # no residuals against a pose nobody solves
+    assert {r.state for r in mine if r.enabled} == {"unused"}
     after = s.poses()
     np.testing.assert_array_equal(after[out], before[out])  # its last pose, untouched
     rest = [n for n in s.scan_names if n != out]
@@ -107,6 +110,14 @@ def test_a_scan_left_out_and_brought_back(chain: tuple, tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="leaves 1 scan"):
         s.set_scans_excluded(s.scan_names[1:], True)
     assert s.pipeline.config.excluded_scans == []
+    # the scan the user chose to fix the frame stays in; a scan left out cannot become the reference
+    s.set_reference(out)
+    with pytest.raises(ConfigError, match="is the reference scan"):
+        s.set_scans_excluded([out], True)
+    s.set_reference(None)
+    s.set_scans_excluded([out], True)
+    with pytest.raises(ConfigError, match="left out of the alignment; it cannot be the reference"):
+        s.set_reference(out)
     s.close()
 
 
@@ -126,6 +137,15 @@ def test_the_project_keeps_a_scan_left_out(chain: tuple, tmp_path: Path) -> None
     assert all(s2.stage_row(st).status.value == "done" for st in GLOBAL)
     for n, T in s2.poses().items():
         np.testing.assert_array_equal(T, poses[n])
+    s2.close()
+    # even a graph table that says otherwise (an interrupted save) does not bring it back in
+    import sqlite3
+
+    with sqlite3.connect(path) as db:
+        db.execute("UPDATE nodes SET included = 1")
+    s2 = Session(cache_dir=tmp_path / "cache")
+    s2.open_project(path)
+    assert not next(r for r in s2.scan_rows() if r.name == out).included
     assert s2.undo() == f"Leave {out} out"  # across the restart
     s2.close()
     s3 = Session(cache_dir=tmp_path / "cache")

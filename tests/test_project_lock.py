@@ -153,7 +153,63 @@ def test_a_folder_that_takes_no_lock_file_opens_without_one(project: Path, caplo
     monkeypatch.setattr(os, "open", refusing)
     with caplog.at_level(logging.WARNING, logger="engine.project"), Project.open(project) as p:
         assert not p.locked
-    assert "no lock file (Permission denied)" in caplog.text
+    assert "no lock file can be made beside it" in caplog.text
+
+
+def test_a_lock_file_of_another_user_is_locked_through_reading(project: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    lock = lock_path_of(project)
+    lock.write_text("{}")
+    real_open = os.open
+
+    def not_writable(path, flags, *args):  # type: ignore[no-untyped-def]  # the file belongs to a colleague
+        if str(path).endswith(".lock") and flags & (os.O_RDWR | os.O_WRONLY):
+            raise PermissionError(13, "Permission denied")
+        return real_open(path, flags, *args)
+
+    monkeypatch.setattr(os, "open", not_writable)
+    with Project.open(project) as p:
+        assert p.locked  # flock needs no write access: still one writer at a time
+        # (inside this process the lock is shared, so another process tries)
+        # its description could not be written into the other user's file, so the holder is not named
+        assert "open in another Wednesday (its lock file does not say which)" in _other_process_opens(project)
+
+
+def _other_process_opens(project: Path) -> str:
+    """Another process opens ``project`` for writing: its error message ('' when it opened)."""
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    r = subprocess.run([sys.executable, "-c", "import sys\nfrom engine.project import Project\n"
+                        "Project.open(sys.argv[1]).close()", str(project)], capture_output=True, text=True, env=env,
+                       timeout=120)
+    return r.stderr.strip().splitlines()[-1] if r.returncode != 0 else ""
+
+
+def test_a_file_system_without_locks_opens_without_one(project: Path, caplog: pytest.LogCaptureFixture,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    import errno
+
+    import engine.project as module
+
+    def no_locks(fd, op):  # type: ignore[no-untyped-def]
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(module.fcntl, "flock", no_locks)
+    with caplog.at_level(logging.WARNING, logger="engine.project"), Project.open(project) as p:
+        assert not p.locked
+    assert "takes no locks (No locks available)" in caplog.text
+
+
+def test_odd_characters_in_the_path(tmp_path: Path) -> None:
+    folder = tmp_path / "site #3 100% done"
+    folder.mkdir()
+    path = folder / "p #1.wedproj"
+    with Project.create(path) as p:
+        p.push_edit("reference", {"after": {"reference_scan": "x"}})
+    with Project.open(path, read_only=True) as p:
+        assert len(p.edits()) == 1
+    with Project.open(path) as p:
+        assert p.locked and len(p.edits()) == 1
+    assert sorted(f.name for f in folder.iterdir() if not f.name.endswith(("-wal", "-shm"))) == ["p #1.wedproj"]
+    assert [f.name for f in tmp_path.iterdir()] == [folder.name]  # no stray file from a half-read path
 
 
 def test_a_missing_project_is_not_locked(tmp_path: Path) -> None:

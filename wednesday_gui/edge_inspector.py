@@ -150,7 +150,7 @@ class EdgeInspector(QtWidgets.QWidget):
 
     def _show_numbers(self, r: EdgeRow) -> None:
         units = self.session.units
-        state = {"enabled": "#1e8c3a", "disabled": "#707070", "auto-disabled": "#b5651d",
+        state = {"enabled": "#1e8c3a", "unused": "#707070", "disabled": "#707070", "auto-disabled": "#b5651d",
                  "rejected": "#c62828"}.get(r.state, "#000000")
         why = r.why or (r.reason if r.enabled else "")
         self.title.setText(

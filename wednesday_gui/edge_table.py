@@ -39,7 +39,7 @@ def _global_sort(r: EdgeRow) -> float | None:
     v = r.global_rmse
     if v is None:
         return None
-    return v if r.enabled else -1e200 + v
+    return v if r.used else -1e200 + v
 
 
 def _num(v: Any) -> float | None:
@@ -81,7 +81,7 @@ class EdgeTableModel(QtCore.QAbstractTableModel):
             Column("inliers", "Inliers", "Correspondences within the inlier distance under the edge's transform",
                    lambda r: r.inliers, lambda r: "" if r.inliers is None else f"{r.inliers:,}"),
             Column("weight", "Weight", "Trust weight from robust rotation averaging (0..1)",
-                   lambda r: r.weight if r.enabled else None, lambda r: f"{r.weight:.2f}" if r.enabled else ""),
+                   lambda r: r.weight if r.used else None, lambda r: f"{r.weight:.2f}" if r.used else ""),
         ]
         for s in stages:
             ab = fmt.STAGE_ABBREV.get(s, s[:2].upper())
@@ -156,7 +156,7 @@ class EdgeTableModel(QtCore.QAbstractTableModel):
         return f
 
     def _bad(self, r: EdgeRow) -> float | None:
-        return residual_fraction(r.global_rmse, self.voxel) if r.enabled else None
+        return residual_fraction(r.global_rmse, self.voxel) if r.used else None
 
     def data(self, index: QtCore.QModelIndex | QtCore.QPersistentModelIndex, role: int = 0) -> Any:
         if not index.isValid():
@@ -183,10 +183,10 @@ class EdgeTableModel(QtCore.QAbstractTableModel):
                 return QtGui.QColor("#9a9a9a")
             if r.auto_disabled and not r.enabled:
                 return QtGui.QColor("#b5651d")
-            if not r.enabled:
+            if not r.used:
                 return QtGui.QColor("#707070")
             return None
-        if role == QtCore.Qt.ItemDataRole.FontRole and not r.enabled:
+        if role == QtCore.Qt.ItemDataRole.FontRole and not r.used:
             f = QtGui.QFont()
             f.setItalic(True)
             return f
@@ -229,7 +229,8 @@ class EdgeFilterProxy(QtCore.QSortFilterProxyModel):
     FILTERS = {
         "All edges": lambda r: True,
         "Accepted": lambda r: r.accepted,
-        "Enabled": lambda r: r.enabled,
+        "Enabled": lambda r: r.used,
+        "Unused (scan left out)": lambda r: r.enabled and not r.used,
         "Disabled": lambda r: r.accepted and not r.enabled,
         "Auto-disabled": lambda r: r.accepted and not r.enabled and r.auto_disabled,
         "Rejected": lambda r: not r.accepted,
@@ -358,7 +359,7 @@ class EdgeTable(QtWidgets.QWidget):
         rej = sum(not r.accepted and not r.enabled for r in rows)
         over = sum(r.enabled and not r.accepted for r in rows)
         auto = sum(r.accepted and not r.enabled and r.auto_disabled for r in rows)
-        unused = sum(r.enabled and bool(r.left_out_ends) for r in rows)
+        unused = sum(r.enabled and not r.used for r in rows)
         self.legend.setText(f"{en} on" + (f" ({over} override)" if over else "")
                             + (f" ({unused} unused: scan left out)" if unused else "") + f" · {n - en - rej} off"
                             + (f" ({auto} auto)" if auto else "") + f" · {rej} rejected")

@@ -328,23 +328,23 @@ class PoseGraphView(QtWidgets.QWidget):
             val = r.global_rmse if r.global_rmse is not None else r.fit_rmse
             if not r.accepted and not r.enabled:
                 color = QtGui.QColor("#c0c0c0")
-            elif not r.enabled:
+            elif not r.used:
                 color = QtGui.QColor("#d08a3c" if r.auto_disabled else "#8a8a8a")
             else:
                 color = residual_qcolor(val, voxel)
             w = (r.overlap or 0.0) / 0.6 if by_overlap else r.weight
-            width = 1.2 + 5.0 * float(np.clip(w, 0.0, 1.0)) if r.enabled else 1.4
+            width = 1.2 + 5.0 * float(np.clip(w, 0.0, 1.0)) if r.used else 1.4
             pen = QtGui.QPen(color)
             pen.setCosmetic(True)
             pen.setWidthF(width)
             pen.setCapStyle(QtCore.Qt.PenCapStyle.RoundCap)
             if not r.accepted:  # rejected; enabled, it is the user's override of the verification
                 pen.setStyle(QtCore.Qt.PenStyle.DashDotLine if r.enabled else QtCore.Qt.PenStyle.DotLine)
-            elif not r.enabled:
+            elif not r.used:
                 pen.setStyle(QtCore.Qt.PenStyle.DashLine)
             it.setPen(pen)
             it.selected = key == sel
-            it.setZValue(5 if it.selected else (2 if r.enabled else 1))
+            it.setZValue(5 if it.selected else (2 if r.used else 1))
             it.setToolTip(
                 f"{r.source} – {r.target}\n{r.state}" + (f" ({r.why})" if r.why else "")
                 + f"\nglobal RMSE {fmt.length(r.global_rmse, units)} · fit RMSE {fmt.length(r.fit_rmse, units)}"

@@ -401,7 +401,7 @@ class SceneView(QtWidgets.QWidget):
             selected = r.key == sel
             if selected:
                 color, width, opacity = SELECTED, 7.0, 1.0
-            elif r.enabled:
+            elif r.used:
                 val = r.global_rmse if r.global_rmse is not None else r.fit_rmse
                 color, width, opacity = residual_rgb(val, voxel), 2.0 + 4.0 * float(np.clip(r.weight, 0, 1)), 0.95
             else:
