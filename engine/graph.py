@@ -190,6 +190,10 @@ class PoseGraph:
             raise EdgeError(source, target, "no such edge")
         return e
 
+    def get(self, key: EdgeKey) -> Edge | None:
+        """The edge stored under ``key`` in this orientation (``(source, target)``), or None."""
+        return self._edges.get(key)
+
     def has_edge(self, a: str, b: str) -> bool:
         return (a, b) in self._edges or (b, a) in self._edges
 

@@ -453,7 +453,7 @@ class Pipeline:
         if self.graph.has_edge(result.target, result.source) and not self.graph.has_edge(result.source, result.target):
             result = _flipped(result)
         key = (result.source, result.target)
-        old = self.graph._edges.get(key)
+        old = self.graph.get(key)
         before_state = _edge_state(old) if old is not None else None
         after_state = _user_state(True)
         before = self.hand.get(key)
@@ -487,7 +487,7 @@ class Pipeline:
         from engine.manual import result_of
 
         key = (str(key[0]), str(key[1]))
-        old = self.graph._edges.get(key)
+        old = self.graph.get(key)
         if record is not None:
             edge = result_of(self, record).to_edge()
             edge.user_set = True
