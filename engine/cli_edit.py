@@ -79,17 +79,28 @@ def _progress_callback(quiet: bool) -> Callable[[str, int, int | None, str], Non
 
 
 @contextmanager
-def open_session(project: Path, quiet: bool = True, read_only: bool = False) -> Iterator[Any]:
+def open_session(project: Path, quiet: bool | None = None, read_only: bool = False) -> Iterator[Any]:
     """A :class:`Session` on ``project`` (its work files beside the project, where ``resume`` keeps them),
     closed afterwards. Every edit made through it is written to the project when it is made; ``read_only``
-    works on a snapshot of it instead (looking only, also while a GUI has it open)."""
+    works on a snapshot of it instead (looking only, also while a GUI has it open). Reading the scans shows a
+    progress bar on a terminal (``quiet``: never; default: when stderr is one); Ctrl-C stops it with nothing
+    changed (exit code 130)."""
+    import sys
+
     from engine.session import Session
 
+    if quiet is None:
+        quiet = not sys.stderr.isatty()
     work = project.with_name(project.stem + "_results")
     session = Session(cache_dir=lambda _folder: work)
     cb = _progress_callback(quiet)
     try:
         session.open_project(project, progress=cb, read_only=read_only)
+    except KeyboardInterrupt:
+        cb.finish()  # type: ignore[attr-defined]
+        session.close()
+        typer.secho("cancelled: nothing changed", fg=typer.colors.YELLOW, err=True)
+        raise typer.Exit(130) from None
     finally:
         cb.finish()  # type: ignore[attr-defined]
     try:
