@@ -329,7 +329,9 @@ def collect_report(pipeline: Any, title: str | None = None) -> dict[str, Any]:
         "final_stage": pipeline.final_stage(),
         "scene_size": size,
         "resolution": pipeline.resolution.to_dict() if pipeline.resolution is not None else None,
-        "left_out": list(pipeline.left_out) or [n for n, nd in graph.nodes.items() if not nd.included],
+        # every scan not in the alignment: left out by the user (``excluded``) or not connected to the rest
+        "left_out": [n for n, nd in graph.nodes.items() if not nd.included],
+        "excluded": [n for n in graph.nodes if n in graph.excluded],
         "overlap_threshold": thr,
         "counts": {
             "scans": len(pipeline.info),
@@ -545,7 +547,8 @@ img { max-width: 100%; } .meta td:first-child { font-weight: bold; }
 <tr><td>scene size</td><td>{{ fmt(d.scene_size) }}</td></tr>
 {% if d.resolution %}<tr><td>working resolution</td><td>voxel {{ fmt(d.resolution.voxel) }},
  fine voxel {{ fmt(d.resolution.fine_voxel) }} ({{ d.resolution.source }})</td></tr>{% endif %}
-<tr><td>left out</td><td>{{ d.left_out | join(", ") if d.left_out else "none" }}</td></tr>
+<tr><td>left out</td><td>{{ d.left_out | join(", ") if d.left_out else "none" }}{% if d.excluded %}
+ (by the user: {{ d.excluded | join(", ") }}){% endif %}</td></tr>
 <tr><td>total stage time</td><td>{{ fmt(d.total_seconds, 3) }} s</td></tr>
 </table>
 
@@ -668,7 +671,8 @@ def render_pdf(data: dict[str, Any], path: Path) -> None:
         f"{data['counts']['enabled']} enabled",
         f"final stage: {data['final_stage'] or 'none'}",
         f"units: {data['units']}   scene size: {fmt(data['scene_size'])}",
-        f"left out: {', '.join(data['left_out']) if data['left_out'] else 'none'}",
+        f"left out: {', '.join(data['left_out']) if data['left_out'] else 'none'}"
+        + (f" (by the user: {', '.join(data['excluded'])})" if data.get("excluded") else ""),
         f"total stage time: {fmt(data['total_seconds'], 3)} s",
     ]
     meta = {"Title": data["title"], "Creator": f"Wednesday {data['versions']['wednesday']}"}

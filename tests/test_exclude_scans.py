@@ -89,6 +89,10 @@ def test_a_scan_left_out_and_brought_back(chain: tuple, tmp_path: Path) -> None:
     scans = {d["name"]: d for d in json.loads((res / "poses.json").read_text())["scans"]}
     assert scans[out]["included"] is False and all(scans[n]["included"] for n in rest)
     assert json.loads((res / "summary.json").read_text())["excluded_scans"] == [out]
+    from engine.report import write_report
+
+    html = next(p for p in write_report(s.pipeline, res, pdf=False) if p.suffix == ".html").read_text()
+    assert f"{out}\n (by the user: {out})" in html
 
     # undo brings it back into the alignment, redo leaves it out again
     assert s.undo() == f"Leave {out} out"
