@@ -40,6 +40,9 @@ edit_app = typer.Typer(
 )
 
 ProjectArg = Annotated[Path, typer.Argument(help="Project file written by `align --project` or the GUI.")]
+ProjectOrResults = Annotated[
+    Path, typer.Argument(help="A project file, or the results folder of `wednesday align` (read only).")
+]
 Verbose = Annotated[bool, typer.Option("--verbose", "-v")]
 
 #: edge states as `wednesday edges --state` names them (``EdgeRow.state`` plus the user's overrides)
@@ -171,8 +174,49 @@ def _after_edit(session: Any, project: Path, edits_before: int | None = None) ->
 
 
 # ================================================================================================ edges
+def _project_head(project: Path, session: Any, units: str) -> list[str]:
+    numbers = session.global_numbers()
+    stages = session.stage_rows()
+    done = [s.name for s in stages if s.status.value == "done"]
+    stale = [s.name for s in stages if s.status.value == "stale"]
+    out = [f"{project}: {len(session.scan_names)} scans, {numbers.enabled_edges} enabled of "
+           f"{numbers.candidate_edges} edges ({numbers.accepted_edges} accepted by pairwise verification), "
+           f"reference {numbers.reference}; stages done: {', '.join(done) or 'none'}"
+           + (f"; stale: {', '.join(stale)}" if stale else "")]
+    if numbers.mean_rmse is not None:
+        out.append(f"edge RMSE under the global poses ({numbers.rmse_stage}): mean {numbers.mean_rmse:.4g} {units}, "
+                   f"max {numbers.max_rmse:.4g} {units}")
+    return out
+
+
+def _results_rows(folder: Path) -> tuple[list[Any], str, list[str]]:
+    """The edge rows of a results folder of `wednesday align` (its graph.json; no scans are read)."""
+    import json
+
+    from engine.config import STAGE_NAMES
+    from engine.errors import ConfigError
+    from engine.export.results import load_results_graph
+    from engine.session import edge_row_of
+
+    graph = load_results_graph(folder)
+    try:
+        units = str(json.loads((folder / "poses.json").read_text()).get("units", "m"))
+    except (OSError, ValueError, AttributeError) as exc:
+        raise ConfigError(f"cannot read poses.json: {exc}", folder) from None
+    rows = [edge_row_of(e, STAGE_NAMES, graph) for e in graph.edges]
+    used = [r for r in rows if r.used]
+    rmse = [v for v in (r.global_rmse for r in used) if v is not None]
+    head = [f"{folder}: results of `wednesday align` ({len(graph.nodes)} scans, {len(used)} enabled of {len(rows)} "
+            f"edges, {sum(r.accepted for r in rows)} accepted by pairwise verification); to edit, align with "
+            "--project"]
+    if rmse:
+        head.append(f"edge RMSE under the global poses: mean {sum(rmse) / len(rmse):.4g} {units}, max {max(rmse):.4g} "
+                    f"{units}")
+    return rows, units, head
+
+
 def edges_cmd(
-    project: ProjectArg,
+    project: ProjectOrResults,
     state: Annotated[
         list[str] | None, typer.Option("--state", help=f"Only edges in this state (repeatable): {', '.join(STATES)}.")
     ] = None,
@@ -193,12 +237,13 @@ def edges_cmd(
             _usage(f"unknown edge state(s) {bad}; known: {', '.join(STATES)}")
         if sort not in ("worst", "weight", "overlap", "name"):
             _usage(f"unknown sort {sort!r}; one of worst, weight, overlap, name")
-        with open_session(project, read_only=True) as session:
-            rows = session.edge_rows()
-            units = session.units
-            n_scans = len(session.scan_names)
-            numbers = session.global_numbers()
-            stages = session.stage_rows()
+        if project.is_dir():
+            rows, units, head = _results_rows(project)
+        else:
+            with open_session(project, read_only=True) as session:
+                rows = session.edge_rows()
+                units = session.units
+                head = _project_head(project, session, units)
     except WednesdayError as exc:
         _fail(exc)
         return
@@ -212,15 +257,8 @@ def edges_cmd(
     }
     rows.sort(key=keys[sort])
     shown = rows[:limit] if limit is not None else rows
-    done = [s.name for s in stages if s.status.value == "done"]
-    stale = [s.name for s in stages if s.status.value == "stale"]
-    typer.echo(f"{project}: {n_scans} scans, {numbers.enabled_edges} enabled of "
-               f"{numbers.candidate_edges} edges ({numbers.accepted_edges} accepted by pairwise verification), "
-               f"reference {numbers.reference}; stages done: {', '.join(done) or 'none'}"
-               + (f"; stale: {', '.join(stale)}" if stale else ""))
-    if numbers.mean_rmse is not None:
-        typer.echo(f"edge RMSE under the global poses ({numbers.rmse_stage}): mean {numbers.mean_rmse:.4g} {units}, "
-                   f"max {numbers.max_rmse:.4g} {units}")
+    for line in head:
+        typer.echo(line)
     if not shown:
         typer.echo("no edges" + (f" in state {', '.join(state)}" if state else ""))
     header = ["source", "target", "state", "weight", "overlap", "inliers", f"fit RMSE {units}",

@@ -517,7 +517,9 @@ def _check_new_project_path(path: Path, overwrite: bool) -> None:
         raise err
 
 
-def _edge_row(e: Edge, stage_order: Sequence[str], graph: Any = None) -> EdgeRow:
+def edge_row_of(e: Edge, stage_order: Sequence[str], graph: Any = None) -> EdgeRow:
+    """The :class:`EdgeRow` of an edge (residuals in ``stage_order``; ``graph`` tells which of its scans are
+    outside the alignment)."""
     res = {s: dict(e.residuals[s]) for s in stage_order if s in e.residuals}
     res.update({s: dict(r) for s, r in e.residuals.items() if s not in res})
     return EdgeRow(
@@ -983,11 +985,11 @@ class Session:
             return []
         order = self.pipeline.stages
         graph = self.pipeline.graph
-        return [_edge_row(e, order, graph) for e in graph.edges]
+        return [edge_row_of(e, order, graph) for e in graph.edges]
 
     def edge_row(self, key: EdgeKey) -> EdgeRow:
         p = self._require("look at an edge")
-        return _edge_row(p.graph.edge(*key), p.stages, p.graph)
+        return edge_row_of(p.graph.edge(*key), p.stages, p.graph)
 
     def stage_row(self, stage: str) -> StageRow:
         p = self._require("look at a stage")
@@ -1258,7 +1260,7 @@ class Session:
         e = p.graph.edge(result.source, result.target)
         self._emit_edges([e.key])
         self._edited()
-        return _edge_row(e, p.stages, p.graph)
+        return edge_row_of(e, p.stages, p.graph)
 
     def align_pair_by_hand(self, key: EdgeKey, **options: Any) -> EdgeRow:
         """:meth:`preview_hand_alignment`, then :meth:`set_hand_alignment`."""
@@ -1271,7 +1273,7 @@ class Session:
         e = p.graph.edge(*key)
         self._emit_edges([e.key])
         self._edited()
-        return _edge_row(e, p.stages, p.graph)
+        return edge_row_of(e, p.stages, p.graph)
 
     # ------------------------------------------------------------------------ reference and globals
     def set_reference(self, name: str | None) -> None:

@@ -382,3 +382,12 @@ def test_align_with_a_scan_left_out(cli, aligned: tuple, tmp_path: Path) -> None
     scans = {s["name"]: s for s in json.loads((tmp_path / "out" / "poses.json").read_text())["scans"]}
     assert scans[names[-1]]["included"] is False and all(scans[n]["included"] for n in names[:-1])
     assert f"- {names[-1]}" in (tmp_path / "out" / "config.yaml").read_text()
+    # the results folder's edge table, read from graph.json alone
+    lines = cli("edges", tmp_path / "out", "--sort", "name").splitlines()
+    assert lines[0].startswith(f"{tmp_path / 'out'}: results of `wednesday align` (5 scans, ")
+    head = next(i for i, ln in enumerate(lines) if ln.startswith("source"))
+    rows = [ln.split()[:3] for ln in lines[head + 1:]]
+    graph = json.loads((tmp_path / "out" / "graph.json").read_text())
+    assert len(rows) == len(graph["edges"])
+    assert all(r[2] == "unused" for r in rows if names[-1] in r[:2] and r[2] not in ("rejected", "disabled"))
+    assert any(r[2] == "unused" for r in rows) and any(r[2] == "enabled" for r in rows)

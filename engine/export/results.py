@@ -55,6 +55,8 @@ def load_results_graph(results_dir: str | Path) -> Any:
         if node is not None:
             node.included = bool(s.get("included", True))
             node.num_points = int(s.get("num_points") or 0)
+            if s.get("excluded"):
+                graph.excluded.add(node.name)
     for e in doc.get("edges", []):
         try:
             graph.add_edge(
