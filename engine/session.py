@@ -166,8 +166,9 @@ class ScansMovedError(ProjectError):
                          + ", ".join(f"{p.name} ({p.problem})" for p in self.problems[:8])
                          + (f" and {len(self.problems) - 8} more" if len(self.problems) > 8 else ""))
         self.hint = (
-            "Relocate the scans: choose the folder that now holds them (File > Relocate Scans…); they are "
-            "recognised by their content. A changed file has to be put back as it was."
+            "Relocate the scans: choose the folder that now holds them (File > Relocate Scans…, or `wednesday "
+            f"resume {self.path} --relocate FOLDER`); they are recognised by their content. A changed file has to be "
+            "put back as it was."
         )
 
 
