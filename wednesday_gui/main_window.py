@@ -204,6 +204,9 @@ class MainWindow(QtWidgets.QMainWindow):
                      "Undo the hand alignment of the selected edge (the pairwise result comes back)")
         self._action("reference", "Selected scan as &reference", self._reference_from_selection, None,
                      "Fix the frame to the selected scan (or the selected edge's target)")
+        self._action("exclude_scan", "&Leave selected scan out / bring it back", self._toggle_excluded, "Ctrl+L",
+                     "Leave the selected scan out of the alignment (its pairs stay, its edges go unused), or bring "
+                     "it back")
         for i, (mode, label) in enumerate(COLOR_MODES.items()):
             self._action(f"color_{mode}", f"Colour by {label.lower()}", lambda _=False, m=mode: self.set_color_mode(m),
                          f"Ctrl+{i + 1}", f"Colour the points by {label.lower()}")
@@ -247,7 +250,7 @@ class MainWindow(QtWidgets.QMainWindow):
         for k in ("undo", "redo"):
             e.addAction(a[k])
         e.addSeparator()
-        for k in ("worst", "disable_edge", "enable_edge", "hand_align", "hand_revert", "reference"):
+        for k in ("worst", "disable_edge", "enable_edge", "hand_align", "hand_revert", "reference", "exclude_scan"):
             e.addAction(a[k])
         r = mb.addMenu("&Run")
         for k in ("run_all", "run_from", "run_one", "cancel"):
@@ -457,6 +460,7 @@ class MainWindow(QtWidgets.QMainWindow):
             except WednesdayError:
                 by_hand = False
         a["hand_revert"].setEnabled(by_hand and not busy)
+        a["exclude_scan"].setEnabled(has and s.selected_scan is not None and not busy)
         a["worst"].setEnabled(has)
         p = s.pipeline
         label = "&Run all"
@@ -540,6 +544,14 @@ class MainWindow(QtWidgets.QMainWindow):
             self._message("Select a scan (or an edge) first.", 5000)
             return
         self.controller.set_reference(name)
+
+    def _toggle_excluded(self) -> None:
+        s = self.session
+        name = s.selected_scan
+        if name is None:
+            self._message("Select a scan in the scan list first.", 5000)
+            return
+        self.controller.set_scans_excluded([name], name not in s.config.excluded_scans)
 
     def _show_only(self, names: list[str]) -> None:
         for n in self.session.scan_names:

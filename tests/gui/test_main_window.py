@@ -289,6 +289,12 @@ def test_parameters_form_skip_and_reference(ran_window, qtbot) -> None:  # noqa:
     np.testing.assert_array_equal(s.poses()[out], pose)
     next(a for a in w.scan_list.context_menu(out).actions() if a.text() == "Bring back into the alignment").trigger()
     assert next(r for r in s.scan_rows() if r.name == out).included and not item.font(0).strikeOut()
+    w.controller.select_scan(out)  # the Edit menu's toggle (Ctrl+L) on the selected scan: out, and back
+    assert w.actions["exclude_scan"].isEnabled()
+    w.actions["exclude_scan"].trigger()
+    assert s.config.excluded_scans == [out]
+    w.actions["exclude_scan"].trigger()
+    assert s.config.excluded_scans == []
     with qtbot.waitSignal(w.controller.run_finished, timeout=300_000):
         w.actions["run_all"].trigger()
     assert set(stage_texts(w).values()) == {"done"}
