@@ -56,14 +56,27 @@ def _setup_logging(verbose: bool) -> None:
     setup(verbose, level=logging.WARNING, stderr=True)
 
 
+@contextmanager
+def _command(verbose: bool) -> Iterator[None]:
+    """A command's frame: its logging, and a ``WednesdayError`` raised inside shown as the CLI shows errors
+    (exit code 1)."""
+    _setup_logging(verbose)
+    from engine.errors import WednesdayError
+
+    try:
+        yield
+    except WednesdayError as exc:
+        _fail(exc)
+
+
 def _fail(exc: Exception) -> None:
     from engine.cli import _fail as fail
 
     fail(exc)
 
 
-def _progress_callback(quiet: bool) -> Callable[[str, int, int | None, str], None]:
-    """A session progress callback drawing one tqdm bar per task (none when ``quiet``)."""
+def _progress_callback(quiet: bool) -> tuple[Callable[[str, int, int | None, str], None], Callable[[], None]]:
+    """A session progress callback drawing one tqdm bar per task (none when ``quiet``), and its finish."""
     from engine.progress import TqdmProgress
 
     bar = TqdmProgress(disable=quiet)
@@ -77,8 +90,7 @@ def _progress_callback(quiet: bool) -> Callable[[str, int, int | None, str], Non
             bar.advance(done - state["done"])
             state["done"] = done
 
-    cb.finish = bar.finish  # type: ignore[attr-defined]
-    return cb
+    return cb, bar.finish
 
 
 @contextmanager
@@ -96,16 +108,15 @@ def open_session(project: Path, quiet: bool | None = None, read_only: bool = Fal
         quiet = not sys.stderr.isatty()
     work = project.with_name(project.stem + "_results")
     session = Session(cache_dir=lambda _folder: work)
-    cb = _progress_callback(quiet)
+    cb, finish = _progress_callback(quiet)
     try:
         session.open_project(project, progress=cb, read_only=read_only)
     except KeyboardInterrupt:
-        cb.finish()  # type: ignore[attr-defined]
         session.close()
         typer.secho("cancelled: nothing changed", fg=typer.colors.YELLOW, err=True)
         raise typer.Exit(130) from None
     finally:
-        cb.finish()  # type: ignore[attr-defined]
+        finish()
     try:
         yield session
     finally:
@@ -228,10 +239,7 @@ def edges_cmd(
     verbose: Verbose = False,
 ) -> None:
     """The pose graph's edges with their state, trust weight, pairwise fit and residuals under the global poses."""
-    _setup_logging(verbose)
-    from engine.errors import WednesdayError
-
-    try:
+    with _command(verbose):
         bad = [s for s in state or [] if s not in STATES]
         if bad:
             _usage(f"unknown edge state(s) {bad}; known: {', '.join(STATES)}")
@@ -244,9 +252,6 @@ def edges_cmd(
                 rows = session.edge_rows()
                 units = session.units
                 head = _project_head(project, session, units)
-    except WednesdayError as exc:
-        _fail(exc)
-        return
     if state:
         rows = [r for r in rows if _state(r).split(",")[0] in state]
     keys: dict[str, Callable[[Any], Any]] = {
@@ -293,10 +298,7 @@ def edges_cmd(
 
 # ================================================================================================= edit
 def _set_enabled(project: Path, scans: list[str], enabled: bool, verbose: bool) -> None:
-    _setup_logging(verbose)
-    from engine.errors import WednesdayError
-
-    try:
+    with _command(verbose):
         pairs = _pairs(scans)
         with open_session(project) as session:
             keys = [_edge_key(session, a, b) for a, b in pairs]
@@ -313,8 +315,6 @@ def _set_enabled(project: Path, scans: list[str], enabled: bool, verbose: bool) 
                 typer.secho(f"warning: the graph split; left out: {', '.join(left_out)}", fg=typer.colors.YELLOW,
                             err=True)
             _after_edit(session, project, count)
-    except WednesdayError as exc:
-        _fail(exc)
 
 
 @edit_app.command("disable")
@@ -338,10 +338,7 @@ def enable_cmd(
 
 
 def _set_excluded(project: Path, scans: list[str], excluded: bool, verbose: bool) -> None:
-    _setup_logging(verbose)
-    from engine.errors import WednesdayError
-
-    try:
+    with _command(verbose):
         with open_session(project) as session:
             count = _edit_count(session)
             left_out = session.set_scans_excluded(scans, excluded)
@@ -351,8 +348,6 @@ def _set_excluded(project: Path, scans: list[str], excluded: bool, verbose: bool
                 typer.secho(f"warning: not connected to the rest, also left out: {', '.join(left_out)}",
                             fg=typer.colors.YELLOW, err=True)
             _after_edit(session, project, count)
-    except WednesdayError as exc:
-        _fail(exc)
 
 
 @edit_app.command("exclude")
@@ -396,14 +391,12 @@ def align_cmd(
     verbose: Verbose = False,
 ) -> None:
     """Align one pair by hand; the result becomes the pair's edge, enabled as your decision (undoable)."""
-    _setup_logging(verbose)
     import numpy as np
 
-    from engine.errors import WednesdayError
     from engine.geometry import pose_errors
     from engine.manual import START_MATRIX, START_PICKS, START_POSES, read_point_pairs, read_transform
 
-    try:
+    with _command(verbose):
         starts = [s for s, given in ((START_PICKS, picks), (START_POSES, from_poses), (START_MATRIX, matrix)) if given]
         if len(starts) != 1:
             _usage("give exactly one start: --picks FILE, --from-poses or --matrix FILE")
@@ -441,8 +434,6 @@ def align_cmd(
             session.set_hand_alignment(result)
             typer.echo(f"the edge {source} - {target} is now this hand alignment ({result.method}), enabled")
             _after_edit(session, project)
-    except WednesdayError as exc:
-        _fail(exc)
 
 
 @edit_app.command("give-back")
@@ -453,16 +444,11 @@ def give_back_cmd(
     verbose: Verbose = False,
 ) -> None:
     """Give a pair aligned by hand its pairwise result back (undoable)."""
-    _setup_logging(verbose)
-    from engine.errors import WednesdayError
-
-    try:
+    with _command(verbose):
         with open_session(project) as session:
             row = session.revert_hand_alignment(_edge_key(session, source, target))
             typer.echo(f"{row.source} - {row.target}: the pairwise result again ({row.method}, {_state(row)})")
             _after_edit(session, project)
-    except WednesdayError as exc:
-        _fail(exc)
 
 
 @edit_app.command("reference")
@@ -472,24 +458,16 @@ def reference_cmd(
     verbose: Verbose = False,
 ) -> None:
     """Choose the scan that fixes the frame (undoable)."""
-    _setup_logging(verbose)
-    from engine.errors import WednesdayError
-
-    try:
+    with _command(verbose):
         with open_session(project) as session:
             count = _edit_count(session)
             session.set_reference(name)
             typer.echo(f"reference: {session.reference}")
             _after_edit(session, project, count)
-    except WednesdayError as exc:
-        _fail(exc)
 
 
 def _step(project: Path, steps: int, undo: bool, verbose: bool) -> None:
-    _setup_logging(verbose)
-    from engine.errors import WednesdayError
-
-    try:
+    with _command(verbose):
         if steps < 1:
             _usage("--steps must be at least 1")
         with open_session(project) as session:
@@ -504,8 +482,6 @@ def _step(project: Path, steps: int, undo: bool, verbose: bool) -> None:
                 typer.echo(f"nothing {'more ' if done else ''}to {'undo' if undo else 'redo'}")
             if done:
                 _after_edit(session, project)
-    except WednesdayError as exc:
-        _fail(exc)
 
 
 @edit_app.command("undo")

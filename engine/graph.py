@@ -294,6 +294,19 @@ class PoseGraph:
         )
         return left
 
+    def set_excluded(self, names: Iterable[str], disconnected: DisconnectedPolicy | None = None) -> list[str]:
+        """Leave ``names`` out (and bring every other scan back), under the ``disconnected`` policy (default:
+        the current one), then recheck connectivity; returns the scans left out because they are not
+        connected. On ``DisconnectedGraphError`` nothing changes."""
+        before = (set(self.excluded), self.disconnected)
+        self.excluded, self.disconnected = set(names), disconnected or self.disconnected
+        try:
+            return self.check_connectivity(context="after leaving out scans")
+        except DisconnectedGraphError:
+            self.excluded, self.disconnected = before
+            self.check_connectivity()
+            raise
+
     def included_names(self) -> list[str]:
         return [n for n, node in self.nodes.items() if node.included]
 

@@ -182,6 +182,13 @@ class PointPairs:
         raise InputFileError(path, f"the picks are for {said}, not {source} -> {target}")
 
 
+def _read_text(path: Path) -> str:
+    try:
+        return path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(path, f"cannot read it ({getattr(exc, 'strerror', None) or exc})") from None
+
+
 def _is_number(text: str) -> bool:
     try:
         float(text)
@@ -197,10 +204,7 @@ def read_point_pairs(path: str | Path) -> PointPairs:
     (what :func:`write_point_pairs` writes) name the scans. A file may hold fewer than the three pairs an
     alignment needs (picks saved to go on with later); the fit says so. ``InputFileError`` names the file and the line of anything else."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputFileError(path, f"cannot read it ({getattr(exc, 'strerror', None) or exc})") from None
+    text = _read_text(path)
     rows: list[list[float]] = []
     names: dict[str, str] = {}
     header_seen = False
@@ -255,10 +259,7 @@ def read_transform(path: str | Path) -> np.ndarray:
     from engine.geometry import validate_transform
 
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputFileError(path, f"cannot read it ({getattr(exc, 'strerror', None) or exc})") from None
+    text = _read_text(path)
     values: Any
     if text.lstrip().startswith(("{", "[")):
         try:

@@ -250,14 +250,7 @@ class Pipeline:
             ref = self._reference()
             if ref in config.excluded_scans:
                 log.info("%s is left out: the frame is now fixed by the first scan in the alignment", ref)
-            before = (set(self.graph.excluded), self.graph.disconnected)
-            self.graph.excluded, self.graph.disconnected = set(config.excluded_scans), config.disconnected
-            try:
-                self.left_out = self.graph.check_connectivity(context="after leaving out scans")
-            except WednesdayError:
-                self.graph.excluded, self.graph.disconnected = before  # nothing changes
-                self.graph.check_connectivity()
-                raise
+            self.left_out = self.graph.set_excluded(config.excluded_scans, config.disconnected)
         self.config = config
         self.graph.disconnected = config.disconnected
         if self.project is not None:
@@ -894,8 +887,7 @@ class Pipeline:
             other.config = config
             other.graph.disconnected = config.disconnected
             if set(config.excluded_scans) != other.graph.excluded:
-                other.graph.excluded = set(config.excluded_scans)
-                other.left_out = other.graph.check_connectivity(context="after leaving out scans")
+                other.left_out = other.graph.set_excluded(config.excluded_scans)
             other._apply_skips()
         for s in other.stages[1:]:
             if other.status[s] != StageStatus.SKIPPED:

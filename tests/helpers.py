@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -26,3 +31,34 @@ def removable_edge(session: Any) -> Any:
         session._history_cache = None
         return row
     raise AssertionError("every enabled edge is a bridge of the graph")
+
+
+_HOLD = """
+import sys
+from engine.project import Project
+p = Project.open(sys.argv[1])
+print("ready", flush=True)
+sys.stdin.read()
+p.close()
+"""
+
+
+@contextmanager
+def project_held_elsewhere(path: Path) -> Iterator[subprocess.Popen]:  # type: ignore[type-arg]
+    """Another process that has the project at ``path`` open for writing (its lock held) until
+    :func:`close_elsewhere` or the end of the block."""
+    proc = subprocess.Popen([sys.executable, "-c", _HOLD, str(path)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(timeout=30)
+
+
+def close_elsewhere(proc: subprocess.Popen) -> None:  # type: ignore[type-arg]
+    """The other process closes its project and exits."""
+    proc.communicate("", timeout=30)
+    assert proc.returncode == 0

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import close_elsewhere, project_held_elsewhere
 from typer.testing import CliRunner
 
 from engine.cli import app
@@ -155,9 +156,9 @@ def _copy(project: Path, dest: Path) -> Path:
     return out
 
 
-def _rows(project: Path) -> dict[tuple[str, str], object]:
+def _rows(project: Path, read_only: bool = False) -> dict[tuple[str, str], object]:
     s = Session(cache_dir=project.parent / "cache")
-    s.open_project(project)
+    s.open_project(project, read_only=read_only)
     try:
         return {r.key: r for r in s.edge_rows()}
     finally:
@@ -303,19 +304,9 @@ def test_reference_and_a_missing_project(cli, aligned: tuple, tmp_path: Path) ->
 
 
 def test_a_project_open_in_another_program_is_listed_but_not_edited(cli, aligned: tuple, tmp_path: Path) -> None:  # type: ignore[no-untyped-def,type-arg]
-    import os
-    import subprocess
-    import sys
-
     project = _copy(aligned[0], tmp_path)
-    hold = "import sys\nfrom engine.project import Project\np = Project.open(sys.argv[1])\nprint('ready', flush=True)\n" \
-           "sys.stdin.read()\np.close()\n"
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    proc = subprocess.Popen([sys.executable, "-c", hold, str(project)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                            text=True, env=env)
-    try:
-        assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
-        rows = _rows_unlocked(project)
+    with project_held_elsewhere(project) as proc:
+        rows = _rows(project, read_only=True)
         enabled = [k for k, r in rows.items() if r.enabled]
         key = next(k for k in enabled if _connected([j for j in enabled if j != k]))
         out = cli("edit", "disable", project, *key, code=1)
@@ -324,10 +315,7 @@ def test_a_project_open_in_another_program_is_listed_but_not_edited(cli, aligned
         assert "5 scans" in cli("edges", project)  # looking needs no lock, and writes nothing
         assert cli("edit", "history", project).strip() == "no edits"
         assert _file_state(project) == before
-        proc.communicate("", timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+        close_elsewhere(proc)
     assert f"disabled {key[0]} - {key[1]}" in cli("edit", "disable", project, *key)
 
 
@@ -338,15 +326,6 @@ def _file_state(project: Path) -> tuple:  # type: ignore[type-arg]
     wal = Path(f"{project}-wal")
     return (hashlib.sha256(project.read_bytes()).hexdigest(),
             hashlib.sha256(wal.read_bytes()).hexdigest() if wal.exists() else None)
-
-
-def _rows_unlocked(project: Path) -> dict[tuple[str, str], object]:
-    s = Session(cache_dir=project.parent / "cache")
-    s.open_project(project, read_only=True)
-    try:
-        return {r.key: r for r in s.edge_rows()}
-    finally:
-        s.close()
 
 
 def test_exclude_and_include_scans(cli, aligned: tuple, tmp_path: Path) -> None:  # type: ignore[no-untyped-def,type-arg]

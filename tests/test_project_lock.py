@@ -13,20 +13,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from helpers import SAMPLE
+from helpers import SAMPLE, close_elsewhere, project_held_elsewhere
 
 from engine.errors import ProjectError, ProjectLockedError
 from engine.project import Project, lock_path_of
 from engine.session import Session
-
-_HOLD = """
-import sys
-from engine.project import Project
-p = Project.open(sys.argv[1])
-print("ready", flush=True)
-sys.stdin.read()
-p.close()
-"""
 
 
 @pytest.fixture
@@ -40,14 +31,8 @@ def project(tmp_path: Path) -> Path:
 @pytest.fixture
 def held(project: Path) -> Iterator[subprocess.Popen]:  # type: ignore[type-arg]
     """Another process that has ``project`` open for writing."""
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    proc = subprocess.Popen([sys.executable, "-c", _HOLD, str(project)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                            text=True, env=env)
-    assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
-    yield proc
-    if proc.poll() is None:
-        proc.kill()
-    proc.wait(timeout=30)
+    with project_held_elsewhere(project) as proc:
+        yield proc
 
 
 def test_a_project_open_elsewhere_is_refused_for_writing(project: Path, held: subprocess.Popen) -> None:  # type: ignore[type-arg]
@@ -71,8 +56,8 @@ def test_a_project_open_elsewhere_is_refused_for_writing(project: Path, held: su
     s.close()
     assert project.read_bytes() == before
     # once the other program closes it, it opens
-    held.communicate("", timeout=30)
-    assert held.returncode == 0 and not lock_path_of(project).exists()
+    close_elsewhere(held)
+    assert not lock_path_of(project).exists()
     with Project.open(project) as p:
         assert p.locked and json.loads(lock_path_of(project).read_text())["pid"] == os.getpid()
     assert not lock_path_of(project).exists()

@@ -17,7 +17,7 @@ pytest.importorskip("PySide6.QtWidgets", reason="GUI tests need PySide6 (pip ins
 pytest.importorskip("pyvistaqt", reason="GUI tests need pyvistaqt (pip install -r requirements/gui.txt)")
 
 from gui_helpers import REPO, close_window, make_window, stage_texts  # noqa: E402
-from helpers import GLOBAL  # noqa: E402
+from helpers import GLOBAL, close_elsewhere, project_held_elsewhere  # noqa: E402
 from PySide6 import QtGui  # noqa: E402
 
 from engine.session import ScansMovedError, Session  # noqa: E402
@@ -198,28 +198,21 @@ def test_a_project_open_in_another_program_is_refused_by_name(qapp, qtbot, sampl
     s.open_folder(sample_folder)
     s.new_project(path)
     s.close_project()
-    hold = ("import sys\nfrom engine.project import Project\np = Project.open(sys.argv[1])\nprint('ready', flush=True)\n"
-            "sys.stdin.read()\np.close()\n")
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    other = subprocess.Popen([sys.executable, "-c", hold, str(path)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                             text=True, env=env)
     w = make_window(qapp, cache_dir=tmp_path / "cache")
     try:
-        assert other.stdout is not None and other.stdout.readline().strip() == "ready"
-        with qtbot.waitSignal(w.controller.project_failed, timeout=120_000) as blocker:
-            assert w.open_folder(path)
-        assert isinstance(blocker.args[0], ProjectLockedError)
-        box = w.controller.last_box
-        assert box is not None and box.isVisible()
-        text = box.text() + box.informativeText()
-        assert f"open in another Wednesday (pid {other.pid}" in text and "Close the project there first" in text
-        assert not w.session.has_project
-        box.close()
-        other.communicate("", timeout=30)  # the other program closes it: now it opens here
+        with project_held_elsewhere(path) as other:
+            with qtbot.waitSignal(w.controller.project_failed, timeout=120_000) as blocker:
+                assert w.open_folder(path)
+            assert isinstance(blocker.args[0], ProjectLockedError)
+            box = w.controller.last_box
+            assert box is not None and box.isVisible()
+            text = box.text() + box.informativeText()
+            assert f"open in another Wednesday (pid {other.pid}" in text and "Close the project there first" in text
+            assert not w.session.has_project
+            box.close()
+            close_elsewhere(other)  # the other program closes it: now it opens here
         with qtbot.waitSignal(w.controller.project_opened, timeout=300_000):
             assert w.open_folder(path)
         assert w.session.project_file == path
     finally:
-        if other.poll() is None:
-            other.kill()
         close_window(qapp, w)
