@@ -170,7 +170,7 @@ def ground_truth_started_edges(pipeline: Pipeline, gt: dict[str, np.ndarray], se
     global stages the answer). Running the global stages on the result shows what they reach when only
     the local refinement, the verification and the data limit the edges."""
     from engine.geometry import invert
-    from engine.matching.classical import edge_correspondences, feature_matches, refine_fine
+    from engine.matching.classical import edge_correspondences, feature_matches, polish, refine_fine
     from engine.matching.decision import Candidate, decide
     from engine.verification import verify
 
@@ -186,6 +186,8 @@ def ground_truth_started_edges(pipeline: Pipeline, gt: dict[str, np.ndarray], se
         fm = feature_matches(s, t, cfg.max_correspondences // 4)
         cand = Candidate(T, verdict, fm.support(s, t, T, cfg.ransac_distance_factor * v), "fine")
         accepted, reason = decide(cand, vcfg, use_fs)
+        if accepted:  # the matcher's last step for an accepted pair
+            T = polish(s, t, T, v, cfg)
         e.target_from_source = T
         e.accepted = e.enabled = accepted
         e.reason = reason

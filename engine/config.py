@@ -106,6 +106,10 @@ class ClassicalMatcherConfig(_Section):
         0.5, gt=0, description="last, robust (Tukey) ICP pass distance / voxel (on the fine cloud)"
     )
     icp_iterations: int = Field(40, ge=1)
+    polish: Literal["gicp", "none"] = Field(
+        "gicp", description="last refinement of an accepted pair: generalized ICP at icp_final_distance_factor "
+        "voxels on the fine clouds (none: keep the point-to-plane result)",
+    )
     max_correspondences: int = Field(4000, ge=10, description="correspondences stored per edge")
 
 

@@ -98,7 +98,7 @@ def align_pair(
     default the picks when given, else the global poses. ``refine`` runs the matcher's fine ICP from the
     start. Nothing in the pipeline changes.
     """
-    from engine.matching.classical import refine_fine
+    from engine.matching.classical import polish, refine_fine
     from engine.matching.result import PairResult
     from engine.verification import verify
 
@@ -132,7 +132,7 @@ def align_pair(
         if matrix is None:
             raise EdgeError(source, target, "matrix start: no matrix given")
         T0 = validate_transform(np.asarray(matrix, dtype=np.float64), name=f"start of {source} -> {target}")
-    T = refine_fine(s, t, T0, res.voxel, cfg) if refine else np.asarray(T0, dtype=np.float64)
+    T = polish(s, t, refine_fine(s, t, T0, res.voxel, cfg), res.voxel, cfg) if refine else np.asarray(T0, np.float64)
     if refine:
         rot, trans = pose_errors(T, T0)
         metrics["icp_rotation_deg"], metrics["icp_translation"] = rot, trans

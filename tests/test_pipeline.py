@@ -153,6 +153,51 @@ def test_classical_matcher_on_a_synthetic_pair(room) -> None:
     assert r2.accepted == r.accepted and r2.reason == r.reason
 
 
+def test_gicp_polish_converges_to_the_truth_and_can_be_turned_off(room) -> None:
+    """The matcher's last step, generalized ICP on the fine clouds: from a start off by about 1 deg and half a
+    voxel on a pair with exact ground truth it lands close to the truth; ``polish: none`` keeps the pose."""
+    from engine.geometry import pose_errors
+    from engine.matching.classical import polish
+
+    folder, ds = room
+    scans = {s.name: s for s in read_folder(folder).scans}
+    cfg = _cfg()
+    res = choose_resolution([s.points for s in scans.values()], cfg.resolution)
+    w = {n: prepare_scan(s, res, cfg.pairwise.classical) for n, s in scans.items()}
+    rng = np.random.default_rng(5)
+    checked = 0
+    for src, tgt in ds.parents.items():
+        if tgt is None:
+            continue
+        T_gt = ds.gt_target_from_source(src, tgt)
+        offset = make_transform(random_rotation(rng, np.radians(1.0)), rng.normal(size=3) * 0.3 * res.voxel)
+        T0 = offset @ T_gt
+        r0, t0 = pose_errors(T0, T_gt)
+        T = polish(w[src], w[tgt], T0, res.voxel, cfg.pairwise.classical)
+        r1, t1 = pose_errors(T, T_gt)
+        # measured on these pairs: 0.03-0.07 deg and 1-3 mm (voxel 6.4 cm) from starts up to 0.7 deg / 4 cm off
+        assert r1 < 0.2 and t1 < 0.1 * res.voxel, (src, tgt, r0, t0, r1, t1)
+        assert np.allclose(T[3], [0, 0, 0, 1]) and np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
+        checked += 1
+    assert checked >= 3
+    off = cfg.pairwise.classical.model_copy(update={"polish": "none"})
+    np.testing.assert_array_equal(polish(w[src], w[tgt], T0, res.voxel, off), T0)
+    # an accepted pair records how far the polish moved it, and its correspondences follow the polished pose
+    src = "scan_001.ply"
+    tgt = ds.parents[src]
+    r = register_pair(w[src], w[tgt], res, cfg.pairwise.classical, cfg.pairwise.verification)
+    raw = register_pair(w[src], w[tgt], res, off, cfg.pairwise.verification)
+    assert r.accepted and raw.accepted
+    moved = pose_errors(r.target_from_source, raw.target_from_source)
+    assert r.metrics["polish_rotation_deg"] == pytest.approx(moved[0], abs=1e-9)
+    assert r.metrics["polish_translation"] == pytest.approx(moved[1], abs=1e-12)
+    assert "polish_rotation_deg" not in raw.metrics
+    from engine.geometry import transform_points
+
+    d = np.linalg.norm(transform_points(r.target_from_source, r.source_points) - r.target_points, axis=1)
+    assert d.max() <= r.metrics["inlier_threshold"] + 1e-12
+
+
 def _blob(name: str, rng, centre, n=3000) -> Scan:
     pts = rng.normal(size=(n, 3)) * 0.3 + centre
     return Scan(name, Path(name), pts)

@@ -166,6 +166,31 @@ def refine_fine(source: WorkingScan, target: WorkingScan, T: np.ndarray, voxel: 
                               config.icp_final_distance_factor * voxel, config.icp_iterations, robust=True)
 
 
+def polish(source: WorkingScan, target: WorkingScan, T: np.ndarray, voxel: float,
+           config: ClassicalMatcherConfig) -> np.ndarray:
+    """The last refinement of an accepted pair (``config.polish``): generalized ICP (plane-to-plane, each point
+    with the covariance of its neighbourhood on both clouds) on the fine working copies at
+    ``icp_final_distance_factor`` voxels, from the point-to-plane result ``T``. Point-to-plane uses the
+    target's normals only and is biased where the two scans sample a surface differently; on the synthetic
+    benchmark sets with exact ground truth this pass brings the edges closer to it (see the README)."""
+    if config.polish == "none":
+        return np.asarray(T, dtype=np.float64)
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    s = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source.fine))
+    t = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target.fine))
+    r = reg.registration_generalized_icp(
+        s, t, config.icp_final_distance_factor * voxel, np.asarray(T, dtype=np.float64),
+        reg.TransformationEstimationForGeneralizedICP(),
+        reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=config.icp_iterations),
+    )
+    out = np.asarray(r.transformation, dtype=np.float64).copy()
+    if not np.isfinite(out).all():
+        return np.asarray(T, dtype=np.float64)
+    return out
+
+
 def edge_correspondences(
     source: WorkingScan, target: WorkingScan, T: np.ndarray, max_dist: float, limit: int, seed: int
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -237,7 +262,18 @@ def register_pair(
     others = list(finals.values()) + [c for i, c in enumerate(coarse) if i not in finals]
     j = judge(list(finals.values()), others, verification)
     primary = j.primary
-    src_pts, tgt_pts = edge_correspondences(source, target, primary.T, 2.0 * fv, config.max_correspondences, seed)
+    T_final = primary.T
+    polish_metrics: dict[str, float] = {}
+    if config.polish != "none":  # every pose that can become an accepted edge, with or without free space
+        if j.accepted or j.metrics.get("accepted_without_free_space"):
+            T_final = polish(source, target, primary.T, v, config)
+            rot, trans = pose_errors(T_final, primary.T)
+            polish_metrics = {"polish_rotation_deg": rot, "polish_translation": trans}
+        for alt in j.alternatives:
+            if alt.get("selection") == "overlap" and alt.get("accepted"):
+                alt["target_from_source"] = polish(source, target, np.asarray(alt["target_from_source"]), v,
+                                                   config).tolist()
+    src_pts, tgt_pts = edge_correspondences(source, target, T_final, 2.0 * fv, config.max_correspondences, seed)
     metrics = {
         **primary.verdict.as_metrics(),
         **base_metrics,
@@ -245,12 +281,13 @@ def register_pair(
         "inlier_count": len(src_pts),
         "inlier_threshold": 2.0 * fv,
         **j.metrics,
+        **polish_metrics,
     }
     return PairResult(
         source=source.name,
         target=target.name,
         method=METHOD,
-        target_from_source=primary.T,
+        target_from_source=T_final,
         accepted=j.accepted,
         reason=j.reason,
         source_points=src_pts,
@@ -262,4 +299,4 @@ def register_pair(
 
 
 __all__ = ["METHOD", "register_pair", "kabsch", "sc2_hypotheses", "feature_matches", "point_to_plane_icp",
-           "refine_fine", "edge_correspondences"]
+           "refine_fine", "polish", "edge_correspondences"]
