@@ -56,6 +56,9 @@ from engine.stages.translation_reestimation import (  # noqa: E402
 
 GLOBAL = ["rotation_averaging", "translation_reestimation", "translation_averaging"]
 WEDNESDAY = "R+TR+TA (Wednesday)"
+O3D_SAME = "Open3D multiway (LM + line process)"
+UNPOLISHED = "R+TR+TA, edges without the GICP polish"
+O3D_UNPOLISHED = "Open3D multiway on the edges without the polish"
 
 
 def variants(base: PipelineConfig) -> dict[str, PipelineConfig]:
@@ -129,6 +132,21 @@ def run_dataset(ds: Dataset, workers: int, full_recipe: bool = True) -> tuple[li
             continue
         record(method, q.poses(), stage_times(q))
         ran[method] = q
+    # ablation: the same matcher without its last step, the GICP polish (its own pairwise run, cached),
+    # and the Open3D pose graph on those edges, side by side with the rows above
+    d = base.model_dump()
+    d["pairwise"]["classical"]["polish"] = "none"
+    raw = Pipeline(scans, PipelineConfig.from_dict(d), work_dir=work)
+    try:
+        raw.run()
+        record(UNPOLISHED, raw.poses(), stage_times(raw))
+        raw_tree = raw.branch(PipelineConfig.from_dict({**d, "stages": ["pairwise", "spanning_tree"]}))
+        raw_tree.run()
+        poses, secs = open3d_multiway(raw_tree, raw_tree.poses(), raw_tree._reference())
+        record(O3D_UNPOLISHED, poses,
+               {"spanning_tree": raw_tree.results["spanning_tree"].seconds, "open3d_global_optimization": secs})
+    except Exception as exc:  # noqa: BLE001 - a failing ablation is a result
+        rows.append({"dataset": ds.name, "method": "edges without the GICP polish", "note": f"failed: {exc}"[:120]})
     # diagnostic floor: the same global stages on edges ICP-refined from the ground truth
     oracle = ground_truth_started_edges(pipe, gt, base.seed)
     oracle.run()
@@ -137,6 +155,8 @@ def run_dataset(ds: Dataset, workers: int, full_recipe: bool = True) -> tuple[li
     edge_rows = [edge_accuracy(ds.name, "Wednesday: accepted by the matcher", pipe, gt)]
     if WEDNESDAY in ran:
         edge_rows.append(edge_accuracy(ds.name, "Wednesday: enabled after R+TR+TA", ran[WEDNESDAY], gt))
+    if "translation_averaging" in raw.results:
+        edge_rows.append(edge_accuracy(ds.name, "without the polish: enabled after R+TR+TA", raw, gt))
     edge_rows.append(edge_accuracy(ds.name, "the matcher's ICP from GT, accepted", oracle, gt))
     # Open3D multiway recipe from the same spanning-tree poses
     try:
@@ -144,9 +164,9 @@ def run_dataset(ds: Dataset, workers: int, full_recipe: bool = True) -> tuple[li
         ref = tree_pipe._reference()
         poses, secs = open3d_multiway(tree_pipe, tree_pipe.poses(), ref)
         times = {"spanning_tree": tree_pipe.results["spanning_tree"].seconds, "open3d_global_optimization": secs}
-        record("Open3D multiway (LM + line process)", poses, times)
+        record(O3D_SAME, poses, times)
     except Exception as exc:  # a baseline failing is a result, not a crash
-        rows.append({"dataset": ds.name, "method": "Open3D multiway (LM + line process)", "note": f"failed: {exc}"})
+        rows.append({"dataset": ds.name, "method": O3D_SAME, "note": f"failed: {exc}"})
     # the full Open3D recipe with its own pairwise registration (RANSAC + ICP on all pairs)
     if full_recipe:
         try:
@@ -213,10 +233,12 @@ def main() -> int:
         rows += r
         micro += m
         edges += e
-    # ratios against the Open3D recipes on the same dataset
+    # ratios against the Open3D recipes on the same dataset: the pose graph on the same edges (the edges
+    # without the polish against the pose graph on those) and the full recipe
     for r in rows:
-        for tag, prefix in (("same", "Open3D multiway"), ("full", "Open3D full")):
-            o3d = next((x for x in rows if x["dataset"] == r["dataset"] and x["method"].startswith(prefix)), None)
+        same = O3D_UNPOLISHED if r["method"] in (UNPOLISHED, O3D_UNPOLISHED) else O3D_SAME
+        for tag, ref in (("same", same), ("full", "Open3D full recipe (own RANSAC+ICP pairs)")):
+            o3d = next((x for x in rows if x["dataset"] == r["dataset"] and x["method"] == ref), None)
             if o3d and "re_mean" in o3d and "re_mean" in r:
                 r[f"re_{tag}"] = r["re_mean"] / max(o3d["re_mean"], 1e-12)
                 r[f"te_{tag}"] = r["te_mean"] / max(o3d["te_mean"], 1e-12)
@@ -249,7 +271,8 @@ def main() -> int:
     report = (
         "# Global stages benchmark\n\nErrors over all pairs of scans (relative poses from absolute poses); recall at "
         "5 deg / 2% of the scene size; translation errors in scene units (m). O3D-same: the Open3D pose graph "
-        "(LM + line process) on Wednesday's pairwise edges; O3D-full: the whole Open3D recipe with its own "
+        "(LM + line process) on Wednesday's pairwise edges (for the rows on the edges without the GICP polish: on "
+        "those edges); O3D-full: the whole Open3D recipe with its own "
         "RANSAC+ICP pairs. 'pairwise s': the pairwise stage's compute time (sum of per-pair times / workers); "
         "'3 stages': rotation averaging + translation re-estimation + translation averaging.\n\n```\n"
         + text + "\n```\n\n"

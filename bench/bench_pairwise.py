@@ -9,7 +9,8 @@ Every fragment is prepared as the pipeline does it (one working resolution for t
 :func:`engine.resolution.choose_resolution`, then :func:`engine.preprocess.prepare_scan`); each pair is
 registered by every method in the same run:
 
-* classical: :func:`engine.matching.classical.register_pair` (FPFH, SC2 hypotheses, ICP, verification);
+* classical: :func:`engine.matching.classical.register_pair` (FPFH, SC2 hypotheses, ICP, verification,
+  generalized-ICP polish), and the same without its polish (``polish: none``);
 * ODIN: :func:`engine.matching.odin_matcher.register_pair` with the shipped weights (overlap
   reintegration ``I = 1``, diffusion denoising, ICP, verification);
 * ODIN without overlap reintegration (``I = 0``), ODIN without diffusion denoising (the paper's
@@ -49,9 +50,10 @@ from engine.resolution import choose_resolution  # noqa: E402
 SCENE = "3dmatch_sun3d-hotel_umd-maryland_hotel3"
 BENCHMARKS = {"3DMatch": "benchmark_3DMatch/gt.log", "3DLoMatch": "benchmark_3DLoMatch/gt.log"}
 
-#: method name -> ODIN inference overrides (None: the classical matcher)
-METHODS: dict[str, dict[str, Any] | None] = {
-    "classical": None,
+#: method name -> ODIN inference overrides, or {"classical": matcher config overrides}
+METHODS: dict[str, dict[str, Any]] = {
+    "classical": {"classical": {}},
+    "classical w/o polish": {"classical": {"polish": "none"}},
     "ODIN": {},
     "ODIN w/o reintegration": {"overlap_iterations": 0},
     "ODIN w/o denoising": {"denoise": False},
@@ -75,14 +77,14 @@ def rmse(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
 
 
-def run_method(name: str, overrides: dict[str, Any] | None, src: Any, tgt: Any, res: Any, seed: int
+def run_method(name: str, overrides: dict[str, Any], src: Any, tgt: Any, res: Any, seed: int
                ) -> tuple[np.ndarray, bool, float]:
     """``(T_est, accepted, seconds)``."""
     t0 = time.perf_counter()
-    if overrides is None:
+    if "classical" in overrides:
         from engine.matching.classical import register_pair
 
-        r = register_pair(src, tgt, res, ClassicalMatcherConfig(), VerificationConfig(), seed)
+        r = register_pair(src, tgt, res, ClassicalMatcherConfig(**overrides["classical"]), VerificationConfig(), seed)
         return r.target_from_source, r.accepted, time.perf_counter() - t0
     if overrides.get("network_only"):
         from engine.matching.odin_matcher import _fpfh, get_model, torch_threads
@@ -157,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     ws = {k: prepare_scan(scans[k], res, ClassicalMatcherConfig(), max_layering=VerificationConfig().max_layering)
           for k in needed}
     log.info("prepared %d fragments in %.1f s (voxel %.4f m)", len(ws), time.perf_counter() - t0, res.voxel)
-    if any(METHODS[m] is not None for m in methods):  # load the weights once, outside the timings
+    if any("classical" not in METHODS[m] for m in methods):  # load the weights once, outside the timings
         from engine.matching.odin_matcher import get_model
 
         get_model()
@@ -183,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
             if base is not None:
                 s["RR_ratio"] = s["RR"] / base["RR"] if base["RR"] > 0 else float("nan")
                 s["sec_ratio"] = s["sec"] / base["sec"] if base["sec"] > 0 else float("nan")
-            s["acc"] = f"{s['accepted_correct']}/{s['accepted']}" if METHODS[m] is None or not METHODS[m].get("network_only") else "-"
+            s["acc"] = f"{s['accepted_correct']}/{s['accepted']}" if not METHODS[m].get("network_only") else "-"
             rows.append(s)
     cols = [("benchmark", "benchmark", ""), ("method", "method", ""), ("pairs", "pairs", "d"), ("RR", "RR", ".3f"),
             ("RR_ratio", "RR/classical", ".2f"), ("RRE_med", "RRE med (deg)", ".2f"), ("RTE_med", "RTE med (m)", ".3f"),
