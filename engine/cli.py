@@ -422,6 +422,10 @@ def export_cmd(
     ] = None,
     las_scale: Annotated[float, typer.Option("--las-scale", help="LAS/LAZ resolution (<= 0.001).")] = 0.001,
     stem: Annotated[str, typer.Option("--stem", help="Base name of the merged files.")] = "merged",
+    georef: Annotated[
+        Path | None, typer.Option("--georef", help="A georeference file of `wednesday georef`: clouds and pose "
+                                  "tables in the site frame.")
+    ] = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
@@ -436,7 +440,13 @@ def export_cmd(
     try:
         if voxel is not None and spacing is not None:
             raise ConfigError("use either --voxel or --spacing")
+        site = None
+        if georef is not None:
+            from engine.georef import read_site_from_world
+
+            site = read_site_from_world(georef)
         req = ExportRequest.create(
+            site_from_world=None if site is None else site.tolist(),
             formats=_export_formats(fmt), out_dir=dest, merged=not no_merged, per_scan=per_scan or no_merged,
             scans=only or None, voxel=voxel if voxel is not None else spacing,
             decimation="spacing" if spacing is not None else "voxel",
@@ -452,12 +462,12 @@ def export_cmd(
             with Project.open(results, read_only=True) as proj:  # a snapshot: exporting writes nothing to it
                 pipe = load_pipeline(proj, work_dir=Path(tempfile.mkdtemp(prefix="wednesday-export-")))
                 files = export_alignment(pipe, req, progress)
-                files += write_pose_tables(pipe.graph, dest)
+                files += write_pose_tables(pipe.graph, dest, site_from_world=site)
         else:
             if scans is None:
                 raise ConfigError("--scans FOLDER is needed to export a results folder")
             files = export_results(results, scans, req, progress)
-            files += write_pose_tables(load_results_graph(results), dest)
+            files += write_pose_tables(load_results_graph(results), dest, site_from_world=site)
     except (KeyboardInterrupt, Cancelled):
         progress.finish()
         typer.secho("export cancelled: no export file was written", fg=typer.colors.YELLOW, err=True)
@@ -532,6 +542,10 @@ def _register_edit_commands() -> None:
 
     app.command("edges")(edges_cmd)
     app.add_typer(edit_app, name="edit")
+
+    from engine.cli_georef import georef_cmd
+
+    app.command("georef")(georef_cmd)
 
 
 _register_edit_commands()

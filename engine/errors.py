@@ -123,6 +123,18 @@ class InputFileError(WednesdayError):
         super().__init__(f"{where}: {reason}")
 
 
+class GeorefError(WednesdayError):
+    """Control points cannot place the alignment in the site frame: too few, on one line, in other units, or
+    picked in scans outside the alignment. ``hint`` says what to do."""
+
+    def __init__(self, reason: str, path: str | Path | None = None, hint: str | None = None):
+        self.reason = reason
+        self.path = None if path is None else Path(path)
+        if hint:
+            self.hint = hint
+        super().__init__(f"georeference{f' ({self.path})' if self.path else ''}: {reason}")
+
+
 class ProjectError(WednesdayError):
     """A project file cannot be opened, migrated or written."""
 

@@ -65,7 +65,8 @@ class EvalReport:
 
 
 def load_poses(path: str | Path) -> tuple[dict[str, np.ndarray], str]:
-    """Read ``poses.json`` (``{"scans": [{"name", "world_from_scan"}]}``) or a GT file
+    """Read ``poses.json`` (``{"scans": [{"name", "world_from_scan"}]}``, or ``site_from_scan`` as a
+    georeferenced export writes it) or a GT file
     (``{"world_from_scan": {name: 4x4}}``). Returns the poses and the units."""
     path = Path(path)
     try:
@@ -76,7 +77,9 @@ def load_poses(path: str | Path) -> tuple[dict[str, np.ndarray], str]:
     poses: dict[str, np.ndarray] = {}
     if isinstance(data, dict) and isinstance(data.get("scans"), list):
         for entry in data["scans"]:
-            poses[str(entry["name"])] = validate_transform(entry["world_from_scan"], f"{path.name}: {entry['name']}")
+            # a georeferenced export's poses.json holds site_from_scan (relative poses are the same)
+            T = entry["world_from_scan"] if "world_from_scan" in entry else entry.get("site_from_scan")
+            poses[str(entry["name"])] = validate_transform(T, f"{path.name}: {entry['name']}")
     elif isinstance(data, dict) and isinstance(data.get("world_from_scan"), dict):
         for name, T in data["world_from_scan"].items():
             poses[str(name)] = validate_transform(T, f"{path.name}: {name}", tol=1e-3)

@@ -21,6 +21,8 @@ from engine.fileio import atomic_write_json
 from engine.graph import Edge, PoseGraph
 
 POSE_CONVENTION = "p_world = world_from_scan @ [x, y, z, 1]^T (4x4, row-major; maps scan coordinates into the world)"
+SITE_CONVENTION = ("p_site = site_from_scan @ [x, y, z, 1]^T (4x4, row-major; georeferenced: site_from_scan = "
+                   "site_from_world @ world_from_scan)")
 EDGE_CONVENTION = "p_target = target_from_source @ [x, y, z, 1]^T (4x4, row-major)"
 
 
@@ -39,13 +41,24 @@ def _clean(v: Any) -> Any:
     return v
 
 
-def poses_document(graph: PoseGraph, units: str = "m") -> dict[str, Any]:
+def poses_document(graph: PoseGraph, units: str = "m", site_from_world: np.ndarray | None = None) -> dict[str, Any]:
+    """``poses.json``; with ``site_from_world`` (a georeference) the poses are ``site_from_scan``, under a
+    ``site_from_scan`` key, and the document says so."""
+    if site_from_world is None:
+        return {
+            "convention": POSE_CONVENTION,
+            "units": units,
+            # ``included`` false: the scan is not in the alignment (left out by the user, or not connected), and
+            # its pose is the last one it had
+            "scans": [{"name": n, "world_from_scan": node.world_from_scan.tolist(), "included": node.included}
+                      for n, node in graph.nodes.items()],
+        }
+    S = np.asarray(site_from_world, dtype=np.float64)
     return {
-        "convention": POSE_CONVENTION,
+        "convention": SITE_CONVENTION,
         "units": units,
-        # ``included`` false: the scan is not in the alignment (left out by the user, or not connected), and its
-        # pose is the last one it had
-        "scans": [{"name": n, "world_from_scan": node.world_from_scan.tolist(), "included": node.included}
+        "site_from_world": S.tolist(),
+        "scans": [{"name": n, "site_from_scan": (S @ node.world_from_scan).tolist(), "included": node.included}
                   for n, node in graph.nodes.items()],
     }
 

@@ -417,6 +417,9 @@ class ExportOptions:
     voxel: float | None = None
     pose_tables: bool = True
     analysis_files: bool = True
+    #: a georeference file (``engine.georef``, `wednesday georef`): clouds and pose tables in the site frame
+    #: (the analysis files stay in the alignment's frame); ``None``: the alignment's frame
+    georef: Path | None = None
 
 
 @dataclass
@@ -981,6 +984,21 @@ class Session:
     def poses(self) -> dict[str, np.ndarray]:
         return self.pipeline.graph.poses() if self.pipeline is not None else {}
 
+    def georeference(self, targets: str | Path, control: str | Path, *, mode: str = "rigid",
+                     northing_first: bool = False, exclude: Any = ()) -> Any:
+        """Fit the site frame to surveyed control points under the current poses (``engine.georef``): the
+        targets file names scans of this session, the control file holds their site coordinates. Returns a
+        :class:`~engine.georef.Georeference`; nothing in the session changes (``Georeference.write`` saves
+        it for an export). ``GeorefError`` / ``InputFileError`` say what is wrong with the files."""
+        from engine.georef import fit_georeference, read_control, read_targets
+
+        p = self._require("georeference")
+        return fit_georeference(
+            read_targets(targets), read_control(control, northing_first), p.graph.poses(), mode=mode,  # type: ignore[arg-type]
+            included={n: nd.included for n, nd in p.graph.nodes.items()}, exclude=exclude, units=self.units,
+            targets_path=targets, control_path=control,
+        )
+
     def edge_rows(self) -> list[EdgeRow]:
         if self.pipeline is None:
             return []
@@ -1488,10 +1506,17 @@ class Session:
                     out.paths.extend(write_results(p, out_dir).values())
                 if options.pose_tables or options.formats:
                     mod = _export_module()
+                    site = None
+                    if options.georef is not None:
+                        from engine.georef import read_site_from_world
+
+                        site = read_site_from_world(options.georef)
                     if options.pose_tables:
-                        out.paths.extend(mod.write_pose_tables(p.graph, out_dir, units=self.units))
+                        out.paths.extend(mod.write_pose_tables(p.graph, out_dir, units=self.units,
+                                                               site_from_world=site))
                     if options.formats:
-                        out.paths.extend(mod.export_alignment(p, self._export_request(mod, options, out_dir), pr))
+                        req = self._export_request(mod, options, out_dir, site)
+                        out.paths.extend(mod.export_alignment(p, req, pr))
             except Cancelled:
                 out.cancelled = True
             except WednesdayError as exc:
@@ -1510,13 +1535,14 @@ class Session:
         return out
 
     @staticmethod
-    def _export_request(mod: Any, options: ExportOptions, out_dir: Path) -> Any:
+    def _export_request(mod: Any, options: ExportOptions, out_dir: Path, site: np.ndarray | None = None) -> Any:
         from pydantic import ValidationError
 
         try:
             return mod.ExportRequest(
                 formats=list(options.formats), out_dir=out_dir, merged=options.merged,
                 per_scan=options.per_scan, voxel=options.voxel,
+                site_from_world=None if site is None else site.tolist(),
             )
         except ValidationError as exc:
             msgs = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())

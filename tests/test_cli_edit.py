@@ -370,3 +370,34 @@ def test_align_with_a_scan_left_out(cli, aligned: tuple, tmp_path: Path) -> None
     assert len(rows) == len(graph["edges"])
     assert all(r[2] == "unused" for r in rows if names[-1] in r[:2] and r[2] not in ("rejected", "disabled"))
     assert any(r[2] == "unused" for r in rows) and any(r[2] == "enabled" for r in rows)
+
+
+def test_georef_of_a_project_reads_only_its_poses(cli, aligned: tuple, tmp_path: Path) -> None:  # type: ignore[no-untyped-def,type-arg]
+    from engine.geometry import make_transform, so3_exp, transform_points
+    from engine.georef import read_site_from_world
+
+    project = _copy(aligned[0], tmp_path)
+    with Project.open(project, read_only=True) as p:
+        nodes, _ = p.graph_state()
+    names = sorted(nodes)
+    S = make_transform(so3_exp(np.array([0.0, 0.0, 0.7])), np.array([401_234.5, 5_612_345.25, 88.0]))
+    rng = np.random.default_rng(2)
+    targets, control = [], []
+    for k, n in enumerate(names[1:]):  # the end of the chain last (it can be left out)
+        local = rng.uniform(-2, 2, 3)
+        X = transform_points(S @ nodes[n][0], local[None])[0]
+        targets.append(f"T{k}\t{n}\t{local[0]:.17g}\t{local[1]:.17g}\t{local[2]:.17g}")
+        control.append(f"T{k},{X[0]:.17g},{X[1]:.17g},{X[2]:.17g}")
+    (tmp_path / "targets.txt").write_text("\n".join(targets) + "\n")
+    (tmp_path / "control.csv").write_text("name,E,N,H\n" + "\n".join(control) + "\n")
+    before = _file_state(project)
+    text = cli("georef", project, "-t", tmp_path / "targets.txt", "-c", tmp_path / "control.csv", "--tolerance",
+               "1e-6")
+    assert "4 control points fitted (rigid)" in text and "every control point within" in text
+    out = project.with_name(project.stem + ".georef.json")
+    np.testing.assert_allclose(read_site_from_world(out), S, atol=1e-6)
+    assert _file_state(project) == before  # the project is only read
+    # a target picked in a scan the user left out of the alignment is refused, naming the scan
+    cli("edit", "exclude", project, names[-1])
+    text = cli("georef", project, "-t", tmp_path / "targets.txt", "-c", tmp_path / "control.csv", code=1)
+    assert names[-1] in text and "not in the alignment" in text and "hint:" in text

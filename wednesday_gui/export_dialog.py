@@ -15,7 +15,8 @@ FORMATS = (("ply", "PLY"), ("e57", "E57"), ("laz", "LAZ"), ("las", "LAS"))
 
 
 class ExportDialog(QtWidgets.QDialog):
-    def __init__(self, controller: Controller, parent: QtWidgets.QWidget | None = None):
+    def __init__(self, controller: Controller, parent: QtWidgets.QWidget | None = None,
+                 georef: Path | None = None):
         super().__init__(parent)
         self.setWindowTitle("Export alignment")
         self.setObjectName("exportDialog")
@@ -57,6 +58,16 @@ class ExportDialog(QtWidgets.QDialog):
         self.poses.setEnabled(available)
         self.analysis = QtWidgets.QCheckBox("analysis files (poses.json, graph.json, summary.json, config.yaml)")
         self.analysis.setChecked(True)
+        self.georef = QtWidgets.QLineEdit("" if georef is None else str(georef))
+        self.georef.setObjectName("exportGeoref")
+        self.georef.setPlaceholderText("none: the alignment's frame")
+        self.georef.setToolTip("A georeference file (File > Georeference…, or `wednesday georef`): the clouds and "
+                               "pose tables are written in the site frame")
+        georef_browse = QtWidgets.QPushButton("Browse…")
+        georef_browse.clicked.connect(self._browse_georef)
+        georef_row = QtWidgets.QHBoxLayout()
+        georef_row.addWidget(self.georef, 1)
+        georef_row.addWidget(georef_browse)
 
         form = QtWidgets.QFormLayout()
         form.addRow("Folder", out_row)
@@ -64,6 +75,7 @@ class ExportDialog(QtWidgets.QDialog):
         form.addRow("", self.merged)
         form.addRow("", self.per_scan)
         form.addRow("Voxel", self.voxel)
+        form.addRow("Site frame", georef_row)
         form.addRow("Also", self.poses)
         form.addRow("", self.analysis)
         self.note = QtWidgets.QLabel("" if available else
@@ -102,7 +114,14 @@ class ExportDialog(QtWidgets.QDialog):
             out_dir=Path(self.out_edit.text()).expanduser(), formats=formats, merged=self.merged.isChecked(),
             per_scan=self.per_scan.isChecked(), voxel=voxel, pose_tables=self.poses.isChecked() and self.available,
             analysis_files=self.analysis.isChecked(),
+            georef=Path(self.georef.text().strip()).expanduser() if self.georef.text().strip() else None,
         )
+
+    def _browse_georef(self) -> None:
+        f, _ = QtWidgets.QFileDialog.getOpenFileName(self, "Georeference file", self.georef.text(),
+                                                     "Georeference (*.json);;All files (*)")
+        if f:
+            self.georef.setText(f)
 
     def _browse(self) -> None:
         d = QtWidgets.QFileDialog.getExistingDirectory(self, "Export into", self.out_edit.text())

@@ -21,6 +21,7 @@ from wednesday_gui.controller import Controller
 from wednesday_gui.edge_inspector import EdgeInspector
 from wednesday_gui.edge_table import EdgeTable
 from wednesday_gui.export_dialog import ExportDialog
+from wednesday_gui.georef_dialog import GeorefDialog
 from wednesday_gui.graph_view import PoseGraphView
 from wednesday_gui.hand_align import HandAlignDialog
 from wednesday_gui.log_view import LogView
@@ -70,6 +71,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.session = session or Session()
         self.settings = settings or make_settings()
         self.controller = Controller(self.session, self.settings, self)
+        #: the georeference saved in this window, and the scan folder it was made for
+        self._georef: tuple[Path | None, Path | None] = (None, None)
         self.setObjectName("mainWindow")
         self.setWindowTitle("Wednesday")
         self.setAcceptDrops(True)
@@ -178,6 +181,8 @@ class MainWindow(QtWidgets.QMainWindow):
                      "Open the bundled sample scans (five Kinect captures)")
         self._action("export", "&Export…", self.show_export, "Ctrl+E",
                      "Export the aligned clouds (PLY, E57, LAZ), the poses and the analysis files")
+        self._action("georef", "&Georeference…", self.show_georef, None,
+                     "Fit the site frame to surveyed control points; the export can then write in it")
         self._action("save_results", "Save &results…", self.save_results, "Ctrl+S",
                      "Write poses.json, graph.json, summary.json and config.yaml into a folder")
         self._action("quit", "&Quit", self.close, K.Quit)
@@ -242,6 +247,7 @@ class MainWindow(QtWidgets.QMainWindow):
         f.addAction(a["sample"])
         f.addSeparator()
         f.addAction(a["export"])
+        f.addAction(a["georef"])
         f.addAction(a["save_results"])
         f.addAction(a["report"])
         f.addSeparator()
@@ -440,7 +446,7 @@ class MainWindow(QtWidgets.QMainWindow):
         a["redo"].setText(f"&Redo {s.redo_text}" if s.redo_text else "&Redo")
         a["undo"].setToolTip(f"Undo: {s.undo_text} (Ctrl+Z)" if s.undo_text else "Nothing to undo")
         a["redo"].setToolTip(f"Redo: {s.redo_text} (Ctrl+Shift+Z)" if s.redo_text else "Nothing to redo")
-        for k in ("run_all", "run_from", "run_one", "export", "save_results", "reference", "report"):
+        for k in ("run_all", "run_from", "run_one", "export", "georef", "save_results", "reference", "report"):
             a[k].setEnabled(has and not busy)
         for k in ("open", "sample", "open_project", "new_project"):
             a[k].setEnabled(not busy)
@@ -588,8 +594,23 @@ class MainWindow(QtWidgets.QMainWindow):
         if self.session.selected_edge is not None:
             self.controller.revert_hand_alignment(self.session.selected_edge)
 
+    def show_georef(self) -> GeorefDialog:
+        dlg = GeorefDialog(self.controller, self)
+        dlg.setAttribute(QtCore.Qt.WidgetAttribute.WA_DeleteOnClose)
+        folder = self.session.folder
+        dlg.save_btn.clicked.connect(lambda: self._georef_saved(dlg.saved, folder))
+        dlg.show()
+        self.georef_dialog = dlg
+        return dlg
+
+    def _georef_saved(self, path: Path | None, folder: Path | None) -> None:
+        if path is not None:
+            self._georef = (path, folder)
+
     def show_export(self) -> ExportDialog:
-        dlg = ExportDialog(self.controller, self)
+        # a georeference saved in this window for these scans is offered; never one of another folder
+        path, folder = self._georef
+        dlg = ExportDialog(self.controller, self, georef=path if folder == self.session.folder else None)
         dlg.setAttribute(QtCore.Qt.WidgetAttribute.WA_DeleteOnClose)
         dlg.show()
         self.export_dialog = dlg

@@ -8,6 +8,7 @@ bookkeeping (8 bytes per kept point for voxel decimation); never all the points 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import re
@@ -185,6 +186,9 @@ def run_export(
     merged_paths = {f: out / f"{request.stem}.{ext[f]}" for f in formats} if request.merged else {}
     dest0 = next(iter(merged_paths.values()), out)
     t0 = time.perf_counter()
+    site = None if request.site_from_world is None else np.asarray(request.site_from_world, dtype=np.float64)
+    if site is not None:  # georeferenced: every pose in the site frame, the offset chosen there
+        items = [dataclasses.replace(it, world_from_scan=site @ it.world_from_scan) for it in items]
     offset = choose_offset(items)
     staging = Staging()
     open_writers: list[Writer] = []
@@ -275,6 +279,11 @@ def run_export(
             done_writers.append(w)
         manifest = out / f"{request.stem}.export.json"
         doc = _manifest(request, units, offset, scan_rows, merged, done_writers, out, time.perf_counter() - t0)
+        if site is not None:
+            doc["convention"] = "site = site_from_world @ world_from_scan @ [x, y, z, 1]^T (4x4 row-major)"
+            doc["site_from_world"] = site.tolist()
+            for r in scan_rows:
+                r["site_from_scan"] = r.pop("world_from_scan")
         tmp = staging.temp_for(manifest)
         try:
             tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")

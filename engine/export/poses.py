@@ -53,7 +53,8 @@ def read_pose_csv(path: str | Path) -> dict[str, dict[str, str]]:
         return {r["name"]: r for r in csv.DictReader(fh)}
 
 
-def write_pose_tables(graph: PoseGraph, out_dir: str | Path, units: str = "m") -> list[Path]:
+def write_pose_tables(graph: PoseGraph, out_dir: str | Path, units: str = "m",
+                      site_from_world: np.ndarray | None = None) -> list[Path]:
     """Write ``poses.json``, ``poses.csv`` and ``graph.json`` into ``out_dir``.
 
     Parameters
@@ -64,6 +65,8 @@ def write_pose_tables(graph: PoseGraph, out_dir: str | Path, units: str = "m") -
         Destination folder (created).
     units:
         Length unit of the translations, recorded in ``poses.json``.
+    site_from_world:
+        A georeference: the pose tables hold ``site_from_scan = site_from_world @ world_from_scan``.
 
     Returns
     -------
@@ -80,12 +83,13 @@ def write_pose_tables(graph: PoseGraph, out_dir: str | Path, units: str = "m") -
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=CSV_COLUMNS, lineterminator="\n")
     w.writeheader()
+    S = np.eye(4) if site_from_world is None else np.asarray(site_from_world, dtype=np.float64)
     for name, node in graph.nodes.items():
-        w.writerow(pose_to_row(name, node.world_from_scan, node.included))
+        w.writerow(pose_to_row(name, S @ node.world_from_scan, node.included))
     current = paths[0]
     try:
         out.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(paths[0], poses_document(graph, units))
+        atomic_write_json(paths[0], poses_document(graph, units, site_from_world))
         current = paths[1]
         atomic_write_text(paths[1], buf.getvalue())
         current = paths[2]

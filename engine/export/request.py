@@ -90,6 +90,9 @@ class ExportRequest(BaseModel):
         Points transformed and written per step (bounds the working memory besides the scan being read).
     verify_sources:
         When a scan is re-read from its file, check that its content still matches the aligned scan.
+    site_from_world:
+        A georeference (:mod:`engine.georef`): every pose becomes ``site_from_world @ world_from_scan``, so
+        the files are in the site's coordinate system. ``None``: the alignment's world frame.
     """
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
@@ -111,6 +114,7 @@ class ExportRequest(BaseModel):
     intensity: bool | None = None
     chunk_points: int = Field(500_000, ge=1)
     verify_sources: bool = True
+    site_from_world: list[list[float]] | None = None
 
     @field_validator("formats", mode="before")
     @classmethod
@@ -125,6 +129,19 @@ class ExportRequest(BaseModel):
         if not _STEM.match(v):
             raise ValueError(f"stem {v!r} must be a plain file name (letters, digits, '.', '_', '-')")
         return v
+
+    @field_validator("site_from_world")
+    @classmethod
+    def _rigid(cls, v: Any) -> Any:
+        if v is None:
+            return v
+        from engine.errors import InvalidTransformError
+        from engine.geometry import validate_transform
+
+        try:
+            return validate_transform(v, name="site_from_world").tolist()
+        except InvalidTransformError as exc:
+            raise ValueError(str(exc)) from None
 
     @model_validator(mode="after")
     def _something(self) -> ExportRequest:

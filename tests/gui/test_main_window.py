@@ -346,6 +346,59 @@ def test_export_dialog(ran_window, qtbot, tmp_path: Path) -> None:  # noqa: ANN0
     dlg.close()
 
 
+def test_georeference_dialog_then_export_in_the_site_frame(ran_window, qtbot, tmp_path: Path) -> None:  # noqa: ANN001
+    import json
+
+    from engine.geometry import make_transform, so3_exp, transform_points
+
+    w = ran_window
+    names = w.session.scan_names
+    poses = w.session.poses()
+    S = make_transform(so3_exp(np.array([0.05, -0.02, 1.2])), np.array([512_000.0, 4_987_000.0, 230.0]))
+    targets, control = ["target,scan,x,y,z"], []
+    for k in range(4):
+        s = names[k % len(names)]
+        cloud = w.session.display_cloud(s, 2000).points
+        p = np.asarray(cloud[(k * 397) % len(cloud)], dtype=np.float64)  # a point of the scan, in its own frame
+        X = transform_points(S @ poses[s], p[None])[0]
+        targets.append(f"P{k},{s},{p[0]:.17g},{p[1]:.17g},{p[2]:.17g}")
+        control.append(f"P{k} {X[0]:.17g} {X[1]:.17g} {X[2]:.17g}")
+    (tmp_path / "t.csv").write_text("\n".join(targets) + "\n")
+    (tmp_path / "c.txt").write_text("\n".join(control) + "\nP9 1 2 3\n")
+    dlg = w.show_georef()
+    dlg.targets[1].setText(str(tmp_path / "t.csv"))
+    dlg.control[1].setText(str(tmp_path / "nope.txt"))
+    assert not dlg.fit() and "Cannot fit" in dlg.summary.text() and "nope.txt" in dlg.summary.text()
+    dlg.control[1].setText(str(tmp_path / "c.txt"))
+    assert dlg.fit()
+    assert dlg.table.rowCount() == 4 and "4 control points fitted (rigid)" in dlg.summary.text()
+    assert "P9" in dlg.summary.text()  # surveyed but not picked
+    assert float(dlg.table.item(0, 6).text()) < 1.0  # |d| in mm
+    np.testing.assert_allclose(dlg.result.site_from_world, S, atol=1e-6)
+    # untick a point: it is checked, not fitted
+    dlg.table.item(3, 1).setCheckState(QtCore.Qt.CheckState.Unchecked)
+    assert [p.used for p in dlg.result.points] == [True, True, True, False]
+    assert "3 control points fitted" in dlg.summary.text()
+    path = tmp_path / "georef.json"
+    assert dlg.save(path) == path
+    w._georef_saved(dlg.saved, w.session.folder)
+    dlg.close()
+    exp = w.show_export()
+    assert exp.georef.text() == str(path)
+    exp.out_edit.setText(str(tmp_path / "site"))
+    for cb in exp.format_boxes.values():
+        cb.setChecked(False)
+    with qtbot.waitSignal(w.controller.export_finished, timeout=300_000) as blocker:
+        assert exp.start()
+    assert blocker.args[0].ok, blocker.args[0].error
+    doc = json.loads((tmp_path / "site" / "poses.json").read_text())
+    got = {e["name"]: np.array(e["site_from_scan"]) for e in doc["scans"]}
+    Sg = np.array(json.loads(path.read_text())["site_from_world"])
+    for n in names:
+        np.testing.assert_allclose(got[n], Sg @ poses[n], atol=1e-9)
+    exp.close()
+
+
 def test_failed_stage_is_explained_with_fixes(ran_window, qtbot, monkeypatch: pytest.MonkeyPatch) -> None:  # noqa: ANN001
     import engine.stages.rotation_averaging as ra
 

@@ -1,0 +1,125 @@
+"""`wednesday georef`: place a finished alignment in the site's coordinate system from control points.
+
+Reads the poses of a results folder of `wednesday align` (its poses.json) or of a project (a read-only
+snapshot; no scan is read), fits ``site_from_world`` with :func:`engine.georef.fit_georeference`, prints
+every control point's residual and writes the georeference file that `wednesday export --georef` applies.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+log = logging.getLogger("wednesday.cli")
+
+#: exit code when a control point is off by more than --tolerance (the file is written all the same)
+EXIT_TOLERANCE = 3
+
+
+def _poses(source: Path) -> tuple[dict[str, np.ndarray], dict[str, bool], str, Path]:
+    """Poses, inclusion flags, units and the default output path of a results folder or a project."""
+    from engine.errors import ConfigError
+
+    if source.is_dir():
+        path = source / "poses.json"
+        try:
+            doc = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"cannot read poses.json: {exc}", source) from None
+        from engine.evaluation import load_poses
+
+        poses, units = load_poses(path)
+        if "site_from_world" in doc:
+            raise ConfigError("these poses are already georeferenced (an export's poses.json); use the results "
+                              "folder of `wednesday align` or the project", path)
+        included = {str(e["name"]): bool(e.get("included", True)) for e in doc.get("scans", [])}
+        return poses, included, units, source / "georef.json"
+    from engine.project import Project
+
+    with Project.open(source, read_only=True) as proj:
+        nodes, _ = proj.graph_state()
+        units = proj.meta().get("units", "m")
+    if not nodes:
+        raise ConfigError("the project has no aligned scans yet (run `wednesday resume`)", source)
+    return ({n: T for n, (T, _) in nodes.items()}, {n: inc for n, (_, inc) in nodes.items()}, units,
+            source.with_name(source.stem + ".georef.json"))
+
+
+def _fmt(v: float | None, spec: str) -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def georef_cmd(
+    source: Annotated[Path, typer.Argument(help="The results folder of `wednesday align`, or a project file.")],
+    targets: Annotated[
+        Path, typer.Option("--targets", "-t", help="Targets picked in the scans: lines 'target, scan, x, y, z' "
+                           "(scan-local coordinates).")
+    ],
+    control: Annotated[
+        Path, typer.Option("--control", "-c", help="Surveyed control points: lines 'target, X, Y, Z' (site frame).")
+    ],
+    level: Annotated[
+        bool, typer.Option("--level", help="Levelled scanners: fit only a rotation about z and a translation "
+                           "(two control points suffice).")
+    ] = False,
+    northing_first: Annotated[
+        bool, typer.Option("--northing-first", help="The control file lists N, E, H (read as X = E, Y = N).")
+    ] = False,
+    leave_out: Annotated[
+        list[str] | None, typer.Option("--leave-out", help="A control point to check but not fit (repeatable).")
+    ] = None,
+    tolerance: Annotated[
+        float | None, typer.Option("--tolerance", help="Largest acceptable residual (scan units); exit code 3 "
+                                   "when a point, or its leave-one-out residual, is above it.")
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="The georeference file (default: RESULTS/georef.json, or "
+                                  "PROJECT.georef.json beside a project).")
+    ] = None,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+) -> None:
+    """Georeference an alignment: fit site_from_world to surveyed control points and report their residuals."""
+    from engine.cli_edit import _command
+
+    with _command(verbose):
+        from engine.georef import fit_georeference, read_control, read_targets
+
+        poses, included, units, default_out = _poses(source)
+        geo = fit_georeference(
+            read_targets(targets), read_control(control, northing_first), poses,
+            mode="level" if level else "rigid", included=included, exclude=leave_out or (), units=units,
+            targets_path=targets, control_path=control,
+        )
+        dest = geo.write(out or default_out)
+    u = units
+    typer.echo(f"{len(geo.used)} control points fitted ({geo.mode}), RMS {geo.rms:.4g} {u}, max {geo.max_error:.4g} {u}")
+    header = ["target", "fit", "scans", f"dX {u}", f"dY {u}", f"dZ {u}", f"|d| {u}", f"leave-one-out {u}",
+              f"spread {u}"]
+    rows = [[p.target, "yes" if p.used else "check", str(len(p.scans)), *(f"{x:+.4f}" for x in p.residual),
+             f"{p.error:.4f}", _fmt(p.loo_error, ".4f"), f"{p.spread:.4f}" if len(p.scans) > 1 else "-"]
+            for p in geo.points]
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
+    for r in [header, *rows]:
+        typer.echo("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip())
+    if geo.unmatched_targets:
+        typer.echo(f"picked but not surveyed (not used): {', '.join(geo.unmatched_targets)}")
+    if geo.unused_control:
+        typer.echo(f"surveyed but picked in no scan (not used): {', '.join(geo.unused_control)}")
+    typer.echo("site_from_world:")
+    for row in geo.site_from_world:
+        typer.echo("  " + "  ".join(f"{v:17.6f}" for v in row))
+    typer.echo(f"written: {dest}")
+    scans = " --scans SCAN_FOLDER" if source.is_dir() else ""
+    typer.echo(f"export in the site frame: wednesday export {source}{scans} --georef {dest} --format e57 --out FOLDER")
+    if tolerance is not None:
+        bad = geo.exceeding(tolerance)
+        if bad:
+            typer.secho(f"{len(bad)} control point(s) off by more than {tolerance:g} {u}: "
+                        f"{', '.join(p.target for p in bad)}", fg=typer.colors.RED, err=True)
+            raise typer.Exit(EXIT_TOLERANCE)
+        typer.echo(f"every control point within {tolerance:g} {u}")

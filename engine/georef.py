@@ -1,0 +1,387 @@
+"""Georeferencing: placing the aligned scans in a site coordinate system from surveyed control points.
+
+The alignment's ``world`` frame is the reference scan's frame. A survey delivers points in the site's own
+system (a national grid, a plant's coordinate system), measured on targets with a total station or GNSS.
+Two files connect the two:
+
+* the **targets** file: each target as picked in a scan, ``target, scan, x, y, z`` in that scan's own
+  (scan-local) coordinates; a target picked in several scans gives one line per scan;
+* the **control** file: the surveyed site coordinates, ``target, X, Y, Z`` (more columns, such as a code or
+  a description, are ignored).
+
+:func:`fit_georeference` takes the targets into the world frame with the scans' poses and fits the rigid
+transform ``site_from_world`` by least squares (``mode="rigid"``, at least three targets not on one line),
+or, for levelled scanners whose world frame already has z up, a rotation about z plus a translation
+(``mode="level"``, at least two targets). It reports every control point's residual after the fit and its
+leave-one-out residual (the residual when the fit does not use it: a wrong control point stands out
+there), and for targets picked in several scans how far apart the scans put them (a check of the
+alignment itself that needs no survey). A scale between the two sets far from 1 (control in millimetres,
+scans in metres) is refused with a hint instead of fitted. The export applies ``site_from_world`` to every
+pose (``ExportRequest.site_from_world``).
+
+Both files: values separated by commas, semicolons or tabs (or spaces when there is none of those), ``#``
+comments and blank lines skipped, a first line of column names allowed. ``InputFileError`` names the file
+and the line of anything else.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from engine.errors import GeorefError, InputFileError
+from engine.geometry import transform_points, validate_transform
+
+CONVENTION = "p_site = site_from_world @ [x, y, z, 1]^T (4x4, row-major); site_from_scan = site_from_world @ world_from_scan"
+Mode = Literal["rigid", "level"]
+#: the smallest number of control points each mode needs
+MIN_POINTS: dict[str, int] = {"rigid": 3, "level": 2}
+#: a scale between the control and the world distances outside this range is refused (not a rigid fit)
+SCALE_RANGE = (0.9, 1.1)
+_UNIT_FACTORS = {1000.0: "millimetres against metres", 0.001: "metres against millimetres",
+                 100.0: "centimetres against metres", 0.01: "metres against centimetres",
+                 3.28084: "feet against metres", 0.3048: "metres against feet"}
+
+
+@dataclass(frozen=True)
+class TargetObservation:
+    """A target as picked in one scan, in that scan's own coordinates."""
+
+    target: str
+    scan: str
+    local: np.ndarray  # (3,)
+    line: int | None = None
+
+
+@dataclass
+class ControlPointFit:
+    """One control point after the fit (site units = world units)."""
+
+    target: str
+    site: np.ndarray  # (3,) surveyed
+    world: np.ndarray  # (3,) the mean over the scans that see it
+    scans: list[str]
+    spread: float  # the largest distance of one scan's pick from ``world`` (0 for a single scan)
+    used: bool  # in the fit (false: left out by the user, only checked)
+    residual: np.ndarray = field(default_factory=lambda: np.zeros(3))  # site_from_world @ world - site
+    loo_residual: np.ndarray | None = None  # the same with the fit made without this point
+
+    @property
+    def error(self) -> float:
+        return float(np.linalg.norm(self.residual))
+
+    @property
+    def loo_error(self) -> float | None:
+        return None if self.loo_residual is None else float(np.linalg.norm(self.loo_residual))
+
+
+@dataclass
+class Georeference:
+    """``site_from_world`` and how well the control points agree with it."""
+
+    site_from_world: np.ndarray
+    mode: str
+    points: list[ControlPointFit]
+    units: str = "m"
+    unmatched_targets: list[str] = field(default_factory=list)  # picked, but not in the control file
+    unused_control: list[str] = field(default_factory=list)  # surveyed, but picked in no scan
+    targets_file: str | None = None
+    control_file: str | None = None
+
+    @property
+    def used(self) -> list[ControlPointFit]:
+        return [p for p in self.points if p.used]
+
+    @property
+    def rms(self) -> float:
+        e = [p.error for p in self.used]
+        return float(math.sqrt(sum(x * x for x in e) / len(e))) if e else float("nan")
+
+    @property
+    def max_error(self) -> float:
+        return max((p.error for p in self.used), default=float("nan"))
+
+    def exceeding(self, tolerance: float) -> list[ControlPointFit]:
+        """Control points whose residual, or leave-one-out residual, is above ``tolerance``."""
+        return [p for p in self.points if p.error > tolerance or (p.loo_error or 0.0) > tolerance]
+
+    def to_dict(self) -> dict[str, Any]:
+        def vec(a: np.ndarray | None) -> list[float] | None:
+            return None if a is None else [float(x) for x in a]
+
+        return {
+            "convention": CONVENTION,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "units": self.units,
+            "mode": self.mode,
+            "site_from_world": self.site_from_world.tolist(),
+            "rms": self.rms,
+            "max": self.max_error,
+            "targets_file": self.targets_file,
+            "control_file": self.control_file,
+            "points": [
+                {"target": p.target, "used": p.used, "site": vec(p.site), "world": vec(p.world), "scans": p.scans,
+                 "spread": p.spread, "residual": vec(p.residual), "error": p.error,
+                 "loo_residual": vec(p.loo_residual), "loo_error": p.loo_error}
+                for p in self.points
+            ],
+            "unmatched_targets": self.unmatched_targets,
+            "unused_control": self.unused_control,
+        }
+
+    def write(self, path: str | Path) -> Path:
+        from engine.fileio import atomic_write_json
+
+        path = Path(path)
+        try:
+            atomic_write_json(path, self.to_dict())
+        except OSError as exc:
+            raise GeorefError(f"cannot write it ({exc.strerror or exc})", path) from None
+        return path
+
+
+# ----------------------------------------------------------------------------------------------- reading
+def _read_rows(path: Path) -> list[tuple[int, list[str]]]:
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(path, f"cannot read it ({getattr(exc, 'strerror', None) or exc})") from None
+    rows = []
+    for k, raw in enumerate(text.splitlines(), start=1):
+        line = raw.split("#", 1)[0].strip()
+        if not line:
+            continue
+        delim = next((d for d in (",", ";", "\t") if d in line), None)
+        cells = next(csv.reader([line], delimiter=delim)) if delim else line.split()
+        rows.append((k, [c.strip() for c in cells]))
+    return rows
+
+
+def _numbers(path: Path, line: int, cells: list[str], what: str) -> np.ndarray | None:
+    """The three numbers, or None for a header line (the file's first line, with no number in it)."""
+    try:
+        v = np.array([float(c) for c in cells], dtype=np.float64)
+    except ValueError:
+        return None
+    if not np.isfinite(v).all():
+        raise InputFileError(path, f"{what} is NaN or inf", line)
+    return v
+
+
+def read_targets(path: str | Path) -> list[TargetObservation]:
+    """Targets picked in scans: ``target, scan, x, y, z`` (scan-local coordinates) per line."""
+    path = Path(path)
+    out: list[TargetObservation] = []
+    seen: set[tuple[str, str]] = set()
+    for n, (line, cells) in enumerate(_read_rows(path)):
+        if len(cells) < 5:
+            raise InputFileError(path, f"expected 'target, scan, x, y, z', found {len(cells)} value(s)", line)
+        xyz = _numbers(path, line, cells[2:5], f"the coordinates of target {cells[0]!r}")
+        if xyz is None:
+            if n == 0:
+                continue  # a header
+            raise InputFileError(path, f"the coordinates {cells[2:5]} are not numbers", line)
+        if not cells[0] or not cells[1]:
+            raise InputFileError(path, "a target or scan name is empty", line)
+        if (cells[0], cells[1]) in seen:
+            raise InputFileError(path, f"target {cells[0]!r} is picked twice in scan {cells[1]!r}", line)
+        seen.add((cells[0], cells[1]))
+        out.append(TargetObservation(cells[0], cells[1], xyz, line))
+    if not out:
+        raise InputFileError(path, "no targets in it (expected lines 'target, scan, x, y, z')")
+    return out
+
+
+def read_control(path: str | Path, northing_first: bool = False) -> dict[str, np.ndarray]:
+    """Surveyed control points: ``target, X, Y, Z`` per line (``northing_first``: ``target, N, E, Z``, read as
+    ``X = E, Y = N``). Further columns are ignored."""
+    path = Path(path)
+    out: dict[str, np.ndarray] = {}
+    for n, (line, cells) in enumerate(_read_rows(path)):
+        if len(cells) < 4:
+            raise InputFileError(path, f"expected 'target, X, Y, Z', found {len(cells)} value(s)", line)
+        xyz = _numbers(path, line, cells[1:4], f"the coordinates of control point {cells[0]!r}")
+        if xyz is None:
+            if n == 0:
+                continue
+            raise InputFileError(path, f"the coordinates {cells[1:4]} are not numbers", line)
+        if not cells[0]:
+            raise InputFileError(path, "a control point has no name", line)
+        if cells[0] in out:
+            raise InputFileError(path, f"control point {cells[0]!r} is listed twice", line)
+        out[cells[0]] = xyz[[1, 0, 2]] if northing_first else xyz
+    if not out:
+        raise InputFileError(path, "no control points in it (expected lines 'target, X, Y, Z')")
+    return out
+
+
+# ------------------------------------------------------------------------------------------------- fitting
+def _fit(world: np.ndarray, site: np.ndarray, mode: str) -> np.ndarray:
+    """Least-squares ``site_from_world`` (rigid, or a rotation about z plus a translation)."""
+    cw, cs = world.mean(axis=0), site.mean(axis=0)
+    A, B = world - cw, site - cs
+    T = np.eye(4)
+    if mode == "level":
+        # the 2D Procrustes angle of the horizontal parts; the heights only shift
+        s = float(np.sum(A[:, 0] * B[:, 1] - A[:, 1] * B[:, 0]))
+        c = float(np.sum(A[:, 0] * B[:, 0] + A[:, 1] * B[:, 1]))
+        a = math.atan2(s, c)
+        R = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    else:
+        U, _, Vt = np.linalg.svd(A.T @ B)
+        d = 1.0 if np.linalg.det(Vt.T @ U.T) >= 0 else -1.0
+        R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    T[:3, :3] = R
+    T[:3, 3] = cs - R @ cw
+    return T
+
+
+def _check_geometry(world: np.ndarray, site: np.ndarray, mode: str, names: list[str], path: Path | None) -> None:
+    A, B = world - world.mean(axis=0), site - site.mean(axis=0)
+    if mode == "level":
+        A, B = A[:, :2], B[:, :2]
+    span = float(np.abs(A).max()) if A.size else 0.0
+    if span <= 0.0:
+        raise GeorefError(f"the control points {', '.join(names)} are all at one place in the scans", path,
+                          "Use targets spread over the site.")
+    sv = np.linalg.svd(A / span, compute_uv=False)
+    if mode == "rigid" and sv[1] < 1e-3 * sv[0]:
+        raise GeorefError(f"the control points {', '.join(names)} lie on one line; they do not fix a rotation",
+                          path, "Add a target off that line, or use the level mode (rotation about z only) "
+                          "if the scanners were levelled.")
+    scale = float(np.sqrt((B * B).sum() / max((A * A).sum(), 1e-300)))
+    if not SCALE_RANGE[0] <= scale <= SCALE_RANGE[1]:
+        guess = min(_UNIT_FACTORS, key=lambda f: abs(math.log(scale / f)))
+        unit = f" They look like {_UNIT_FACTORS[guess]}." if abs(math.log(scale / guess)) < 0.05 else ""
+        raise GeorefError(
+            f"the distances between the control points are {scale:.4g} times those between the same targets in "
+            f"the scans; a rigid fit cannot place them.{unit}", path,
+            "Check the units of the control file and of the scans, and that each target name means the same "
+            "point in both files.",
+        )
+
+
+def _collect(observations: Iterable[TargetObservation], world_from_scan: Mapping[str, np.ndarray],
+             included: Mapping[str, bool] | None, targets_path: Path | None
+             ) -> dict[str, tuple[np.ndarray, list[str], float]]:
+    picks: dict[str, list[tuple[str, np.ndarray]]] = {}
+    for ob in observations:
+        if ob.scan not in world_from_scan:
+            raise InputFileError(targets_path or Path("targets"), f"scan {ob.scan!r} (target {ob.target!r}) is not "
+                                 "one of the aligned scans", ob.line)
+        if included is not None and not included.get(ob.scan, True):
+            raise GeorefError(f"target {ob.target!r} is picked in scan {ob.scan!r}, which is not in the alignment "
+                              "(left out or not connected)", targets_path,
+                              "Pick the target in an aligned scan, or bring the scan back into the alignment.")
+        w = transform_points(np.asarray(world_from_scan[ob.scan], dtype=np.float64), ob.local[None])[0]
+        picks.setdefault(ob.target, []).append((ob.scan, w))
+    out = {}
+    for t, lst in picks.items():
+        P = np.array([w for _, w in lst])
+        m = P.mean(axis=0)
+        out[t] = (m, [s for s, _ in lst], float(np.linalg.norm(P - m, axis=1).max()))
+    return out
+
+
+def fit_georeference(
+    observations: Iterable[TargetObservation],
+    control: Mapping[str, np.ndarray],
+    world_from_scan: Mapping[str, np.ndarray],
+    *,
+    mode: Mode = "rigid",
+    included: Mapping[str, bool] | None = None,
+    exclude: Iterable[str] = (),
+    units: str = "m",
+    targets_path: str | Path | None = None,
+    control_path: str | Path | None = None,
+) -> Georeference:
+    """Fit ``site_from_world`` to the targets (world positions from the scans' poses) and the control points.
+
+    ``exclude`` names control points to leave out of the fit; their residuals are still reported. Targets
+    without a control point and control points picked in no scan are listed, not used.
+
+    Raises
+    ------
+    GeorefError
+        fewer control points than the mode needs, all on one line (rigid) or one place, a scale far from 1
+        (units), an unknown ``mode``, or a target picked in a scan outside the alignment.
+    InputFileError
+        a target picked in a scan that is not aligned (naming the targets file and its line).
+    """
+    if mode not in MIN_POINTS:
+        raise GeorefError(f"unknown mode {mode!r}; one of {', '.join(MIN_POINTS)}")
+    tp = None if targets_path is None else Path(targets_path)
+    cp = None if control_path is None else Path(control_path)
+    seen = _collect(observations, world_from_scan, included, tp)
+    excluded = set(exclude)
+    unknown = sorted(excluded - set(control))
+    if unknown:
+        raise GeorefError(f"control point(s) {', '.join(unknown)} to leave out are not in the control file", cp)
+    names = [t for t in control if t in seen]
+    used = [t for t in names if t not in excluded]
+    need = MIN_POINTS[mode]
+    if len(used) < need:
+        raise GeorefError(
+            f"{len(used)} control point(s) are both surveyed and picked in a scan"
+            + (f" ({', '.join(used)})" if used else "") + f"; the {mode} fit needs at least {need}", cp,
+            "Check that the target names match between the two files." if not names else
+            "Pick more of the surveyed targets in the scans.",
+        )
+    W = np.array([seen[t][0] for t in used])
+    S = np.array([control[t] for t in used])
+    _check_geometry(W, S, mode, used, cp)
+    T = _fit(W, S, mode)
+    points = []
+    for t in names:
+        world, scans, spread = seen[t]
+        p = ControlPointFit(t, np.asarray(control[t], dtype=np.float64), world, scans, spread, t in used)
+        p.residual = transform_points(T, world[None])[0] - p.site
+        others = [u for u in used if u != t]
+        if len(others) >= need:
+            W2 = np.array([seen[u][0] for u in others])
+            S2 = np.array([control[u] for u in others])
+            try:
+                _check_geometry(W2, S2, mode, others, cp)
+            except GeorefError:
+                pass  # without it the rest do not fix the transform: no leave-one-out residual
+            else:
+                p.loo_residual = transform_points(_fit(W2, S2, mode), world[None])[0] - p.site
+        points.append(p)
+    return Georeference(
+        site_from_world=T, mode=mode, points=points, units=units,
+        unmatched_targets=sorted(t for t in seen if t not in control),
+        unused_control=sorted(t for t in control if t not in seen),
+        targets_file=None if tp is None else str(tp), control_file=None if cp is None else str(cp),
+    )
+
+
+def read_site_from_world(path: str | Path) -> np.ndarray:
+    """``site_from_world`` from a georeference file written by :meth:`Georeference.write` (or any JSON with
+    that key), checked to be rigid."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(path, f"cannot read it ({getattr(exc, 'strerror', None) or exc})") from None
+    except ValueError as exc:
+        raise InputFileError(path, f"not JSON ({exc})") from None
+    if not isinstance(doc, dict) or "site_from_world" not in doc:
+        raise InputFileError(path, "no 'site_from_world' in it (write one with `wednesday georef`)")
+    from engine.errors import InvalidTransformError
+
+    try:
+        return validate_transform(doc["site_from_world"], name=f"site_from_world of {path}")
+    except InvalidTransformError as exc:
+        raise InputFileError(path, f"site_from_world: {exc.reason}") from None
+
+
+__all__ = ["CONVENTION", "ControlPointFit", "GeorefError", "Georeference", "TargetObservation", "fit_georeference",
+           "read_control", "read_site_from_world", "read_targets"]

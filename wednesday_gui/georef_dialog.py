@@ -1,0 +1,180 @@
+"""Georeference: fit the site frame to surveyed control points (``engine.georef``), see every point's residual
+(and its leave-one-out residual, where a wrong control point stands out), leave points out of the fit, and
+save the georeference file that the export applies."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from PySide6 import QtCore, QtWidgets
+
+from engine.errors import WednesdayError
+from wednesday_gui import fmt
+from wednesday_gui.controller import Controller
+
+COLUMNS = ["target", "in fit", "scans", "dX", "dY", "dZ", "|d|", "leave-one-out", "spread"]
+
+
+class GeorefDialog(QtWidgets.QDialog):
+    def __init__(self, controller: Controller, parent: QtWidgets.QWidget | None = None):
+        super().__init__(parent)
+        self.setWindowTitle("Georeference from control points")
+        self.setObjectName("georefDialog")
+        self.controller = controller
+        self.session = controller.session
+        self.settings = controller.settings
+        self.result: Any | None = None
+        self.saved: Path | None = None
+
+        self.targets = self._file_row(str(self.settings.value("georefTargets", "")),
+                                      "Targets picked in the scans: lines 'target, scan, x, y, z' in each scan's "
+                                      "own coordinates")
+        self.control = self._file_row(str(self.settings.value("georefControl", "")),
+                                      "Surveyed control points: lines 'target, X, Y, Z' in the site frame")
+        self.level = QtWidgets.QCheckBox("Levelled scanners: rotation about the vertical axis only")
+        self.level.setToolTip("Fit only a rotation about z and a translation (two control points suffice)")
+        self.northing = QtWidgets.QCheckBox("The control file lists northing before easting (N, E, H)")
+        form = QtWidgets.QFormLayout()
+        form.addRow("Targets", self.targets[0])
+        form.addRow("Control", self.control[0])
+        form.addRow("", self.level)
+        form.addRow("", self.northing)
+
+        self.table = QtWidgets.QTableWidget(0, len(COLUMNS))
+        self.table.setObjectName("georefTable")
+        u = fmt.length_unit(self.session.units)
+        self.table.setHorizontalHeaderLabels([c if i < 3 else f"{c} ({u})" for i, c in enumerate(COLUMNS)])
+        self.table.horizontalHeader().setSectionResizeMode(QtWidgets.QHeaderView.ResizeMode.ResizeToContents)
+        self.table.setEditTriggers(QtWidgets.QAbstractItemView.EditTrigger.NoEditTriggers)
+        self.table.itemChanged.connect(self._toggled)
+        self.summary = QtWidgets.QLabel("Choose the two files and press Fit.")
+        self.summary.setObjectName("georefSummary")
+        self.summary.setWordWrap(True)
+        self.summary.setTextInteractionFlags(QtCore.Qt.TextInteractionFlag.TextSelectableByMouse)
+
+        self.buttons = QtWidgets.QDialogButtonBox()
+        self.fit_btn = self.buttons.addButton("Fit", QtWidgets.QDialogButtonBox.ButtonRole.ActionRole)
+        self.save_btn = self.buttons.addButton("Save georeference…", QtWidgets.QDialogButtonBox.ButtonRole.ActionRole)
+        self.save_btn.setEnabled(False)
+        close = self.buttons.addButton(QtWidgets.QDialogButtonBox.StandardButton.Close)
+        self.fit_btn.clicked.connect(lambda: self.fit())
+        self.save_btn.clicked.connect(lambda: self.save())
+        close.clicked.connect(self.close)
+        lay = QtWidgets.QVBoxLayout(self)
+        lay.addLayout(form)
+        note = QtWidgets.QLabel("Untick 'in fit' to check a control point without fitting to it.")
+        note.setWordWrap(True)
+        lay.addWidget(note)
+        lay.addWidget(self.table, 1)
+        lay.addWidget(self.summary)
+        lay.addWidget(self.buttons)
+        self.resize(820, 480)
+        self._filling = False
+
+    def _file_row(self, value: str, tip: str) -> tuple[QtWidgets.QWidget, QtWidgets.QLineEdit]:
+        w = QtWidgets.QWidget()
+        row = QtWidgets.QHBoxLayout(w)
+        row.setContentsMargins(0, 0, 0, 0)
+        edit = QtWidgets.QLineEdit(value)
+        edit.setToolTip(tip)
+        browse = QtWidgets.QPushButton("Browse…")
+        browse.clicked.connect(lambda: self._browse(edit))
+        row.addWidget(edit, 1)
+        row.addWidget(browse)
+        return w, edit
+
+    def _browse(self, edit: QtWidgets.QLineEdit) -> None:
+        f, _ = QtWidgets.QFileDialog.getOpenFileName(self, "Choose a file", edit.text(),
+                                                     "Point lists (*.csv *.txt *.tsv);;All files (*)")
+        if f:
+            edit.setText(f)
+
+    def left_out(self) -> list[str]:
+        out = []
+        for r in range(self.table.rowCount()):
+            box = self.table.item(r, 1)
+            if box is not None and box.checkState() != QtCore.Qt.CheckState.Checked:
+                out.append(self.table.item(r, 0).text())
+        return out
+
+    def fit(self, exclude: list[str] | None = None) -> bool:
+        """Fit with the files and options shown; False (and the error in the summary) when it cannot."""
+        if self.controller._busy_refusal():
+            return False
+        t, c = self.targets[1].text().strip(), self.control[1].text().strip()
+        if not t or not c:
+            self.summary.setText("Choose the targets file and the control file.")
+            return False
+        self.settings.setValue("georefTargets", t)
+        self.settings.setValue("georefControl", c)
+        try:
+            geo = self.session.georeference(t, c, mode="level" if self.level.isChecked() else "rigid",
+                                            northing_first=self.northing.isChecked(),
+                                            exclude=self.left_out() if exclude is None else exclude)
+        except WednesdayError as exc:
+            self.result = None
+            self.save_btn.setEnabled(False)
+            hint = getattr(exc, "hint", "")
+            self.summary.setText(f"<b>Cannot fit:</b> {exc}" + (f"<br>{hint}" if hint else ""))
+            return False
+        self.result = geo
+        self._fill(geo)
+        self.save_btn.setEnabled(True)
+        return True
+
+    def _fill(self, geo: Any) -> None:
+        self._filling = True
+        self.table.setRowCount(len(geo.points))
+        units = self.session.units
+
+        def v(x: float, signed: bool = False) -> str:  # in the table's unit (mm for scans in metres)
+            text = fmt.length_value(x, units)
+            return f"+{text}" if signed and not text.startswith("-") else text
+
+        for r, p in enumerate(geo.points):
+            cells = [p.target, "", str(len(p.scans)), *(v(x, True) for x in p.residual), v(p.error),
+                     "-" if p.loo_error is None else v(p.loo_error), v(p.spread) if len(p.scans) > 1 else "-"]
+            for col, text in enumerate(cells):
+                item = QtWidgets.QTableWidgetItem(text)
+                if col == 1:
+                    item.setFlags(item.flags() | QtCore.Qt.ItemFlag.ItemIsUserCheckable)
+                    item.setCheckState(QtCore.Qt.CheckState.Checked if p.used else QtCore.Qt.CheckState.Unchecked)
+                item.setToolTip(", ".join(p.scans) if col == 2 else "")
+                self.table.setItem(r, col, item)
+        self._filling = False
+        lines = [f"<b>{len(geo.used)} control points fitted ({geo.mode})</b>: RMS {fmt.length(geo.rms, units)}, "
+                 f"max {fmt.length(geo.max_error, units)}."]
+        worst = max(geo.points, key=lambda p: p.loo_error or 0.0)
+        if worst.loo_error is not None and len(geo.points) > 3:
+            lines.append(f"Largest leave-one-out residual: {worst.target} ({fmt.length(worst.loo_error, units)}).")
+        if geo.unmatched_targets:
+            lines.append(f"Picked but not surveyed: {', '.join(geo.unmatched_targets)}.")
+        if geo.unused_control:
+            lines.append(f"Surveyed but picked in no scan: {', '.join(geo.unused_control)}.")
+        self.summary.setText(" ".join(lines))
+
+    def _toggled(self, item: QtWidgets.QTableWidgetItem) -> None:
+        if not self._filling and item.column() == 1 and self.result is not None:
+            self.fit()
+
+    def save(self, path: str | Path | None = None) -> Path | None:
+        """Write the georeference file (asks where when ``path`` is None); the export dialog offers it next."""
+        if self.result is None:
+            return None
+        if path is None:
+            start = self.settings.value("georefFile", "")
+            if not start and self.session.folder is not None:
+                start = str(self.session.folder.parent / "georef.json")
+            path, _ = QtWidgets.QFileDialog.getSaveFileName(self, "Save georeference", str(start),
+                                                            "Georeference (*.json)")
+            if not path:
+                return None
+        try:
+            self.saved = self.result.write(path)
+        except WednesdayError as exc:
+            self.controller.show_error(exc)
+            return None
+        self.settings.setValue("georefFile", str(self.saved))
+        self.controller.message.emit(f"Georeference saved to {self.saved}; Export… can use it", 8000)
+        return self.saved
