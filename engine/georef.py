@@ -20,7 +20,7 @@ scans in metres) is refused with a hint instead of fitted. The export applies ``
 pose (``ExportRequest.site_from_world``).
 
 Both files: values separated by commas, semicolons or tabs (or spaces when there is none of those), ``#``
-comments and blank lines skipped, a first line of column names allowed. ``InputFileError`` names the file
+comments (at the start of a line or after a space) and blank lines skipped, a first line of column names allowed. ``InputFileError`` names the file
 and the line of anything else.
 """
 
@@ -29,6 +29,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -149,6 +150,9 @@ class Georeference:
 
 
 # ----------------------------------------------------------------------------------------------- reading
+#: a comment: ``#`` at the start of a line or after a space (``site.e57#2``, a scan of a multi-scan file, is a name)
+_COMMENT = re.compile(r"(^|\s)#.*$")
+
 def _read_rows(path: Path) -> list[tuple[int, list[str]]]:
     try:
         text = path.read_text(encoding="utf-8-sig")
@@ -156,7 +160,7 @@ def _read_rows(path: Path) -> list[tuple[int, list[str]]]:
         raise InputFileError(path, f"cannot read it ({getattr(exc, 'strerror', None) or exc})") from None
     rows = []
     for k, raw in enumerate(text.splitlines(), start=1):
-        line = raw.split("#", 1)[0].strip()
+        line = _COMMENT.sub("", raw).strip()
         if not line:
             continue
         delim = next((d for d in (",", ";", "\t") if d in line), None)

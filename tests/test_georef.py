@@ -131,10 +131,10 @@ def test_bad_control_is_refused_with_a_reason() -> None:
 def test_reading_targets_and_control_files(tmp_path: Path) -> None:
     t = tmp_path / "targets.csv"
     t.write_text("target,scan,x,y,z\n# picked in the viewer\nT1, Scan 001.e57, 1.5, 2, 3\nT1;x.ply;1;2;3\n"
-                 "T2\ts2.ply\t4\t5\t6 # a comment\n", encoding="utf-8")
+                 "T2\ts2.ply\t4\t5\t6 # a comment\nT3,site.e57#2,7,8,9\n", encoding="utf-8")
     obs = read_targets(t)
     assert [(o.target, o.scan, o.line) for o in obs] == [("T1", "Scan 001.e57", 3), ("T1", "x.ply", 4),
-                                                         ("T2", "s2.ply", 5)]
+                                                         ("T2", "s2.ply", 5), ("T3", "site.e57#2", 6)]
     np.testing.assert_array_equal(obs[0].local, [1.5, 2, 3])
     c = tmp_path / "control.txt"
     c.write_text("T1 512000.125 4987000.5 231.25 hub\nT2 1 2 3\n", encoding="utf-8")
