@@ -486,6 +486,10 @@ def report_cmd(
     scans: Annotated[Path, typer.Option("--scans", help="The scan folder that was aligned.")],
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Where to write (default: RESULTS).")] = None,
     pdf: Annotated[bool, typer.Option("--pdf/--no-pdf", help="Also write report.pdf.")] = True,
+    georef: Annotated[
+        Path | None, typer.Option("--georef", help="A georeference file of `wednesday georef`: add its "
+                                  "control-point table.")
+    ] = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
 ) -> None:
     """(Re)write the registration report (report.html, report.pdf) of a finished alignment."""
@@ -496,7 +500,7 @@ def report_cmd(
 
     try:
         pipe = load_results_pipeline(results, scans)
-        paths = write_report(pipe, out or results, pdf=pdf)
+        paths = write_report(pipe, out or results, pdf=pdf, georef=georef)
     except WednesdayError as exc:
         _fail(exc)
         return

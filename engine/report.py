@@ -502,6 +502,38 @@ def scan_rows(data: dict[str, Any]) -> list[list[str]]:
     return rows
 
 
+GEOREF_COLUMNS = ["target", "in fit", "scans", "dX", "dY", "dZ", "|d|", "leave-one-out", "spread"]
+
+
+def georef_rows(data: dict[str, Any]) -> list[list[str]]:
+    g = data.get("georef") or {}
+    rows = []
+    for p in g.get("points", []):
+        rows.append([p["target"], "yes" if p["used"] else "check only", ", ".join(p["scans"]),
+                     *(f"{v:+.4f}" for v in p["residual"]), f"{p['error']:.4f}",
+                     "–" if p.get("loo_error") is None else f"{p['loo_error']:.4f}",
+                     f"{p['spread']:.4f}" if len(p["scans"]) > 1 else "–"])
+    return rows
+
+
+def georef_summary(data: dict[str, Any]) -> list[str]:
+    g = data.get("georef")
+    if not g:
+        return []
+    u = data["units"]
+    out = [f"{sum(p['used'] for p in g['points'])} control points fitted ({g['mode']}): RMS {g['rms']:.4f} {u}, "
+           f"max {g['max']:.4f} {u}"]
+    if g.get("control_file"):
+        out.append(f"control: {g['control_file']}; targets: {g.get('targets_file')}")
+    if g.get("unmatched_targets"):
+        out.append(f"picked but not surveyed: {', '.join(g['unmatched_targets'])}")
+    if g.get("unused_control"):
+        out.append(f"surveyed but picked in no scan: {', '.join(g['unused_control'])}")
+    out.append("site_from_world:")
+    out += ["  " + "  ".join(f"{v:17.6f}" for v in row) for row in g["site_from_world"]]
+    return out
+
+
 def stage_rows(data: dict[str, Any]) -> list[list[str]]:
     rows = []
     for s in data["stages"]:
@@ -575,6 +607,17 @@ statistics over the points within {{ fmt(d.overlap_threshold) }} {{ d.units }} o
 {% endfor %}</tr>
 {% endfor %}</table>
 
+{% if d.georef %}<h2>Georeference</h2>
+<p>Control points: residuals after the fit of site_from_world ({{ d.units }}), the residual of each point
+when the fit is made without it (leave-one-out), and for targets picked in several scans how far apart
+the scans put them.</p>
+<pre id="georef-summary">{{ georef_summary | join("\n") }}</pre>
+<table id="georef">
+<tr>{% for c in georef_columns %}<th>{{ c }}</th>{% endfor %}</tr>
+{% for row in georef %}<tr>{% for v in row %}<td{% if loop.index > 3 %} class="num"{% endif %}>{{ v }}</td>
+{% endfor %}</tr>
+{% endfor %}</table>
+{% endif %}
 <h2>Stages</h2>
 <table id="stages">
 <tr>{% for c in stage_columns %}<th>{{ c }}</th>{% endfor %}</tr>
@@ -614,6 +657,9 @@ def render_html(data: dict[str, Any]) -> str:
         scans=scan_rows(data),
         stage_columns=STAGE_COLUMNS,
         stages=stage_rows(data),
+        georef_columns=GEOREF_COLUMNS,
+        georef=georef_rows(data),
+        georef_summary=georef_summary(data),
         data_json=data_json,
     )
 
@@ -685,6 +731,10 @@ def render_pdf(data: dict[str, Any], path: Path) -> None:
         pdf.savefig(residual_figure(data, figsize=(_A4[1], _A4[0] * 0.8)))
         _table_pages(pdf, "Edges", EDGE_COLUMNS, edge_rows(data), [18, 18, 24, 8, 9, 9, 7, 9, 40])
         _table_pages(pdf, "Per-scan residuals", SCAN_COLUMNS, scan_rows(data), [24, 9, 6, 8, 9, 9, 9, 9, 9, 24])
+        if data.get("georef"):
+            _text_page(pdf, "Georeference", georef_summary(data))
+            _table_pages(pdf, "Georeference: control points", GEOREF_COLUMNS, georef_rows(data),
+                         [14, 9, 34, 10, 10, 10, 10, 12, 10])
         lines = []
         for row in stage_rows(data):
             lines.append(f"{row[0]:<26} {row[1]:<8} {row[2]:>9} s")
@@ -695,7 +745,8 @@ def render_pdf(data: dict[str, Any], path: Path) -> None:
 
 
 # ------------------------------------------------------------------------------------------- writing
-def write_report(pipeline: Any, out_dir: str | Path, *, pdf: bool = True, title: str | None = None) -> list[Path]:
+def write_report(pipeline: Any, out_dir: str | Path, *, pdf: bool = True, title: str | None = None,
+                 georef: str | Path | None = None) -> list[Path]:
     """Write ``report.html`` (and ``report.pdf``) into ``out_dir``, atomically.
 
     Parameters
@@ -708,6 +759,8 @@ def write_report(pipeline: Any, out_dir: str | Path, *, pdf: bool = True, title:
         Also write the PDF.
     title:
         Report title (default: ``"Registration report: <n> scans"``).
+    georef:
+        A georeference file (:mod:`engine.georef`): the report adds its control-point table.
 
     Returns
     -------
@@ -729,6 +782,8 @@ def write_report(pipeline: Any, out_dir: str | Path, *, pdf: bool = True, title:
     except OSError as exc:
         raise ExportError(paths[0], f"cannot create {out}: {exc.strerror or exc}") from None
     data = collect_report(pipeline, title)
+    if georef is not None:
+        data["georef"] = read_georeference(georef)
     text = render_html(data)
     with atomic_write(paths[0]) as tmp:
         tmp.write_text(text, encoding="utf-8")
@@ -745,6 +800,19 @@ def write_report(pipeline: Any, out_dir: str | Path, *, pdf: bool = True, title:
             tmp.chmod(0o644)
     log.info("report written to %s (%.1f s)", ", ".join(str(p) for p in paths), time.perf_counter() - t0)
     return paths
+
+
+def read_georeference(path: str | Path) -> dict[str, Any]:
+    """A georeference file's document (checked: its transform is rigid, its points are listed)."""
+    from engine.errors import InputFileError
+    from engine.georef import read_site_from_world
+
+    path = Path(path)
+    read_site_from_world(path)  # InputFileError for a file that is not one
+    doc = json.loads(path.read_text(encoding="utf-8"))
+    if not isinstance(doc.get("points"), list) or "rms" not in doc:
+        raise InputFileError(path, "not a georeference of `wednesday georef` (no control points in it)")
+    return _clean(doc)
 
 
 def html_text(s: str) -> str:

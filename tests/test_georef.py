@@ -210,6 +210,17 @@ def test_cli_georef_then_export_in_the_site_frame(tmp_path: Path) -> None:
     assert "4 control points fitted (rigid)" in r.stdout and "every control point within" in r.stdout
     georef = results / "georef.json"
     np.testing.assert_allclose(read_site_from_world(georef), S, atol=1e-6)
+    # the registration report adds the control-point table
+    r = _cli("report", str(results), "--scans", str(folder), "--georef", str(georef))
+    assert r.returncode == 0, r.stderr
+    from engine.report import html_text
+
+    html = (results / "report.html").read_text()
+    assert "<h2>Georeference</h2>" in html and "4 control points fitted (rigid)" in html
+    assert all(f"<td>P{k}</td>" in html for k in range(4)) and html_text("leave-one-out") in html
+    assert (results / "report.pdf").read_bytes()[:5] == b"%PDF-"
+    r = _cli("report", str(results), "--scans", str(folder), "--georef", str(tmp_path / "targets.csv"), "--no-pdf")
+    assert r.returncode == 1 and "targets.csv" in r.stderr
     dest = tmp_path / "site"
     r = _cli("export", str(results), "--scans", str(folder), "--format", "ply,e57", "--out", str(dest), "--georef",
              str(georef), "-q")
