@@ -1571,6 +1571,21 @@ class Session:
         return paths
 
     # ------------------------------------------------------------------------------ display helpers
+    def nearest_scan_point(self, name: str, point: Any) -> np.ndarray:
+        """The point of scan ``name`` (full resolution when the scan is in memory, else its fine working copy)
+        nearest to ``point``, both in the scan's own frame: a pick on a thinned display snapped to the data."""
+        p = self._require("pick a point")
+        scan = p.scans.get(name)
+        pts = scan.points if scan is not None else p.working[name].fine
+        q = np.asarray(point, dtype=np.float64).reshape(3)
+        best, best_d = 0, np.inf
+        for s in range(0, len(pts), 1_000_000):  # bounded memory on big scans
+            d = np.einsum("ij,ij->i", pts[s:s + 1_000_000] - q, pts[s:s + 1_000_000] - q)
+            k = int(np.argmin(d))
+            if d[k] < best_d:
+                best, best_d = s + k, float(d[k])
+        return np.asarray(pts[best], dtype=np.float64).copy()
+
     def display_cloud(self, name: str, max_points: int) -> DisplayCloud:
         """Up to ``max_points`` points of a scan (a fixed random subset, the same every time)."""
         key = (name, int(max_points))

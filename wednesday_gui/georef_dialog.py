@@ -54,6 +54,9 @@ class GeorefDialog(QtWidgets.QDialog):
         self.summary.setTextInteractionFlags(QtCore.Qt.TextInteractionFlag.TextSelectableByMouse)
 
         self.buttons = QtWidgets.QDialogButtonBox()
+        self.pick_btn = self.buttons.addButton("Pick targets…", QtWidgets.QDialogButtonBox.ButtonRole.ActionRole)
+        self.pick_btn.setToolTip("Pick the targets in the scans (names from the control file); saves a targets file")
+        self.pick_btn.clicked.connect(lambda: self.pick_targets())
         self.fit_btn = self.buttons.addButton("Fit", QtWidgets.QDialogButtonBox.ButtonRole.ActionRole)
         self.save_btn = self.buttons.addButton("Save georeference…", QtWidgets.QDialogButtonBox.ButtonRole.ActionRole)
         self.save_btn.setEnabled(False)
@@ -89,6 +92,37 @@ class GeorefDialog(QtWidgets.QDialog):
                                                      "Point lists (*.csv *.txt *.tsv);;All files (*)")
         if f:
             edit.setText(f)
+
+    def pick_targets(self, modal: bool = True) -> Any:
+        """The picking dialog, with the control file's names and the targets file's picks when they read; a
+        saved targets file becomes this dialog's and is fitted. ``modal=False`` returns the open dialog."""
+        from engine.georef import read_control, read_targets
+        from wednesday_gui.target_picks import TargetPickDialog
+
+        names: list[str] = []
+        picks: list[tuple[str, str, Any]] = []
+        c, t = self.control[1].text().strip(), self.targets[1].text().strip()
+        try:
+            names = list(read_control(c, self.northing.isChecked())) if c else []
+        except WednesdayError:
+            pass  # picking needs no control file; the fit will say what is wrong with it
+        try:
+            picks = [(o.target, o.scan, o.local) for o in read_targets(t)] if t and Path(t).is_file() else []
+        except WednesdayError:
+            pass
+        dlg = TargetPickDialog(self.controller, names, picks, self)
+        dlg.accepted.connect(lambda: self._picked(dlg))
+        if not modal:
+            dlg.show()
+            return dlg
+        dlg.exec()
+        return dlg
+
+    def _picked(self, dlg: Any) -> None:
+        if dlg.saved is not None:
+            self.targets[1].setText(str(dlg.saved))
+            if self.control[1].text().strip():
+                self.fit()
 
     def left_out(self) -> list[str]:
         out = []

@@ -399,6 +399,42 @@ def test_georeference_dialog_then_export_in_the_site_frame(ran_window, qtbot, tm
     exp.close()
 
 
+def test_picking_targets_in_the_scans_feeds_the_georeference(ran_window, qtbot, tmp_path: Path) -> None:  # noqa: ANN001
+    from engine.geometry import make_transform, so3_exp, transform_points
+
+    w = ran_window
+    names = w.session.scan_names
+    poses = w.session.poses()
+    S = make_transform(so3_exp(np.array([0.0, 0.0, -0.4])), np.array([300_000.0, 6_000_000.0, 12.0]))
+    clicks, control = [], []
+    for k in range(4):
+        s = names[k % len(names)]
+        cloud = w.session.display_cloud(s, 5000).points
+        p = np.asarray(cloud[(k * 911) % len(cloud)], dtype=np.float64)
+        q = w.session.nearest_scan_point(s, p + 1e-4)  # a click lands next to a point: snapped onto it
+        np.testing.assert_allclose(q, p, atol=1e-6)
+        X = transform_points(S @ poses[s], p[None])[0]
+        control.append(f"CP{k} {X[0]:.17g} {X[1]:.17g} {X[2]:.17g}")
+        clicks.append((s, p + 1e-4))
+    (tmp_path / "control.txt").write_text("\n".join(control) + "\n")
+    dlg = w.show_georef()
+    dlg.control[1].setText(str(tmp_path / "control.txt"))
+    dlg.targets[1].setText("")  # no targets file yet (the dialog remembers the last one)
+    pick = dlg.pick_targets(modal=False)
+    assert [pick.name_box.itemText(i) for i in range(pick.name_box.count())] == [f"CP{k}" for k in range(4)]
+    for s, p in clicks:
+        pick.scan_box.setCurrentText(s)
+        assert pick.add_pick(p)  # under the chosen name, which then moves on to the next control point
+    assert [t for t, _, _ in pick.picks] == ["CP0", "CP1", "CP2", "CP3"]
+    assert pick.table.rowCount() == 4
+    out = tmp_path / "targets.csv"
+    assert pick.save(out) == out
+    assert dlg.targets[1].text() == str(out) and dlg.result is not None  # fitted on saving
+    np.testing.assert_allclose(dlg.result.site_from_world, S, atol=1e-5)
+    assert dlg.result.max_error < 1e-4
+    dlg.close()
+
+
 def test_failed_stage_is_explained_with_fixes(ran_window, qtbot, monkeypatch: pytest.MonkeyPatch) -> None:  # noqa: ANN001
     import engine.stages.rotation_averaging as ra
 
