@@ -3,7 +3,10 @@
 On every dataset with ground truth in ../shared/data (and synthetic sets), compare the ``knn`` candidate
 strategy (shape-descriptor neighbours + acquisition order + prior poses) with all pairs: number of pairs,
 and recall of the truly overlapping pairs (overlap >= 10 % under the ground-truth poses, on the working
-copies). Also the linear growth on synthetic sets of increasing size.
+copies). Then the whole pipeline with ``knn`` candidates (k = 4 and 10, with the spatial rounds) against
+all pairs on the real datasets, side by side: pairs registered and the final errors over all pairs of
+scans. Pair results are shared with ``bench_global.py`` (the cache under bench/results/<dataset>), so
+after it this part only runs the global stages.
 
     python bench/bench_pairs.py
 """
@@ -20,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import RESULTS, real_datasets, setup_logging, table  # noqa: E402
 from engine.config import CandidatePairsConfig, PipelineConfig  # noqa: E402
-from engine.evaluation import load_poses  # noqa: E402
+from engine.evaluation import evaluate, load_poses, scene_size_of  # noqa: E402
 from engine.geometry import transform_points  # noqa: E402
 from engine.io import read_folder  # noqa: E402
 from engine.pairs import select_pairs  # noqa: E402
@@ -67,8 +70,44 @@ def main() -> int:
             ("true_overlaps", "true overlaps", "d"), ("recall", "recall of true overlaps", ".3f")]
     text = table(rows, cols)
     print(text)
-    (RESULTS / "pairs.md").write_text("# Candidate pairs\n\n```\n" + text + "\n```\n")
+    final = final_accuracy()
+    ftext = table(final, [("dataset", "dataset", ""), ("candidates", "candidates", ""),
+                          ("registered", "pairs registered", "d"), ("accepted", "accepted", "d"),
+                          ("re_mean", "RE mean deg", ".3f"), ("te_mean", "TE mean", ".4f"),
+                          ("recall", "recall", ".3f"), ("re_ratio", "RE/all pairs", ".2f"),
+                          ("te_ratio", "TE/all pairs", ".2f")])
+    print(ftext)
+    (RESULTS / "pairs.md").write_text(
+        "# Candidate pairs\n\n```\n" + text + "\n```\n\n## The whole pipeline: knn candidates against all pairs\n\n"
+        "Errors over all pairs of scans, recall at 5 deg / 2 % of the scene size, translations in scene units.\n\n"
+        "```\n" + ftext + "\n```\n")
     return 0
+
+
+def final_accuracy() -> list[dict]:
+    """R+TR+TA with ``knn`` candidates (k = 4, 10; spatial rounds on) and with all pairs, in one run."""
+    rows: list[dict] = []
+    for ds in real_datasets():
+        gt, units = load_poses(ds.gt_path)
+        scans = [s for s in read_folder(ds.folder).scans if s.name in gt]
+        size = scene_size_of([transform_points(gt[s.name], s.points) for s in scans])
+        base = None
+        for label, cand in (("all pairs", CandidatePairsConfig(strategy="all")),
+                            ("knn k=4", CandidatePairsConfig(strategy="knn", neighbours=4)),
+                            ("knn k=10", CandidatePairsConfig(strategy="knn", neighbours=10))):
+            cfg = PipelineConfig()
+            cfg.pairwise.candidates = cand
+            pipe = Pipeline(scans, cfg, work_dir=RESULTS / ds.name)
+            pipe.run()
+            rep = evaluate(pipe.poses(), gt, [5.0], ["2%"], size, units)
+            row = {"dataset": ds.name, "candidates": label, "registered": len(pipe.graph.edges),
+                   "accepted": sum(e.accepted for e in pipe.graph.edges), "re_mean": rep.rotation_mean_deg,
+                   "te_mean": rep.translation_mean, "recall": next(iter(rep.recall.values()))}
+            base = base or row
+            row["re_ratio"] = row["re_mean"] / max(base["re_mean"], 1e-12)
+            row["te_ratio"] = row["te_mean"] / max(base["te_mean"], 1e-12)
+            rows.append(row)
+    return rows
 
 
 if __name__ == "__main__":
