@@ -346,6 +346,7 @@ def collect_report(pipeline: Any, title: str | None = None) -> dict[str, Any]:
         "stages": stage_rows,
         "config_yaml": pipeline.config.to_yaml(),
         "versions": software_versions(),
+        "georef": None,  # write_report(georef=...) puts a georeference here
     }
     return _clean(data)
 
