@@ -441,10 +441,11 @@ def export_cmd(
         if voxel is not None and spacing is not None:
             raise ConfigError("use either --voxel or --spacing")
         site = None
-        if georef is not None:
+        if georef is not None:  # checked against the poses it will be applied to
+            from engine.cli_georef import alignment_poses
             from engine.georef import read_site_from_world
 
-            site = read_site_from_world(georef)
+            site = read_site_from_world(georef, alignment_poses(results)[0])
         req = ExportRequest.create(
             site_from_world=None if site is None else site.tolist(),
             formats=_export_formats(fmt), out_dir=dest, merged=not no_merged, per_scan=per_scan or no_merged,

@@ -21,7 +21,7 @@ log = logging.getLogger("wednesday.cli")
 EXIT_TOLERANCE = 3
 
 
-def _poses(source: Path) -> tuple[dict[str, np.ndarray], dict[str, bool], str, Path]:
+def alignment_poses(source: Path) -> tuple[dict[str, np.ndarray], dict[str, bool], str, Path]:
     """Poses, inclusion flags, units and the default output path of a results folder or a project."""
     from engine.errors import ConfigError
 
@@ -89,7 +89,7 @@ def georef_cmd(
     with _command(verbose):
         from engine.georef import fit_georeference, read_control, read_targets
 
-        poses, included, units, default_out = _poses(source)
+        poses, included, units, default_out = alignment_poses(source)
         geo = fit_georeference(
             read_targets(targets), read_control(control, northing_first), poses,
             mode="level" if level else "rigid", included=included, exclude=leave_out or (), units=units,

@@ -96,6 +96,8 @@ class Georeference:
     unused_control: list[str] = field(default_factory=list)  # surveyed, but picked in no scan
     targets_file: str | None = None
     control_file: str | None = None
+    #: the picks the fit used; saved, so that a later export can check the poses have not changed since
+    observations: list[TargetObservation] = field(default_factory=list)
 
     @property
     def used(self) -> list[ControlPointFit]:
@@ -136,6 +138,8 @@ class Georeference:
             ],
             "unmatched_targets": self.unmatched_targets,
             "unused_control": self.unused_control,
+            "observations": [{"target": o.target, "scan": o.scan, "local": vec(o.local)} for o in self.observations
+                             if o.target in {p.target for p in self.points}],
         }
 
     def write(self, path: str | Path) -> Path:
@@ -324,6 +328,7 @@ def fit_georeference(
         raise GeorefError(f"unknown mode {mode!r}; one of {', '.join(MIN_POINTS)}")
     tp = None if targets_path is None else Path(targets_path)
     cp = None if control_path is None else Path(control_path)
+    observations = list(observations)
     seen = _collect(observations, world_from_scan, included, tp)
     excluded = set(exclude)
     unknown = sorted(excluded - set(control))
@@ -364,12 +369,17 @@ def fit_georeference(
         unmatched_targets=sorted(t for t in seen if t not in control),
         unused_control=sorted(t for t in control if t not in seen),
         targets_file=None if tp is None else str(tp), control_file=None if cp is None else str(cp),
+        observations=observations,
     )
 
 
-def read_site_from_world(path: str | Path) -> np.ndarray:
+def read_site_from_world(path: str | Path, world_from_scan: Mapping[str, np.ndarray] | None = None) -> np.ndarray:
     """``site_from_world`` from a georeference file written by :meth:`Georeference.write` (or any JSON with
-    that key), checked to be rigid."""
+    that key), checked to be rigid.
+
+    With ``world_from_scan`` (the poses about to be exported), the file's picks are taken into the world
+    again: a ``GeorefError`` names the target that moved when the alignment changed since the fit (the
+    georeference would place the scans wrongly), or a scan the alignment no longer has."""
     path = Path(path)
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
@@ -382,9 +392,39 @@ def read_site_from_world(path: str | Path) -> np.ndarray:
     from engine.errors import InvalidTransformError
 
     try:
-        return validate_transform(doc["site_from_world"], name=f"site_from_world of {path}")
+        T = validate_transform(doc["site_from_world"], name=f"site_from_world of {path}")
     except InvalidTransformError as exc:
         raise InputFileError(path, f"site_from_world: {exc.reason}") from None
+    if world_from_scan is not None:
+        _check_poses(doc, world_from_scan, path)
+    return T
+
+
+def _check_poses(doc: dict[str, Any], world_from_scan: Mapping[str, np.ndarray], path: Path) -> None:
+    """Refuse a georeference fitted under other poses than ``world_from_scan`` (see read_site_from_world)."""
+    fitted = {p.get("target"): p.get("world") for p in doc.get("points", []) if isinstance(p, dict)}
+    obs = [o for o in doc.get("observations", []) if isinstance(o, dict)]
+    if not obs or not fitted:
+        return  # a file without its picks (written by hand or by another tool): nothing to compare
+    hint = "Fit the georeference again on the current alignment (`wednesday georef`, or File > Georeference…)."
+    now: dict[str, list[np.ndarray]] = {}
+    for o in obs:
+        scan = str(o.get("scan"))
+        if scan not in world_from_scan:
+            raise GeorefError(f"scan {scan!r} of target {o.get('target')!r} is not in this alignment", path, hint)
+        local = np.asarray(o.get("local"), dtype=np.float64).reshape(3)
+        now.setdefault(str(o.get("target")), []).append(transform_points(world_from_scan[scan], local[None])[0])
+    worlds = np.array([np.asarray(w, dtype=np.float64) for w in fitted.values() if w is not None])
+    span = float(np.ptp(worlds, axis=0).max()) if len(worlds) > 1 else 1.0
+    tol = 1e-6 * max(1.0, span)
+    for target, pts in now.items():
+        then = fitted.get(target)
+        if then is None:
+            continue
+        moved = float(np.linalg.norm(np.mean(pts, axis=0) - np.asarray(then, dtype=np.float64)))
+        if moved > tol:
+            raise GeorefError(f"the alignment changed since the georeference was fitted: target {target!r} is "
+                              f"{moved:.4g} away from where the fit had it", path, hint)
 
 
 __all__ = ["CONVENTION", "ControlPointFit", "GeorefError", "Georeference", "TargetObservation", "fit_georeference",

@@ -784,7 +784,7 @@ def write_report(pipeline: Any, out_dir: str | Path, *, pdf: bool = True, title:
         raise ExportError(paths[0], f"cannot create {out}: {exc.strerror or exc}") from None
     data = collect_report(pipeline, title)
     if georef is not None:
-        data["georef"] = read_georeference(georef)
+        data["georef"] = read_georeference(georef, pipeline.graph.poses())
     text = render_html(data)
     with atomic_write(paths[0]) as tmp:
         tmp.write_text(text, encoding="utf-8")
@@ -803,13 +803,14 @@ def write_report(pipeline: Any, out_dir: str | Path, *, pdf: bool = True, title:
     return paths
 
 
-def read_georeference(path: str | Path) -> dict[str, Any]:
-    """A georeference file's document (checked: its transform is rigid, its points are listed)."""
+def read_georeference(path: str | Path, world_from_scan: Any = None) -> dict[str, Any]:
+    """A georeference file's document (checked: its transform is rigid, its points are listed, and it was
+    fitted under ``world_from_scan`` when given)."""
     from engine.errors import InputFileError
     from engine.georef import read_site_from_world
 
     path = Path(path)
-    read_site_from_world(path)  # InputFileError for a file that is not one
+    read_site_from_world(path, world_from_scan)  # InputFileError for a file that is not one
     doc = json.loads(path.read_text(encoding="utf-8"))
     if not isinstance(doc.get("points"), list) or "rms" not in doc:
         raise InputFileError(path, "not a georeference of `wednesday georef` (no control points in it)")

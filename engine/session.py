@@ -1510,7 +1510,7 @@ class Session:
                     if options.georef is not None:
                         from engine.georef import read_site_from_world
 
-                        site = read_site_from_world(options.georef)
+                        site = read_site_from_world(options.georef, p.graph.poses())
                     if options.pose_tables:
                         out.paths.extend(mod.write_pose_tables(p.graph, out_dir, units=self.units,
                                                                site_from_world=site))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -158,6 +159,15 @@ def test_reading_targets_and_control_files(tmp_path: Path) -> None:
     geo = fit_georeference(obs, control, poses)
     path = geo.write(tmp_path / "georef.json")
     np.testing.assert_allclose(read_site_from_world(path), geo.site_from_world, atol=1e-12)
+    # against the poses it is applied to: the same poses pass; a re-aligned scan or a missing one is refused
+    np.testing.assert_allclose(read_site_from_world(path, poses), geo.site_from_world, atol=1e-12)
+    moved = dict(poses)
+    moved["scan_2.ply"] = make_transform(np.eye(3), np.array([0.0, 0.004, 0.0])) @ poses["scan_2.ply"]
+    with pytest.raises(GeorefError, match="alignment changed") as ei:
+        read_site_from_world(path, moved)
+    assert "georef" in ei.value.hint and ei.value.path == path
+    with pytest.raises(GeorefError, match="scan_3.ply"):
+        read_site_from_world(path, {n: T for n, T in poses.items() if n != "scan_3.ply"})
     doc = json.loads(path.read_text())
     assert doc["mode"] == "rigid" and len(doc["points"]) == 6 and doc["points"][0]["loo_error"] is not None
     doc["site_from_world"][0][0] = 2.0
@@ -240,6 +250,16 @@ def test_cli_georef_then_export_in_the_site_frame(tmp_path: Path) -> None:
     man = json.loads((dest / "merged.export.json").read_text())
     assert np.allclose(man["site_from_world"], Sg) and "site_from_scan" in man["scans"][0]
     assert np.linalg.norm(np.asarray(man["offset"]) - SITE_ORIGIN) < 100.0  # the offset is chosen in the site frame
+    # an alignment that changed after the fit is refused (a scan moved by 5 mm), naming what moved
+    moved = tmp_path / "moved"
+    shutil.copytree(results, moved)
+    pdoc = json.loads((moved / "poses.json").read_text())
+    pdoc["scans"][1]["world_from_scan"][0][3] += 0.005
+    (moved / "poses.json").write_text(json.dumps(pdoc))
+    r = _cli("export", str(moved), "--scans", str(folder), "--format", "ply", "--out", str(tmp_path / "x"),
+             "--georef", str(georef), "-q")
+    assert r.returncode == 1 and "alignment changed" in r.stderr and "hint:" in r.stderr
+    assert not (tmp_path / "x").exists()
     # relative poses do not change: eval reads the georeferenced poses.json
     ev = _cli("eval", str(dest / "poses.json"), "--gt", str(results / "poses.json"))
     assert ev.returncode == 0, ev.stderr
