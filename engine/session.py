@@ -993,6 +993,10 @@ class Session:
         from engine.georef import fit_georeference, read_control, read_targets
 
         p = self._require("georeference")
+        if p.final_stage() in (None, "pairwise"):
+            from engine.errors import GeorefError
+
+            raise GeorefError("the scans have no global poses yet", hint="Run the alignment first (Run all).")
         return fit_georeference(
             read_targets(targets), read_control(control, northing_first), p.graph.poses(), mode=mode,  # type: ignore[arg-type]
             included={n: nd.included for n, nd in p.graph.nodes.items()}, exclude=exclude, units=self.units,

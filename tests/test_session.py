@@ -374,3 +374,15 @@ def test_engine_session_does_not_import_qt() -> None:
         "assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
+
+
+def test_georeference_needs_global_poses(folder: Path, cache_dir: Path, tmp_path: Path) -> None:
+    from engine.errors import GeorefError
+
+    s = Session(cache_dir=cache_dir)
+    s.open_folder(folder)
+    (tmp_path / "t.csv").write_text(f"A,{s.scan_names[0]},0,0,1\nB,{s.scan_names[0]},1,0,1\nC,{s.scan_names[1]},0,1,1\n")
+    (tmp_path / "c.txt").write_text("A 0 0 1\nB 1 0 1\nC 0 1 1\n")
+    with pytest.raises(GeorefError, match="no global poses") as ei:
+        s.georeference(tmp_path / "t.csv", tmp_path / "c.txt")
+    assert "Run" in ei.value.hint
