@@ -463,12 +463,16 @@ def export_cmd(
             with Project.open(results, read_only=True) as proj:  # a snapshot: exporting writes nothing to it
                 pipe = load_pipeline(proj, work_dir=Path(tempfile.mkdtemp(prefix="wednesday-export-")))
                 files = export_alignment(pipe, req, progress)
-                files += write_pose_tables(pipe.graph, dest, site_from_world=site)
+                units = next(iter(pipe.info.values())).units if pipe.info else "m"
+                files += write_pose_tables(pipe.graph, dest, units=units, site_from_world=site)
         else:
             if scans is None:
                 raise ConfigError("--scans FOLDER is needed to export a results folder")
             files = export_results(results, scans, req, progress)
-            files += write_pose_tables(load_results_graph(results), dest, site_from_world=site)
+            from engine.evaluation import load_poses
+
+            units = load_poses(results / "poses.json")[1]
+            files += write_pose_tables(load_results_graph(results), dest, units=units, site_from_world=site)
     except (KeyboardInterrupt, Cancelled):
         progress.finish()
         typer.secho("export cancelled: no export file was written", fg=typer.colors.YELLOW, err=True)

@@ -23,7 +23,7 @@ EXIT_TOLERANCE = 3
 
 def alignment_poses(source: Path) -> tuple[dict[str, np.ndarray], dict[str, bool], str, Path]:
     """Poses, inclusion flags, units and the default output path of a results folder or a project."""
-    from engine.errors import ConfigError
+    from engine.errors import ConfigError, GeorefError
 
     if source.is_dir():
         path = source / "poses.json"
@@ -38,14 +38,25 @@ def alignment_poses(source: Path) -> tuple[dict[str, np.ndarray], dict[str, bool
             raise ConfigError("these poses are already georeferenced (an export's poses.json); use the results "
                               "folder of `wednesday align` or the project", path)
         included = {str(e["name"]): bool(e.get("included", True)) for e in doc.get("scans", [])}
+        try:
+            final = json.loads((source / "summary.json").read_text(encoding="utf-8")).get("final_stage", "?")
+        except (OSError, ValueError, AttributeError):
+            final = "?"  # a folder without its summary (written by hand): its poses are taken as they are
+        if final in (None, "pairwise"):
+            raise GeorefError("the alignment in this folder has no global poses (no stage after pairwise finished)",
+                              source, "Align the scans first (`wednesday align`).")
         return poses, included, units, source / "georef.json"
     from engine.project import Project
 
     with Project.open(source, read_only=True) as proj:
         nodes, _ = proj.graph_state()
         units = proj.meta().get("units", "m")
-    if not nodes:
-        raise ConfigError("the project has no aligned scans yet (run `wednesday resume`)", source)
+        # global poses exist once a stage after pairwise has a result (stale ones too: an edit since then)
+        posed = [st for st, (status, result, _err) in proj.stage_records().items()
+                 if st != "pairwise" and result is not None and status in ("done", "stale")]
+    if not nodes or not posed:
+        raise GeorefError("the project has no global poses yet (no stage after pairwise finished)", source,
+                          f"Run the alignment first: `wednesday resume {source}`.")
     return ({n: T for n, (T, _) in nodes.items()}, {n: inc for n, (_, inc) in nodes.items()}, units,
             source.with_name(source.stem + ".georef.json"))
 
@@ -97,7 +108,8 @@ def georef_cmd(
         )
         dest = geo.write(out or default_out)
     u = units
-    typer.echo(f"{len(geo.used)} control points fitted ({geo.mode}), RMS {geo.rms:.4g} {u}, max {geo.max_error:.4g} {u}")
+    typer.echo(f"{len(geo.used)} control points fitted ({geo.mode}), RMS {geo.rms:.4g} {u}, max {geo.max_error:.4g} {u}, "
+               f"geometry factor {geo.geometry_factor:.2g}")
     header = ["target", "fit", "scans", f"dX {u}", f"dY {u}", f"dZ {u}", f"|d| {u}", f"leave-one-out {u}",
               f"spread {u}"]
     rows = [[p.target, "yes" if p.used else "check", str(len(p.scans)), *(f"{x:+.4f}" for x in p.residual),
@@ -113,6 +125,8 @@ def georef_cmd(
     typer.echo("site_from_world:")
     for row in geo.site_from_world:
         typer.echo("  " + "  ".join(f"{v:17.6f}" for v in row))
+    for w in geo.warnings:
+        typer.secho(f"warning: {w}", fg=typer.colors.YELLOW, err=True)
     typer.echo(f"written: {dest}")
     scans = " --scans SCAN_FOLDER" if source.is_dir() else ""
     typer.echo(f"export in the site frame: wednesday export {source}{scans} --georef {dest} --format e57 --out FOLDER")

@@ -28,8 +28,8 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import math
-import re
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -41,12 +41,16 @@ import numpy as np
 from engine.errors import GeorefError, InputFileError
 from engine.geometry import transform_points, validate_transform
 
+log = logging.getLogger(__name__)
+
 CONVENTION = "p_site = site_from_world @ [x, y, z, 1]^T (4x4, row-major); site_from_scan = site_from_world @ world_from_scan"
 Mode = Literal["rigid", "level"]
 #: the smallest number of control points each mode needs
 MIN_POINTS: dict[str, int] = {"rigid": 3, "level": 2}
 #: a scale between the control and the world distances outside this range is refused (not a rigid fit)
 SCALE_RANGE = (0.9, 1.1)
+#: a geometry factor above this is reported as weak control geometry
+GEOMETRY_WARN = 10.0
 _UNIT_FACTORS = {1000.0: "millimetres against metres", 0.001: "metres against millimetres",
                  100.0: "centimetres against metres", 0.01: "metres against centimetres",
                  3.28084: "feet against metres", 0.3048: "metres against feet"}
@@ -98,6 +102,12 @@ class Georeference:
     control_file: str | None = None
     #: the picks the fit used; saved, so that a later export can check the poses have not changed since
     observations: list[TargetObservation] = field(default_factory=list)
+    #: how much an error at the control points can grow at the farthest scan or target: the farthest distance
+    #: from the control points' centre over the RMS distance of the control points from their weakest
+    #: rotation axis (over sqrt(n)); large for targets nearly on a line or bunched together
+    geometry_factor: float = float("nan")
+    #: things the user should check (weak geometry, a fit that would rather be a mirror image)
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def used(self) -> list[ControlPointFit]:
@@ -140,6 +150,8 @@ class Georeference:
             "unused_control": self.unused_control,
             "observations": [{"target": o.target, "scan": o.scan, "local": vec(o.local)} for o in self.observations
                              if o.target in {p.target for p in self.points}],
+            "geometry_factor": self.geometry_factor if math.isfinite(self.geometry_factor) else None,
+            "warnings": self.warnings,
         }
 
     def write(self, path: str | Path) -> Path:
@@ -154,8 +166,17 @@ class Georeference:
 
 
 # ----------------------------------------------------------------------------------------------- reading
-#: a comment: ``#`` at the start of a line or after a space (``site.e57#2``, a scan of a multi-scan file, is a name)
-_COMMENT = re.compile(r"(^|\s)#.*$")
+def _strip_comment(line: str) -> str:
+    """``line`` without its comment: ``#`` at the start or after a space, outside double quotes
+    (``site.e57#2``, a scan of a multi-scan file, and a quoted ``"Scan #3.e57"`` are names)."""
+    quoted = False
+    for i, ch in enumerate(line):
+        if ch == '"':
+            quoted = not quoted
+        elif ch == "#" and not quoted and (i == 0 or line[i - 1].isspace()):
+            return line[:i]
+    return line
+
 
 def _read_rows(path: Path) -> list[tuple[int, list[str]]]:
     try:
@@ -164,7 +185,7 @@ def _read_rows(path: Path) -> list[tuple[int, list[str]]]:
         raise InputFileError(path, f"cannot read it ({getattr(exc, 'strerror', None) or exc})") from None
     rows = []
     for k, raw in enumerate(text.splitlines(), start=1):
-        line = _COMMENT.sub("", raw).strip()
+        line = _strip_comment(raw).strip()
         if not line:
             continue
         delim = next((d for d in (",", ";", "\t") if d in line), None)
@@ -173,12 +194,23 @@ def _read_rows(path: Path) -> list[tuple[int, list[str]]]:
     return rows
 
 
-def _numbers(path: Path, line: int, cells: list[str], what: str) -> np.ndarray | None:
-    """The three numbers, or None for a header line (the file's first line, with no number in it)."""
+def _is_number(text: str) -> bool:
     try:
-        v = np.array([float(c) for c in cells], dtype=np.float64)
+        float(text)
     except ValueError:
-        return None
+        return False
+    return True
+
+
+def _numbers(path: Path, line: int, cells: list[str], what: str, first: bool) -> np.ndarray | None:
+    """The three numbers; None for a header (the file's first line with no number where the coordinates go).
+    A line with some of its coordinates unreadable is an error, the first one too."""
+    ok = [_is_number(c) for c in cells]
+    if not all(ok):
+        if first and not any(ok):
+            return None
+        raise InputFileError(path, f"{what}: {cells} are not all numbers", line)
+    v = np.array([float(c) for c in cells], dtype=np.float64)
     if not np.isfinite(v).all():
         raise InputFileError(path, f"{what} is NaN or inf", line)
     return v
@@ -192,11 +224,9 @@ def read_targets(path: str | Path) -> list[TargetObservation]:
     for n, (line, cells) in enumerate(_read_rows(path)):
         if len(cells) < 5:
             raise InputFileError(path, f"expected 'target, scan, x, y, z', found {len(cells)} value(s)", line)
-        xyz = _numbers(path, line, cells[2:5], f"the coordinates of target {cells[0]!r}")
+        xyz = _numbers(path, line, cells[2:5], f"the coordinates of target {cells[0]!r}", n == 0)
         if xyz is None:
-            if n == 0:
-                continue  # a header
-            raise InputFileError(path, f"the coordinates {cells[2:5]} are not numbers", line)
+            continue  # a header
         if not cells[0] or not cells[1]:
             raise InputFileError(path, "a target or scan name is empty", line)
         if (cells[0], cells[1]) in seen:
@@ -216,11 +246,9 @@ def read_control(path: str | Path, northing_first: bool = False) -> dict[str, np
     for n, (line, cells) in enumerate(_read_rows(path)):
         if len(cells) < 4:
             raise InputFileError(path, f"expected 'target, X, Y, Z', found {len(cells)} value(s)", line)
-        xyz = _numbers(path, line, cells[1:4], f"the coordinates of control point {cells[0]!r}")
+        xyz = _numbers(path, line, cells[1:4], f"the coordinates of control point {cells[0]!r}", n == 0)
         if xyz is None:
-            if n == 0:
-                continue
-            raise InputFileError(path, f"the coordinates {cells[1:4]} are not numbers", line)
+            continue  # a header
         if not cells[0]:
             raise InputFileError(path, "a control point has no name", line)
         if cells[0] in out:
@@ -266,6 +294,9 @@ def _check_geometry(world: np.ndarray, site: np.ndarray, mode: str, names: list[
                           path, "Add a target off that line, or use the level mode (rotation about z only) "
                           "if the scanners were levelled.")
     scale = float(np.sqrt((B * B).sum() / max((A * A).sum(), 1e-300)))
+    if not math.isfinite(scale) or scale <= 0.0:
+        raise GeorefError(f"the control points {', '.join(names)} are all at one place in the control file", path,
+                          "Check the control coordinates.")
     if not SCALE_RANGE[0] <= scale <= SCALE_RANGE[1]:
         guess = min(_UNIT_FACTORS, key=lambda f: abs(math.log(scale / f)))
         unit = f" They look like {_UNIT_FACTORS[guess]}." if abs(math.log(scale / guess)) < 0.05 else ""
@@ -297,6 +328,40 @@ def _collect(observations: Iterable[TargetObservation], world_from_scan: Mapping
         m = P.mean(axis=0)
         out[t] = (m, [s for s, _ in lst], float(np.linalg.norm(P - m, axis=1).max()))
     return out
+
+
+def geometry_factor(control_world: np.ndarray, extent: np.ndarray, mode: str) -> float:
+    """How much a position error at the control points can grow at the farthest of ``extent`` (points in the
+    world frame: the targets and the scan origins): ``D / (r sqrt(n))``, with ``D`` the farthest distance
+    from the control points' centre and ``r`` their RMS distance from the rotation axis they fix worst
+    (rigid: the principal axis of largest spread; level: the vertical)."""
+    W = np.asarray(control_world, dtype=np.float64)
+    c = W.mean(axis=0)
+    A = W - c
+    if mode == "level":
+        r2 = float(np.mean(np.sum(A[:, :2] ** 2, axis=1)))
+    else:
+        _, _, Vt = np.linalg.svd(A, full_matrices=False)
+        sq = np.sum(A * A, axis=1)
+        r2 = min(float(np.mean(sq - (A @ a) ** 2)) for a in Vt)
+    D = float(np.linalg.norm(np.asarray(extent, dtype=np.float64) - c, axis=1).max())
+    if r2 <= 0.0:
+        return float("inf")
+    return D / (math.sqrt(r2) * math.sqrt(len(W)))
+
+
+def _mirror_fits_better(world: np.ndarray, site: np.ndarray) -> bool:
+    """The best orthogonal map of the control points is a reflection, and it fits far better than the best
+    rotation (swapped axes in the control file)."""
+    A, B = world - world.mean(axis=0), site - site.mean(axis=0)
+    U, _, Vt = np.linalg.svd(A.T @ B)
+    M = Vt.T @ U.T
+    if np.linalg.det(M) >= 0:
+        return False
+    rigid = _fit(world, site, "rigid")
+    r_rigid = float(np.sqrt(np.mean(np.sum((transform_points(rigid, world) - site) ** 2, axis=1))))
+    r_mirror = float(np.sqrt(np.mean(np.sum((A @ M.T - B) ** 2, axis=1))))
+    return r_mirror < 0.2 * r_rigid
 
 
 def fit_georeference(
@@ -364,8 +429,20 @@ def fit_georeference(
             else:
                 p.loo_residual = transform_points(_fit(W2, S2, mode), world[None])[0] - p.site
         points.append(p)
+    extent = [w for w in W] + [np.asarray(world_from_scan[n], dtype=np.float64)[:3, 3] for n in world_from_scan
+                               if included is None or included.get(n, True)]
+    g = geometry_factor(W, np.array(extent), mode)
+    warnings = []
+    if g > GEOMETRY_WARN:
+        warnings.append(
+            f"weak control geometry: the control points are close together or nearly on one line for the extent "
+            f"of the scans, and an error at them can grow about {g:.0f}-fold at the farthest scan; add targets "
+            "away from that line and towards the far scans")
+    if mode == "rigid" and _mirror_fits_better(W, S):
+        warnings.append("a mirror image of the targets fits the control points far better than any rotation: are "
+                        "two axes swapped (northing before easting: --northing-first)?")
     return Georeference(
-        site_from_world=T, mode=mode, points=points, units=units,
+        site_from_world=T, mode=mode, points=points, units=units, geometry_factor=g, warnings=warnings,
         unmatched_targets=sorted(t for t in seen if t not in control),
         unused_control=sorted(t for t in control if t not in seen),
         targets_file=None if tp is None else str(tp), control_file=None if cp is None else str(cp),
@@ -402,26 +479,34 @@ def read_site_from_world(path: str | Path, world_from_scan: Mapping[str, np.ndar
 
 def _check_poses(doc: dict[str, Any], world_from_scan: Mapping[str, np.ndarray], path: Path) -> None:
     """Refuse a georeference fitted under other poses than ``world_from_scan`` (see read_site_from_world)."""
-    fitted = {p.get("target"): p.get("world") for p in doc.get("points", []) if isinstance(p, dict)}
-    obs = [o for o in doc.get("observations", []) if isinstance(o, dict)]
+    try:
+        _compare_poses(doc, world_from_scan, path)
+    except (TypeError, ValueError, KeyError, AttributeError) as exc:
+        raise InputFileError(path, f"its points or picks are damaged ({exc})") from None
+
+
+def _compare_poses(doc: dict[str, Any], world_from_scan: Mapping[str, np.ndarray], path: Path) -> None:
+    fitted = {p["target"]: p["world"] for p in doc.get("points") or []}
+    obs = list(doc.get("observations") or [])
     if not obs or not fitted:
+        log.warning("%s holds no picks: cannot check that it was fitted to the current alignment", path)
         return  # a file without its picks (written by hand or by another tool): nothing to compare
     hint = "Fit the georeference again on the current alignment (`wednesday georef`, or File > Georeference…)."
     now: dict[str, list[np.ndarray]] = {}
     for o in obs:
-        scan = str(o.get("scan"))
+        scan = str(o["scan"])
         if scan not in world_from_scan:
-            raise GeorefError(f"scan {scan!r} of target {o.get('target')!r} is not in this alignment", path, hint)
-        local = np.asarray(o.get("local"), dtype=np.float64).reshape(3)
-        now.setdefault(str(o.get("target")), []).append(transform_points(world_from_scan[scan], local[None])[0])
-    worlds = np.array([np.asarray(w, dtype=np.float64) for w in fitted.values() if w is not None])
+            raise GeorefError(f"scan {scan!r} of target {o['target']!r} is not in this alignment", path, hint)
+        local = np.asarray(o["local"], dtype=np.float64).reshape(3)
+        now.setdefault(str(o["target"]), []).append(transform_points(world_from_scan[scan], local[None])[0])
+    worlds = np.array([np.asarray(w, dtype=np.float64).reshape(3) for w in fitted.values() if w is not None])
     span = float(np.ptp(worlds, axis=0).max()) if len(worlds) > 1 else 1.0
     tol = 1e-6 * max(1.0, span)
     for target, pts in now.items():
         then = fitted.get(target)
         if then is None:
             continue
-        moved = float(np.linalg.norm(np.mean(pts, axis=0) - np.asarray(then, dtype=np.float64)))
+        moved = float(np.linalg.norm(np.mean(pts, axis=0) - np.asarray(then, dtype=np.float64).reshape(3)))
         if moved > tol:
             raise GeorefError(f"the alignment changed since the georeference was fitted: target {target!r} is "
                               f"{moved:.4g} away from where the fit had it", path, hint)

@@ -530,6 +530,10 @@ def georef_summary(data: dict[str, Any]) -> list[str]:
         out.append(f"picked but not surveyed: {', '.join(g['unmatched_targets'])}")
     if g.get("unused_control"):
         out.append(f"surveyed but picked in no scan: {', '.join(g['unused_control'])}")
+    if g.get("geometry_factor") is not None:
+        out.append(f"geometry factor: {g['geometry_factor']:.2g} (how much an error at the control points can grow "
+                   "at the farthest scan)")
+    out += [f"check: {w}" for w in g.get("warnings") or []]
     out.append("site_from_world:")
     out += ["  " + "  ".join(f"{v:17.6f}" for v in row) for row in g["site_from_world"]]
     return out
@@ -812,7 +816,10 @@ def read_georeference(path: str | Path, world_from_scan: Any = None) -> dict[str
     path = Path(path)
     read_site_from_world(path, world_from_scan)  # InputFileError for a file that is not one
     doc = json.loads(path.read_text(encoding="utf-8"))
-    if not isinstance(doc.get("points"), list) or "rms" not in doc:
+    need = {"target", "used", "scans", "residual", "error", "spread"}
+    points = doc.get("points")
+    if (not isinstance(points, list) or not {"rms", "max", "mode"} <= set(doc)
+            or not all(isinstance(p, dict) and need <= set(p) for p in points)):
         raise InputFileError(path, "not a georeference of `wednesday georef` (no control points in it)")
     return _clean(doc)
 

@@ -417,8 +417,9 @@ class ExportOptions:
     voxel: float | None = None
     pose_tables: bool = True
     analysis_files: bool = True
-    #: a georeference file (``engine.georef``, `wednesday georef`): clouds and pose tables in the site frame
-    #: (the analysis files stay in the alignment's frame); ``None``: the alignment's frame
+    #: a georeference file (``engine.georef``, `wednesday georef`): clouds and pose tables (poses.json,
+    #: poses.csv) in the site frame; graph.json, summary.json and the stage files stay in the alignment's
+    #: frame. ``None``: the alignment's frame
     georef: Path | None = None
 
 
@@ -993,7 +994,9 @@ class Session:
         from engine.georef import fit_georeference, read_control, read_targets
 
         p = self._require("georeference")
-        if p.final_stage() in (None, "pairwise"):
+        # global poses exist once a stage after pairwise has a result; stale ones too (an edit since the run:
+        # the poses are those of the last run, the ones an export writes)
+        if not any(s in p.results for s in p.stages if s != "pairwise"):
             from engine.errors import GeorefError
 
             raise GeorefError("the scans have no global poses yet", hint="Run the alignment first (Run all).")
@@ -1502,6 +1505,11 @@ class Session:
             pr = CallbackProgress(self._progress_callback(progress), token=token)
             t0 = time.perf_counter()
             try:
+                site = None
+                if options.georef is not None:  # checked first: a refused one leaves nothing written
+                    from engine.georef import read_site_from_world
+
+                    site = read_site_from_world(options.georef, p.graph.poses())
                 out_dir = Path(options.out_dir)
                 out_dir.mkdir(parents=True, exist_ok=True)
                 if options.analysis_files:
@@ -1510,11 +1518,6 @@ class Session:
                     out.paths.extend(write_results(p, out_dir).values())
                 if options.pose_tables or options.formats:
                     mod = _export_module()
-                    site = None
-                    if options.georef is not None:
-                        from engine.georef import read_site_from_world
-
-                        site = read_site_from_world(options.georef, p.graph.poses())
                     if options.pose_tables:
                         out.paths.extend(mod.write_pose_tables(p.graph, out_dir, units=self.units,
                                                                site_from_world=site))
@@ -1575,21 +1578,6 @@ class Session:
         return paths
 
     # ------------------------------------------------------------------------------ display helpers
-    def nearest_scan_point(self, name: str, point: Any) -> np.ndarray:
-        """The point of scan ``name`` (full resolution when the scan is in memory, else its fine working copy)
-        nearest to ``point``, both in the scan's own frame: a pick on a thinned display snapped to the data."""
-        p = self._require("pick a point")
-        scan = p.scans.get(name)
-        pts = scan.points if scan is not None else p.working[name].fine
-        q = np.asarray(point, dtype=np.float64).reshape(3)
-        best, best_d = 0, np.inf
-        for s in range(0, len(pts), 1_000_000):  # bounded memory on big scans
-            d = np.einsum("ij,ij->i", pts[s:s + 1_000_000] - q, pts[s:s + 1_000_000] - q)
-            k = int(np.argmin(d))
-            if d[k] < best_d:
-                best, best_d = s + k, float(d[k])
-        return np.asarray(pts[best], dtype=np.float64).copy()
-
     def display_cloud(self, name: str, max_points: int) -> DisplayCloud:
         """Up to ``max_points`` points of a scan (a fixed random subset, the same every time)."""
         key = (name, int(max_points))

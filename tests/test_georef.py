@@ -129,6 +129,30 @@ def test_bad_control_is_refused_with_a_reason() -> None:
         fit_georeference(obs, control, poses, exclude=["T99"])
 
 
+def test_weak_geometry_and_a_mirror_image_are_reported() -> None:
+    rng = np.random.default_rng(8)
+    poses = {"a": np.eye(4), "b": make_transform(np.eye(3), np.array([0.0, 20.0, 0.0]))}
+    # four targets along 30 m, 5 cm off the line, scans reaching 20 m away from it
+    world = {f"L{k}": np.array([10.0 * k - 15.0, 0.05 * (-1) ** k, 1.0]) for k in range(4)}
+    S = _site(2)
+    obs = [TargetObservation(t, "a", p) for t, p in world.items()]
+    control = {t: transform_points(S, p[None])[0] + rng.normal(size=3) * 0.003 for t, p in world.items()}
+    geo = fit_georeference(obs, control, poses)
+    assert geo.geometry_factor > 100 and any("weak control geometry" in w for w in geo.warnings)
+    # the same targets spread over the site: no warning
+    spread = {f"P{k}": np.array(v) for k, v in enumerate([[-15, -10, 1], [15, -10, 2], [15, 25, 0], [-15, 25, 1.5]])}
+    obs2 = [TargetObservation(t, "a", p) for t, p in spread.items()]
+    geo2 = fit_georeference(obs2, {t: transform_points(S, p[None])[0] for t, p in spread.items()}, poses)
+    assert geo2.geometry_factor < 2 and geo2.warnings == []
+    # northing and easting swapped in the control file: a mirror image fits, and the warning says so
+    swapped = {t: transform_points(S, p[None])[0][[1, 0, 2]] for t, p in spread.items()}
+    geo3 = fit_georeference(obs2, swapped, poses)
+    assert any("--northing-first" in w for w in geo3.warnings)
+    # every control point at one place in the control file
+    with pytest.raises(GeorefError, match="one place in the control file"):
+        fit_georeference(obs2, {t: np.zeros(3) for t in spread}, poses)
+
+
 def test_reading_targets_and_control_files(tmp_path: Path) -> None:
     t = tmp_path / "targets.csv"
     t.write_text("target,scan,x,y,z\n# picked in the viewer\nT1, Scan 001.e57, 1.5, 2, 3\nT1;x.ply;1;2;3\n"
@@ -137,13 +161,16 @@ def test_reading_targets_and_control_files(tmp_path: Path) -> None:
     assert [(o.target, o.scan, o.line) for o in obs] == [("T1", "Scan 001.e57", 3), ("T1", "x.ply", 4),
                                                          ("T2", "s2.ply", 5), ("T3", "site.e57#2", 6)]
     np.testing.assert_array_equal(obs[0].local, [1.5, 2, 3])
+    t.write_text('T1,"Scan #3.e57",1,2,3 # a comment\n', encoding="utf-8")  # a quoted '#' is part of the name
+    assert [(o.target, o.scan) for o in read_targets(t)] == [("T1", "Scan #3.e57")]
     c = tmp_path / "control.txt"
     c.write_text("T1 512000.125 4987000.5 231.25 hub\nT2 1 2 3\n", encoding="utf-8")
     ctl = read_control(c)
     np.testing.assert_array_equal(ctl["T1"], [512000.125, 4987000.5, 231.25])
     np.testing.assert_array_equal(read_control(c, northing_first=True)["T1"], [4987000.5, 512000.125, 231.25])
     for text, line, what in [("T1,s.ply,1,2\n", 1, "found 4 value"), ("T1,s.ply,1,2,3\nT2,s.ply,1,nan,3\n", 2, "NaN"),
-                             ("T1,s.ply,1,2,3\nT2,s.ply,a,b,c\n", 2, "not numbers"),
+                             ("T1,s.ply,1,2,3\nT2,s.ply,a,b,c\n", 2, "not all numbers"),
+                             ("T0,s.ply,10.0,20.O,5\nT1,s.ply,1,2,3\n", 1, "not all numbers"),
                              ("T1,s.ply,1,2,3\nT1,s.ply,4,5,6\n", 2, "twice"), ("# nothing\n", None, "no targets")]:
         t.write_text(text, encoding="utf-8")
         with pytest.raises(InputFileError, match=what) as ei:
@@ -170,6 +197,10 @@ def test_reading_targets_and_control_files(tmp_path: Path) -> None:
         read_site_from_world(path, {n: T for n, T in poses.items() if n != "scan_3.ply"})
     doc = json.loads(path.read_text())
     assert doc["mode"] == "rigid" and len(doc["points"]) == 6 and doc["points"][0]["loo_error"] is not None
+    bad = dict(doc, observations=[{"target": "T0", "scan": "scan_0.ply", "local": [1, 2]}])
+    path.write_text(json.dumps(bad))
+    with pytest.raises(InputFileError, match="damaged"):
+        read_site_from_world(path, poses)
     doc["site_from_world"][0][0] = 2.0
     path.write_text(json.dumps(doc))
     with pytest.raises(InputFileError, match="georef.json"):
@@ -260,6 +291,10 @@ def test_cli_georef_then_export_in_the_site_frame(tmp_path: Path) -> None:
              "--georef", str(georef), "-q")
     assert r.returncode == 1 and "alignment changed" in r.stderr and "hint:" in r.stderr
     assert not (tmp_path / "x").exists()
+    # a results folder whose alignment stopped after pairwise has no global poses to georeference
+    (moved / "summary.json").write_text(json.dumps({"final_stage": "pairwise"}))
+    r = _cli("georef", str(moved), "-t", str(tmp_path / "targets.csv"), "-c", str(tmp_path / "control.txt"))
+    assert r.returncode == 1 and "no global poses" in r.stderr
     # relative poses do not change: eval reads the georeferenced poses.json
     ev = _cli("eval", str(dest / "poses.json"), "--gt", str(results / "poses.json"))
     assert ev.returncode == 0, ev.stderr

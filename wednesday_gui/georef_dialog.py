@@ -74,6 +74,17 @@ class GeorefDialog(QtWidgets.QDialog):
         lay.addWidget(self.buttons)
         self.resize(820, 480)
         self._filling = False
+        # a fit belongs to the files and options it was made with: changing them clears it
+        for edit in (self.targets[1], self.control[1]):
+            edit.textChanged.connect(self._invalidate)
+        for box in (self.level, self.northing):
+            box.toggled.connect(self._invalidate)
+
+    def _invalidate(self) -> None:
+        self.result = None
+        self.save_btn.setEnabled(False)
+        self.table.setRowCount(0)
+        self.summary.setText("Press Fit.")
 
     def _file_row(self, value: str, tip: str) -> tuple[QtWidgets.QWidget, QtWidgets.QLineEdit]:
         w = QtWidgets.QWidget()
@@ -112,6 +123,7 @@ class GeorefDialog(QtWidgets.QDialog):
             pass
         dlg = TargetPickDialog(self.controller, names, picks, self)
         dlg.accepted.connect(lambda: self._picked(dlg))
+        dlg.finished.connect(dlg.deleteLater)
         if not modal:
             dlg.show()
             return dlg
@@ -147,6 +159,7 @@ class GeorefDialog(QtWidgets.QDialog):
                                             northing_first=self.northing.isChecked(),
                                             exclude=self.left_out() if exclude is None else exclude)
         except WednesdayError as exc:
+            # the table keeps the ticks (the user can tick a point back in), the fit is gone
             self.result = None
             self.save_btn.setEnabled(False)
             hint = getattr(exc, "hint", "")
@@ -186,11 +199,14 @@ class GeorefDialog(QtWidgets.QDialog):
             lines.append(f"Picked but not surveyed: {', '.join(geo.unmatched_targets)}.")
         if geo.unused_control:
             lines.append(f"Surveyed but picked in no scan: {', '.join(geo.unused_control)}.")
+        lines.append(f"Geometry factor {geo.geometry_factor:.2g}.")
+        lines += [f"<br><b>Check:</b> {w}." for w in geo.warnings]
         self.summary.setText(" ".join(lines))
 
     def _toggled(self, item: QtWidgets.QTableWidgetItem) -> None:
-        if not self._filling and item.column() == 1 and self.result is not None:
-            self.fit()
+        # refit after the signal returns (the fit rebuilds the table, this item included)
+        if not self._filling and item.column() == 1 and self.table.rowCount():
+            QtCore.QTimer.singleShot(0, self.fit)
 
     def save(self, path: str | Path | None = None) -> Path | None:
         """Write the georeference file (asks where when ``path`` is None); the export dialog offers it next."""

@@ -1,5 +1,6 @@
 """Pick georeferencing targets in the scans: choose a scan, right-click (or press P over) a target, and the
-point (snapped to the nearest point of the scan, in its own frame) is listed under the chosen target name.
+picked point of the scan (of the shown points: up to two million of the scan's, in its own frame) is listed
+under the chosen target name.
 The names come from the control file when one is given, so each pick lands on a surveyed point; a target
 may be picked in several scans. Save writes the targets file that the georeference reads."""
 
@@ -15,7 +16,6 @@ import numpy as np
 from PySide6 import QtWidgets
 from pyvistaqt import QtInteractor
 
-from engine.errors import WednesdayError
 from engine.fileio import atomic_write_text
 from wednesday_gui.controller import Controller
 from wednesday_gui.view3d import BACKGROUND, BACKGROUND_TOP
@@ -28,7 +28,7 @@ class TargetPickDialog(QtWidgets.QDialog):
 
     def __init__(self, controller: Controller, names: list[str] | None = None,
                  picks: list[tuple[str, str, np.ndarray]] | None = None, parent: QtWidgets.QWidget | None = None,
-                 max_points: int = 300_000):
+                 max_points: int = 2_000_000):
         super().__init__(parent)
         self.setWindowTitle("Pick georeferencing targets")
         self.setObjectName("targetPickDialog")
@@ -63,8 +63,8 @@ class TargetPickDialog(QtWidgets.QDialog):
         self.view.set_background(BACKGROUND, top=BACKGROUND_TOP)
         self.view.enable_point_picking(callback=lambda p, *_a: self.add_pick(p), show_message=False, use_picker=True,
                                        show_point=False, left_clicking=False)
-        help_ = QtWidgets.QLabel("Right-click (or press P over) the centre of a target. The point is snapped to the "
-                                 "nearest point of the scan.")
+        help_ = QtWidgets.QLabel("Right-click (or press P over) the centre of a target: the scan point there is "
+                                 f"picked (of the shown points: up to {max_points:,} of each scan).")
         help_.setWordWrap(True)
         self.table = QtWidgets.QTableWidget(0, 5)
         self.table.setObjectName("pickTable")
@@ -117,11 +117,6 @@ class TargetPickDialog(QtWidgets.QDialog):
         scan = scan or self.scan_box.currentText()
         target = (target or self.name_box.currentText()).strip()
         if not scan or not target:
-            return False
-        try:
-            p = self.session.nearest_scan_point(scan, p)
-        except WednesdayError as exc:
-            self.controller.show_error(exc, "picking a target")
             return False
         self.picks = [k for k in self.picks if not (k[0] == target and k[1] == scan)]  # a re-pick replaces
         self.picks.append((target, scan, p))

@@ -172,7 +172,12 @@ def polish(source: WorkingScan, target: WorkingScan, T: np.ndarray, voxel: float
     with the covariance of its neighbourhood on both clouds) on the fine working copies at
     ``icp_final_distance_factor`` voxels, from the point-to-plane result ``T``. Point-to-plane uses the
     target's normals only and is biased where the two scans sample a surface differently; on the synthetic
-    benchmark sets with exact ground truth this pass brings the edges closer to it (see the README)."""
+    benchmark sets with exact ground truth this pass brings the edges closer to it (see the README).
+
+    The pair was verified at the point-to-plane pose, and the edge's verification metrics describe that pose;
+    the polish's move is recorded (``polish_rotation_deg``, ``polish_translation``). Measured on the benchmark
+    caches: accepted pairs move at most 2.5 deg (median 0.33 deg on 3DMatch, 0.04 deg on the bunny); larger
+    moves came only on pairs the free-space check rejected."""
     if config.polish == "none":
         return np.asarray(T, dtype=np.float64)
     import open3d as o3d

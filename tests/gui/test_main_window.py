@@ -377,8 +377,21 @@ def test_georeference_dialog_then_export_in_the_site_frame(ran_window, qtbot, tm
     np.testing.assert_allclose(dlg.result.site_from_world, S, atol=1e-6)
     # untick a point: it is checked, not fitted
     dlg.table.item(3, 1).setCheckState(QtCore.Qt.CheckState.Unchecked)
+    qtbot.waitUntil(lambda: "3 control points fitted" in dlg.summary.text(), timeout=5000)
     assert [p.used for p in dlg.result.points] == [True, True, True, False]
-    assert "3 control points fitted" in dlg.summary.text()
+    # two left: the rigid fit cannot be made; ticking one back refits
+    dlg.table.item(2, 1).setCheckState(QtCore.Qt.CheckState.Unchecked)
+    qtbot.waitUntil(lambda: "Cannot fit" in dlg.summary.text(), timeout=5000)
+    assert dlg.result is None and not dlg.save_btn.isEnabled()
+    dlg.table.item(2, 1).setCheckState(QtCore.Qt.CheckState.Checked)
+    qtbot.waitUntil(lambda: "3 control points fitted" in dlg.summary.text(), timeout=5000)
+    # a fit belongs to its files and options: changing one clears it
+    dlg.level.setChecked(True)
+    assert dlg.result is None and dlg.table.rowCount() == 0 and not dlg.save_btn.isEnabled()
+    dlg.level.setChecked(False)
+    assert dlg.fit()
+    dlg.table.item(3, 1).setCheckState(QtCore.Qt.CheckState.Unchecked)
+    qtbot.waitUntil(lambda: "3 control points fitted" in dlg.summary.text(), timeout=5000)
     path = tmp_path / "georef.json"
     assert dlg.save(path) == path
     w._georef_saved(dlg.saved, w.session.folder)
@@ -410,12 +423,10 @@ def test_picking_targets_in_the_scans_feeds_the_georeference(ran_window, qtbot, 
     for k in range(4):
         s = names[k % len(names)]
         cloud = w.session.display_cloud(s, 5000).points
-        p = np.asarray(cloud[(k * 911) % len(cloud)], dtype=np.float64)
-        q = w.session.nearest_scan_point(s, p + 1e-4)  # a click lands next to a point: snapped onto it
-        np.testing.assert_allclose(q, p, atol=1e-6)
+        p = np.asarray(cloud[(k * 911) % len(cloud)], dtype=np.float64)  # the point the picker returns
         X = transform_points(S @ poses[s], p[None])[0]
         control.append(f"CP{k} {X[0]:.17g} {X[1]:.17g} {X[2]:.17g}")
-        clicks.append((s, p + 1e-4))
+        clicks.append((s, p))
     (tmp_path / "control.txt").write_text("\n".join(control) + "\n")
     dlg = w.show_georef()
     dlg.control[1].setText(str(tmp_path / "control.txt"))
