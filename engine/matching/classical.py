@@ -176,8 +176,9 @@ def polish(source: WorkingScan, target: WorkingScan, T: np.ndarray, voxel: float
 
     The pair was verified at the point-to-plane pose, and the edge's verification metrics describe that pose;
     the polish's move is recorded (``polish_rotation_deg``, ``polish_translation``). Measured on the benchmark
-    caches: accepted pairs move at most 2.5 deg (median 0.33 deg on 3DMatch, 0.04 deg on the bunny); larger
-    moves came only on pairs the free-space check rejected."""
+    sets: pairs accepted with the free-space check moved at most 2.65 deg (median 0.32 deg on 3DMatch); the
+    larger moves (3.4-18.6 deg) were all on wrong pairs, 90-180 deg from the ground truth, which the global
+    stages disabled."""
     if config.polish == "none":
         return np.asarray(T, dtype=np.float64)
     import open3d as o3d
