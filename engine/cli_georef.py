@@ -31,9 +31,9 @@ def alignment_poses(source: Path) -> tuple[dict[str, np.ndarray], dict[str, bool
             doc = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, ValueError) as exc:
             raise ConfigError(f"cannot read poses.json: {exc}", source) from None
-        from engine.evaluation import load_poses
+        from engine.evaluation import parse_poses
 
-        poses, units = load_poses(path)
+        poses, units = parse_poses(doc, path)
         if "site_from_world" in doc:
             raise ConfigError("these poses are already georeferenced (an export's poses.json); use the results "
                               "folder of `wednesday align` or the project", path)

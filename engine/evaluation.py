@@ -73,6 +73,12 @@ def load_poses(path: str | Path) -> tuple[dict[str, np.ndarray], str]:
         data = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise ConfigError(f"cannot read poses: {exc}", path) from None
+    return parse_poses(data, path)
+
+
+def parse_poses(data: Any, path: Path) -> tuple[dict[str, np.ndarray], str]:
+    """The poses and units of an already parsed poses document (see :func:`load_poses`); ``path`` names it
+    in errors."""
     units = str(data.get("units", "m")) if isinstance(data, dict) else "m"
     poses: dict[str, np.ndarray] = {}
     if isinstance(data, dict) and isinstance(data.get("scans"), list):

@@ -1,4 +1,5 @@
-"""Small file helpers: atomic writes (temp file in the same folder, then rename) and hashing."""
+"""Small file helpers: atomic writes (temp file in the same folder, then rename), hashing, and reading the
+text files a user hands in besides the scans (picks, transforms, targets, control points)."""
 
 from __future__ import annotations
 
@@ -55,3 +56,23 @@ def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
                 break
             h.update(b)
     return h.hexdigest()
+
+
+def read_input_text(path: str | Path) -> str:
+    """The text of a file the user handed in (UTF-8, a byte-order mark allowed); ``InputFileError`` names
+    the file when it cannot be read."""
+    from engine.errors import InputFileError
+
+    try:
+        return Path(path).read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(path, f"cannot read it ({getattr(exc, 'strerror', None) or exc})") from None
+
+
+def is_number(text: str) -> bool:
+    """Whether ``float(text)`` reads it (a header cell is not a number)."""
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True

@@ -39,6 +39,7 @@ from typing import Any, Literal
 import numpy as np
 
 from engine.errors import GeorefError, InputFileError
+from engine.fileio import is_number, read_input_text
 from engine.geometry import transform_points, validate_transform
 
 log = logging.getLogger(__name__)
@@ -179,10 +180,7 @@ def _strip_comment(line: str) -> str:
 
 
 def _read_rows(path: Path) -> list[tuple[int, list[str]]]:
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputFileError(path, f"cannot read it ({getattr(exc, 'strerror', None) or exc})") from None
+    text = read_input_text(path)
     rows = []
     for k, raw in enumerate(text.splitlines(), start=1):
         line = _strip_comment(raw).strip()
@@ -194,18 +192,10 @@ def _read_rows(path: Path) -> list[tuple[int, list[str]]]:
     return rows
 
 
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
-
-
 def _numbers(path: Path, line: int, cells: list[str], what: str, first: bool) -> np.ndarray | None:
     """The three numbers; None for a header (the file's first line with no number where the coordinates go).
     A line with some of its coordinates unreadable is an error, the first one too."""
-    ok = [_is_number(c) for c in cells]
+    ok = [is_number(c) for c in cells]
     if not all(ok):
         if first and not any(ok):
             return None
@@ -216,25 +206,34 @@ def _numbers(path: Path, line: int, cells: list[str], what: str, first: bool) ->
     return v
 
 
+def _named_points(path: Path, names: int, layout: str, what: str) -> list[tuple[int, list[str], np.ndarray]]:
+    """The lines ``name(s), x, y, z[, ...]`` of a targets or control file: ``(line, names, xyz)``, a header
+    skipped; a short line, unreadable coordinates or an empty name is an ``InputFileError``."""
+    out = []
+    for n, (line, cells) in enumerate(_read_rows(path)):
+        if len(cells) < names + 3:
+            raise InputFileError(path, f"expected '{layout}', found {len(cells)} value(s)", line)
+        xyz = _numbers(path, line, cells[names:names + 3], f"the coordinates of {what} {cells[0]!r}", n == 0)
+        if xyz is None:
+            continue  # a header
+        if not all(cells[:names]):
+            raise InputFileError(path, f"a {what} has an empty name", line)
+        out.append((line, cells[:names], xyz))
+    if not out:
+        raise InputFileError(path, f"no {what}s in it (expected lines '{layout}')")
+    return out
+
+
 def read_targets(path: str | Path) -> list[TargetObservation]:
     """Targets picked in scans: ``target, scan, x, y, z`` (scan-local coordinates) per line."""
     path = Path(path)
     out: list[TargetObservation] = []
     seen: set[tuple[str, str]] = set()
-    for n, (line, cells) in enumerate(_read_rows(path)):
-        if len(cells) < 5:
-            raise InputFileError(path, f"expected 'target, scan, x, y, z', found {len(cells)} value(s)", line)
-        xyz = _numbers(path, line, cells[2:5], f"the coordinates of target {cells[0]!r}", n == 0)
-        if xyz is None:
-            continue  # a header
-        if not cells[0] or not cells[1]:
-            raise InputFileError(path, "a target or scan name is empty", line)
-        if (cells[0], cells[1]) in seen:
-            raise InputFileError(path, f"target {cells[0]!r} is picked twice in scan {cells[1]!r}", line)
-        seen.add((cells[0], cells[1]))
-        out.append(TargetObservation(cells[0], cells[1], xyz, line))
-    if not out:
-        raise InputFileError(path, "no targets in it (expected lines 'target, scan, x, y, z')")
+    for line, (target, scan), xyz in _named_points(path, 2, "target, scan, x, y, z", "target"):
+        if (target, scan) in seen:
+            raise InputFileError(path, f"target {target!r} is picked twice in scan {scan!r}", line)
+        seen.add((target, scan))
+        out.append(TargetObservation(target, scan, xyz, line))
     return out
 
 
@@ -243,19 +242,10 @@ def read_control(path: str | Path, northing_first: bool = False) -> dict[str, np
     ``X = E, Y = N``). Further columns are ignored."""
     path = Path(path)
     out: dict[str, np.ndarray] = {}
-    for n, (line, cells) in enumerate(_read_rows(path)):
-        if len(cells) < 4:
-            raise InputFileError(path, f"expected 'target, X, Y, Z', found {len(cells)} value(s)", line)
-        xyz = _numbers(path, line, cells[1:4], f"the coordinates of control point {cells[0]!r}", n == 0)
-        if xyz is None:
-            continue  # a header
-        if not cells[0]:
-            raise InputFileError(path, "a control point has no name", line)
-        if cells[0] in out:
-            raise InputFileError(path, f"control point {cells[0]!r} is listed twice", line)
-        out[cells[0]] = xyz[[1, 0, 2]] if northing_first else xyz
-    if not out:
-        raise InputFileError(path, "no control points in it (expected lines 'target, X, Y, Z')")
+    for line, (name,), xyz in _named_points(path, 1, "target, X, Y, Z", "control point"):
+        if name in out:
+            raise InputFileError(path, f"control point {name!r} is listed twice", line)
+        out[name] = xyz[[1, 0, 2]] if northing_first else xyz
     return out
 
 
@@ -350,15 +340,14 @@ def geometry_factor(control_world: np.ndarray, extent: np.ndarray, mode: str) ->
     return D / (math.sqrt(r2) * math.sqrt(len(W)))
 
 
-def _mirror_fits_better(world: np.ndarray, site: np.ndarray) -> bool:
-    """The best orthogonal map of the control points is a reflection, and it fits far better than the best
-    rotation (swapped axes in the control file)."""
+def _mirror_fits_better(world: np.ndarray, site: np.ndarray, rigid: np.ndarray) -> bool:
+    """The best orthogonal map of the control points is a reflection, and it fits far better than ``rigid``,
+    the best rotation (swapped axes in the control file)."""
     A, B = world - world.mean(axis=0), site - site.mean(axis=0)
     U, _, Vt = np.linalg.svd(A.T @ B)
     M = Vt.T @ U.T
     if np.linalg.det(M) >= 0:
         return False
-    rigid = _fit(world, site, "rigid")
     r_rigid = float(np.sqrt(np.mean(np.sum((transform_points(rigid, world) - site) ** 2, axis=1))))
     r_mirror = float(np.sqrt(np.mean(np.sum((A @ M.T - B) ** 2, axis=1))))
     return r_mirror < 0.2 * r_rigid
@@ -438,7 +427,7 @@ def fit_georeference(
             f"weak control geometry: the control points are close together or nearly on one line for the extent "
             f"of the scans, and an error at them can grow about {g:.0f}-fold at the farthest scan; add targets "
             "away from that line and towards the far scans")
-    if mode == "rigid" and _mirror_fits_better(W, S):
+    if mode == "rigid" and _mirror_fits_better(W, S, T):
         warnings.append("a mirror image of the targets fits the control points far better than any rotation: are "
                         "two axes swapped (northing before easting: --northing-first)?")
     return Georeference(
@@ -450,18 +439,17 @@ def fit_georeference(
     )
 
 
-def read_site_from_world(path: str | Path, world_from_scan: Mapping[str, np.ndarray] | None = None) -> np.ndarray:
-    """``site_from_world`` from a georeference file written by :meth:`Georeference.write` (or any JSON with
-    that key), checked to be rigid.
+def read_georeference(path: str | Path, world_from_scan: Mapping[str, np.ndarray] | None = None
+                      ) -> tuple[np.ndarray, dict[str, Any]]:
+    """``(site_from_world, document)`` of a georeference file written by :meth:`Georeference.write` (or any
+    JSON with that key), the transform checked to be rigid.
 
     With ``world_from_scan`` (the poses about to be exported), the file's picks are taken into the world
     again: a ``GeorefError`` names the target that moved when the alignment changed since the fit (the
     georeference would place the scans wrongly), or a scan the alignment no longer has."""
     path = Path(path)
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputFileError(path, f"cannot read it ({getattr(exc, 'strerror', None) or exc})") from None
+        doc = json.loads(read_input_text(path))
     except ValueError as exc:
         raise InputFileError(path, f"not JSON ({exc})") from None
     if not isinstance(doc, dict) or "site_from_world" not in doc:
@@ -474,7 +462,12 @@ def read_site_from_world(path: str | Path, world_from_scan: Mapping[str, np.ndar
         raise InputFileError(path, f"site_from_world: {exc.reason}") from None
     if world_from_scan is not None:
         _check_poses(doc, world_from_scan, path)
-    return T
+    return T, doc
+
+
+def read_site_from_world(path: str | Path, world_from_scan: Mapping[str, np.ndarray] | None = None) -> np.ndarray:
+    """``site_from_world`` of :func:`read_georeference`."""
+    return read_georeference(path, world_from_scan)[0]
 
 
 def _check_poses(doc: dict[str, Any], world_from_scan: Mapping[str, np.ndarray], path: Path) -> None:
@@ -513,4 +506,4 @@ def _compare_poses(doc: dict[str, Any], world_from_scan: Mapping[str, np.ndarray
 
 
 __all__ = ["CONVENTION", "ControlPointFit", "GeorefError", "Georeference", "TargetObservation", "fit_georeference",
-           "read_control", "read_site_from_world", "read_targets"]
+           "read_control", "read_georeference", "read_site_from_world", "read_targets"]

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from engine.errors import EdgeError, InputFileError
+from engine.fileio import is_number, read_input_text
 from engine.geometry import invert, pose_errors, transform_points
 
 log = logging.getLogger(__name__)
@@ -182,21 +183,6 @@ class PointPairs:
         raise InputFileError(path, f"the picks are for {said}, not {source} -> {target}")
 
 
-def _read_text(path: Path) -> str:
-    try:
-        return path.read_text(encoding="utf-8-sig")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputFileError(path, f"cannot read it ({getattr(exc, 'strerror', None) or exc})") from None
-
-
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
-
-
 def read_point_pairs(path: str | Path) -> PointPairs:
     """Read picked point pairs: one pair per line, six numbers (source x y z, then target x y z) separated by
     commas, semicolons, tabs or spaces. Blank lines and ``#`` comments are skipped, and so is a header line
@@ -204,7 +190,7 @@ def read_point_pairs(path: str | Path) -> PointPairs:
     (what :func:`write_point_pairs` writes) name the scans. A file may hold fewer than the three pairs an
     alignment needs (picks saved to go on with later); the fit says so. ``InputFileError`` names the file and the line of anything else."""
     path = Path(path)
-    text = _read_text(path)
+    text = read_input_text(path)
     rows: list[list[float]] = []
     names: dict[str, str] = {}
     header_seen = False
@@ -221,7 +207,7 @@ def read_point_pairs(path: str | Path) -> PointPairs:
         try:
             values = [float(f) for f in fields]
         except ValueError:
-            if not rows and not header_seen and not any(_is_number(f) for f in fields):  # column names
+            if not rows and not header_seen and not any(is_number(f) for f in fields):  # column names
                 header_seen = True
                 continue
             raise InputFileError(path, f"not a number in {line!r}", line=no) from None
@@ -259,7 +245,7 @@ def read_transform(path: str | Path) -> np.ndarray:
     from engine.geometry import validate_transform
 
     path = Path(path)
-    text = _read_text(path)
+    text = read_input_text(path)
     values: Any
     if text.lstrip().startswith(("{", "[")):
         try:

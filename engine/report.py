@@ -811,11 +811,10 @@ def read_georeference(path: str | Path, world_from_scan: Any = None) -> dict[str
     """A georeference file's document (checked: its transform is rigid, its points are listed, and it was
     fitted under ``world_from_scan`` when given)."""
     from engine.errors import InputFileError
-    from engine.georef import read_site_from_world
+    from engine.georef import read_georeference as read
 
     path = Path(path)
-    read_site_from_world(path, world_from_scan)  # InputFileError for a file that is not one
-    doc = json.loads(path.read_text(encoding="utf-8"))
+    _, doc = read(path, world_from_scan)  # InputFileError for a file that is not one
     need = {"target", "used", "scans", "residual", "error", "spread"}
     points = doc.get("points")
     if (not isinstance(points, list) or not {"rms", "max", "mode"} <= set(doc)
