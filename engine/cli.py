@@ -440,7 +440,7 @@ def export_cmd(
     try:
         if voxel is not None and spacing is not None:
             raise ConfigError("use either --voxel or --spacing")
-        site = None
+        site, offered = None, None
         if georef is not None:  # checked against the poses it will be applied to
             from engine.cli_georef import alignment_poses
             from engine.georef import read_site_from_world
@@ -461,6 +461,7 @@ def export_cmd(
             from engine.project import Project, load_pipeline
 
             with Project.open(results, read_only=True) as proj:  # a snapshot: exporting writes nothing to it
+                offered = proj.georeference_file() if georef is None else None
                 pipe = load_pipeline(proj, work_dir=Path(tempfile.mkdtemp(prefix="wednesday-export-")))
                 files = export_alignment(pipe, req, progress)
                 units = next(iter(pipe.info.values())).units if pipe.info else "m"
@@ -483,6 +484,9 @@ def export_cmd(
         return
     for p in files:
         typer.echo(f"written: {p}")
+    if offered is not None:
+        typer.echo(f"note: in the alignment's frame; the project has a georeference, --georef {offered} "
+                   "exports in the site frame", err=True)
 
 
 @app.command("report")

@@ -482,6 +482,23 @@ class Project:
     def meta(self) -> dict[str, str]:
         return dict(self._conn.execute("SELECT key, value FROM meta").fetchall())
 
+    def set_meta(self, key: str, value: str | None) -> None:
+        """Record (or, with ``None``, forget) one project-level value, such as the georeference file."""
+        with self._tx() as c:
+            if value is None:
+                c.execute("DELETE FROM meta WHERE key = ?", (key,))
+            else:
+                c.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, value))
+
+    def georeference_file(self) -> Path | None:
+        """The georeference file for this project's scans, if it exists on disk: the one recorded
+        (``set_meta("georef_file", ...)``, the GUI's save), else ``NAME.georef.json`` beside the project
+        (`wednesday georef`'s default). Exports only offer it: it is applied when asked for."""
+        rec = self.meta().get("georef_file")
+        found = [Path(rec)] if rec else []
+        found.append(self.path.with_name(self.path.stem + ".georef.json"))
+        return next((f for f in found if f.is_file()), None)
+
     # ------------------------------------------------------------------ scans
     def set_scans(self, folder: str | Path, infos: list[Any]) -> None:
         """Record the scans (``engine.pipeline.ScanInfo``) with the size, time and hash of their files."""

@@ -562,6 +562,8 @@ class Session:
         self.saved_at: float | None = None
         #: a project that could not be opened because its scans moved (relocate_project retries it)
         self.pending_relocation: ScansMovedError | None = None
+        #: the georeference file saved for these scans in this session (the project remembers it too)
+        self._georef_file: Path | None = None
         # in-memory history (no project): applied edits, and the undone ones (next redo last)
         self._undo: list[EditRecord] = []
         self._redo: list[EditRecord] = []
@@ -690,6 +692,7 @@ class Session:
                  project: Project | None = None) -> None:
         self.folder, self.read_result, self.pipeline, self.project = folder, result, pipeline, project
         self.pending_relocation = None
+        self._georef_file = None
         self.saved_at = time.time() if project is not None else None
         pipeline.subscribe(self._on_pipeline_event)
         pipeline.graph.subscribe(self._on_graph_event)
@@ -791,6 +794,8 @@ class Session:
                 project.close()
                 raise
             self.project = project
+            if self._georef_file is not None:
+                project.set_meta("georef_file", str(self._georef_file))
             self._undo.clear()
             self._redo.clear()
             log.info("new project %s for %s: %d stage results, %d pair results%s (%.2f s)", path, self.folder,
@@ -1005,6 +1010,23 @@ class Session:
             included={n: nd.included for n, nd in p.graph.nodes.items()}, exclude=exclude, units=self.units,
             targets_path=targets, control_path=control,
         )
+
+    def remember_georeference(self, path: str | Path) -> None:
+        """Offer the georeference file ``path`` (saved for these scans) to this session's exports; a project
+        records it, so it is offered again when the project is reopened."""
+        self._require("remember the georeference")
+        self._georef_file = Path(path).expanduser().resolve()
+        if self.project is not None:
+            self.project.set_meta("georef_file", str(self._georef_file))
+            self._mark_saved()
+
+    def remembered_georeference(self) -> Path | None:
+        """The georeference file to offer an export, if one exists on disk: the one saved in this session,
+        else the one the project recorded, else ``NAME.georef.json`` beside the project (`wednesday georef`'s
+        default). Only offered: an export applies it when asked, and refuses one fitted to other poses."""
+        if self._georef_file is not None and self._georef_file.is_file():
+            return self._georef_file
+        return self.project.georeference_file() if self.project is not None else None
 
     def edge_rows(self) -> list[EdgeRow]:
         if self.pipeline is None:

@@ -397,6 +397,10 @@ def test_georef_of_a_project_reads_only_its_poses(cli, aligned: tuple, tmp_path:
     out = project.with_name(project.stem + ".georef.json")
     np.testing.assert_allclose(read_site_from_world(out), S, atol=1e-6)
     assert _file_state(project) == before  # the project is only read
+    # an export in the alignment's frame says that the project has a georeference, and how to use it
+    text = cli("export", project, "-f", "ply", "-o", tmp_path / "plain", "-q")
+    assert f"the project has a georeference, --georef {out}" in text
+    assert "site_from_scan" not in (tmp_path / "plain" / "poses.json").read_text()
     # a target picked in a scan the user left out of the alignment is refused, naming the scan
     cli("edit", "exclude", project, names[-1])
     text = cli("georef", project, "-t", tmp_path / "targets.txt", "-c", tmp_path / "control.csv", code=1)

@@ -447,3 +447,36 @@ def test_a_rejected_pair_enabled_by_hand_is_kept_everywhere(tmp_path: Path) -> N
     assert s2.redo() is not None
     assert s2.pipeline.graph.edge(*key).enabled
     s2.close()
+
+
+def test_the_georeference_file_is_remembered_for_the_scans_and_by_the_project(scan_folder: Path,
+                                                                              tmp_path: Path) -> None:
+    s = _session(tmp_path / "s")
+    s.open_folder(scan_folder)
+    assert s.remembered_georeference() is None
+    geo = tmp_path / "site" / "georef.json"
+    geo.parent.mkdir()
+    geo.write_text("{}")  # only offered, never read here (an export checks it)
+    s.remember_georeference(geo)
+    assert s.remembered_georeference() == geo.resolve()
+    path = tmp_path / "survey.wedproj"
+    s.new_project(path)  # a folder session's georeference goes into the new project
+    s.close_project()
+    s.open_folder(scan_folder)  # another session on the folder: nothing is offered
+    assert s.remembered_georeference() is None
+    r = _reopen(path, tmp_path, "a")
+    try:
+        assert r.remembered_georeference() == geo.resolve()
+        geo.unlink()  # a file that is gone is not offered; the CLI's default beside the project is
+        assert r.remembered_georeference() is None
+        beside = path.with_name("survey.georef.json")
+        beside.write_text("{}")
+        assert r.remembered_georeference() == beside
+        other = tmp_path / "other.json"
+        other.write_text("{}")
+        r.remember_georeference(other)  # saved in this session: first
+        assert r.remembered_georeference() == other.resolve()
+    finally:
+        r.close_project()
+    with Project.open(path, read_only=True) as proj:
+        assert proj.meta()["georef_file"] == str(other.resolve())

@@ -213,18 +213,20 @@ class GeorefDialog(QtWidgets.QDialog):
         if self.result is None:
             return None
         if path is None:
-            start = self.settings.value("georefFile", "")
-            if not start and self.session.folder is not None:
-                start = str(self.session.folder.parent / "georef.json")
+            start = self.session.remembered_georeference()
+            if start is None and self.session.project_file is not None:
+                start = self.session.project_file.with_name(self.session.project_file.stem + ".georef.json")
+            if start is None and self.session.folder is not None:
+                start = self.session.folder.parent / "georef.json"
             path, _ = QtWidgets.QFileDialog.getSaveFileName(self, "Save georeference", str(start),
                                                             "Georeference (*.json)")
             if not path:
                 return None
         try:
             self.saved = self.result.write(path)
+            self.session.remember_georeference(self.saved)
         except WednesdayError as exc:
             self.controller.show_error(exc)
             return None
-        self.settings.setValue("georefFile", str(self.saved))
         self.controller.message.emit(f"Georeference saved to {self.saved}; Export… can use it", 8000)
         return self.saved

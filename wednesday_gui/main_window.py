@@ -71,8 +71,6 @@ class MainWindow(QtWidgets.QMainWindow):
         self.session = session or Session()
         self.settings = settings or make_settings()
         self.controller = Controller(self.session, self.settings, self)
-        #: the georeference saved in this window, and the scan folder it was made for
-        self._georef: tuple[Path | None, Path | None] = (None, None)
         self.setObjectName("mainWindow")
         self.setWindowTitle("Wednesday")
         self.setAcceptDrops(True)
@@ -597,20 +595,13 @@ class MainWindow(QtWidgets.QMainWindow):
     def show_georef(self) -> GeorefDialog:
         dlg = GeorefDialog(self.controller, self)
         dlg.setAttribute(QtCore.Qt.WidgetAttribute.WA_DeleteOnClose)
-        folder = self.session.folder
-        dlg.save_btn.clicked.connect(lambda: self._georef_saved(dlg.saved, folder))
         dlg.show()
         self.georef_dialog = dlg
         return dlg
 
-    def _georef_saved(self, path: Path | None, folder: Path | None) -> None:
-        if path is not None:
-            self._georef = (path, folder)
-
     def show_export(self) -> ExportDialog:
-        # a georeference saved in this window for these scans is offered; never one of another folder
-        path, folder = self._georef
-        dlg = ExportDialog(self.controller, self, georef=path if folder == self.session.folder else None)
+        # the georeference saved for these scans (in this window, or recorded by the project) is offered
+        dlg = ExportDialog(self.controller, self, georef=self.session.remembered_georeference())
         dlg.setAttribute(QtCore.Qt.WidgetAttribute.WA_DeleteOnClose)
         dlg.show()
         self.export_dialog = dlg

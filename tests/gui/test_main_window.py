@@ -394,10 +394,9 @@ def test_georeference_dialog_then_export_in_the_site_frame(ran_window, qtbot, tm
     qtbot.waitUntil(lambda: "3 control points fitted" in dlg.summary.text(), timeout=5000)
     path = tmp_path / "georef.json"
     assert dlg.save(path) == path
-    w._georef_saved(dlg.saved, w.session.folder)
     dlg.close()
-    exp = w.show_export()
-    assert exp.georef.text() == str(path)
+    exp = w.show_export()  # the georeference saved for these scans is offered
+    assert exp.georef.text() == str(path.resolve())
     exp.out_edit.setText(str(tmp_path / "site"))
     for cb in exp.format_boxes.values():
         cb.setChecked(False)
