@@ -178,7 +178,9 @@ def polish(source: WorkingScan, target: WorkingScan, T: np.ndarray, voxel: float
     the polish's move is recorded (``polish_rotation_deg``, ``polish_translation``). Measured on the benchmark
     sets: pairs accepted with the free-space check moved at most 2.65 deg (median 0.32 deg on 3DMatch); the
     larger moves (3.4-18.6 deg) were all on wrong pairs, 90-180 deg from the ground truth, which the global
-    stages disabled."""
+    stages disabled. The same verification run again at the polished poses keeps the verdict of 145 of the
+    148 polished poses on 3DMatch and of all 29 on the bunny; the 3 that would fail had scores of at most
+    0.016 at the point-to-plane pose, and no pose that failed passes after the polish."""
     if config.polish == "none":
         return np.asarray(T, dtype=np.float64)
     import open3d as o3d
