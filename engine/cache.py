@@ -31,7 +31,7 @@ def scan_fingerprint(scan: Scan) -> str:
     """Content hash of a scan's name and coordinates."""
     h = hashlib.sha256()
     h.update(scan.name.encode())
-    h.update(np.ascontiguousarray(scan.points).tobytes())
+    h.update(np.ascontiguousarray(scan.points).data)  # the bytes, without a copy
     return h.hexdigest()[:32]
 
 

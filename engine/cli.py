@@ -128,12 +128,18 @@ def align(
     project: Annotated[
         Path | None, typer.Option("--project", "-p", help="Also record everything in this project file (new).")
     ] = None,
+    scan_memory: Annotated[
+        str | None, typer.Option("--scan-memory", help="Memory for the full-resolution scans held at once, e.g. "
+                                 "8G (default: $WEDNESDAY_SCAN_MEMORY, else 30% of the RAM); the other scans are "
+                                 "read again from their files when needed. The results are the same.")
+    ] = None,
 ) -> None:
     """Register all scans of SCAN_FOLDER into one frame; write poses.json, graph.json, config.yaml."""
     _setup_logging(verbose, out / "wednesday.log")
     from engine.errors import WednesdayError
     from engine.io import read_folder
     from engine.pipeline import Pipeline
+    from engine.scan_source import ScanSet, parse_bytes
 
     try:
         cfg = _load_config(config)
@@ -156,13 +162,16 @@ def align(
             if workers is not None:
                 pw["workers"] = workers
             cfg = cfg.from_dict({**cfg.model_dump(), "pairwise": pw})
-        folder = read_folder(scan_folder, recursive=recursive)
+        scan_set = ScanSet.start(cfg.seed, None if scan_memory is None else parse_bytes(scan_memory))
+        folder = read_folder(scan_folder, recursive=recursive, into=scan_set)
         for err in folder.errors:
             typer.secho(f"warning: {err} -- continuing without it", fg=typer.colors.YELLOW, err=True)
-        if len(folder.scans) < 2:
-            raise WednesdayError(f"{scan_folder}: need at least two readable scans, found {len(folder.scans)}")
-        log.info("read %d scans from %s", len(folder.scans), scan_folder)
-        pipe = Pipeline(folder.scans, cfg, work_dir=out)
+        n = len(scan_set.handles)
+        if n < 2:
+            raise WednesdayError(f"{scan_folder}: need at least two readable scans, found {n}")
+        log.info("read %d scans from %s", n, scan_folder)
+        scan_set.log_summary(str(scan_folder))
+        pipe = Pipeline(scan_set, cfg, work_dir=out)
         if project is not None:
             from engine.errors import ProjectError
             from engine.project import new_project

@@ -18,14 +18,14 @@ from __future__ import annotations
 import logging
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from engine.cache import save_working_scan, scan_fingerprint
+from engine.cache import save_working_scan
 from engine.config import STAGE_NAMES, PipelineConfig
 from engine.errors import Cancelled, ConfigError, EdgeError, StageError, WednesdayError
 from engine.geometry import make_transform
@@ -33,8 +33,9 @@ from engine.graph import PoseGraph
 from engine.pairs import select_pairs
 from engine.preprocess import WorkingScan, prepare_scan
 from engine.progress import NullProgress, Progress
-from engine.resolution import Resolution, choose_resolution
+from engine.resolution import Resolution
 from engine.scan import Scan
+from engine.scan_source import ScanHandle, ScanSet
 from engine.stages.base import GlobalState, StageResult, StageStatus, reference_name
 
 log = logging.getLogger(__name__)
@@ -91,7 +92,15 @@ def _flipped(result: Any) -> Any:
                                source_points=result.target_points, target_points=result.source_points)
 
 
-def check_units(scans: list[Scan], factor: float = 30.0) -> None:
+def _extent(s: Scan | ScanHandle) -> float:
+    if isinstance(s, ScanHandle):
+        return np.nan if s.extent is None else s.extent
+    from engine.resolution import robust_extent
+
+    return robust_extent(s.points) if s.num_points > 10 else np.nan
+
+
+def check_units(scans: Sequence[Scan | ScanHandle], factor: float = 30.0) -> None:
     """Raise ``InvalidScanError`` for a scan whose size is off from the others by a units-like factor.
 
     Scans of one project share their units; a scan exported in millimetres among scans in metres is
@@ -99,11 +108,10 @@ def check_units(scans: list[Scan], factor: float = 30.0) -> None:
     median of the others.
     """
     from engine.errors import InvalidScanError
-    from engine.resolution import robust_extent
 
     if len(scans) < 3:
         return
-    ext = np.array([robust_extent(s.points) if s.num_points > 10 else np.nan for s in scans])
+    ext = np.array([_extent(s) for s in scans])
     med = float(np.nanmedian(ext))
     if not med > 0:
         return
@@ -144,37 +152,47 @@ class Pipeline:
 
     def __init__(
         self,
-        scans: list[Scan],
+        scans: Sequence[Scan | ScanHandle] | ScanSet,
         config: PipelineConfig | None = None,
         work_dir: str | Path | None = None,
         keep_scans: bool = True,
         project: Any | None = None,
     ):
-        if not scans:
+        """``scans``: the scans in memory, or handles of scans read one at a time (``engine.scan_source``:
+        a :class:`ScanSet` brings its resolution survey, so the scans it released are read once more, to
+        prepare them). ``keep_scans``: keep the full scans held in memory after preparation (display,
+        export); else they are released and an export reads them again."""
+        survey = scans.survey if isinstance(scans, ScanSet) else None
+        items = scans.handles if isinstance(scans, ScanSet) else list(scans)
+        if not items:
             raise WednesdayError("no scans to align")
-        names = [s.name for s in scans]
+        names = [s.name for s in items]
         if len(set(names)) != len(names):
             dup = sorted({n for n in names if names.count(n) > 1})
             raise WednesdayError(f"duplicate scan names: {dup}")
         self.config = config or PipelineConfig()
         if self.config.units_check:
-            check_units([s for s in scans if s.name not in self.config.excluded_scans])
-        self.scans: dict[str, Scan] = {s.name: s for s in scans} if keep_scans else {}
-        self.info: dict[str, ScanInfo] = {}
-        for s in scans:
-            s.check_finite()
-            self.info[s.name] = ScanInfo(
-                s.name, s.source_path, s.index_in_file, s.num_points, scan_fingerprint(s),
-                s.world_from_scan_prior, str(s.metadata.get("units", "m")), dict(s.metadata),
-            )
-        self._pending_scans: list[Scan] | None = list(scans)
+            check_units([s for s in items if s.name not in self.config.excluded_scans])
+        handles = [s if isinstance(s, ScanHandle) else ScanHandle.of(s) for s in items]
+        self._handles = handles
+        self._survey = survey
+        self._keep_scans = keep_scans
+        #: the full scans in memory (display, export); a released scan is read again from its file
+        self.scans: dict[str, Scan] = {h.name: h.scan for h in handles if h.scan is not None} if keep_scans else {}
+        #: subsets of the released scans, for display
+        self.previews: dict[str, Scan] = {h.name: h.preview for h in handles if h.preview is not None}
+        self.info: dict[str, ScanInfo] = {
+            h.name: ScanInfo(h.name, h.source_path, h.index_in_file, h.num_points, h.fingerprint, h.prior,
+                             h.units, dict(h.metadata))
+            for h in handles
+        }
         self.work_dir = Path(work_dir) if work_dir is not None else Path(tempfile.mkdtemp(prefix="wednesday-"))
         _check_excluded(self.config, names)
         self.graph = PoseGraph(names, disconnected=self.config.disconnected, excluded=self.config.excluded_scans)
-        for s in scans:
-            if s.world_from_scan_prior is not None:
-                self.graph.nodes[s.name].world_from_scan = s.world_from_scan_prior.copy()
-            self.graph.nodes[s.name].num_points = s.num_points
+        for h in handles:
+            if h.prior is not None:
+                self.graph.nodes[h.name].world_from_scan = h.prior.copy()
+            self.graph.nodes[h.name].num_points = h.num_points
         self.working: dict[str, WorkingScan] = {}
         self.resolution: Resolution | None = None
         self.status: dict[str, StageStatus] = {n: StageStatus.PENDING for n in STAGE_NAMES}
@@ -553,29 +571,42 @@ class Pipeline:
 
     # -------------------------------------------------------------- preparing
     def prepare(self, progress: Progress | None = None) -> None:
-        """Choose the working resolution and prepare every scan (idempotent)."""
+        """Choose the working resolution and prepare every scan (idempotent). Scans that are not held in
+        memory are read again from their files here, one at a time."""
         if self.resolution is not None and len(self.working) == len(self.info):
             return
         progress = progress or NullProgress()
-        scans = self._pending_scans or list(self.scans.values())
-        if not scans:
-            raise WednesdayError("scan data was released before preparation; reload the scans")
-        self.resolution = choose_resolution([s.points for s in scans], self.config.resolution, self.config.seed)
-        progress.start("preparing scans", len(scans))
+        handles = self._handles
+        survey = self._survey
+        if survey is None or survey.seed != self.config.seed:
+            from engine.resolution import ResolutionSurvey
+
+            survey = ResolutionSurvey(self.config.seed)
+            for h in handles:
+                progress.check()
+                survey.add(h.load().points)
+            self._survey = survey
+        median = None
+        if self.config.resolution.voxel_size is None:
+            median = handles[survey.median_position()].load().points
+        self.resolution = survey.choose(self.config.resolution, median)
+        del median
+        progress.start("preparing scans", len(handles))
         scan_dir = self.work_dir / "scans"
         scan_dir.mkdir(parents=True, exist_ok=True)
-        index = {n: i for i, n in enumerate(self.info)}
-        for s in scans:
+        for i, h in enumerate(handles):
             progress.check()
             ws = prepare_scan(
-                s, self.resolution, self.config.pairwise.classical,
+                h.load(), self.resolution, self.config.pairwise.classical,
                 max_layering=self.config.pairwise.verification.max_layering,
             )
-            self.working[s.name] = ws
-            save_working_scan(ws, scan_dir / f"{index[s.name]}.npz")
+            self.working[h.name] = ws
+            save_working_scan(ws, scan_dir / f"{i}.npz")
             progress.advance()
         progress.finish()
-        self._pending_scans = None
+        if not self._keep_scans:
+            for h in handles:
+                h.scan = None  # released: read again from the file when needed
 
     # ---------------------------------------------------------------- running
     def run(

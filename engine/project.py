@@ -765,16 +765,19 @@ def new_project(path: str | Path, pipeline: Any, folder: str | Path, overwrite: 
     return project
 
 
-def load_pipeline(project: Project, work_dir: str | Path | None = None, progress: Any | None = None) -> Any:
+def load_pipeline(project: Project, work_dir: str | Path | None = None, progress: Any | None = None,
+                  scan_memory: int | None = None) -> Any:
     """Rebuild the pipeline of a project: read the scans (checking their hashes), then restore the pair
     results, the graph state, the stage statuses and results, and the config. Stages that were running
-    when the project was last written come back as stale.
+    when the project was last written come back as stale. ``scan_memory``: bytes of full scans held in
+    memory (``engine.scan_source``; default its budget), the others are read again when needed.
 
     Raises ``ProjectError`` naming the scans that are missing or changed (relocate with
     :meth:`Project.relocate`).
     """
-    from engine.io import read_scan_file
+    from engine.io import iter_scan_file
     from engine.pipeline import Pipeline
+    from engine.scan_source import ScanSet
     from engine.stages.base import StageStatus
 
     problems = project.check_scans()
@@ -787,18 +790,16 @@ def load_pipeline(project: Project, work_dir: str | Path | None = None, progress
         err.problems = problems  # type: ignore[attr-defined]
         raise err
     records = project.scans()
-    by_file: dict[Path, list[Any]] = {}
-    scans = []
-    for r in records:
-        if r.path not in by_file:
-            by_file[r.path] = read_scan_file(r.path, r.rel_path)
-        match = [s for s in by_file[r.path] if s.name == r.name] or [
-            s for s in by_file[r.path] if s.index_in_file == r.index_in_file
-        ]
-        if not match:
-            raise ProjectError(project.path, f"scan {r.name!r} not found in {r.path}")
-        scans.append(match[0])
     config = project.load_config()
+    # one file at a time (a multi-scan file once), each scan held or released within the memory budget
+    scans = ScanSet.start(config.seed, scan_memory)
+    for r in records:
+        found = next(iter(iter_scan_file(r.path, r.rel_path, r.index_in_file)), None)
+        if found is None:
+            raise ProjectError(project.path, f"scan {r.name!r} not found in {r.path}")
+        scans.add(found, r.rel_path)
+        del found
+    scans.log_summary(str(project.path))
     wd = Path(work_dir) if work_dir is not None else project.path.with_name(project.path.name + ".work")
     pipe = Pipeline(scans, config, work_dir=wd)
     records_by_stage = project.stage_records()

@@ -7,6 +7,7 @@ of the pairwise and global stages is a multiple of this voxel.
 
 from __future__ import annotations
 
+import copy
 import logging
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -69,42 +70,85 @@ def point_spacing(points: np.ndarray, rng: np.random.Generator, sample: int = 20
     return float(np.median(d[:, 1]))
 
 
+class ResolutionSurvey:
+    """What the working resolution is chosen from, gathered one scan at a time, so that scans too large to
+    hold together can be read, measured and released one by one.
+
+    Per scan: its robust extent, its point spacing (from one random stream shared by the scans in order)
+    and its point count. :meth:`choose` then needs the points of one scan only, the median-sized one.
+    Adding the clouds in order and choosing gives exactly :func:`choose_resolution` on all of them.
+    """
+
+    def __init__(self, seed: int = 0):
+        self.seed = seed
+        self._rng = np.random.default_rng(seed)
+        self.extents: list[float] = []
+        self.spacings: list[float] = []
+        #: point count of each surveyed (non-empty) cloud, and its position among all added
+        self.counts: list[int] = []
+        self.positions: list[int] = []
+        self._added = 0
+
+    def add(self, points: np.ndarray) -> None:
+        i, self._added = self._added, self._added + 1
+        if len(points) == 0:
+            return
+        self.extents.append(robust_extent(points))
+        self.spacings.append(point_spacing(points, self._rng))
+        self.counts.append(len(points))
+        self.positions.append(i)
+
+    def median_position(self) -> int:
+        """Position (among all added clouds) of the median-sized cloud, whose points :meth:`choose` needs."""
+        if not self.counts:
+            raise ValueError("no points to choose a resolution from")
+        return self.positions[int(np.argsort(self.counts)[len(self.counts) // 2])]
+
+    def choose(self, config: ResolutionConfig, median_cloud: np.ndarray | None = None) -> Resolution:
+        """The working resolution; ``median_cloud``: the points of :meth:`median_position`'s cloud (not needed
+        when the config fixes the voxel). Repeatable: it draws from a copy of the shared random stream."""
+        if not self.counts:
+            raise ValueError("no points to choose a resolution from")
+        ext = float(np.median(self.extents))
+        spacing = float(np.median(self.spacings))
+        if config.voxel_size is not None:
+            v = float(config.voxel_size)
+            src = "config"
+        else:
+            if median_cloud is None or len(median_cloud) != self.counts[self.positions.index(self.median_position())]:
+                raise ValueError("choose needs the points of the median-sized cloud")
+            v = max(ext * config.extent_fraction, config.min_spacing_factor * spacing)
+            sample = median_cloud
+            if len(sample) > 400_000:
+                rng = copy.deepcopy(self._rng)
+                sample = sample[rng.choice(len(sample), 400_000, replace=False)]
+            # keep a median scan within [min_points, max_points] after downsampling
+            for _ in range(12):
+                n = len(voxel_downsample(sample, v)[0]) * (len(median_cloud) / len(sample))
+                if n < config.min_points and v > spacing:
+                    v *= 0.8
+                elif n > config.max_points:
+                    v *= 1.25
+                else:
+                    break
+            src = "auto"
+        res = Resolution(
+            voxel=v, fine_voxel=v * config.fine_factor, point_spacing=spacing, median_extent=ext, source=src
+        )
+        log.info(
+            "working resolution (%s): voxel %.4g, fine voxel %.4g (point spacing %.4g, median extent %.4g)",
+            src, res.voxel, res.fine_voxel, spacing, ext,
+        )
+        return res
+
+
 def choose_resolution(
     clouds: Sequence[np.ndarray], config: ResolutionConfig, seed: int = 0
 ) -> Resolution:
     """Pick the working voxel for a set of scans (each ``(N, 3)``)."""
-    rng = np.random.default_rng(seed)
-    clouds = [c for c in clouds if len(c) > 0]
-    if not clouds:
+    survey = ResolutionSurvey(seed)
+    for c in clouds:
+        survey.add(c)
+    if not survey.counts:
         raise ValueError("no points to choose a resolution from")
-    extents = [robust_extent(c) for c in clouds]
-    spacings = [point_spacing(c, rng) for c in clouds]
-    ext = float(np.median(extents))
-    spacing = float(np.median(spacings))
-    if config.voxel_size is not None:
-        v = float(config.voxel_size)
-        src = "config"
-    else:
-        v = max(ext * config.extent_fraction, config.min_spacing_factor * spacing)
-        median_cloud = clouds[int(np.argsort([len(c) for c in clouds])[len(clouds) // 2])]
-        sample = median_cloud
-        if len(sample) > 400_000:
-            sample = sample[rng.choice(len(sample), 400_000, replace=False)]
-        # keep a median scan within [min_points, max_points] after downsampling
-        for _ in range(12):
-            n = len(voxel_downsample(sample, v)[0]) * (len(median_cloud) / len(sample))
-            if n < config.min_points and v > spacing:
-                v *= 0.8
-            elif n > config.max_points:
-                v *= 1.25
-            else:
-                break
-        src = "auto"
-    res = Resolution(
-        voxel=v, fine_voxel=v * config.fine_factor, point_spacing=spacing, median_extent=ext, source=src
-    )
-    log.info(
-        "working resolution (%s): voxel %.4g, fine voxel %.4g (point spacing %.4g, median extent %.4g)",
-        src, res.voxel, res.fine_voxel, spacing, ext,
-    )
-    return res
+    return survey.choose(config, clouds[survey.median_position()])

@@ -544,12 +544,16 @@ class Session:
         self,
         config: PipelineConfig | None = None,
         cache_dir: Path | Callable[[Path], Path] | None = None,
+        scan_memory: int | None = None,
     ):
         """``config``: the configuration new folders start with (default: the engine defaults).
         ``cache_dir``: a folder, or ``folder -> folder``, for the pipeline's work files
-        (default :func:`default_cache_dir`)."""
+        (default :func:`default_cache_dir`). ``scan_memory``: bytes of full-resolution scans held in memory
+        (default :func:`engine.scan_source.default_budget`); the others keep a preview for display and are
+        read again from their files to prepare or export them."""
         self.base_config = config or PipelineConfig.model_validate({})
         self._cache_dir = cache_dir
+        self.scan_memory = scan_memory
         self.folder: Path | None = None
         self.read_result: FolderReadResult | None = None
         self.pipeline: Any = None  # engine.pipeline.Pipeline (imported lazily: it pulls in open3d)
@@ -664,24 +668,28 @@ class Session:
         """
         from engine.io import read_folder
         from engine.pipeline import Pipeline
+        from engine.scan_source import ScanSet
 
         folder = Path(folder)
         with self._claim("loading"):
             t0 = time.perf_counter()
-            result = read_folder(folder, recursive=recursive)
-            if len(result.scans) < 2:
-                raise NotEnoughScansError(folder, len(result.scans), result)
             cfg = config or self.base_config
+            scans = ScanSet.start(cfg.seed, self.scan_memory)
+            result = read_folder(folder, recursive=recursive, into=scans)
+            names = result.names
+            if len(names) < 2:
+                raise NotEnoughScansError(folder, len(names), result)
+            scans.log_summary(str(folder))
             work = self._work_dir_for(folder)
-            pipeline = Pipeline(result.scans, cfg, work_dir=work)
+            pipeline = Pipeline(scans, cfg, work_dir=work)
             self._drop_pipeline()
             self._install(pipeline, folder, result)
             log.info(
                 "opened %s: %d scans, %d unreadable, %d other files (%.2f s); work files in %s",
-                folder, len(result.scans), len(result.errors), len(result.skipped), time.perf_counter() - t0, work,
+                folder, len(names), len(result.errors), len(result.skipped), time.perf_counter() - t0, work,
             )
         self._emit(
-            "opened", folder=folder, scans=[s.name for s in result.scans], unreadable=list(result.errors),
+            "opened", folder=folder, scans=names, unreadable=list(result.errors),
             skipped=list(result.skipped),
         )
         self._emit_project()
@@ -890,7 +898,8 @@ class Session:
                 folder = project.scan_folder or path.parent
                 pr.start("reading scans", None)
                 try:
-                    pipeline = load_pipeline(project, work_dir=self._work_dir_for(folder), progress=pr)
+                    pipeline = load_pipeline(project, work_dir=self._work_dir_for(folder), progress=pr,
+                                             scan_memory=self.scan_memory)
                 except ProjectError as exc:
                     problems = getattr(exc, "problems", None)
                     if not problems:
@@ -1059,7 +1068,7 @@ class Session:
         ref = self.reference
         rows = []
         for i, (n, info) in enumerate(p.info.items()):
-            scan = p.scans.get(n)
+            scan = p.scans.get(n) or p.previews.get(n)
             rows.append(ScanRow(
                 name=n, index=i, num_points=info.num_points, source_path=info.source_path,
                 included=p.graph.nodes[n].included, is_reference=n == ref,
@@ -1607,12 +1616,12 @@ class Session:
         if hit is not None:
             return hit
         p = self._require("display a scan")
-        scan = p.scans.get(name)
+        scan = p.scans.get(name) or p.previews.get(name)
         if scan is None:
             ws = p.working[name]
             pts, colors, inten, total = ws.fine, None, None, ws.num_points
         else:
-            pts, colors, inten, total = scan.points, scan.colors, scan.intensity, scan.num_points
+            pts, colors, inten, total = scan.points, scan.colors, scan.intensity, p.info[name].num_points
         if len(pts) > max_points:
             rng = np.random.default_rng(zlib.crc32(name.encode()))
             idx = np.sort(rng.choice(len(pts), size=max_points, replace=False))

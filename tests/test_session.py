@@ -99,7 +99,7 @@ def test_unreadable_files_are_listed_and_the_rest_loads(folder: Path, tmp_path: 
     result = s.open_folder(tmp_path)
     assert [Path(e.path).name for e in s.unreadable] == ["broken.ply"]
     assert all(isinstance(e, ScanReadError) and e.hint for e in s.unreadable)
-    assert len(result.scans) >= 2
+    assert len(result.names) >= 2 and result.names == s.scan_names
     assert "broken.ply" not in s.scan_names
 
 

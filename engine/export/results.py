@@ -98,7 +98,6 @@ def load_results_pipeline(results_dir: str | Path, scan_folder: str | Path) -> A
     ExportError
         For a scan of ``poses.json`` that the scan folder no longer holds.
     """
-    from engine.cache import scan_fingerprint
     from engine.config import PipelineConfig
     from engine.evaluation import load_poses
     from engine.io import read_scan_file
@@ -106,6 +105,7 @@ def load_results_pipeline(results_dir: str | Path, scan_folder: str | Path) -> A
     from engine.preprocess import prepare_scan
     from engine.resolution import Resolution, choose_resolution
     from engine.scan import Scan
+    from engine.scan_source import ScanHandle
     from engine.stages.base import StageResult, StageStatus
 
     results_dir, scan_folder = Path(results_dir), Path(scan_folder)
@@ -125,9 +125,8 @@ def load_results_pipeline(results_dir: str | Path, scan_folder: str | Path) -> A
 
     from engine.export.sources import _split_name
 
-    small: list[Scan] = []
+    handles: list[ScanHandle] = []
     working: dict[str, Any] = {}
-    true: dict[str, tuple[int, str]] = {}
     cache_file: Path | None = None
     cache: dict[int, Scan] = {}
     missing = []
@@ -152,23 +151,15 @@ def load_results_pipeline(results_dir: str | Path, scan_folder: str | Path) -> A
             resolution = choose_resolution([scan.points], config.resolution, config.seed)
         ws = prepare_scan(scan, resolution, config.pairwise.classical,
                           max_layering=config.pairwise.verification.max_layering, with_features=False)
-        true[name] = (scan.num_points, scan_fingerprint(scan))
-        small.append(
-            Scan(name, scan.source_path, ws.fine, index_in_file=scan.index_in_file,
-                 world_from_scan_prior=scan.world_from_scan_prior, metadata=dict(scan.metadata))
-        )
+        # described, then released: an export reads the scan again
+        handles.append(ScanHandle.of(scan, rel, hold=False, preview_points=0))
         working[name] = ws
         del scan
     if missing:
         raise ExportError(scan_folder, f"scans of {poses_path} not found: {', '.join(missing)}")
-    pipe = Pipeline(small, config, work_dir=results_dir, keep_scans=False)
-    pipe._pending_scans = None  # the light copies are not the scans: never prepare from them
+    pipe = Pipeline(handles, config, work_dir=results_dir, keep_scans=False)
     pipe.resolution = resolution
     pipe.working = working
-    for n, (count, fp) in true.items():
-        pipe.info[n].num_points = count
-        pipe.info[n].fingerprint = fp
-        pipe.graph.nodes[n].num_points = count
     restored = load_results_graph(results_dir)
     for n, node in restored.nodes.items():
         if n in pipe.graph.nodes:

@@ -8,6 +8,7 @@
 from engine.io.registry import (
     FolderReadResult,
     ReaderFn,
+    iter_scan_file,
     read_folder,
     read_scan_file,
     register_reader,
@@ -17,6 +18,7 @@ from engine.io.registry import (
 __all__ = [
     "FolderReadResult",
     "ReaderFn",
+    "iter_scan_file",
     "read_folder",
     "read_scan_file",
     "register_reader",

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -139,6 +139,16 @@ def read_e57(path: Path, name: str) -> list[Scan]:
         For a file libE57 rejects (bad signature, checksum, XML), no scans, a scan without cartesian or
         spherical coordinates, a corrupt record count or no valid points at all.
     """
+    scans = list(iter_e57(path, name))
+    if not scans:
+        raise ScanReadError(path, "none of the scans has valid points")
+    return scans
+
+
+def iter_e57(path: Path, name: str, index: int | None = None) -> Iterator[Scan]:
+    """The scans of an E57 file one at a time, as :func:`read_e57` names and checks them (only the scan at
+    position ``index`` when given), so that a file of many large scans never needs to fit in memory.
+    Exceptions other than ``ScanReadError`` are the caller's to wrap (``engine.io.iter_scan_file``)."""
     pye57, libe57 = _pye57()
     fsize = file_size(path)
     if fsize == 0:
@@ -150,23 +160,21 @@ def read_e57(path: Path, name: str) -> list[Scan]:
         e57 = pye57.E57(str(path))
     except Exception as exc:
         raise ScanReadError(path, f"libE57 cannot open the file ({exc})") from exc
-    scans: list[Scan] = []
     try:
         count = e57.scan_count
         if count == 0:
             raise ScanReadError(path, "file holds no data3D scans")
-        for i in range(count):
+        if index is not None and not 0 <= index < count:
+            raise ScanReadError(path, f"the file holds {count} scans, none at position {index}")
+        for i in range(count) if index is None else [index]:
             scan_name = name if i == 0 else f"{name}#{i}"
             scan = _read_one(path, scan_name, i, e57, libe57, fsize)
             if scan.num_points == 0:
                 log.warning("%s: scan %d (%s) has no valid points; skipped", path, i, scan_name)
                 continue
-            scans.append(scan)
+            yield scan
     finally:
         e57.close()
-    if not scans:
-        raise ScanReadError(path, f"none of the {count} scans has valid points")
-    return scans
 
 
 def _read_one(path: Path, scan_name: str, index: int, e57: Any, libe57: Any, fsize: int) -> Scan:

@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from engine.errors import ScanReadError, UnsupportedFormatError
 from engine.scan import Scan
+
+if TYPE_CHECKING:
+    from engine.scan_source import ScanSet
 
 log = logging.getLogger(__name__)
 
@@ -76,13 +80,49 @@ class FolderReadResult:
     """What reading a folder gave: the scans, the files skipped as unsupported, and the read errors."""
 
     folder: Path
+    #: the scans read (empty when they went into a ``ScanSet``)
     scans: list[Scan] = field(default_factory=list)
+    #: the names of the scans read, in order (also when they went into a ``ScanSet``)
+    names: list[str] = field(default_factory=list)
     skipped: list[Path] = field(default_factory=list)
     errors: list[ScanReadError] = field(default_factory=list)
 
 
 # Files that commonly sit next to scans and are never scans themselves.
 _IGNORED_SUFFIXES = {".txt.info", ".json", ".yaml", ".yml", ".md", ".log", ".conf", ".sha256", ".db", ".png"}
+
+
+def iter_scan_file(path: str | Path, name: str | None = None, index: int | None = None) -> Iterator[Scan]:
+    """The scans of one file, as :func:`read_scan_file` reads and checks them, one at a time where the format
+    allows it (an E57 file's scans are read one by one), else all read at once. ``index``: only the scan
+    at that position in the file."""
+    path = Path(path)
+    if path.suffix.lower() != ".e57":
+        for s in read_scan_file(path, name):
+            if index is None or s.index_in_file == index:
+                yield s
+        return
+    if not path.is_file():
+        raise ScanReadError(path, "file does not exist")
+    from engine.io.e57 import iter_e57
+
+    scans = iter_e57(path, name if name is not None else path.name, index)
+    found = 0
+    while True:
+        try:
+            s = next(scans)
+        except StopIteration:
+            break
+        except ScanReadError:
+            raise
+        except MemoryError:
+            raise ScanReadError(path, "not enough memory to read the file (header counts may be corrupt)") from None
+        except Exception as exc:  # a third-party parser failing on corrupt input
+            raise ScanReadError(path, f"{type(exc).__name__}: {exc}") from exc
+        found += 1
+        yield s
+    if not found:
+        raise ScanReadError(path, "none of the scans has valid points")
 
 
 def _is_ignorable(path: Path) -> bool:
@@ -148,18 +188,23 @@ def list_scan_files(folder: str | Path, recursive: bool = False) -> tuple[list[P
     return supported, unsupported
 
 
-def read_folder(folder: str | Path, recursive: bool = False, strict: bool = False) -> FolderReadResult:
+def read_folder(folder: str | Path, recursive: bool = False, strict: bool = False,
+                into: ScanSet | None = None) -> FolderReadResult:
     """Read every scan file in a folder.
 
     Unsupported files are listed in ``skipped`` (with a warning). Unreadable files are collected in
     ``errors`` and the other scans still load, unless ``strict`` is set, in which case the first
     error is raised. Scan names are paths relative to ``folder``.
+
+    ``into``: the scans go into this :class:`engine.scan_source.ScanSet` one file at a time (checked,
+    described, and held or released within its memory budget) instead of into ``scans``.
     """
     folder = Path(folder)
     if not folder.is_dir():
         raise ScanReadError(folder, "not a folder")
     supported, unsupported = list_scan_files(folder, recursive)
     result = FolderReadResult(folder=folder, skipped=unsupported)
+    first = 0 if into is None else len(into.handles)
     for p in unsupported:
         if p.suffix.lower() in _TEXT_EXTENSIONS:
             log.info("skipping %s: a text file that holds no point list", p)
@@ -168,10 +213,15 @@ def read_folder(folder: str | Path, recursive: bool = False, strict: bool = Fals
     for p in supported:
         rel = p.relative_to(folder).as_posix()
         try:
-            result.scans.extend(read_scan_file(p, rel))
+            if into is None:
+                result.scans.extend(read_scan_file(p, rel))
+            else:  # one scan at a time (an E57 file's scans too)
+                into.add_file(iter_scan_file(p, rel), rel)
         except ScanReadError as exc:
             if strict:
                 raise
             log.error("%s", exc)
             result.errors.append(exc)
+    result.names = [s.name for s in result.scans] if into is None else [h.name for h in into.handles[first:]]
     return result
+

@@ -1,0 +1,198 @@
+"""Scans read, measured and released one at a time (engine.scan_source): the same results as with every scan
+in memory, previews for display, exports and projects that read released scans again, and a typed error
+when a file changed after it was read."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from engine.config import PipelineConfig, ResolutionConfig
+from engine.errors import ConfigError, ScanReadError
+from engine.io import read_folder
+from engine.pipeline import Pipeline
+from engine.resolution import ResolutionSurvey, choose_resolution
+from engine.scan_source import PREVIEW_POINTS, ScanSet, parse_bytes, preview_of
+from engine.session import Session
+
+
+def _config() -> PipelineConfig:
+    cfg = PipelineConfig()
+    cfg.pairwise.workers = 1
+    return cfg
+
+
+def test_memory_sizes_parse_and_junk_is_refused() -> None:
+    assert parse_bytes("8G") == 8 * 1024**3
+    assert parse_bytes("512m") == 512 * 1024**2
+    assert parse_bytes("1.5GiB") == int(1.5 * 1024**3)
+    assert parse_bytes("1000") == 1000
+    for bad in ("", "eight", "8X", "-1G"):
+        with pytest.raises(ConfigError, match="memory size"):
+            parse_bytes(bad)
+
+
+def test_the_survey_one_cloud_at_a_time_chooses_what_all_clouds_at_once_choose() -> None:
+    rng = np.random.default_rng(1)
+    clouds = [rng.normal(size=(n, 3)) * s for n, s in ((50_000, 1.0), (0, 1.0), (900_000, 2.0), (120_000, 1.5),
+                                                       (60_000, 0.7))]
+    for seed in (0, 3):
+        want = choose_resolution(clouds, ResolutionConfig(), seed)
+        survey = ResolutionSurvey(seed)
+        for c in clouds:
+            survey.add(c)
+        assert survey.median_position() == 3  # the median-sized of the non-empty clouds, counted among all
+        assert survey.choose(ResolutionConfig(), clouds[3]) == want
+        assert survey.choose(ResolutionConfig(), clouds[3]) == want  # repeatable
+    with pytest.raises(ValueError, match="median-sized"):
+        survey.choose(ResolutionConfig(), clouds[0])
+    fixed = ResolutionConfig(voxel_size=0.25)
+    assert survey.choose(fixed).voxel == 0.25  # a fixed voxel needs no points
+
+
+def test_released_scans_give_the_same_alignment_and_keep_a_preview(scan_folder: Path, tmp_path: Path) -> None:
+    held, released = ScanSet.start(0), ScanSet.start(0, budget=0)
+    read_folder(scan_folder, into=held)
+    read_folder(scan_folder, into=released)
+    assert not held.released and released.released == [h.name for h in released.handles]
+    assert all(h.scan is None and h.preview is not None for h in released.handles)
+    a = Pipeline(held, _config(), work_dir=tmp_path / "a")
+    b = Pipeline(released, _config(), work_dir=tmp_path / "b")
+    assert not b.scans and set(b.previews) == set(b.info)
+    assert [i.fingerprint for i in a.info.values()] == [i.fingerprint for i in b.info.values()]
+    a.run()
+    b.run()
+    assert a.resolution == b.resolution
+    for n in a.info:  # the same working copies, bit for bit
+        np.testing.assert_array_equal(b.working[n].fine, a.working[n].fine)
+        np.testing.assert_array_equal(b.working[n].coarse, a.working[n].coarse)
+    for n, T in a.poses().items():  # the same poses (to the run-to-run rounding of threaded solvers)
+        np.testing.assert_allclose(b.poses()[n], T, rtol=0, atol=1e-9)
+    assert not any(h.scan is not None for h in released.handles)  # read again to prepare, then released
+
+
+def test_previews_are_fixed_subsets_with_their_attributes() -> None:
+    from engine.scan import Scan
+
+    n = 3 * PREVIEW_POINTS // 1000
+    rng = np.random.default_rng(0)
+    s = Scan("a.ply", Path("a.ply"), rng.normal(size=(n, 3)), colors=rng.integers(0, 255, (n, 3), dtype=np.uint8),
+             intensity=rng.random(n).astype(np.float32))
+    p, q = preview_of(s, 1000), preview_of(s, 1000)
+    assert p.num_points == 1000 and p.metadata["preview_of"] == n
+    np.testing.assert_array_equal(p.points, q.points)
+    idx = [int(np.nonzero((s.points == x).all(axis=1))[0][0]) for x in p.points[:20]]
+    np.testing.assert_array_equal(s.colors[idx], p.colors[:20])
+    np.testing.assert_array_equal(s.intensity[idx], p.intensity[:20])
+    assert preview_of(s, n) is s
+
+
+def test_a_session_with_no_scan_memory_displays_exports_and_reopens(scan_folder: Path, tmp_path: Path) -> None:
+    from engine.io import read_scan_file
+    from engine.io.ply import read_ply
+    from engine.session import ExportOptions
+
+    s = Session(_config(), cache_dir=tmp_path / "cache", scan_memory=0)
+    s.open_folder(scan_folder)
+    assert not s.pipeline.scans
+    rows = {r.name: r for r in s.scan_rows()}
+    name = s.scan_names[0]
+    cloud = s.display_cloud(name, 1000)
+    full = read_scan_file(scan_folder / name, name)[0]
+    assert cloud.total_points == full.num_points and len(cloud.points) == 1000
+    assert rows[name].has_colors == (full.colors is not None)
+    assert s.run_all().ok
+    out = tmp_path / "export"
+    done = s.export(ExportOptions(out_dir=out, formats=("ply",), merged=True, pose_tables=False,
+                                  analysis_files=False))
+    assert done.ok, done.error
+    merged = [f for f in done.paths if f.suffix == ".ply"]
+    assert len(merged) == 1
+    total = sum(read_scan_file(scan_folder / n, n)[0].num_points for n in s.scan_names)
+    assert read_ply(merged[0], "m")[0].num_points == total  # every full scan, read again from its file
+    project = tmp_path / "p.wedproj"
+    s.new_project(project)
+    poses = s.poses()
+    s.close_project()
+    r = Session(_config(), cache_dir=tmp_path / "cache", scan_memory=0)
+    r.open_project(project)
+    try:
+        assert not r.pipeline.scans and set(r.pipeline.previews) == set(r.scan_names)
+        for n, T in poses.items():
+            np.testing.assert_allclose(r.poses()[n], T, rtol=0, atol=1e-12)
+    finally:
+        r.close_project()
+
+
+def test_a_file_that_changed_after_it_was_read_is_a_typed_error(scan_folder: Path, tmp_path: Path) -> None:
+    folder = tmp_path / "scans"
+    shutil.copytree(scan_folder, folder)
+    scans = ScanSet.start(0, budget=0)
+    read_folder(folder, into=scans)
+    h = scans.handles[1]
+    other = scans.handles[0]
+    shutil.copy(folder / other.file_name, folder / h.file_name)  # another scan's points under this name
+    p = Pipeline(scans, _config(), work_dir=tmp_path / "w")
+    with pytest.raises(ScanReadError, match="changed since the folder was opened") as ei:
+        p.prepare()
+    assert ei.value.path == h.source_path and "again" in ei.value.hint
+    (folder / h.file_name).unlink()
+    with pytest.raises(ScanReadError):
+        h.load()
+
+
+def test_an_e57_file_is_read_one_scan_at_a_time(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import engine.io.e57 as e57mod
+    from engine.io import iter_scan_file, read_scan_file
+    from engine.io.e57 import write_e57
+
+    rng = np.random.default_rng(0)
+    clouds = [rng.normal(size=(2000 + 100 * i, 3)) for i in range(3)]
+    path = write_e57(tmp_path / "site.e57", [(c, None, None, None, f"station {i}") for i, c in enumerate(clouds)])
+    whole = read_scan_file(path, "site.e57")
+    opened: list[int | None] = []
+    real = e57mod._read_one
+
+    def spy(p, name, index, *a):  # noqa: ANN001, ANN202
+        opened.append(index)
+        return real(p, name, index, *a)
+
+    monkeypatch.setattr(e57mod, "_read_one", spy)
+    it = iter_scan_file(path, "site.e57")
+    first = next(it)
+    assert opened == [0] and first.name == "site.e57"  # the second scan is not read yet
+    assert [s.name for s in [first, *it]] == [s.name for s in whole] == ["site.e57", "site.e57#1", "site.e57#2"]
+    opened.clear()
+    scans = ScanSet.start(0, budget=0)
+    read_folder(tmp_path, into=scans)
+    assert [h.name for h in scans.handles] == ["site.e57", "site.e57#1", "site.e57#2"] and opened == [0, 1, 2]
+    opened.clear()
+    again = scans.handles[2].load()  # only that scan is read again
+    assert opened == [2]
+    np.testing.assert_array_equal(again.points, whole[2].points)
+    with pytest.raises(ScanReadError, match="none at position 5"):
+        list(iter_scan_file(path, "site.e57", 5))
+
+
+def test_a_file_that_fails_part_way_adds_nothing(scan_folder: Path) -> None:
+    from engine.io import read_scan_file
+
+    good = [read_scan_file(p, p.name)[0] for p in sorted(scan_folder.glob("*.ply"))[:3]]
+    scans = ScanSet.start(0, budget=0)
+    scans.add(good[0], "a")
+
+    def broken():  # noqa: ANN202
+        yield good[1]
+        raise ScanReadError("b.e57", "truncated")
+
+    with pytest.raises(ScanReadError, match="truncated"):
+        scans.add_file(broken(), "b.e57")
+    scans.add(good[2], "c")
+    ref = ScanSet.start(0, budget=0)
+    ref.add(good[0], "a")
+    ref.add(good[2], "c")
+    assert [h.name for h in scans.handles] == [h.name for h in ref.handles]
+    assert scans.survey.spacings == ref.survey.spacings  # the survey's random stream is rewound too
