@@ -10,7 +10,7 @@ in the same run, by the real CLI in a child process:
 Prints each run's peak resident memory (the largest process), wall time, the ratio of the two, and the
 largest difference between the two runs' poses (the results are meant to be the same).
 
-    python bench/bench_memory.py [--scans 4] [--points 6000000] [--folder DIR]
+    python bench/bench_memory.py [--scans 12] [--points 6000000] [--folder DIR]
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ def align(folder: Path, out: Path, memory: str | None) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--scans", type=int, default=4)
+    ap.add_argument("--scans", type=int, default=12)
     ap.add_argument("--points", type=int, default=6_000_000)
     ap.add_argument("--folder", type=Path, default=None, help="An existing folder of scans instead.")
     args = ap.parse_args()

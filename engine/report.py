@@ -149,7 +149,7 @@ def _residual_clouds(pipeline: Any, names: list[str]) -> tuple[dict[str, tuple[n
         else:
             missing.append(n)
     if missing:
-        from engine.io import read_scan_file
+        from engine.io import iter_scan_file
 
         if voxel is None:
             from engine.config import ResolutionConfig
@@ -168,7 +168,7 @@ def _residual_clouds(pipeline: Any, names: list[str]) -> tuple[dict[str, tuple[n
             if s is None:
                 info = pipeline.info[n]
                 try:
-                    s = next(x for x in read_scan_file(info.source_path) if x.index_in_file == info.index_in_file)
+                    s = next(iter_scan_file(info.source_path, index=info.index_in_file))
                 except (WednesdayError, StopIteration) as exc:
                     log.warning("report: no residuals for %s (cannot read %s: %s)", n, info.source_path, exc)
                     continue

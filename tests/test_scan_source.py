@@ -196,3 +196,32 @@ def test_a_file_that_fails_part_way_adds_nothing(scan_folder: Path) -> None:
     ref.add(good[2], "c")
     assert [h.name for h in scans.handles] == [h.name for h in ref.handles]
     assert scans.survey.spacings == ref.survey.spacings  # the survey's random stream is rewound too
+
+
+def test_the_exporter_reads_an_e57_file_scan_by_scan_in_any_order(tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    import engine.io.e57 as e57mod
+    from engine.export.sources import ExportItem, ScanLoader
+    from engine.io.e57 import write_e57
+
+    rng = np.random.default_rng(1)
+    clouds = [rng.normal(size=(1000 + 10 * i, 3)) for i in range(3)]
+    path = write_e57(tmp_path / "site.e57", [(c,) for c in clouds])
+    opened: list[int] = []
+    real = e57mod._read_one
+
+    def spy(p, name, index, *a):  # noqa: ANN001, ANN202
+        opened.append(index)
+        return real(p, name, index, *a)
+
+    monkeypatch.setattr(e57mod, "_read_one", spy)
+    names = ["site.e57", "site.e57#1", "site.e57#2"]
+    items = [ExportItem(n, i, np.eye(4), path, i) for i, n in enumerate(names)]
+    loader = ScanLoader()
+    for i in (0, 1, 2):
+        assert loader.load(items[i], tmp_path).num_points == len(clouds[i])
+        assert opened == list(range(i + 1))  # the next scan is not read before it is asked for
+    loader.release()
+    opened.clear()
+    got = [loader.load(items[i], tmp_path).num_points for i in (2, 0, 1)]
+    assert got == [len(clouds[i]) for i in (2, 0, 1)] and opened == [0, 1, 2]  # read once each

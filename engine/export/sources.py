@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
@@ -93,7 +93,9 @@ class ScanLoader:
         self._mem = dict(in_memory or {})
         self._verify = verify
         self._file: Path | None = None
+        #: the scans of the current file read past (asked for out of order), and the rest still to read
         self._file_scans: dict[int, Scan] = {}
+        self._rest: Iterator[Scan] | None = None
 
     def in_memory(self, name: str) -> Scan | None:
         return self._mem.get(name)
@@ -116,24 +118,30 @@ class ScanLoader:
         scan = self._mem.get(item.name)
         if scan is not None:
             return scan
-        from engine.io import read_scan_file
+        from engine.io import iter_scan_file
 
         path = Path(item.source_path)
         if self._file != path:
             self.release()
-            try:
-                scans = read_scan_file(path, _base_name(item.name, item.index_in_file))
-            except ScanReadError as exc:
-                raise ExportError(dest, f"scan {item.name!r}: {exc}") from exc
             self._file = path
-            self._file_scans = {s.index_in_file: s for s in scans}
+            self._rest = iter_scan_file(path, _base_name(item.name, item.index_in_file))
         scan = self._file_scans.pop(item.index_in_file, None)  # each scan is exported once: drop it
+        try:
+            while scan is None and self._rest is not None:  # one scan at a time (an E57 file's too)
+                s = next(self._rest, None)
+                if s is None:
+                    self._rest = None
+                elif s.index_in_file == item.index_in_file:
+                    scan = s
+                else:
+                    self._file_scans[s.index_in_file] = s
+        except ScanReadError as exc:
+            self.release()
+            raise ExportError(dest, f"scan {item.name!r}: {exc}") from exc
         if scan is None:
             raise ExportError(
                 dest, f"scan {item.name!r}: {path} holds no scan at index {item.index_in_file} any more"
             )
-        if not self._file_scans:
-            self.release()  # nothing else to keep from this file
         if self._verify:
             self._check(item, scan, dest)
         log.debug("re-read %s from %s (%d points)", item.name, path, scan.num_points)
@@ -141,7 +149,7 @@ class ScanLoader:
 
     def release(self) -> None:
         """Forget the scans of the last file read."""
-        self._file, self._file_scans = None, {}
+        self._file, self._file_scans, self._rest = None, {}, None
 
     @staticmethod
     def _check(item: ExportItem, scan: Scan, dest: Path) -> None:
