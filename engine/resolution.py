@@ -64,7 +64,8 @@ def point_spacing(points: np.ndarray, rng: np.random.Generator, sample: int = 20
     """Median nearest-neighbour distance, estimated on a random sample of query points."""
     if len(points) < 2:
         return 0.0
-    tree = cKDTree(points)
+    # an unbalanced tree builds about twice as fast on millions of points; the queries are exact either way
+    tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
     q = points[rng.choice(len(points), size=min(sample, len(points)), replace=False)]
     d, _ = tree.query(q, k=2)
     return float(np.median(d[:, 1]))
