@@ -139,6 +139,7 @@ def align(
     from engine.errors import WednesdayError
     from engine.io import read_folder
     from engine.pipeline import Pipeline
+    from engine.progress import TqdmProgress
     from engine.scan_source import ScanSet, parse_bytes
 
     try:
@@ -163,7 +164,13 @@ def align(
                 pw["workers"] = workers
             cfg = cfg.from_dict({**cfg.model_dump(), "pairwise": pw})
         scan_set = ScanSet.start(cfg.seed, None if scan_memory is None else parse_bytes(scan_memory))
-        folder = read_folder(scan_folder, recursive=recursive, into=scan_set)
+        reading = TqdmProgress(disable=quiet)
+        try:
+            folder = read_folder(scan_folder, recursive=recursive, into=scan_set, progress=reading)
+        except KeyboardInterrupt:
+            reading.finish()
+            typer.secho("cancelled while reading the scans: nothing was written", fg=typer.colors.YELLOW, err=True)
+            raise typer.Exit(130) from None
         for err in folder.errors:
             typer.secho(f"warning: {err} -- continuing without it", fg=typer.colors.YELLOW, err=True)
         n = len(scan_set.handles)

@@ -793,12 +793,20 @@ def load_pipeline(project: Project, work_dir: str | Path | None = None, progress
     config = project.load_config()
     # one file at a time (a multi-scan file once), each scan held or released within the memory budget
     scans = ScanSet.start(config.seed, scan_memory)
+    if progress is not None:
+        progress.start("reading scans", len(records))
     for r in records:
+        if progress is not None:
+            progress.check()
         found = next(iter(iter_scan_file(r.path, r.rel_path, r.index_in_file)), None)
         if found is None:
             raise ProjectError(project.path, f"scan {r.name!r} not found in {r.path}")
         scans.add(found, r.rel_path)
         del found
+        if progress is not None:
+            progress.advance()
+    if progress is not None:
+        progress.finish()
     scans.log_summary(str(project.path))
     wd = Path(work_dir) if work_dir is not None else project.path.with_name(project.path.name + ".work")
     pipe = Pipeline(scans, config, work_dir=wd)

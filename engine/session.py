@@ -659,12 +659,15 @@ class Session:
 
     # --------------------------------------------------------------------------------------- loading
     def open_folder(
-        self, folder: str | Path, config: PipelineConfig | None = None, recursive: bool = False
+        self, folder: str | Path, config: PipelineConfig | None = None, recursive: bool = False,
+        progress: ProgressCallback | None = None,
     ) -> FolderReadResult:
         """Read every scan of ``folder`` and set up a new pipeline (the previous one is dropped).
 
         Files that cannot be read are kept in :attr:`unreadable` and the others load; fewer than two
         readable scans raise :class:`NotEnoughScansError`, a path that is not a folder ``ScanReadError``.
+        Reading reports progress per file and stops at :meth:`cancel` (``Cancelled``; the session keeps
+        what it had open).
         """
         from engine.io import read_folder
         from engine.pipeline import Pipeline
@@ -674,8 +677,14 @@ class Session:
         with self._claim("loading"):
             t0 = time.perf_counter()
             cfg = config or self.base_config
+            token = CancelToken()
+            self._token = token
+            pr = CallbackProgress(self._progress_callback(progress), token=token)
             scans = ScanSet.start(cfg.seed, self.scan_memory)
-            result = read_folder(folder, recursive=recursive, into=scans)
+            try:
+                result = read_folder(folder, recursive=recursive, into=scans, progress=pr)
+            finally:
+                self._token = None
             names = result.names
             if len(names) < 2:
                 raise NotEnoughScansError(folder, len(names), result)

@@ -225,3 +225,25 @@ def test_the_exporter_reads_an_e57_file_scan_by_scan_in_any_order(tmp_path: Path
     opened.clear()
     got = [loader.load(items[i], tmp_path).num_points for i in (2, 0, 1)]
     assert got == [len(clouds[i]) for i in (2, 0, 1)] and opened == [0, 1, 2]  # read once each
+
+
+def test_reading_a_folder_shows_progress_and_can_be_cancelled(scan_folder: Path, tmp_path: Path) -> None:
+    from engine.errors import Cancelled
+
+    s = Session(_config(), cache_dir=tmp_path / "cache")
+    seen: list[tuple[str, int, int | None]] = []
+    s.open_folder(scan_folder, progress=lambda task, done, total, _m: seen.append((task, done, total)))
+    files = len(list(scan_folder.glob("*.ply")))
+    assert seen[0] == ("reading scans", 0, files) and seen[-1] == ("reading scans", files, files)
+    before = s.scan_names
+
+    def cancel_at_start(task: str, done: int, total: int | None, _m: str) -> None:
+        if done == 0:  # the press of Cancel while the first file is read
+            assert s.cancel()
+
+    other = tmp_path / "other"
+    shutil.copytree(scan_folder, other)
+    with pytest.raises(Cancelled):
+        s.open_folder(other, progress=cancel_at_start)
+    assert s.folder == scan_folder and s.scan_names == before  # what was open stays open
+    assert s.open_folder(other).names == before  # and the next read is not cancelled

@@ -12,7 +12,7 @@ from typing import Any
 from PySide6 import QtCore, QtWidgets
 
 from engine.config import PipelineConfig
-from engine.errors import DisconnectedGraphError, StageError, WednesdayError
+from engine.errors import Cancelled, DisconnectedGraphError, StageError, WednesdayError
 from engine.graph import EdgeKey
 from engine.session import (
     PROJECT_SUFFIX,
@@ -149,6 +149,10 @@ class Controller(QtCore.QObject):
         self.message.emit(f"Reading scans in {folder} …", 0)
 
         def done(result: Any, error: BaseException | None) -> None:
+            if isinstance(error, Cancelled):
+                self.open_failed.emit(error)
+                self.message.emit(f"Reading {folder.name} cancelled; nothing changed.", 8000)
+                return
             if error is not None:
                 self.open_failed.emit(error)
                 self.show_error(error, fixes=[("Open another folder…", self.ask_open_folder)])

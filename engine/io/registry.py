@@ -12,6 +12,7 @@ from engine.errors import ScanReadError, UnsupportedFormatError
 from engine.scan import Scan
 
 if TYPE_CHECKING:
+    from engine.progress import Progress
     from engine.scan_source import ScanSet
 
 log = logging.getLogger(__name__)
@@ -189,7 +190,7 @@ def list_scan_files(folder: str | Path, recursive: bool = False) -> tuple[list[P
 
 
 def read_folder(folder: str | Path, recursive: bool = False, strict: bool = False,
-                into: ScanSet | None = None) -> FolderReadResult:
+                into: ScanSet | None = None, progress: Progress | None = None) -> FolderReadResult:
     """Read every scan file in a folder.
 
     Unsupported files are listed in ``skipped`` (with a warning). Unreadable files are collected in
@@ -197,7 +198,8 @@ def read_folder(folder: str | Path, recursive: bool = False, strict: bool = Fals
     error is raised. Scan names are paths relative to ``folder``.
 
     ``into``: the scans go into this :class:`engine.scan_source.ScanSet` one file at a time (checked,
-    described, and held or released within its memory budget) instead of into ``scans``.
+    described, and held or released within its memory budget) instead of into ``scans``. ``progress``:
+    one step per file, checked for cancellation before each (``Cancelled``: nothing is returned).
     """
     folder = Path(folder)
     if not folder.is_dir():
@@ -210,7 +212,11 @@ def read_folder(folder: str | Path, recursive: bool = False, strict: bool = Fals
             log.info("skipping %s: a text file that holds no point list", p)
         else:
             log.warning("skipping %s: no reader for %r files", p, p.suffix or p.name)
+    if progress is not None:
+        progress.start("reading scans", len(supported))
     for p in supported:
+        if progress is not None:
+            progress.check()
         rel = p.relative_to(folder).as_posix()
         try:
             if into is None:
@@ -222,6 +228,10 @@ def read_folder(folder: str | Path, recursive: bool = False, strict: bool = Fals
                 raise
             log.error("%s", exc)
             result.errors.append(exc)
+        if progress is not None:
+            progress.advance()
+    if progress is not None:
+        progress.finish()
     result.names = [s.name for s in result.scans] if into is None else [h.name for h in into.handles[first:]]
     return result
 
