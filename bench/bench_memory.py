@@ -16,6 +16,7 @@ largest difference between the two runs' poses (the results are meant to be the 
 from __future__ import annotations
 
 import argparse
+import shutil
 import subprocess
 import sys
 import time
@@ -80,6 +81,7 @@ def main() -> int:
     poses = {}
     for label, mem in (("held (default budget)", None), ("one at a time (--scan-memory 0)", "0")):
         out = RESULTS / "memory-runs" / ("held" if mem is None else "released")
+        shutil.rmtree(out, ignore_errors=True)  # no cached pair results or prepared scans: both from scratch
         row = align(folder, out, mem)
         poses[label] = load_poses(out / "poses.json")[0]
         rows.append({"mode": label, **row})

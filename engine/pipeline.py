@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import tempfile
 import time
+import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from engine.cache import save_working_scan
+from engine.cache import config_key, load_working_scan, save_working_scan
 from engine.config import STAGE_NAMES, PipelineConfig
 from engine.errors import Cancelled, ConfigError, EdgeError, StageError, WednesdayError
 from engine.geometry import make_transform
@@ -594,12 +595,11 @@ class Pipeline:
         progress.start("preparing scans", len(handles))
         scan_dir = self.work_dir / "scans"
         scan_dir.mkdir(parents=True, exist_ok=True)
+        prepared = self.work_dir / "cache" / "prepared"
+        prepared.mkdir(parents=True, exist_ok=True)
         for i, h in enumerate(handles):
             progress.check()
-            ws = prepare_scan(
-                h.load(), self.resolution, self.config.pairwise.classical,
-                max_layering=self.config.pairwise.verification.max_layering,
-            )
+            ws = self._prepared(h, prepared)
             self.working[h.name] = ws
             save_working_scan(ws, scan_dir / f"{i}.npz")
             progress.advance()
@@ -607,6 +607,32 @@ class Pipeline:
         if not self._keep_scans:
             for h in handles:
                 h.scan = None  # released: read again from the file when needed
+
+    def _prepared(self, h: ScanHandle, folder: Path) -> WorkingScan:
+        """The working copy of one scan: from the cache of prepared scans when one was made from the same
+        points, pose prior, resolution and settings, else prepared (reading a released scan again) and
+        cached. A damaged cache file is prepared again."""
+        assert self.resolution is not None
+        key = config_key(kind="prepared", fingerprint=h.fingerprint,
+                         prior=None if h.prior is None else np.asarray(h.prior).tolist(),
+                         resolution=self.resolution.to_dict(),
+                         classical=self.config.pairwise.classical.model_dump(mode="json"),
+                         max_layering=self.config.pairwise.verification.max_layering)
+        path = folder / f"{key}.npz"
+        if path.is_file():
+            try:
+                ws = load_working_scan(path)
+                if ws.name == h.name and ws.num_points == h.num_points:
+                    return ws
+            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+                log.warning("prepared scan %s: cache file %s unreadable (%s); preparing it again", h.name, path, exc)
+        ws = prepare_scan(h.load(), self.resolution, self.config.pairwise.classical,
+                          max_layering=self.config.pairwise.verification.max_layering)
+        try:
+            save_working_scan(ws, path)
+        except OSError as exc:  # a full or read-only disk: the run goes on without the cache
+            log.warning("prepared scan %s: cannot cache it in %s (%s)", h.name, path, exc)
+        return ws
 
     # ---------------------------------------------------------------- running
     def run(

@@ -247,3 +247,42 @@ def test_reading_a_folder_shows_progress_and_can_be_cancelled(scan_folder: Path,
         s.open_folder(other, progress=cancel_at_start)
     assert s.folder == scan_folder and s.scan_names == before  # what was open stays open
     assert s.open_folder(other).names == before  # and the next read is not cancelled
+
+
+def test_prepared_scans_are_cached_by_content_and_settings(scan_folder: Path, tmp_path: Path,
+                                                           monkeypatch: pytest.MonkeyPatch,
+                                                           caplog: pytest.LogCaptureFixture) -> None:
+    import engine.pipeline as pipeline_mod
+
+    cfg = _config()
+    first = Pipeline(read_folder(scan_folder).scans, cfg, work_dir=tmp_path / "w")
+    first.prepare()
+    cache = sorted((tmp_path / "w" / "cache" / "prepared").glob("*.npz"))
+    assert len(cache) == len(first.info)
+    real = pipeline_mod.prepare_scan
+    calls: list[str] = []
+
+    def counted(scan, *a, **k):  # noqa: ANN001, ANN002, ANN003, ANN202
+        calls.append(scan.name)
+        return real(scan, *a, **k)
+
+    monkeypatch.setattr(pipeline_mod, "prepare_scan", counted)
+    released = ScanSet.start(cfg.seed, budget=0)
+    read_folder(scan_folder, into=released)
+    again = Pipeline(released, cfg, work_dir=tmp_path / "w")
+    again.prepare()
+    assert calls == []  # every working copy from the cache
+    for n, ws in first.working.items():
+        np.testing.assert_array_equal(again.working[n].fine, ws.fine)
+        np.testing.assert_array_equal(again.working[n].features, ws.features)
+        assert again.working[n].depth_map is not None or ws.depth_map is None
+    cache[0].write_bytes(b"damaged")  # prepared again, with a warning
+    cache[1].write_bytes(cache[1].read_bytes()[:200])  # truncated
+    other = Pipeline(read_folder(scan_folder).scans, cfg, work_dir=tmp_path / "w")
+    with caplog.at_level("WARNING"):
+        other.prepare()
+    assert len(calls) == 2 and "preparing it again" in caplog.text
+    changed = cfg.model_copy(deep=True)
+    changed.pairwise.classical.feature_radius_factor = 4.0  # other features: every scan prepared again
+    Pipeline(read_folder(scan_folder).scans, changed, work_dir=tmp_path / "w").prepare()
+    assert len(calls) == 2 + len(first.info)
