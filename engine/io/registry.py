@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -45,6 +46,19 @@ def registered_extensions() -> list[str]:
     return sorted(_READERS)
 
 
+@contextmanager
+def _as_read_error(path: Path) -> Iterator[None]:
+    """A parser failing on ``path`` (corrupt input, a huge bogus count) as a ``ScanReadError`` naming it."""
+    try:
+        yield
+    except ScanReadError:
+        raise
+    except MemoryError:
+        raise ScanReadError(path, "not enough memory to read the file (header counts may be corrupt)") from None
+    except Exception as exc:  # a third-party parser failing on corrupt input
+        raise ScanReadError(path, f"{type(exc).__name__}: {exc}") from exc
+
+
 def read_scan_file(path: str | Path, name: str | None = None) -> list[Scan]:
     """Read every scan in one file.
 
@@ -60,14 +74,8 @@ def read_scan_file(path: str | Path, name: str | None = None) -> list[Scan]:
         raise UnsupportedFormatError(path, f"no reader for extension {ext!r}")
     if not path.is_file():
         raise ScanReadError(path, "file does not exist")
-    try:
+    with _as_read_error(path):
         scans = reader(path, name if name is not None else path.name)
-    except ScanReadError:
-        raise
-    except MemoryError:
-        raise ScanReadError(path, "not enough memory to read the file (header counts may be corrupt)") from None
-    except Exception as exc:  # a third-party parser failing on corrupt input
-        raise ScanReadError(path, f"{type(exc).__name__}: {exc}") from exc
     if not scans:
         raise ScanReadError(path, "file contains no scan")
     for s in scans:
@@ -110,18 +118,12 @@ def iter_scan_file(path: str | Path, name: str | None = None, index: int | None 
     scans = iter_e57(path, name if name is not None else path.name, index)
     found = 0
     while True:
-        try:
-            s = next(scans)
-        except StopIteration:
+        with _as_read_error(path):
+            scan = next(scans, None)
+        if scan is None:
             break
-        except ScanReadError:
-            raise
-        except MemoryError:
-            raise ScanReadError(path, "not enough memory to read the file (header counts may be corrupt)") from None
-        except Exception as exc:  # a third-party parser failing on corrupt input
-            raise ScanReadError(path, f"{type(exc).__name__}: {exc}") from exc
         found += 1
-        yield s
+        yield scan
     if not found:
         raise ScanReadError(path, "none of the scans has valid points")
 
