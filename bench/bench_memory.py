@@ -4,7 +4,7 @@ A folder of dense synthetic terrestrial scans (a site scene; each scan densified
 jittered copies of its raycast points, with intensity and colour, written as binary PLY) is aligned twice,
 in the same run, by the real CLI in a child process:
 
-* held: the default budget, large enough here to hold every scan (the behaviour of earlier versions);
+* held: ``--scan-memory 1T``, every scan held (the behaviour of earlier versions);
 * one at a time: ``--scan-memory 0`` (each scan is read, measured and released; read again to prepare it).
 
 Prints each run's peak resident memory (the largest process), wall time, the ratio of the two, and the
@@ -49,10 +49,9 @@ def make_folder(folder: Path, n_scans: int, points: int, seed: int = 5) -> None:
         write_ply(folder / f"scan_{i:03d}.ply", pts, inten, col)
 
 
-def align(folder: Path, out: Path, memory: str | None) -> dict:
+def align(folder: Path, out: Path, memory: str) -> dict:
     cmd = [sys.executable, "-m", "engine.cli", "align", str(folder), "-o", str(out), "-q"]
-    if memory is not None:
-        cmd += ["--scan-memory", memory]
+    cmd += ["--scan-memory", memory]
     t0 = time.perf_counter()
     r = subprocess.run([sys.executable, "-c", _MEASURE, *cmd], capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -79,8 +78,8 @@ def main() -> int:
 
     rows = []
     poses = {}
-    for label, mem in (("held (default budget)", None), ("one at a time (--scan-memory 0)", "0")):
-        out = RESULTS / "memory-runs" / ("held" if mem is None else "released")
+    for label, mem in (("every scan held (--scan-memory 1T)", "1T"), ("one at a time (--scan-memory 0)", "0")):
+        out = RESULTS / "memory-runs" / ("held" if mem != "0" else "released")
         shutil.rmtree(out, ignore_errors=True)  # no cached pair results or prepared scans: both from scratch
         row = align(folder, out, mem)
         poses[label] = load_poses(out / "poses.json")[0]

@@ -77,6 +77,10 @@ class ScanInfo:
     prior: np.ndarray | None
     units: str = "m"
     metadata: dict[str, Any] = field(default_factory=dict)
+    #: exact box of the scan-local points, and the attributes the full scan has (known without holding it)
+    bounds: tuple[np.ndarray, np.ndarray] | None = None
+    has_colors: bool = False
+    has_intensity: bool = False
 
 
 _UNIT_FACTORS = {1000.0: "mm vs m", 100.0: "cm vs m", 3.28084: "ft vs m", 39.3701: "in vs m"}
@@ -91,6 +95,26 @@ def _flipped(result: Any) -> Any:
     return dataclasses.replace(result, source=result.target, target=result.source,
                                target_from_source=invert(result.target_from_source),
                                source_points=result.target_points, target_points=result.source_points)
+
+
+def _prepare_code_version() -> str:
+    """A digest of the code that makes working copies: a changed ``engine/preprocess.py`` (or the
+    downsampling in ``engine/resolution.py``) never loads working copies the old code made."""
+    global _PREPARE_CODE
+    if _PREPARE_CODE is None:
+        import hashlib
+
+        import engine.preprocess
+        import engine.resolution
+
+        h = hashlib.sha256()
+        for mod in (engine.preprocess, engine.resolution):
+            h.update(Path(str(mod.__file__)).read_bytes())
+        _PREPARE_CODE = h.hexdigest()[:16]
+    return _PREPARE_CODE
+
+
+_PREPARE_CODE: str | None = None
 
 
 def _extent(s: Scan | ScanHandle) -> float:
@@ -184,7 +208,7 @@ class Pipeline:
         self.previews: dict[str, Scan] = {h.name: h.preview for h in handles if h.preview is not None}
         self.info: dict[str, ScanInfo] = {
             h.name: ScanInfo(h.name, h.source_path, h.index_in_file, h.num_points, h.fingerprint, h.prior,
-                             h.units, dict(h.metadata))
+                             h.units, dict(h.metadata), h.bounds, h.has_colors, h.has_intensity)
             for h in handles
         }
         self.work_dir = Path(work_dir) if work_dir is not None else Path(tempfile.mkdtemp(prefix="wednesday-"))
@@ -613,13 +637,14 @@ class Pipeline:
         points, pose prior, resolution and settings, else prepared (reading a released scan again) and
         cached. A damaged cache file is prepared again."""
         assert self.resolution is not None
-        key = config_key(kind="prepared", fingerprint=h.fingerprint,
+        key = config_key(kind="prepared", code=_prepare_code_version(), fingerprint=h.fingerprint,
                          prior=None if h.prior is None else np.asarray(h.prior).tolist(),
-                         resolution=self.resolution.to_dict(),
+                         voxel=self.resolution.voxel, fine_voxel=self.resolution.fine_voxel,
                          classical=self.config.pairwise.classical.model_dump(mode="json"),
                          max_layering=self.config.pairwise.verification.max_layering)
         path = folder / f"{key}.npz"
-        if path.is_file():
+        use_cache = self.config.pairwise.cache
+        if use_cache and path.is_file():
             try:
                 ws = load_working_scan(path)
                 if ws.name == h.name and ws.num_points == h.num_points:
@@ -628,10 +653,11 @@ class Pipeline:
                 log.warning("prepared scan %s: cache file %s unreadable (%s); preparing it again", h.name, path, exc)
         ws = prepare_scan(h.load(), self.resolution, self.config.pairwise.classical,
                           max_layering=self.config.pairwise.verification.max_layering)
-        try:
-            save_working_scan(ws, path)
-        except OSError as exc:  # a full or read-only disk: the run goes on without the cache
-            log.warning("prepared scan %s: cannot cache it in %s (%s)", h.name, path, exc)
+        if use_cache:
+            try:
+                save_working_scan(ws, path)
+            except OSError as exc:  # a full or read-only disk: the run goes on without the cache
+                log.warning("prepared scan %s: cannot cache it in %s (%s)", h.name, path, exc)
         return ws
 
     # ---------------------------------------------------------------- running

@@ -90,11 +90,12 @@ class ResolutionSurvey:
         self.positions: list[int] = []
         self._added = 0
 
-    def add(self, points: np.ndarray) -> None:
+    def add(self, points: np.ndarray, extent: float | None = None) -> None:
+        """Survey one cloud (``extent``: its :func:`robust_extent`, when already known)."""
         i, self._added = self._added, self._added + 1
         if len(points) == 0:
             return
-        self.extents.append(robust_extent(points))
+        self.extents.append(robust_extent(points) if extent is None else float(extent))
         self.spacings.append(point_spacing(points, self._rng))
         self.counts.append(len(points))
         self.positions.append(i)

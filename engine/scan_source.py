@@ -8,8 +8,9 @@ into :class:`ScanHandle` objects, one scan at a time:
 * every scan is checked (finite coordinates), fingerprinted and measured for the resolution survey
   (:class:`engine.resolution.ResolutionSurvey`) and the units check while its points are in memory;
 * scans are held in full while the held ones stay within a memory budget; past it a scan keeps only a
-  preview (a fixed random subset with its colours and intensities, for display and picking) and its points
-  are read again from the file when the pipeline prepares it, then released;
+  preview (a fixed random subset of up to 2 million points with its colours and intensities, for display
+  and picking; a smaller scan is its own preview) and its points are read again from the file when the
+  pipeline prepares or exports it. The previews come on top of the budget (about 62 MB per released scan);
 * a re-read scan must have the point count and fingerprint it was read with (``ScanReadError`` otherwise:
   the file changed since the folder was opened).
 
@@ -102,6 +103,10 @@ class ScanHandle:
     metadata: dict[str, Any]
     #: robust extent (None for a scan of 10 points or fewer): the units check
     extent: float | None
+    #: exact box of the scan-local points (export offsets), and which attributes the scan has
+    bounds: tuple[np.ndarray, np.ndarray] | None = None
+    has_colors: bool = False
+    has_intensity: bool = False
     #: the full scan while held (None: released, :meth:`load` reads it again)
     scan: Scan | None = None
     #: a subset for display when released (None while held)
@@ -121,6 +126,8 @@ class ScanHandle:
             index_in_file=scan.index_in_file, num_points=scan.num_points, fingerprint=scan_fingerprint(scan),
             prior=scan.world_from_scan_prior, metadata=dict(scan.metadata),
             extent=robust_extent(scan.points) if scan.num_points > 10 else None,
+            bounds=(scan.points.min(axis=0), scan.points.max(axis=0)) if scan.num_points else None,
+            has_colors=scan.colors is not None, has_intensity=scan.intensity is not None,
             scan=scan if hold else None,
             preview=None if hold or preview_points <= 0 else preview_of(scan, preview_points),
         )
@@ -171,7 +178,7 @@ class ScanSet:
         size = scan_bytes(scan)
         hold = self.held_bytes + size <= self.budget
         h = ScanHandle.of(scan, file_name, hold=hold)
-        self.survey.add(scan.points)
+        self.survey.add(scan.points, extent=h.extent)
         if hold:
             self.held_bytes += size
         self.handles.append(h)

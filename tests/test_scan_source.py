@@ -35,18 +35,24 @@ def test_memory_sizes_parse_and_junk_is_refused() -> None:
             parse_bytes(bad)
 
 
-def test_the_survey_one_cloud_at_a_time_chooses_what_all_clouds_at_once_choose() -> None:
+def test_the_survey_one_cloud_at_a_time_chooses_what_all_clouds_at_once_chose() -> None:
     rng = np.random.default_rng(1)
-    clouds = [rng.normal(size=(n, 3)) * s for n, s in ((50_000, 1.0), (0, 1.0), (900_000, 2.0), (120_000, 1.5),
-                                                       (60_000, 0.7))]
-    for seed in (0, 3):
+    clouds = [rng.normal(size=(n, 3)) * s for n, s in ((50_000, 1.0), (0, 1.0), (900_000, 2.0), (450_000, 1.5),
+                                                       (600_000, 0.7), (500_000, 1.2))]
+    # the values choose_resolution gave on these clouds before it was built on the survey (one call on all
+    # clouds at once); the spacings pin the shared random stream, seed by seed
+    pinned = {0: 0.04068342160202082, 3: 0.04109575575164717}
+    for seed, spacing in pinned.items():
         want = choose_resolution(clouds, ResolutionConfig(), seed)
+        assert want.voxel == pytest.approx(0.27269219268826195, rel=1e-12)
+        assert want.median_extent == pytest.approx(5.584736106255605, rel=1e-12)
+        assert want.point_spacing == pytest.approx(spacing, rel=1e-12)
         survey = ResolutionSurvey(seed)
         for c in clouds:
             survey.add(c)
-        assert survey.median_position() == 3  # the median-sized of the non-empty clouds, counted among all
-        assert survey.choose(ResolutionConfig(), clouds[3]) == want
-        assert survey.choose(ResolutionConfig(), clouds[3]) == want  # repeatable
+        assert survey.median_position() == 5  # the median-sized of the non-empty clouds, counted among all
+        assert survey.choose(ResolutionConfig(), clouds[5]) == want
+        assert survey.choose(ResolutionConfig(), clouds[5]) == want  # repeatable
     with pytest.raises(ValueError, match="median-sized"):
         survey.choose(ResolutionConfig(), clouds[0])
     fixed = ResolutionConfig(voxel_size=0.25)
@@ -71,7 +77,6 @@ def test_released_scans_give_the_same_alignment_and_keep_a_preview(scan_folder: 
         np.testing.assert_array_equal(b.working[n].coarse, a.working[n].coarse)
     for n, T in a.poses().items():  # the same poses (to the run-to-run rounding of threaded solvers)
         np.testing.assert_allclose(b.poses()[n], T, rtol=0, atol=1e-9)
-    assert not any(h.scan is not None for h in released.handles)  # read again to prepare, then released
 
 
 def test_previews_are_fixed_subsets_with_their_attributes() -> None:
@@ -286,3 +291,40 @@ def test_prepared_scans_are_cached_by_content_and_settings(scan_folder: Path, tm
     changed.pairwise.classical.feature_radius_factor = 4.0  # other features: every scan prepared again
     Pipeline(read_folder(scan_folder).scans, changed, work_dir=tmp_path / "w").prepare()
     assert len(calls) == 2 + len(first.info)
+
+
+def test_exports_are_the_same_whichever_scans_are_held(scan_folder: Path, tmp_path: Path) -> None:
+    """Colours of a scan that is not in memory, and exact bounds (the export offset), come from its handle."""
+    from engine.export import ExportRequest, export_alignment
+    from engine.io import read_scan_file
+    from engine.io.ply import read_ply
+    from engine.synthetic import write_ply
+
+    folder = tmp_path / "scans"
+    shutil.copytree(scan_folder, folder)
+    first = sorted(folder.glob("*.ply"))[0]
+    s0 = read_scan_file(first, first.name)[0]
+    write_ply(first, s0.points, s0.intensity)  # the first scan without colours, the others with
+    size = read_scan_file(first, first.name)[0].points.nbytes
+    outs = {}
+    base: Pipeline | None = None
+    for label, budget in (("held", None), ("mixed", 3 * size), ("released", 0)):
+        scans = ScanSet.start(0, budget)
+        read_folder(folder, into=scans)
+        p = Pipeline(scans, _config(), work_dir=tmp_path / "w")
+        if base is None:
+            p.run()
+            base = p
+        else:
+            p.graph, p.resolution = base.graph, base.resolution  # the same poses: only the scans' source differs
+        assert (label == "held") == (not scans.released) and (label == "mixed") == (0 < len(scans.released) < 4)
+        out = tmp_path / label
+        export_alignment(p, ExportRequest.create(formats=["ply"], out_dir=out, merged=True, per_scan=False))
+        outs[label] = read_ply(next(out.glob("*.ply")), "m")[0]
+    ref = outs["held"]
+    assert ref.colors is not None
+    for label in ("mixed", "released"):
+        got = outs[label]
+        assert got.colors is not None and got.metadata.get("offset") == ref.metadata.get("offset")
+        np.testing.assert_array_equal(got.points, ref.points)
+        np.testing.assert_array_equal(got.colors, ref.colors)

@@ -199,12 +199,14 @@ def run_export(
     try:
         first = loader.load(items[0], dest0)
         mem = [s for s in (loader.in_memory(it.name) for it in items) if s is not None]
+        # the attributes of any exported scan, known also for scans not in memory
         colors = request.colors
         if colors is None:
-            colors = any(s.colors is not None for s in [first, *mem])
+            colors = any(s.colors is not None for s in [first, *mem]) or any(it.has_colors for it in items)
         intensity = request.intensity
         if intensity is None:
-            intensity = any(s.intensity is not None for s in [first, *mem])
+            intensity = (any(s.intensity is not None for s in [first, *mem])
+                         or any(it.has_intensity for it in items))
         merged = [
             _make_writer(f, p, request, staging, offset, colors, intensity) for f, p in merged_paths.items()
         ]

@@ -57,6 +57,9 @@ class ExportItem:
     num_points: int | None = None
     fingerprint: str | None = None
     local_bounds: tuple[np.ndarray, np.ndarray] | None = None
+    #: whether the full scan has colours / intensities, when known without reading it
+    has_colors: bool = False
+    has_intensity: bool = False
 
     def world_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Axis-aligned world box of the scan (its local box's corners transformed), or of its origin."""
@@ -209,9 +212,11 @@ def items_from_pipeline(
     items = []
     for n in chosen:
         info = pipeline.info[n]
-        bounds = None
+        bounds = info.bounds  # exact, recorded when the scan was read
         scan = pipeline.scans.get(n)
-        if scan is not None and scan.num_points:
+        if bounds is not None:
+            pass
+        elif scan is not None and scan.num_points:
             bounds = (scan.points.min(axis=0), scan.points.max(axis=0))
         elif n in pipeline.working and len(pipeline.working[n].fine):
             fine = pipeline.working[n].fine  # voxel centroids: the box is a little smaller than the scan's
@@ -227,6 +232,8 @@ def items_from_pipeline(
                 num_points=int(info.num_points),
                 fingerprint=info.fingerprint,
                 local_bounds=bounds,
+                has_colors=info.has_colors,
+                has_intensity=info.has_intensity,
             )
         )
     return items

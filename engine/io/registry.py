@@ -128,6 +128,13 @@ def iter_scan_file(path: str | Path, name: str | None = None, index: int | None 
         raise ScanReadError(path, "none of the scans has valid points")
 
 
+def _checked(scans: Iterator[Scan], progress: Progress | None) -> Iterator[Scan]:
+    for s in scans:
+        yield s
+        if progress is not None:
+            progress.check()
+
+
 def _is_ignorable(path: Path) -> bool:
     name = path.name.lower()
     return (
@@ -223,8 +230,8 @@ def read_folder(folder: str | Path, recursive: bool = False, strict: bool = Fals
         try:
             if into is None:
                 result.scans.extend(read_scan_file(p, rel))
-            else:  # one scan at a time (an E57 file's scans too)
-                into.add_file(iter_scan_file(p, rel), rel)
+            else:  # one scan at a time (an E57 file's scans too), a cancel checked between them
+                into.add_file(_checked(iter_scan_file(p, rel), progress), rel)
         except ScanReadError as exc:
             if strict:
                 raise
