@@ -69,7 +69,7 @@ def read_input_text(path: str | Path) -> str:
         raise InputFileError(path, f"cannot read it ({getattr(exc, 'strerror', None) or exc})") from None
 
 
-def is_number(text: str) -> bool:
+def is_number(text: str | bytes) -> bool:
     """Whether ``float(text)`` reads it (a header cell is not a number)."""
     try:
         float(text)

@@ -219,6 +219,8 @@ class Pipeline:
                 self.graph.nodes[h.name].world_from_scan = h.prior.copy()
             self.graph.nodes[h.name].num_points = h.num_points
         self.working: dict[str, WorkingScan] = {}
+        #: the file holding each working copy (the worker processes load them from there)
+        self.working_files: dict[str, Path] = {}
         self.resolution: Resolution | None = None
         self.status: dict[str, StageStatus] = {n: StageStatus.PENDING for n in STAGE_NAMES}
         self.results: dict[str, StageResult] = {}
@@ -311,7 +313,7 @@ class Pipeline:
                     first = s
                     break
         if old.resolution != config.resolution:
-            self.working, self.resolution = {}, None
+            self.working, self.working_files, self.resolution = {}, {}, None
         self._apply_skips()
         if first is not None:
             self.mark_stale(first)
@@ -623,19 +625,22 @@ class Pipeline:
         prepared.mkdir(parents=True, exist_ok=True)
         for i, h in enumerate(handles):
             progress.check()
-            ws = self._prepared(h, prepared)
+            ws, file = self._prepared(h, prepared)
+            if file is None:  # not in the cache: its own file for the worker processes
+                file = scan_dir / f"{i}.npz"
+                save_working_scan(ws, file)
             self.working[h.name] = ws
-            save_working_scan(ws, scan_dir / f"{i}.npz")
+            self.working_files[h.name] = file
             progress.advance()
         progress.finish()
         if not self._keep_scans:
             for h in handles:
                 h.scan = None  # released: read again from the file when needed
 
-    def _prepared(self, h: ScanHandle, folder: Path) -> WorkingScan:
-        """The working copy of one scan: from the cache of prepared scans when one was made from the same
-        points, pose prior, resolution and settings, else prepared (reading a released scan again) and
-        cached. A damaged cache file is prepared again."""
+    def _prepared(self, h: ScanHandle, folder: Path) -> tuple[WorkingScan, Path | None]:
+        """The working copy of one scan, and the cache file that holds it (None: not cached): from the cache
+        of prepared scans when one was made from the same points, pose prior, resolution and settings, else
+        prepared (reading a released scan again) and cached. A damaged cache file is prepared again."""
         assert self.resolution is not None
         key = config_key(kind="prepared", code=_prepare_code_version(), fingerprint=h.fingerprint,
                          prior=None if h.prior is None else np.asarray(h.prior).tolist(),
@@ -648,7 +653,7 @@ class Pipeline:
             try:
                 ws = load_working_scan(path)
                 if ws.name == h.name and ws.num_points == h.num_points:
-                    return ws
+                    return ws, path
             except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
                 log.warning("prepared scan %s: cache file %s unreadable (%s); preparing it again", h.name, path, exc)
         ws = prepare_scan(h.load(), self.resolution, self.config.pairwise.classical,
@@ -656,9 +661,10 @@ class Pipeline:
         if use_cache:
             try:
                 save_working_scan(ws, path)
+                return ws, path
             except OSError as exc:  # a full or read-only disk: the run goes on without the cache
                 log.warning("prepared scan %s: cannot cache it in %s (%s)", h.name, path, exc)
-        return ws
+        return ws, None
 
     # ---------------------------------------------------------------- running
     def run(
@@ -746,7 +752,8 @@ class Pipeline:
             seed=self.config.seed,
             cache_dir=self.work_dir / "cache" / "pairwise",
             store=self.project,
-            scan_dir=self.work_dir / "scans",
+            # the files, when they hold every working copy (else the copies go to the workers in memory)
+            scan_files=self.working_files if set(self.working_files) >= set(self.working) else None,
             pair_description=desc,
         )
         result = pairwise.run(inputs, self.config.pairwise, progress)

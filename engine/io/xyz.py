@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from engine.errors import ExportError, ScanReadError
+from engine.fileio import is_number
 from engine.io._common import (
     as_attribute,
     as_points,
@@ -94,14 +95,6 @@ def _split(line: bytes, sep: bytes | None) -> list[bytes]:
     return [t.strip() for t in line.split(sep)]
 
 
-def _is_number(tok: bytes) -> bool:
-    try:
-        float(tok)
-    except ValueError:
-        return False
-    return True
-
-
 def _sep_of(line: bytes) -> bytes | None:
     if b";" in line:
         return b";"
@@ -116,7 +109,7 @@ def _header_names(tokens: list[bytes]) -> list[str] | None:
         names = [t.decode("ascii").strip("\"'") for t in tokens if t]
     except UnicodeDecodeError:
         return None
-    if names and all(_NAME_RE.match(n) and not _is_number(n.encode()) for n in names):
+    if names and all(_NAME_RE.match(n) and not is_number(n) for n in names):
         return names
     return None
 
@@ -195,7 +188,7 @@ def _preamble(path: Path, data: bytes) -> tuple[int, list[str] | None, int | Non
                 names = cand
             continue
         tokens = _split(line, _sep_of(line))
-        if all(_is_number(t) for t in tokens if t) and any(tokens):
+        if all(is_number(t) for t in tokens if t) and any(tokens):
             if len(tokens) == 1 and count is None and names is None and re.fullmatch(rb"[+]?\d+", tokens[0]):
                 count = int(tokens[0])
                 continue
@@ -204,7 +197,7 @@ def _preamble(path: Path, data: bytes) -> tuple[int, list[str] | None, int | Non
         if cand is not None and names is None:
             names = cand
             continue
-        bad = next((t for t in tokens if t and not _is_number(t)), line)
+        bad = next((t for t in tokens if t and not is_number(t)), line)
         raise ScanReadError(
             path,
             f"non-numeric value {bad[:40].decode('ascii', 'replace')!r} on line {seen_lines} (not a header)",

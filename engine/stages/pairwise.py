@@ -40,8 +40,8 @@ class PairwiseInputs:
     fingerprints: dict[str, str]
     seed: int = 0
     cache_dir: Path | None = None
-    #: folder holding the prepared scans as ``<index>.npz`` for worker processes (None: pass in memory)
-    scan_dir: Path | None = None
+    #: the file holding each prepared scan, for worker processes (None: pass them in memory)
+    scan_files: dict[str, Path] | None = None
     pair_description: str = ""
     #: a store with ``get(key)``/``put(key, result)`` (an engine.project.Project) used instead of the
     #: folder cache, so results land in the project file as they are computed
@@ -194,8 +194,8 @@ def _register_batch(
             todo.append(p)
     if not todo:
         return
-    if inputs.scan_dir is not None:
-        files = {n: str(inputs.scan_dir / f"{i}.npz") for i, n in enumerate(inputs.scans)}
+    if inputs.scan_files is not None:
+        files = {n: str(inputs.scan_files[n]) for n in inputs.scans}
         initargs: tuple = (None, files, inputs.resolution, config, inputs.seed)
     else:
         initargs = (inputs.scans, None, inputs.resolution, config, inputs.seed)
