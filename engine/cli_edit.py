@@ -107,7 +107,7 @@ def open_session(project: Path, quiet: bool | None = None, read_only: bool = Fal
     if quiet is None:
         quiet = not sys.stderr.isatty()
     work = project.with_name(project.stem + "_results")
-    session = Session(cache_dir=lambda _folder: work)
+    session = Session(cache_dir=lambda _folder: work, preload_display=False)  # a scan is read when needed
     cb, finish = _progress_callback(quiet)
     try:
         session.open_project(project, progress=cb, read_only=read_only)

@@ -28,7 +28,7 @@ import numpy as np
 
 from engine.cache import config_key, load_working_scan, save_working_scan
 from engine.config import STAGE_NAMES, PipelineConfig
-from engine.errors import Cancelled, ConfigError, EdgeError, StageError, WednesdayError
+from engine.errors import Cancelled, ConfigError, EdgeError, ScanReadError, StageError, WednesdayError
 from engine.geometry import make_transform
 from engine.graph import PoseGraph
 from engine.pairs import select_pairs
@@ -36,7 +36,7 @@ from engine.preprocess import WorkingScan, prepare_scan
 from engine.progress import NullProgress, Progress
 from engine.resolution import Resolution
 from engine.scan import Scan
-from engine.scan_source import ScanHandle, ScanSet
+from engine.scan_source import PreviewStore, ScanHandle, ScanSet, preview_of
 from engine.stages.base import GlobalState, StageResult, StageStatus, reference_name
 
 log = logging.getLogger(__name__)
@@ -241,11 +241,75 @@ class Pipeline:
         each edge change at once. ``write_all`` first writes the current state."""
         self.project = project
         if write_all:
+            self.store_descriptions()
+            self.store_previews()
             project.save_config(self.config)
             project.save_graph(self.graph)
             for key, record in self.hand.items():
                 project.save_hand(key, record)
             project.save_statuses({s: st.value for s, st in self.status.items()})
+
+    def store_descriptions(self) -> None:
+        """Write into the project what it needs to know the scans again without reading them: each scan's
+        description and the resolution survey (with the resolutions chosen from it)."""
+        if self.project is None:
+            return
+        self.project.set_scan_descriptions({h.name: h.describe() for h in self._handles})
+        if self._survey is not None:
+            self.project.save_survey(self._survey.state())
+
+    @property
+    def _preview_store(self) -> PreviewStore:
+        return PreviewStore(self.work_dir / "cache" / "previews")
+
+    def store_previews(self) -> None:
+        """Keep the previews of the scans in memory (held in full or as a preview) in the work folder, for
+        a later reopen of the project that reads no scan (best effort)."""
+        store = self._preview_store
+        for h in self._handles:
+            src = h.scan if h.scan is not None else h.preview
+            if src is not None and not store.path(h).is_file():
+                store.put(h, preview_of(src))
+
+    def display_scan(self, name: str) -> Scan:
+        """The points to show of a scan: its preview, the same whether the scan is held in full (made from
+        it), released (kept in memory) or not read yet (from the work folder's previews, else read from the
+        scan's file, and kept in both). So what is shown and picked never depends on the memory budget.
+        ``ScanReadError`` when the file must be read and cannot be (gone, or changed)."""
+        held = self.scans.get(name)
+        if held is not None:
+            return preview_of(held)
+        shown = self.previews.get(name)
+        if shown is not None:
+            return shown
+        h = next(h for h in self._handles if h.name == name)
+        store = self._preview_store
+        pv = store.get(h)
+        if pv is None:
+            pv = preview_of(h.load())
+            store.put(h, pv)
+        self.previews[name] = pv
+        return pv
+
+    def load_previews(self, progress: Progress | None = None) -> list[ScanReadError]:
+        """Make every scan displayable now (:meth:`display_scan`), with progress and cancel. Returns the
+        errors of the scans whose file could not be read (logged; they are tried again when shown)."""
+        progress = progress or NullProgress()
+        todo = [n for n in self.info if n not in self.scans and n not in self.previews]
+        failed: list[ScanReadError] = []
+        if not todo:
+            return failed
+        progress.start("loading previews", len(todo))
+        for n in todo:
+            progress.check()
+            try:
+                self.display_scan(n)
+            except ScanReadError as exc:
+                log.warning("no preview of %s: %s", n, exc)
+                failed.append(exc)
+            progress.advance()
+        progress.finish()
+        return failed
 
     # ------------------------------------------------------------------ events
     def subscribe(self, fn: Listener) -> None:
@@ -614,10 +678,12 @@ class Pipeline:
                 survey.add(h.load().points)
             self._survey = survey
         median = None
-        if self.config.resolution.voxel_size is None:
+        if survey.needs_points(self.config.resolution):
             median = handles[survey.median_position()].load().points
         self.resolution = survey.choose(self.config.resolution, median)
         del median
+        if self.project is not None:
+            self.project.save_survey(survey.state())  # with the resolution chosen: a reopen needs no points
         progress.start("preparing scans", len(handles))
         scan_dir = self.work_dir / "scans"
         scan_dir.mkdir(parents=True, exist_ok=True)

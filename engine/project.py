@@ -490,6 +490,34 @@ class Project:
             else:
                 c.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, value))
 
+    def _meta_json(self, key: str) -> Any | None:
+        """A project-level JSON value (None when absent, or damaged: with a warning)."""
+        row = self._conn.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
+        if row is None:
+            return None
+        try:
+            return json.loads(row[0])
+        except ValueError as exc:
+            log.warning("project %s: %s unreadable (%s); it is made again", self.path, key, exc)
+            return None
+
+    def set_scan_descriptions(self, descriptions: dict[str, dict[str, Any]]) -> None:
+        """What is known of each scan beyond its file (``engine.scan_source.ScanHandle.describe``): with it,
+        and the resolution survey, a reopen knows the scans without reading them."""
+        self.set_meta("scan_descriptions", json.dumps(descriptions))
+
+    def scan_descriptions(self) -> dict[str, dict[str, Any]]:
+        found = self._meta_json("scan_descriptions")
+        return found if isinstance(found, dict) else {}
+
+    def save_survey(self, state: dict[str, Any]) -> None:
+        """The resolution survey's state (``engine.resolution.ResolutionSurvey.state``)."""
+        self.set_meta("resolution_survey", json.dumps(state))
+
+    def survey_state(self) -> dict[str, Any] | None:
+        found = self._meta_json("resolution_survey")
+        return found if isinstance(found, dict) else None
+
     def georeference_file(self) -> Path | None:
         """The georeference file for this project's scans, if it exists on disk: the one recorded
         (``set_meta("georef_file", ...)``, the GUI's save), else ``NAME.georef.json`` beside the project
@@ -765,12 +793,46 @@ def new_project(path: str | Path, pipeline: Any, folder: str | Path, overwrite: 
     return project
 
 
+def _described_scans(project: Project, records: list[ScanRecord], seed: int) -> Any | None:
+    """The project's scans as handles known without their points (a :class:`engine.scan_source.ScanSet`
+    with its resolution survey, or a list when the survey must be made again), or None when the project
+    lacks a description of some scan, or one that fits its record."""
+    from engine.resolution import ResolutionSurvey
+    from engine.scan_source import ScanHandle, ScanSet
+
+    descriptions = project.scan_descriptions()
+    handles = []
+    for r in records:
+        d = descriptions.get(r.name)
+        if d is None or d.get("fingerprint") != r.fingerprint:
+            return None
+        try:
+            handles.append(ScanHandle.described(r.name, r.path, r.index_in_file, r.num_points, r.prior, d))
+        except (KeyError, TypeError, ValueError) as exc:
+            log.warning("project %s: scan %s: description unreadable (%s); reading the scans", project.path,
+                        r.name, exc)
+            return None
+    state = project.survey_state()
+    if state is not None:
+        try:
+            survey = ResolutionSurvey.from_state(state)
+            if survey.size == len(handles) and survey.seed == seed:
+                return ScanSet(handles=handles, survey=survey, budget=0)
+        except (KeyError, TypeError, ValueError) as exc:
+            log.warning("project %s: resolution survey unreadable (%s); it is made again", project.path, exc)
+    return handles
+
+
 def load_pipeline(project: Project, work_dir: str | Path | None = None, progress: Any | None = None,
                   scan_memory: int | None = None) -> Any:
     """Rebuild the pipeline of a project: read the scans (checking their hashes), then restore the pair
     results, the graph state, the stage statuses and results, and the config. Stages that were running
-    when the project was last written come back as stale. ``scan_memory``: bytes of full scans held in
-    memory (``engine.scan_source``; default its budget), the others are read again when needed.
+    when the project was last written come back as stale.
+
+    The scans are known from the project (their descriptions and the resolution survey, written with it)
+    and none is read here: a scan is read when something needs its points that the work folder does not
+    hold (a working copy, a preview). A project written before it kept descriptions reads every scan once:
+    ``scan_memory`` bytes of them are held in memory (``engine.scan_source``; default its budget).
 
     Raises ``ProjectError`` naming the scans that are missing or changed (relocate with
     :meth:`Project.relocate`).
@@ -791,25 +853,34 @@ def load_pipeline(project: Project, work_dir: str | Path | None = None, progress
         raise err
     records = project.scans()
     config = project.load_config()
-    # one file at a time (a multi-scan file once), each scan held or released within the memory budget
-    scans = ScanSet.start(config.seed, scan_memory)
-    if progress is not None:
-        progress.start("reading scans", len(records))
-    for r in records:
-        if progress is not None:
-            progress.check()
-        found = next(iter(iter_scan_file(r.path, r.rel_path, r.index_in_file)), None)
-        if found is None:
-            raise ProjectError(project.path, f"scan {r.name!r} not found in {r.path}")
-        scans.add(found, r.rel_path)
-        del found
-        if progress is not None:
-            progress.advance()
-    if progress is not None:
-        progress.finish()
-    scans.log_summary(str(project.path))
     wd = Path(work_dir) if work_dir is not None else project.path.with_name(project.path.name + ".work")
-    pipe = Pipeline(scans, config, work_dir=wd)
+    described = _described_scans(project, records, config.seed)
+    if described is not None:
+        # known from the project: no scan is read here (only later, for what is not cached in the work folder)
+        pipe = Pipeline(described, config, work_dir=wd)
+        log.info("project %s: %d scans known from the project, none read", project.path, len(records))
+    else:  # a project written before it kept descriptions: read the scans once, and keep them from now on
+        scans = ScanSet.start(config.seed, scan_memory)
+        if progress is not None:
+            progress.start("reading scans", len(records))
+        for r in records:
+            if progress is not None:
+                progress.check()
+            # one file at a time (a multi-scan file once), each scan held or released within the budget
+            found = next(iter(iter_scan_file(r.path, r.rel_path, r.index_in_file)), None)
+            if found is None:
+                raise ProjectError(project.path, f"scan {r.name!r} not found in {r.path}")
+            scans.add(found, r.rel_path)
+            del found
+            if progress is not None:
+                progress.advance()
+        if progress is not None:
+            progress.finish()
+        scans.log_summary(str(project.path))
+        pipe = Pipeline(scans, config, work_dir=wd)
+        pipe.project = project
+        pipe.store_descriptions()
+        pipe.store_previews()
     records_by_stage = project.stage_records()
     nodes, edges = project.graph_state()
     if records_by_stage.get("pairwise", ("pending", None, None))[0] == "done":

@@ -8,9 +8,11 @@ of the pairwise and global stages is a multiple of this voxel.
 from __future__ import annotations
 
 import copy
+import json
 import logging
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -89,10 +91,48 @@ class ResolutionSurvey:
         self.counts: list[int] = []
         self.positions: list[int] = []
         self._added = 0
+        #: resolutions chosen so far, by their config (a project reopened with the same config needs no points)
+        self.chosen: dict[str, dict[str, float | str]] = {}
+
+    def state(self) -> dict[str, Any]:
+        """Everything the survey holds, JSON-safe (a project keeps it, so a reopen need not read the scans)."""
+        return {"seed": self.seed, "rng": self._rng.bit_generator.state, "extents": self.extents,
+                "spacings": self.spacings, "counts": self.counts, "positions": self.positions,
+                "added": self._added, "chosen": self.chosen}
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> ResolutionSurvey:
+        """The survey :meth:`state` describes (``ValueError``/``KeyError``/``TypeError`` when it is damaged)."""
+        survey = cls(int(state["seed"]))
+        survey._rng.bit_generator.state = state["rng"]
+        survey.extents = [float(v) for v in state["extents"]]
+        survey.spacings = [float(v) for v in state["spacings"]]
+        survey.counts = [int(v) for v in state["counts"]]
+        survey.positions = [int(v) for v in state["positions"]]
+        survey._added = int(state["added"])
+        survey.chosen = {str(k): dict(v) for k, v in state.get("chosen", {}).items()}
+        if not len(survey.extents) == len(survey.spacings) == len(survey.counts) == len(survey.positions):
+            raise ValueError("survey state: lists of different lengths")
+        return survey
+
+    @property
+    def size(self) -> int:
+        """Clouds added (empty ones included)."""
+        return self._added
+
+    @staticmethod
+    def _key(config: ResolutionConfig) -> str:
+        return json.dumps(config.model_dump(mode="json"), sort_keys=True)
+
+    def needs_points(self, config: ResolutionConfig) -> bool:
+        """Whether :meth:`choose` needs the median cloud's points for ``config`` (not when the config fixes
+        the voxel, or the survey chose for the same config before)."""
+        return config.voxel_size is None and self._key(config) not in self.chosen
 
     def add(self, points: np.ndarray, extent: float | None = None) -> None:
         """Survey one cloud (``extent``: its :func:`robust_extent`, when already known)."""
         i, self._added = self._added, self._added + 1
+        self.chosen.clear()  # chosen from fewer clouds
         if len(points) == 0:
             return
         self.extents.append(robust_extent(points) if extent is None else float(extent))
@@ -108,16 +148,25 @@ class ResolutionSurvey:
 
     def choose(self, config: ResolutionConfig, median_cloud: np.ndarray | None = None) -> Resolution:
         """The working resolution; ``median_cloud``: the points of :meth:`median_position`'s cloud (not needed
-        when the config fixes the voxel). Repeatable: it draws from a copy of the shared random stream."""
+        when :meth:`needs_points` says so). Repeatable: it draws from a copy of the shared random stream, and
+        keeps what it chose in :attr:`chosen`."""
         if not self.counts:
             raise ValueError("no points to choose a resolution from")
+        if median_cloud is not None and len(median_cloud) != self.counts[self.positions.index(self.median_position())]:
+            raise ValueError("choose needs the points of the median-sized cloud")
+        known = self.chosen.get(self._key(config))
+        if known is not None:
+            res = Resolution(**known)  # type: ignore[arg-type]
+            log.info("working resolution (%s, as chosen before): voxel %.4g, fine voxel %.4g", res.source,
+                     res.voxel, res.fine_voxel)
+            return res
         ext = float(np.median(self.extents))
         spacing = float(np.median(self.spacings))
         if config.voxel_size is not None:
             v = float(config.voxel_size)
             src = "config"
         else:
-            if median_cloud is None or len(median_cloud) != self.counts[self.positions.index(self.median_position())]:
+            if median_cloud is None:
                 raise ValueError("choose needs the points of the median-sized cloud")
             v = max(ext * config.extent_fraction, config.min_spacing_factor * spacing)
             sample = median_cloud
@@ -141,6 +190,7 @@ class ResolutionSurvey:
             "working resolution (%s): voxel %.4g, fine voxel %.4g (point spacing %.4g, median extent %.4g)",
             src, res.voxel, res.fine_voxel, spacing, ext,
         )
+        self.chosen[self._key(config)] = res.to_dict()
         return res
 
 

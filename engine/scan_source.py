@@ -17,16 +17,23 @@ into :class:`ScanHandle` objects, one scan at a time:
 Held or released, the pipeline computes the same results: the survey draws from the same random stream in
 the same order as :func:`engine.resolution.choose_resolution` on all scans at once.
 
+A project keeps each scan's description (:meth:`ScanHandle.describe`) and the survey's state, and the work
+folder keeps the working copies and the previews (:class:`PreviewStore`). So a reopened project knows its
+scans without reading them (:meth:`ScanHandle.described`); a scan is read when its points are needed and the
+work folder lacks them.
+
 The budget: ``WEDNESDAY_SCAN_MEMORY`` (bytes, with an optional K/M/G/T suffix, e.g. ``8G``) when set, else
 30 % of the machine's physical memory.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import logging
 import os
 import re
+import zipfile
 import zlib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -132,6 +139,33 @@ class ScanHandle:
             preview=None if hold or preview_points <= 0 else preview_of(scan, preview_points),
         )
 
+    def describe(self) -> dict[str, Any]:
+        """What is known of the scan beyond its file, JSON-safe: with it (:meth:`described`) a project's scan
+        is known again without reading its points."""
+        from engine.serialize import encode
+
+        return {"fingerprint": self.fingerprint, "file_name": self.file_name,
+                **encode({"metadata": self.metadata, "extent": self.extent,
+                          "bounds": None if self.bounds is None else [self.bounds[0], self.bounds[1]],
+                          "has_colors": self.has_colors, "has_intensity": self.has_intensity})}
+
+    @classmethod
+    def described(cls, name: str, source_path: Path, index_in_file: int, num_points: int, prior: np.ndarray | None,
+                  description: dict[str, Any]) -> ScanHandle:
+        """A scan known from :meth:`describe` and its file record, its points not read (``KeyError`` or
+        ``TypeError`` for a damaged description)."""
+        from engine.serialize import decode
+
+        d = decode(description)
+        bounds = d["bounds"]
+        return cls(
+            name=name, source_path=Path(source_path), file_name=str(d["file_name"]), index_in_file=index_in_file,
+            num_points=num_points, fingerprint=str(d["fingerprint"]), prior=prior, metadata=dict(d["metadata"]),
+            extent=None if d["extent"] is None else float(d["extent"]),
+            bounds=None if bounds is None else (np.asarray(bounds[0], float), np.asarray(bounds[1], float)),
+            has_colors=bool(d["has_colors"]), has_intensity=bool(d["has_intensity"]),
+        )
+
     @property
     def held(self) -> bool:
         return self.scan is not None
@@ -205,3 +239,52 @@ class ScanSet:
                      "from their files when needed", what, len(self.handles) - len(self.released), len(self.handles),
                      self.held_bytes / 1e9, self.budget / 1e9, len(self.released))
 
+
+
+class PreviewStore:
+    """Previews on disk (a work folder's ``cache/previews``), so that a reopened project shows its scans
+    without reading their files. One file per scan, named by its fingerprint: the points as float32 (what the
+    display uses), colours and intensities. A damaged file is read as missing, with a warning."""
+
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+
+    def path(self, h: ScanHandle) -> Path:
+        return self.folder / f"{h.fingerprint}-{PREVIEW_POINTS}.npz"
+
+    def get(self, h: ScanHandle) -> Scan | None:
+        path = self.path(h)
+        if not path.is_file():
+            return None
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                pts = z["points"]
+                colors = z["colors"] if "colors" in z.files else None
+                inten = z["intensity"] if "intensity" in z.files else None
+                total = int(z["of"])
+            if total != h.num_points or len(pts) != min(h.num_points, PREVIEW_POINTS):
+                raise ValueError(f"{len(pts)} points of {total}, expected a preview of {h.num_points}")
+            md = {**h.metadata, "preview_of": total} if len(pts) < total else dict(h.metadata)
+            return Scan(h.name, h.source_path, pts, None, colors, inten, h.prior, h.index_in_file, md)
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+            log.warning("scan %s: preview file %s unreadable (%s); reading the scan instead", h.name, path, exc)
+            return None
+
+    def put(self, h: ScanHandle, preview: Scan) -> None:
+        """Write ``preview`` (of ``h``), best effort: a full or read-only disk only logs a warning."""
+        path = self.path(h)
+        arrays: dict[str, np.ndarray] = {"points": preview.points.astype(np.float32), "of": np.array(h.num_points)}
+        if preview.colors is not None:
+            arrays["colors"] = preview.colors
+        if preview.intensity is not None:
+            arrays["intensity"] = preview.intensity
+        tmp = path.with_name(path.name + ".part")
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            with open(tmp, "wb") as f:
+                np.savez(f, **arrays)  # type: ignore[arg-type]
+            os.replace(tmp, path)
+        except OSError as exc:
+            log.warning("scan %s: cannot keep its preview in %s (%s)", h.name, self.folder, exc)
+            with contextlib.suppress(OSError):
+                tmp.unlink(missing_ok=True)

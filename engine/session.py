@@ -65,7 +65,15 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from engine.config import PipelineConfig
-from engine.errors import Cancelled, ConfigError, EdgeError, ProjectError, StageError, WednesdayError
+from engine.errors import (
+    Cancelled,
+    ConfigError,
+    EdgeError,
+    ProjectError,
+    ScanReadError,
+    StageError,
+    WednesdayError,
+)
 from engine.graph import Edge, EdgeKey
 from engine.io.registry import FolderReadResult
 from engine.progress import CallbackProgress, CancelToken
@@ -545,13 +553,17 @@ class Session:
         config: PipelineConfig | None = None,
         cache_dir: Path | Callable[[Path], Path] | None = None,
         scan_memory: int | None = None,
+        preload_display: bool = True,
     ):
         """``config``: the configuration new folders start with (default: the engine defaults).
         ``cache_dir``: a folder, or ``folder -> folder``, for the pipeline's work files
         (default :func:`default_cache_dir`). ``scan_memory``: bytes of full-resolution scans held in memory
         (default :func:`engine.scan_source.default_budget`); the others keep a preview for display and are
-        read again from their files to prepare or export them."""
+        read again from their files to prepare or export them. ``preload_display``: opening a project
+        makes every scan displayable at once (from the previews in the work folder, else read from the
+        files), as a viewer needs; without it a scan is read when first shown."""
         self.base_config = config or PipelineConfig.model_validate({})
+        self.preload_display = preload_display
         self._cache_dir = cache_dir
         self.scan_memory = scan_memory
         self.folder: Path | None = None
@@ -919,6 +931,8 @@ class Session:
                 for stage, (status, _result, error) in project.stage_records().items():
                     if status == "failed" and error and stage in pipeline.status:
                         pipeline.errors[stage] = StageError(stage, error)
+                if self.preload_display:
+                    pipeline.load_previews(pr)
             except BaseException:
                 project.close()
                 raise
@@ -1077,12 +1091,10 @@ class Session:
         ref = self.reference
         rows = []
         for i, (n, info) in enumerate(p.info.items()):
-            scan = p.scans.get(n) or p.previews.get(n)
             rows.append(ScanRow(
                 name=n, index=i, num_points=info.num_points, source_path=info.source_path,
                 included=p.graph.nodes[n].included, is_reference=n == ref,
-                has_colors=scan is not None and scan.colors is not None,
-                has_intensity=scan is not None and scan.intensity is not None, units=info.units,
+                has_colors=info.has_colors, has_intensity=info.has_intensity, units=info.units,
                 excluded=n in p.graph.excluded,
             ))
         return rows
@@ -1619,13 +1631,20 @@ class Session:
 
     # ------------------------------------------------------------------------------ display helpers
     def display_cloud(self, name: str, max_points: int) -> DisplayCloud:
-        """Up to ``max_points`` points of a scan (a fixed random subset, the same every time)."""
+        """Up to ``max_points`` points of a scan: a fixed random subset of its preview, the same every time
+        and whichever scans are held in memory (``Pipeline.display_scan``)."""
         key = (name, int(max_points))
         hit = self._display_cache.get(key)
         if hit is not None:
             return hit
         p = self._require("display a scan")
-        scan = p.scans.get(name) or p.previews.get(name)
+        try:
+            scan = p.display_scan(name)
+        except ScanReadError as exc:
+            if name not in p.working:
+                raise
+            log.warning("%s; showing the scan's working copy instead (no colours, fewer points)", exc)
+            scan = None
         if scan is None:
             ws = p.working[name]
             pts, colors, inten, total = ws.fine, None, None, ws.num_points

@@ -4,6 +4,7 @@ when a file changed after it was read."""
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -56,7 +57,20 @@ def test_the_survey_one_cloud_at_a_time_chooses_what_all_clouds_at_once_chose() 
     with pytest.raises(ValueError, match="median-sized"):
         survey.choose(ResolutionConfig(), clouds[0])
     fixed = ResolutionConfig(voxel_size=0.25)
+    assert not survey.needs_points(fixed)
     assert survey.choose(fixed).voxel == 0.25  # a fixed voxel needs no points
+    # the state round trip: what was chosen needs no points again; another config does, and gets the same
+    # value as the survey that was never saved (the random stream is restored too)
+    again = ResolutionSurvey.from_state(json.loads(json.dumps(survey.state())))
+    assert not again.needs_points(ResolutionConfig()) and again.choose(ResolutionConfig()) == want
+    other = ResolutionConfig(max_points=9000)
+    assert again.needs_points(other)
+    assert again.choose(other, clouds[5]) == survey.choose(other, clouds[5])
+    assert again.choose(other, clouds[5]).voxel > want.voxel  # fewer points: a coarser voxel (a different value)
+    again.add(clouds[0])
+    assert again.needs_points(ResolutionConfig())  # chosen from fewer clouds: forgotten
+    with pytest.raises(ValueError, match="different lengths"):
+        ResolutionSurvey.from_state({**survey.state(), "counts": [1]})
 
 
 def test_released_scans_give_the_same_alignment_and_keep_a_preview(scan_folder: Path, tmp_path: Path) -> None:

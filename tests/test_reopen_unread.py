@@ -1,0 +1,262 @@
+"""A project reopens without reading its scans: each scan's description and the resolution survey are in the
+project, the working copies and previews in the work folder. What is not there is read from the files when it
+is needed, and the results are the same as when every scan is read."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import engine.io as io_mod
+from engine.config import PipelineConfig
+from engine.errors import ScanReadError
+from engine.project import Project
+from engine.session import ExportOptions, Session
+
+
+def _config() -> PipelineConfig:
+    cfg = PipelineConfig.model_validate({})
+    cfg.pairwise.workers = 1
+    cfg.skip = ["diffusion_refinement"]
+    return cfg
+
+
+@pytest.fixture()
+def reads(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """The scans read from their files from now on (every reader goes through ``engine.io.iter_scan_file``)."""
+    real = io_mod.iter_scan_file
+    seen: list[str] = []
+
+    def counted(path, *a, **k) -> Iterator:  # noqa: ANN001, ANN002, ANN003
+        for s in real(path, *a, **k):
+            seen.append(s.name)
+            yield s
+
+    monkeypatch.setattr(io_mod, "iter_scan_file", counted)
+    return seen
+
+
+@pytest.fixture()
+def made(scan_folder: Path, tmp_path: Path) -> tuple[Path, Path, dict[str, np.ndarray]]:
+    """A project of the four scans with every stage run: (project, work folder, poses)."""
+    work = tmp_path / "work"
+    s = Session(_config(), cache_dir=lambda _f: work)
+    s.open_folder(scan_folder)
+    assert s.run_all().ok
+    project = tmp_path / "p.wedproj"
+    s.new_project(project)
+    poses = s.poses()
+    s.close()
+    return project, work, poses
+
+
+def _meta(project: Path, key: str) -> str | None:
+    with sqlite3.connect(project) as c:
+        row = c.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
+    return None if row is None else row[0]
+
+
+def _set_meta(project: Path, key: str, value: str | None) -> None:
+    with sqlite3.connect(project) as c:
+        if value is None:
+            c.execute("DELETE FROM meta WHERE key = ?", (key,))
+        else:
+            c.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, value))
+
+
+def test_a_project_reopens_and_lists_its_edges_without_reading_a_scan(
+    made: tuple[Path, Path, dict[str, np.ndarray]], reads: list[str]
+) -> None:
+    project, work, poses = made
+    s = Session(_config(), cache_dir=lambda _f: work, preload_display=False)
+    s.open_project(project, read_only=True)
+    try:
+        assert reads == []  # known from the project; working copies from the work folder
+        assert len(s.edge_rows()) > 0 and s.global_numbers().connected
+        for n, T in poses.items():
+            np.testing.assert_allclose(s.poses()[n], T, rtol=0, atol=1e-12)
+        assert s.voxel is not None and not s.pipeline.scans
+        rows = {r.name: r for r in s.scan_rows()}
+        assert all(r.has_colors for r in rows.values())  # the synthetic scans have colours: known unread
+        name = s.scan_names[1]
+        s.display_cloud(name, 500)
+        assert reads == []  # its preview, from the work folder
+        # without the previews: a scan is read the first time it is shown, only that one, and its preview kept
+        for f in (work / "cache" / "previews").glob("*.npz"):
+            f.unlink()
+        other = s.scan_names[2]
+        s.display_cloud(other, 500)
+        assert reads == [other] and len(list((work / "cache" / "previews").glob("*.npz"))) == 1
+    finally:
+        s.close()
+
+
+def test_a_viewer_session_shows_every_scan_from_the_previews_as_if_it_had_read_them(
+    made: tuple[Path, Path, dict[str, np.ndarray]], scan_folder: Path, tmp_path: Path, reads: list[str]
+) -> None:
+    project, work, _poses = made
+    assert len(list((work / "cache" / "previews").glob("*.npz"))) == 4  # written with the project
+    fresh = Session(_config(), cache_dir=tmp_path / "other")
+    fresh.open_folder(scan_folder)  # every scan read, held in memory
+    want = {n: fresh.display_cloud(n, 3000) for n in fresh.scan_names}
+    fresh.close()
+    reads.clear()
+    s = Session(_config(), cache_dir=lambda _f: work)  # preload_display: the GUI's way
+    s.open_project(project, read_only=True)
+    try:
+        assert reads == [] and set(s.pipeline.previews) == set(s.scan_names)
+        for n, c in want.items():
+            got = s.display_cloud(n, 3000)
+            np.testing.assert_array_equal(got.points, c.points)
+            np.testing.assert_array_equal(got.colors, c.colors)
+            assert got.total_points == c.total_points
+    finally:
+        s.close()
+
+
+def test_what_the_work_folder_lacks_is_read_and_results_stay_the_same(
+    made: tuple[Path, Path, dict[str, np.ndarray]], tmp_path: Path, reads: list[str],
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    project, work, poses = made
+    previews = sorted((work / "cache" / "previews").glob("*.npz"))
+    previews[0].write_bytes(b"damaged")
+    for f in (work / "cache" / "prepared").glob("*.npz"):
+        f.unlink()  # every working copy made again from the files
+    s = Session(_config(), cache_dir=lambda _f: work)
+    with caplog.at_level("WARNING"):
+        s.open_project(project)
+    try:
+        assert "preview file" in caplog.text
+        # every scan read once for its working copy (restoring the pairwise stage needs them), and the one
+        # whose preview was damaged once more, for display
+        assert sorted(set(reads)) == sorted(s.scan_names) and len(reads) == len(s.scan_names) + 1
+        assert len(list((work / "cache" / "prepared").glob("*.npz"))) == len(s.scan_names)
+        reads.clear()
+        assert s.run_from("pairwise").ok  # the pairs from the project, the working copies as made
+        assert reads == []
+        for n, T in poses.items():
+            np.testing.assert_allclose(s.poses()[n], T, rtol=0, atol=1e-9)
+        reads.clear()
+        out = tmp_path / "export"
+        done = s.export(ExportOptions(out_dir=out, formats=("ply",), merged=True, pose_tables=False,
+                                      analysis_files=False))
+        assert done.ok, done.error
+        assert sorted(reads) == sorted(s.scan_names)  # the full scans, read for the export
+    finally:
+        s.close()
+
+
+def test_a_project_without_descriptions_reads_its_scans_once_and_keeps_them(
+    made: tuple[Path, Path, dict[str, np.ndarray]], reads: list[str]
+) -> None:
+    project, work, poses = made
+    _set_meta(project, "scan_descriptions", None)  # as written before projects kept them
+    _set_meta(project, "resolution_survey", None)
+    s = Session(_config(), cache_dir=lambda _f: work, preload_display=False)
+    s.open_project(project)
+    s.close()
+    assert sorted(reads) == sorted(poses)
+    assert _meta(project, "scan_descriptions") is not None and _meta(project, "resolution_survey") is not None
+    reads.clear()
+    s = Session(_config(), cache_dir=lambda _f: work, preload_display=False)
+    s.open_project(project)
+    try:
+        assert reads == []
+        for n, T in poses.items():
+            np.testing.assert_allclose(s.poses()[n], T, rtol=0, atol=1e-12)
+    finally:
+        s.close()
+
+
+def test_damaged_or_stale_descriptions_are_not_trusted(
+    made: tuple[Path, Path, dict[str, np.ndarray]], reads: list[str], caplog: pytest.LogCaptureFixture
+) -> None:
+    project, work, poses = made
+    text = _meta(project, "scan_descriptions")
+    assert text is not None
+    descriptions = json.loads(text)
+    name = sorted(descriptions)[0]
+    stale = {**descriptions, name: {**descriptions[name], "fingerprint": "0" * 32}}
+    _set_meta(project, "scan_descriptions", json.dumps(stale))
+    s = Session(_config(), cache_dir=lambda _f: work, preload_display=False)
+    s.open_project(project, read_only=True)
+    s.close()
+    assert sorted(reads) == sorted(poses)  # a description that does not fit its record: every scan read
+    reads.clear()
+    broken = {**descriptions, name: {"fingerprint": descriptions[name]["fingerprint"]}}
+    _set_meta(project, "scan_descriptions", json.dumps(broken))
+    _set_meta(project, "resolution_survey", "{not json")
+    s = Session(_config(), cache_dir=lambda _f: work, preload_display=False)
+    with caplog.at_level("WARNING"):
+        s.open_project(project, read_only=True)
+    try:
+        assert "description unreadable" in caplog.text
+        assert sorted(reads) == sorted(poses)
+        for n, T in poses.items():
+            np.testing.assert_allclose(s.poses()[n], T, rtol=0, atol=1e-12)
+    finally:
+        s.close()
+
+
+def test_a_scan_changed_behind_the_project_is_still_caught(
+    made: tuple[Path, Path, dict[str, np.ndarray]], scan_folder: Path
+) -> None:
+    project, work, _poses = made
+    with Project.open(project) as p:
+        rec = p.scans()[0]
+    # same size, same time: only the points are different (the project's quick check cannot see it)
+    data = bytearray(rec.path.read_bytes())
+    backup = bytes(data)
+    st = rec.path.stat()
+    data[-20] ^= 0xFF
+    try:
+        rec.path.write_bytes(bytes(data))
+        import os
+
+        os.utime(rec.path, ns=(st.st_atime_ns, st.st_mtime_ns))
+        for f in (work / "cache" / "previews").glob("*.npz"):
+            f.unlink()
+        s = Session(_config(), cache_dir=lambda _f: work, preload_display=False)
+        s.open_project(project, read_only=True)
+        try:
+            with pytest.raises(ScanReadError, match="changed since"):
+                s.pipeline.display_scan(rec.name)
+            cloud = s.display_cloud(rec.name, 100)  # the display shows the working copy instead
+            assert cloud.colors is None and len(cloud.points) == 100
+        finally:
+            s.close()
+    finally:
+        rec.path.write_bytes(backup)
+        os.utime(rec.path, ns=(st.st_atime_ns, st.st_mtime_ns))
+
+
+def test_what_is_shown_does_not_depend_on_the_scans_held(tmp_path: Path, reads: list[str]) -> None:
+    """Scans larger than a preview: the display is drawn from the preview whether the scan is held in full,
+    released, or reopened from a project (before, a held scan was subsampled from its full points)."""
+    from engine.scan_source import PREVIEW_POINTS
+    from engine.synthetic import write_ply
+
+    folder = tmp_path / "big"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    n = PREVIEW_POINTS + 50_000
+    for i in range(2):
+        pts = rng.normal(size=(n, 3)) * (3.0, 2.0, 1.0)
+        write_ply(folder / f"s{i}.ply", pts, None, rng.integers(0, 255, size=(n, 3), dtype=np.uint8))
+    shown = {}
+    for memory in (1 << 40, 0):
+        s = Session(_config(), cache_dir=tmp_path / "c", scan_memory=memory)
+        s.open_folder(folder)
+        assert bool(s.pipeline.scans) == (memory > 0)
+        shown[memory] = {(nm, k): s.display_cloud(nm, k) for nm in s.scan_names for k in (1000, PREVIEW_POINTS)}
+        s.close()
+    for a, b in zip(shown[1 << 40].values(), shown[0].values(), strict=True):
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.colors, b.colors)
+        assert a.total_points == b.total_points == n
