@@ -264,7 +264,8 @@ def resume(
                 left = proj.relocate(relocate)
                 for p in left:
                     typer.secho(f"warning: {p.name}: {p.problem} at {p.path}", fg=typer.colors.YELLOW, err=True)
-            pipe = load_pipeline(proj, work_dir=out, progress=TqdmProgress(disable=quiet))
+            # the caches of the project's work folder where it still is, else the output folder
+            pipe = load_pipeline(proj, work_dir=proj.work_folder() or out, progress=TqdmProgress(disable=quiet))
         except BaseException:
             proj.close()  # and its lock
             raise
@@ -478,7 +479,9 @@ def export_cmd(
 
             with Project.open(results, read_only=True) as proj:  # a snapshot: exporting writes nothing to it
                 offered = proj.georeference_file() if georef is None else None
-                pipe = load_pipeline(proj, work_dir=Path(tempfile.mkdtemp(prefix="wednesday-export-")))
+                # the working copies from the project's work folder where it still is (nothing prepared again)
+                work = proj.work_folder() or Path(tempfile.mkdtemp(prefix="wednesday-export-"))
+                pipe = load_pipeline(proj, work_dir=work)
                 files = export_alignment(pipe, req, progress)
                 units = next(iter(pipe.info.values())).units if pipe.info else "m"
                 files += write_pose_tables(pipe.graph, dest, units=units, site_from_world=site)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import tempfile
+import threading
 import time
 import zipfile
 from collections.abc import Callable, Sequence
@@ -200,6 +201,10 @@ class Pipeline:
             check_units([s for s in items if s.name not in self.config.excluded_scans])
         handles = [s if isinstance(s, ScanHandle) else ScanHandle.of(s) for s in items]
         self._handles = handles
+        self._by_name = {h.name: h for h in handles}
+        self._preview_lock = threading.Lock()
+        #: scans whose preview could not be read (:meth:`display_scan` does not try again)
+        self._preview_failed: dict[str, ScanReadError] = {}
         self._survey = survey
         self._keep_scans = keep_scans
         #: the full scans in memory (display, export); a released scan is read again from its file
@@ -241,6 +246,7 @@ class Pipeline:
         each edge change at once. ``write_all`` first writes the current state."""
         self.project = project
         if write_all:
+            project.set_meta("work_dir", str(self.work_dir.resolve()))  # where a reopen finds the caches
             self.store_descriptions()
             self.store_previews()
             project.save_config(self.config)
@@ -282,14 +288,24 @@ class Pipeline:
         shown = self.previews.get(name)
         if shown is not None:
             return shown
-        h = next(h for h in self._handles if h.name == name)
-        store = self._preview_store
-        pv = store.get(h)
-        if pv is None:
-            pv = preview_of(h.load())
-            store.put(h, pv)
-        self.previews[name] = pv
-        return pv
+        h = self._by_name[name]  # KeyError for a scan that is not in the pipeline
+        with self._preview_lock:  # the display and a worker thread may both ask: read once
+            shown = self.previews.get(name)
+            if shown is not None:
+                return shown
+            if name in self._preview_failed:
+                raise self._preview_failed[name]  # not read again each time it is to be shown
+            store = self._preview_store
+            pv = store.get(h)
+            if pv is None:
+                try:
+                    pv = preview_of(h.load())
+                except ScanReadError as exc:
+                    self._preview_failed[name] = exc
+                    raise
+                store.put(h, pv)
+            self.previews[name] = pv
+            return pv
 
     def load_previews(self, progress: Progress | None = None) -> list[ScanReadError]:
         """Make every scan displayable now (:meth:`display_scan`), with progress and cancel. Returns the
@@ -722,8 +738,12 @@ class Pipeline:
                     return ws, path
             except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
                 log.warning("prepared scan %s: cache file %s unreadable (%s); preparing it again", h.name, path, exc)
-        ws = prepare_scan(h.load(), self.resolution, self.config.pairwise.classical,
+        scan = h.load()
+        if self.project is not None and not self._preview_store.path(h).is_file():
+            self._preview_store.put(h, preview_of(scan))  # read now: a reopen need not read it for display
+        ws = prepare_scan(scan, self.resolution, self.config.pairwise.classical,
                           max_layering=self.config.pairwise.verification.max_layering)
+        del scan
         if use_cache:
             try:
                 save_working_scan(ws, path)

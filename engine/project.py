@@ -518,6 +518,15 @@ class Project:
         found = self._meta_json("resolution_survey")
         return found if isinstance(found, dict) else None
 
+    def work_folder(self) -> Path | None:
+        """The work folder recorded for the project (its working copies, previews and pair cache: what lets
+        a reopen read no scan), when it still exists and can be written; None otherwise."""
+        row = self._conn.execute("SELECT value FROM meta WHERE key = 'work_dir'").fetchone()
+        if row is None:
+            return None
+        folder = Path(row[0])
+        return folder if folder.is_dir() and os.access(folder, os.W_OK | os.X_OK) else None
+
     def georeference_file(self) -> Path | None:
         """The georeference file for this project's scans, if it exists on disk: the one recorded
         (``set_meta("georef_file", ...)``, the GUI's save), else ``NAME.georef.json`` beside the project
@@ -834,6 +843,9 @@ def load_pipeline(project: Project, work_dir: str | Path | None = None, progress
     hold (a working copy, a preview). A project written before it kept descriptions reads every scan once:
     ``scan_memory`` bytes of them are held in memory (``engine.scan_source``; default its budget).
 
+    ``work_dir``: the pipeline's work folder (default: the one recorded in the project, see
+    :meth:`Project.work_folder`, else ``PROJECT.work`` beside it); it is recorded as the project's.
+
     Raises ``ProjectError`` naming the scans that are missing or changed (relocate with
     :meth:`Project.relocate`).
     """
@@ -853,7 +865,9 @@ def load_pipeline(project: Project, work_dir: str | Path | None = None, progress
         raise err
     records = project.scans()
     config = project.load_config()
-    wd = Path(work_dir) if work_dir is not None else project.path.with_name(project.path.name + ".work")
+    wd = Path(work_dir) if work_dir is not None else (
+        project.work_folder() or project.path.with_name(project.path.name + ".work"))
+    project.set_meta("work_dir", str(wd.resolve()))
     described = _described_scans(project, records, config.seed)
     if described is not None:
         # known from the project: no scan is read here (only later, for what is not cached in the work folder)

@@ -98,7 +98,7 @@ class ResolutionSurvey:
         """Everything the survey holds, JSON-safe (a project keeps it, so a reopen need not read the scans)."""
         return {"seed": self.seed, "rng": self._rng.bit_generator.state, "extents": self.extents,
                 "spacings": self.spacings, "counts": self.counts, "positions": self.positions,
-                "added": self._added, "chosen": self.chosen}
+                "added": self._added, "chosen": self.chosen, "code": _code_digest()}
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> ResolutionSurvey:
@@ -110,9 +110,14 @@ class ResolutionSurvey:
         survey.counts = [int(v) for v in state["counts"]]
         survey.positions = [int(v) for v in state["positions"]]
         survey._added = int(state["added"])
-        survey.chosen = {str(k): dict(v) for k, v in state.get("chosen", {}).items()}
         if not len(survey.extents) == len(survey.spacings) == len(survey.counts) == len(survey.positions):
             raise ValueError("survey state: lists of different lengths")
+        if state.get("code") == _code_digest():  # chosen by this code (else chosen again, from the points)
+            for key, value in dict(state.get("chosen", {})).items():
+                res = Resolution(**value)
+                if not (np.isfinite([res.voxel, res.fine_voxel]).all() and res.voxel > 0 and res.fine_voxel > 0):
+                    raise ValueError(f"survey state: a resolution of voxel {res.voxel}")
+                survey.chosen[str(key)] = res.to_dict()
         return survey
 
     @property
@@ -192,6 +197,20 @@ class ResolutionSurvey:
         )
         self.chosen[self._key(config)] = res.to_dict()
         return res
+
+
+_CODE: str | None = None
+
+
+def _code_digest() -> str:
+    """A digest of this module: resolutions chosen by other code are chosen again."""
+    global _CODE
+    if _CODE is None:
+        import hashlib
+        from pathlib import Path
+
+        _CODE = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:16]
+    return _CODE
 
 
 def choose_resolution(

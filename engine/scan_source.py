@@ -28,12 +28,10 @@ The budget: ``WEDNESDAY_SCAN_MEMORY`` (bytes, with an optional K/M/G/T suffix, e
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import logging
 import os
 import re
-import zipfile
 import zlib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -43,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from engine.errors import ConfigError, ScanReadError
+from engine.fileio import atomic_open
 from engine.resolution import ResolutionSurvey, robust_extent
 from engine.scan import Scan
 
@@ -95,6 +94,20 @@ def preview_of(scan: Scan, max_points: int = PREVIEW_POINTS) -> Scan:
                 {**scan.metadata, "preview_of": n})
 
 
+def attribute_digest(scan: Scan) -> str:
+    """A content hash of a scan's colours and intensities ("" when it has neither)."""
+    if scan.colors is None and scan.intensity is None:
+        return ""
+    import hashlib
+
+    h = hashlib.sha256()
+    for tag, a in ((b"c", scan.colors), (b"i", scan.intensity)):
+        if a is not None:
+            h.update(tag)
+            h.update(np.ascontiguousarray(a).data)
+    return h.hexdigest()[:16]
+
+
 @dataclass
 class ScanHandle:
     """One scan: what the pipeline knows of it, and its points while they are held."""
@@ -114,6 +127,8 @@ class ScanHandle:
     bounds: tuple[np.ndarray, np.ndarray] | None = None
     has_colors: bool = False
     has_intensity: bool = False
+    #: digest of the colours and intensities ("" for none): with the fingerprint, it names the preview
+    attributes: str = ""
     #: the full scan while held (None: released, :meth:`load` reads it again)
     scan: Scan | None = None
     #: a subset for display when released (None while held)
@@ -135,6 +150,7 @@ class ScanHandle:
             extent=robust_extent(scan.points) if scan.num_points > 10 else None,
             bounds=(scan.points.min(axis=0), scan.points.max(axis=0)) if scan.num_points else None,
             has_colors=scan.colors is not None, has_intensity=scan.intensity is not None,
+            attributes=attribute_digest(scan),
             scan=scan if hold else None,
             preview=None if hold or preview_points <= 0 else preview_of(scan, preview_points),
         )
@@ -144,7 +160,7 @@ class ScanHandle:
         is known again without reading its points."""
         from engine.serialize import encode
 
-        return {"fingerprint": self.fingerprint, "file_name": self.file_name,
+        return {"fingerprint": self.fingerprint, "file_name": self.file_name, "attributes": self.attributes,
                 **encode({"metadata": self.metadata, "extent": self.extent,
                           "bounds": None if self.bounds is None else [self.bounds[0], self.bounds[1]],
                           "has_colors": self.has_colors, "has_intensity": self.has_intensity})}
@@ -152,10 +168,12 @@ class ScanHandle:
     @classmethod
     def described(cls, name: str, source_path: Path, index_in_file: int, num_points: int, prior: np.ndarray | None,
                   description: dict[str, Any]) -> ScanHandle:
-        """A scan known from :meth:`describe` and its file record, its points not read (``KeyError`` or
-        ``TypeError`` for a damaged description)."""
+        """A scan known from :meth:`describe` and its file record, its points not read (``KeyError``,
+        ``TypeError`` or ``ValueError`` for a damaged description)."""
         from engine.serialize import decode
 
+        if not isinstance(description, dict):
+            raise TypeError(f"a description is a mapping, not {type(description).__name__}")
         d = decode(description)
         bounds = d["bounds"]
         return cls(
@@ -164,6 +182,7 @@ class ScanHandle:
             extent=None if d["extent"] is None else float(d["extent"]),
             bounds=None if bounds is None else (np.asarray(bounds[0], float), np.asarray(bounds[1], float)),
             has_colors=bool(d["has_colors"]), has_intensity=bool(d["has_intensity"]),
+            attributes=str(d["attributes"]),
         )
 
     @property
@@ -243,14 +262,15 @@ class ScanSet:
 
 class PreviewStore:
     """Previews on disk (a work folder's ``cache/previews``), so that a reopened project shows its scans
-    without reading their files. One file per scan, named by its fingerprint: the points as float32 (what the
-    display uses), colours and intensities. A damaged file is read as missing, with a warning."""
+    without reading their files. One file per scan, named by its fingerprint and the digest of its colours and
+    intensities: the points as float32 (what the display uses), colours and intensities. A file that is
+    damaged, or does not fit its scan, is read as missing (with a warning): it is a cache."""
 
     def __init__(self, folder: str | Path):
         self.folder = Path(folder)
 
     def path(self, h: ScanHandle) -> Path:
-        return self.folder / f"{h.fingerprint}-{PREVIEW_POINTS}.npz"
+        return self.folder / f"{h.fingerprint}-{h.attributes or 'none'}-{PREVIEW_POINTS}.npz"
 
     def get(self, h: ScanHandle) -> Scan | None:
         path = self.path(h)
@@ -258,15 +278,24 @@ class PreviewStore:
             return None
         try:
             with np.load(path, allow_pickle=False) as z:
-                pts = z["points"]
+                pts, total = z["points"], int(z["of"])
                 colors = z["colors"] if "colors" in z.files else None
                 inten = z["intensity"] if "intensity" in z.files else None
-                total = int(z["of"])
-            if total != h.num_points or len(pts) != min(h.num_points, PREVIEW_POINTS):
-                raise ValueError(f"{len(pts)} points of {total}, expected a preview of {h.num_points}")
-            md = {**h.metadata, "preview_of": total} if len(pts) < total else dict(h.metadata)
+            m = min(h.num_points, PREVIEW_POINTS)
+            if total != h.num_points or pts.shape != (m, 3) or pts.dtype != np.float32:
+                raise ValueError(f"points {pts.shape} {pts.dtype} of {total}, expected ({m}, 3) float32 of "
+                                 f"{h.num_points}")
+            if (colors is not None) != h.has_colors or (inten is not None) != h.has_intensity:
+                raise ValueError("its attributes are not the scan's")
+            if colors is not None and (colors.shape != (m, 3) or colors.dtype != np.uint8):
+                raise ValueError(f"colours {colors.shape} {colors.dtype}")
+            if inten is not None and (inten.shape != (m,) or inten.dtype != np.float32):
+                raise ValueError(f"intensities {inten.shape} {inten.dtype}")
+            if not np.isfinite(pts).all():
+                raise ValueError("points that are not finite")
+            md = {**h.metadata, "preview_of": total} if m < total else dict(h.metadata)
             return Scan(h.name, h.source_path, pts, None, colors, inten, h.prior, h.index_in_file, md)
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        except Exception as exc:  # any damage: the cache file is not used
             log.warning("scan %s: preview file %s unreadable (%s); reading the scan instead", h.name, path, exc)
             return None
 
@@ -278,13 +307,8 @@ class PreviewStore:
             arrays["colors"] = preview.colors
         if preview.intensity is not None:
             arrays["intensity"] = preview.intensity
-        tmp = path.with_name(path.name + ".part")
         try:
-            self.folder.mkdir(parents=True, exist_ok=True)
-            with open(tmp, "wb") as f:
+            with atomic_open(path, "wb") as f:  # a concurrent reader never sees a half-written file
                 np.savez(f, **arrays)  # type: ignore[arg-type]
-            os.replace(tmp, path)
         except OSError as exc:
             log.warning("scan %s: cannot keep its preview in %s (%s)", h.name, self.folder, exc)
-            with contextlib.suppress(OSError):
-                tmp.unlink(missing_ok=True)

@@ -919,8 +919,9 @@ class Session:
                 folder = project.scan_folder or path.parent
                 pr.start("reading scans", None)
                 try:
-                    pipeline = load_pipeline(project, work_dir=self._work_dir_for(folder), progress=pr,
-                                             scan_memory=self.scan_memory)
+                    # the project's own work folder where it still is, else this session's for the folder
+                    work = project.work_folder() or self._work_dir_for(folder)
+                    pipeline = load_pipeline(project, work_dir=work, progress=pr, scan_memory=self.scan_memory)
                 except ProjectError as exc:
                     problems = getattr(exc, "problems", None)
                     if not problems:
@@ -1640,16 +1641,14 @@ class Session:
         p = self._require("display a scan")
         try:
             scan = p.display_scan(name)
-        except ScanReadError as exc:
-            if name not in p.working:
-                raise
-            log.warning("%s; showing the scan's working copy instead (no colours, fewer points)", exc)
-            scan = None
-        if scan is None:
-            ws = p.working[name]
-            pts, colors, inten, total = ws.fine, None, None, ws.num_points
+        except ScanReadError as exc:  # its file is gone or changed since it was opened (said in the log)
+            ws = p.working.get(name)
+            log.warning("%s; showing %s", exc, "the scan's working copy instead (no colours, fewer points)"
+                        if ws is not None else "nothing of it")
+            pts, colors, inten = (ws.fine if ws is not None else np.zeros((0, 3))), None, None
         else:
-            pts, colors, inten, total = scan.points, scan.colors, scan.intensity, p.info[name].num_points
+            pts, colors, inten = scan.points, scan.colors, scan.intensity
+        total = p.info[name].num_points
         if len(pts) > max_points:
             rng = np.random.default_rng(zlib.crc32(name.encode()))
             idx = np.sort(rng.choice(len(pts), size=max_points, replace=False))

@@ -8,6 +8,7 @@ import json
 import sqlite3
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -256,7 +257,192 @@ def test_what_is_shown_does_not_depend_on_the_scans_held(tmp_path: Path, reads: 
         assert bool(s.pipeline.scans) == (memory > 0)
         shown[memory] = {(nm, k): s.display_cloud(nm, k) for nm in s.scan_names for k in (1000, PREVIEW_POINTS)}
         s.close()
-    for a, b in zip(shown[1 << 40].values(), shown[0].values(), strict=True):
-        np.testing.assert_array_equal(a.points, b.points)
-        np.testing.assert_array_equal(a.colors, b.colors)
-        assert a.total_points == b.total_points == n
+        if memory:
+            s.open_folder(folder)
+            s.new_project(tmp_path / "big.wedproj")  # previews of the held scans written with the project
+            s.close()
+    reads.clear()
+    s = Session(_config(), cache_dir=tmp_path / "c")
+    s.open_project(tmp_path / "big.wedproj")
+    assert reads == []  # the previews from the work folder: 2,000,000 of the 2,050,000 points of each scan
+    shown["reopened"] = {(nm, k): s.display_cloud(nm, k) for nm in s.scan_names for k in (1000, PREVIEW_POINTS)}
+    s.close()
+    for other in (shown[0], shown["reopened"]):
+        for a, b in zip(shown[1 << 40].values(), other.values(), strict=True):
+            np.testing.assert_array_equal(a.points, b.points)
+            np.testing.assert_array_equal(a.colors, b.colors)
+            assert a.total_points == b.total_points == n
+
+
+def test_the_project_finds_its_own_work_folder(
+    made: tuple[Path, Path, dict[str, np.ndarray]], tmp_path: Path, reads: list[str]
+) -> None:
+    """A session whose own work folder for the scans is elsewhere (the GUI's for a project `align` made, or
+    the other way round) uses the one recorded in the project while it exists, else its own."""
+    project, work, poses = made
+    with Project.open(project, read_only=True) as p:
+        assert p.work_folder() == work.resolve()
+    elsewhere = tmp_path / "elsewhere"
+    s = Session(_config(), cache_dir=lambda _f: elsewhere)
+    s.open_project(project)
+    s.close()
+    assert reads == [] and not elsewhere.exists()
+    import shutil
+
+    shutil.rmtree(work)  # gone: this session's own folder, where every scan is read and prepared again
+    s = Session(_config(), cache_dir=lambda _f: elsewhere)
+    s.open_project(project)
+    try:
+        # each scan read once: its preview is kept when it is read to be prepared
+        assert sorted(reads) == sorted(poses) and (elsewhere / "cache" / "prepared").is_dir()
+        assert len(list((elsewhere / "cache" / "previews").glob("*.npz"))) == len(poses)
+        for n, T in poses.items():
+            np.testing.assert_allclose(s.poses()[n], T, rtol=0, atol=1e-12)
+    finally:
+        s.close()
+    with Project.open(project, read_only=True) as p:
+        assert p.work_folder() == elsewhere.resolve()  # recorded from now on
+
+
+def test_an_export_after_a_reopen_is_the_export_of_the_scans_read(
+    made: tuple[Path, Path, dict[str, np.ndarray]], scan_folder: Path, tmp_path: Path
+) -> None:
+    """Bounds, offsets and attributes come from the descriptions: the merged file must be the one the session
+    that read every scan writes."""
+    from engine.io.ply import read_ply
+
+    project, work, _poses = made
+
+    def merged(s: Session, out: Path) -> Any:
+        done = s.export(ExportOptions(out_dir=out, formats=("ply",), merged=True, pose_tables=False,
+                                      analysis_files=False))
+        assert done.ok, done.error
+        (f,) = [f for f in done.paths if f.suffix == ".ply"]
+        return read_ply(f, "m")[0]
+
+    held = Session(_config(), cache_dir=lambda _f: tmp_path / "held")  # every scan read and held
+    held.open_folder(scan_folder)
+    assert held.run_all().ok
+    a = merged(held, tmp_path / "a")
+    held.close()
+    reopened = Session(_config(), cache_dir=lambda _f: work, preload_display=False)
+    reopened.open_project(project, read_only=True)
+    try:
+        assert not reopened.pipeline.scans
+        b = merged(reopened, tmp_path / "b")
+    finally:
+        reopened.close()
+    np.testing.assert_allclose(b.points, a.points, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(b.colors, a.colors)
+
+
+def test_previews_are_named_by_their_attributes_and_odd_files_are_not_used(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    from engine.scan import Scan
+    from engine.scan_source import PreviewStore, ScanHandle
+
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(500, 3))
+    grey = Scan("a.ply", tmp_path / "a.ply", pts, colors=np.full((500, 3), 200, np.uint8))
+    dark = Scan("a.ply", tmp_path / "a.ply", pts, colors=np.full((500, 3), 10, np.uint8))
+    hg, hd = ScanHandle.of(grey), ScanHandle.of(dark)
+    assert hg.fingerprint == hd.fingerprint and hg.attributes != hd.attributes  # same points, other colours
+    store = PreviewStore(tmp_path / "previews")
+    store.put(hg, grey)
+    assert store.get(hd) is None  # not the grey one
+    got = store.get(hg)
+    assert got is not None and int(got.colors[0, 0]) == 200
+    np.testing.assert_array_equal(got.points.astype(np.float32), pts.astype(np.float32))
+    path = store.path(hg)
+    odd = {
+        "a plain array": lambda f: np.save(f, pts),
+        "a count that is not a number": lambda f: np.savez(f, points=pts.astype(np.float32), of=np.arange(3),
+                                                           colors=grey.colors),
+        "two columns": lambda f: np.savez(f, points=pts[:, :2].astype(np.float32), of=np.array(500),
+                                          colors=grey.colors),
+        "float colours": lambda f: np.savez(f, points=pts.astype(np.float32), of=np.array(500),
+                                            colors=grey.colors / 255.0),
+        "no colours": lambda f: np.savez(f, points=pts.astype(np.float32), of=np.array(500)),
+        "NaN points": lambda f: np.savez(f, points=np.full((500, 3), np.nan, np.float32), of=np.array(500),
+                                         colors=grey.colors),
+    }
+    for what, write in odd.items():
+        with open(path, "wb") as f:
+            write(f)
+        caplog.clear()
+        with caplog.at_level("WARNING"):
+            assert store.get(hg) is None, what
+        assert "unreadable" in caplog.text, what
+
+
+def test_a_damaged_survey_is_made_again_and_one_from_other_code_is_not_trusted(
+    made: tuple[Path, Path, dict[str, np.ndarray]], reads: list[str], caplog: pytest.LogCaptureFixture
+) -> None:
+    project, work, poses = made
+    text = _meta(project, "resolution_survey")
+    assert text is not None
+    state = json.loads(text)
+    (key, chosen), = state["chosen"].items()
+    # chosen by other code: chosen again, which needs the points of the median-sized scan only
+    _set_meta(project, "resolution_survey", json.dumps({**state, "code": "other"}))
+    s = Session(_config(), cache_dir=lambda _f: work, preload_display=False)
+    s.open_project(project, read_only=True)
+    try:
+        assert len(reads) == 1 and s.pipeline.resolution.voxel == chosen["voxel"]
+    finally:
+        s.close()
+    reads.clear()
+    # a damaged memo (a resolution without its fields): the survey is made again from every scan, with a warning
+    _set_meta(project, "resolution_survey", json.dumps({**state, "chosen": {key: {"voxel": 1.0}}}))
+    s = Session(_config(), cache_dir=lambda _f: work, preload_display=False)
+    with caplog.at_level("WARNING"):
+        s.open_project(project, read_only=True)
+    try:
+        assert "resolution survey unreadable" in caplog.text
+        assert sorted(set(reads)) == sorted(poses) and s.pipeline.resolution.voxel == chosen["voxel"]
+        for n, T in poses.items():
+            np.testing.assert_allclose(s.poses()[n], T, rtol=0, atol=1e-12)
+    finally:
+        s.close()
+
+
+def test_a_scan_whose_file_is_gone_shows_nothing_and_is_not_read_again(
+    made: tuple[Path, Path, dict[str, np.ndarray]], scan_folder: Path, tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture,
+) -> None:
+    import shutil
+
+    from engine.scan_source import ScanHandle
+
+    tries: list[str] = []
+    real_load = ScanHandle.load
+
+    def load(self: ScanHandle) -> Any:
+        tries.append(self.name)
+        return real_load(self)
+
+    monkeypatch.setattr(ScanHandle, "load", load)
+
+    project, work, _poses = made
+    folder = tmp_path / "copy"
+    shutil.copytree(scan_folder, folder)
+    with Project.open(project) as p:
+        assert p.relocate(folder) == []
+    for f in (work / "cache" / "previews").glob("*.npz"):
+        f.unlink()
+    s = Session(_config(), cache_dir=lambda _f: work, preload_display=False)
+    s.open_project(project, read_only=True)
+    try:
+        name = s.scan_names[0]
+        (folder / name).unlink()  # gone while the project is open
+        s.pipeline.working.pop(name)  # and no working copy to show instead
+        with caplog.at_level("WARNING"):
+            cloud = s.display_cloud(name, 100)
+        assert len(cloud.points) == 0 and "showing nothing of it" in caplog.text
+        s.display_cloud(name, 200)
+        with pytest.raises(ScanReadError):
+            s.pipeline.display_scan(name)
+        assert tries == [name]  # tried once, not on every redraw
+    finally:
+        s.close()
