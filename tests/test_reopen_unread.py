@@ -62,6 +62,12 @@ def _meta(project: Path, key: str) -> str | None:
     return None if row is None else row[0]
 
 
+def _meta_json(project: Path, key: str) -> Any:
+    text = _meta(project, key)
+    assert text is not None, f"the project keeps no {key}"
+    return json.loads(text)
+
+
 def _set_meta(project: Path, key: str, value: str | None) -> None:
     with sqlite3.connect(project) as c:
         if value is None:
@@ -179,9 +185,7 @@ def test_damaged_or_stale_descriptions_are_not_trusted(
     made: tuple[Path, Path, dict[str, np.ndarray]], reads: list[str], caplog: pytest.LogCaptureFixture
 ) -> None:
     project, work, poses = made
-    text = _meta(project, "scan_descriptions")
-    assert text is not None
-    descriptions = json.loads(text)
+    descriptions = _meta_json(project, "scan_descriptions")
     name = sorted(descriptions)[0]
     stale = {**descriptions, name: {**descriptions[name], "fingerprint": "0" * 32}}
     _set_meta(project, "scan_descriptions", json.dumps(stale))
@@ -380,9 +384,7 @@ def test_a_damaged_survey_is_made_again_and_one_from_other_code_is_not_trusted(
     made: tuple[Path, Path, dict[str, np.ndarray]], reads: list[str], caplog: pytest.LogCaptureFixture
 ) -> None:
     project, work, poses = made
-    text = _meta(project, "resolution_survey")
-    assert text is not None
-    state = json.loads(text)
+    state = _meta_json(project, "resolution_survey")
     (key, chosen), = state["chosen"].items()
     # chosen by other code: chosen again, which needs the points of the median-sized scan only
     _set_meta(project, "resolution_survey", json.dumps({**state, "code": "other"}))
