@@ -202,8 +202,9 @@ class Pipeline:
         handles = [s if isinstance(s, ScanHandle) else ScanHandle.of(s) for s in items]
         self._handles = handles
         self._by_name = {h.name: h for h in handles}
-        self._preview_lock = threading.Lock()
-        #: scans whose preview could not be read (:meth:`display_scan` does not try again)
+        self._preview_locks = {h.name: threading.Lock() for h in handles}
+        #: scans whose preview could not be read (:meth:`display_scan` does not try again until the project
+        #: or folder is opened again)
         self._preview_failed: dict[str, ScanReadError] = {}
         self._survey = survey
         self._keep_scans = keep_scans
@@ -289,7 +290,7 @@ class Pipeline:
         if shown is not None:
             return shown
         h = self._by_name[name]  # KeyError for a scan that is not in the pipeline
-        with self._preview_lock:  # the display and a worker thread may both ask: read once
+        with self._preview_locks[name]:  # the display and a worker thread may both ask: read once
             shown = self.previews.get(name)
             if shown is not None:
                 return shown
@@ -309,7 +310,7 @@ class Pipeline:
 
     def load_previews(self, progress: Progress | None = None) -> list[ScanReadError]:
         """Make every scan displayable now (:meth:`display_scan`), with progress and cancel. Returns the
-        errors of the scans whose file could not be read (logged; they are tried again when shown)."""
+        errors of the scans whose file could not be read (logged; the display shows their working copy)."""
         progress = progress or NullProgress()
         todo = [n for n in self.info if n not in self.scans and n not in self.previews]
         failed: list[ScanReadError] = []
@@ -705,24 +706,27 @@ class Pipeline:
         scan_dir.mkdir(parents=True, exist_ok=True)
         prepared = self.work_dir / "cache" / "prepared"
         prepared.mkdir(parents=True, exist_ok=True)
-        for i, h in enumerate(handles):
+        for h in handles:
             progress.check()
-            ws, file = self._prepared(h, prepared)
-            if file is None:  # not in the cache: its own file for the worker processes
-                file = scan_dir / f"{i}.npz"
-                save_working_scan(ws, file)
+            ws, file = self._prepared(h, prepared, scan_dir)
             self.working[h.name] = ws
-            self.working_files[h.name] = file
+            if file is not None:
+                self.working_files[h.name] = file
+            else:
+                self.working_files.pop(h.name, None)
             progress.advance()
         progress.finish()
         if not self._keep_scans:
             for h in handles:
                 h.scan = None  # released: read again from the file when needed
 
-    def _prepared(self, h: ScanHandle, folder: Path) -> tuple[WorkingScan, Path | None]:
-        """The working copy of one scan, and the cache file that holds it (None: not cached): from the cache
+    def _prepared(self, h: ScanHandle, folder: Path, scan_dir: Path) -> tuple[WorkingScan, Path | None]:
+        """The working copy of one scan, and the file that holds it for the worker processes: from the cache
         of prepared scans when one was made from the same points, pose prior, resolution and settings, else
-        prepared (reading a released scan again) and cached. A damaged cache file is prepared again."""
+        prepared (reading a released scan again) and cached. A damaged cache file is prepared again. Not
+        cached (``pairwise.cache`` off, or the cache cannot be written): its file is in ``scan_dir``, named
+        by the same key, so pipelines sharing a work folder never load each other's copies; None when even
+        that cannot be written (the workers then get the copies in memory)."""
         assert self.resolution is not None
         key = config_key(kind="prepared", code=_prepare_code_version(), fingerprint=h.fingerprint,
                          prior=None if h.prior is None else np.asarray(h.prior).tolist(),
@@ -750,7 +754,14 @@ class Pipeline:
                 return ws, path
             except OSError as exc:  # a full or read-only disk: the run goes on without the cache
                 log.warning("prepared scan %s: cannot cache it in %s (%s)", h.name, path, exc)
-        return ws, None
+        file = scan_dir / path.name
+        try:
+            save_working_scan(ws, file)
+        except OSError as exc:
+            log.warning("prepared scan %s: cannot write it to %s (%s); the workers get it in memory", h.name,
+                        file, exc)
+            return ws, None
+        return ws, file
 
     # ---------------------------------------------------------------- running
     def run(

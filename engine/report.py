@@ -575,7 +575,7 @@ img { max-width: 100%; } .meta td:first-child { font-weight: bold; }
 <table class="meta">
 <tr><td>created</td><td>{{ d.created }}</td></tr>
 <tr><td>software</td><td>Wednesday {{ d.versions.wednesday }}</td></tr>
-<tr><td>results folder</td><td>{{ d.work_dir }}</td></tr>
+<tr><td>work folder</td><td>{{ d.work_dir }}</td></tr>
 <tr><td>scans</td><td>{{ d.counts.scans }} ({{ d.counts.included }} in the aligned graph)</td></tr>
 <tr><td>edges</td><td>{{ d.counts.edges }} candidates, {{ d.counts.accepted }} accepted,
  {{ d.counts.enabled }} enabled</td></tr>
@@ -716,7 +716,7 @@ def render_pdf(data: dict[str, Any], path: Path) -> None:
     summary = [
         f"created: {data['created']}",
         f"software: Wednesday {data['versions']['wednesday']}",
-        f"results folder: {data['work_dir']}",
+        f"work folder: {data['work_dir']}",
         f"scans: {data['counts']['scans']} ({data['counts']['included']} in the aligned graph)",
         f"edges: {data['counts']['edges']} candidates, {data['counts']['accepted']} accepted, "
         f"{data['counts']['enabled']} enabled",

@@ -448,3 +448,75 @@ def test_a_scan_whose_file_is_gone_shows_nothing_and_is_not_read_again(
         assert tries == [name]  # tried once, not on every redraw
     finally:
         s.close()
+
+
+def test_pipelines_sharing_a_work_folder_never_load_each_others_working_copies(
+    scan_folder: Path, tmp_path: Path
+) -> None:
+    """Without the prepared-scan cache, a working copy's file for the workers is named by its content key
+    (before, by its position: a second project in the same work folder overwrote the first one's)."""
+    from engine.cache import load_working_scan
+    from engine.io import read_folder
+    from engine.pipeline import Pipeline
+    from engine.synthetic import make_dataset, save_dataset
+
+    other = tmp_path / "other"
+    save_dataset(make_dataset(kind="room", n_scans=4, seed=8, points_per_scan=3000), other)
+    cfg = _config()
+    cfg.pairwise.cache = False
+    work = tmp_path / "shared"
+    a = Pipeline(read_folder(scan_folder).scans, cfg, work_dir=work)
+    b = Pipeline(read_folder(other).scans, cfg, work_dir=work)
+    a.prepare()
+    b.prepare()
+    assert not (work / "cache" / "prepared").exists() or not any((work / "cache" / "prepared").iterdir())
+    for p in (a, b):
+        assert set(p.working_files) == set(p.info)
+        for n, f in p.working_files.items():
+            ws = load_working_scan(f)
+            assert ws.name == n
+            np.testing.assert_array_equal(ws.fine, p.working[n].fine)
+    assert not set(a.working_files.values()) & set(b.working_files.values())
+
+
+def test_the_command_line_uses_the_project_work_folder(
+    made: tuple[Path, Path, dict[str, np.ndarray]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+    reads: list[str],
+) -> None:
+    """`edges`, `export` and `resume` on a project the GUI made: its working copies come from the work folder
+    the project records (before, `export` prepared every scan again in a temporary folder, and `edges` and
+    `resume` in PROJECT_results)."""
+    import logging
+
+    from typer.testing import CliRunner
+
+    import engine.pipeline as pipeline_mod
+    from engine.cli import app
+
+    project, work, _poses = made
+    prepared: list[str] = []
+    real = pipeline_mod.prepare_scan
+
+    def counted(scan, *a, **k):  # noqa: ANN001, ANN002, ANN003, ANN202
+        prepared.append(scan.name)
+        return real(scan, *a, **k)
+
+    monkeypatch.setattr(pipeline_mod, "prepare_scan", counted)
+    runner = CliRunner()
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    try:
+        for args in (["edges", project], ["resume", project, "-q", "--out", tmp_path / "res"],
+                     ["export", project, "-f", "ply", "-o", tmp_path / "exp", "-q"]):
+            res = runner.invoke(app, [str(a) for a in args])
+            assert res.exit_code == 0, res.output
+            assert prepared == [], args
+    finally:
+        for h in list(root.handlers):
+            root.removeHandler(h)
+        for h in handlers:
+            root.addHandler(h)
+        root.setLevel(level)
+    assert not (tmp_path / "res" / "cache").exists()  # the results there, the caches where they were
+    assert sorted(reads) == sorted(_poses)  # read once each: by the export, for their full points
+    assert list((tmp_path / "exp").glob("*.ply"))
