@@ -416,7 +416,7 @@ class Pipeline:
         left = self.graph.set_enabled(source, target, enabled)
         self.left_out = left
         if self.project is not None:
-            self.project.save_edge(edge)
+            self.project.save_edges([edge], self.graph)
         self._record_edit(
             "edge_enabled", {"source": edge.source, "target": edge.target, "enabled": enabled, "before": before}
         )
@@ -436,7 +436,7 @@ class Pipeline:
         left = self.graph.set_enabled_many([e.key for e in edges], enabled)
         self.left_out = left
         if self.project is not None:
-            self.project.save_graph(self.graph)  # every edge in one transaction
+            self.project.save_edges(edges, self.graph)  # in one transaction
         self._record_edit("edges_enabled", {
             "enabled": enabled,
             "edges": [{"source": e.source, "target": e.target, "before": b} for e, b in zip(edges, before, strict=True)],
@@ -467,7 +467,7 @@ class Pipeline:
             put(old)
             raise
         if self.project is not None:
-            self.project.save_graph(self.graph)
+            self.project.save_edges(edges.values(), self.graph)
         self.mark_stale("spanning_tree")
         self._emit("edges", keys=[e.key for e in edges.values()])
         return self.left_out
@@ -549,7 +549,7 @@ class Pipeline:
             edge.enabled, edge.user_set, edge.auto_disabled, edge.disabled_reason = old
             raise
         if self.project is not None:
-            self.project.save_edge(edge)
+            self.project.save_edges([edge], self.graph)
         self.mark_stale("spanning_tree")
         self._emit("edges", keys=[(source, target)])
         return self.left_out

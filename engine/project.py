@@ -717,13 +717,22 @@ class Project:
         )
 
     def save_edge(self, edge: Any) -> None:
+        self.save_edges([edge])
+
+    def save_edges(self, edges: Any, graph: Any = None) -> None:
+        """The enabled states of some edges, in one transaction (what an edit of edges changes), and with
+        ``graph`` the nodes' inclusion too (a changed connectivity can leave scans out). The rest of the
+        graph table is not rewritten: an edit of a few edges of a large graph stays cheap."""
         with self._tx() as c:
-            c.execute(
+            c.executemany(
                 "UPDATE edges SET enabled = ?, user_set = ?, auto_disabled = ?, disabled_reason = ? "
                 "WHERE source = ? AND target = ?",
-                (int(edge.enabled), int(edge.user_set), int(edge.auto_disabled), edge.disabled_reason,
-                 edge.source, edge.target),
+                [(int(e.enabled), int(e.user_set), int(e.auto_disabled), e.disabled_reason, e.source, e.target)
+                 for e in edges],
             )
+            if graph is not None:
+                c.executemany("UPDATE nodes SET included = ? WHERE name = ?",
+                              [(int(node.included), n) for n, node in graph.nodes.items()])
 
     def save_hand(self, key: tuple[str, str], record: dict[str, Any] | None) -> None:
         """Store the hand alignment of a pair (None: the pair has none any more)."""

@@ -520,3 +520,33 @@ def test_the_command_line_uses_the_project_work_folder(
     assert not (tmp_path / "res" / "cache").exists()  # the results there, the caches where they were
     assert sorted(reads) == sorted(_poses)  # read once each: by the export, for their full points
     assert list((tmp_path / "exp").glob("*.ply"))
+
+
+def test_an_edit_of_edges_writes_those_edges_and_the_scans_it_leaves_out(
+    made: tuple[Path, Path, dict[str, np.ndarray]], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Not the whole graph table (0.23 s per edit on 10,000 edges), but the nodes' inclusion with the edges:
+    before, disabling a single edge did not record the scan it left out."""
+    project, work, _poses = made
+    s = Session(_config(), cache_dir=lambda _f: work, preload_display=False)
+    s.open_project(project)
+    try:
+        s.set_disconnected_policy("largest_component")
+        lone = s.scan_names[3]
+        keys = [r.key for r in s.edge_rows() if lone in r.key]
+        assert len(keys) == 3
+
+        def rewritten(*_a: Any, **_k: Any) -> None:
+            pytest.fail("the whole graph table rewritten for an edit of edges")
+
+        monkeypatch.setattr(Project, "save_graph", rewritten)
+        s.set_edges_enabled(keys[1:], False)  # several at once
+        s.set_edge_enabled(keys[0], False)  # the last one alone: it leaves the scan out
+        assert not s.pipeline.graph.nodes[lone].included
+    finally:
+        s.close()
+    with Project.open(project, read_only=True) as p:
+        nodes, edges = p.graph_state()
+    assert nodes[lone][1] is False
+    assert all(edges[k]["enabled"] is False and edges[k]["user_set"] for k in keys)
+    assert sum(e["enabled"] for e in edges.values()) == len(edges) - 3
