@@ -32,9 +32,7 @@ def main() -> int:
     args = ap.parse_args()
     setup_logging()
     rows = []
-    for ds in real_datasets():
-        if args.only and args.only not in ds.name:
-            continue
+    for ds in real_datasets(args.only):
         gt, units = load_poses(ds.gt_path)
         scans = [s for s in read_folder(ds.folder).scans if s.name in gt]
         size = scene_size_of([transform_points(gt[s.name], s.points) for s in scans])

@@ -49,6 +49,17 @@ def make_folder(folder: Path, n_scans: int, points: int, seed: int = 5) -> None:
         write_ply(folder / f"scan_{i:03d}.ply", pts, inten, col)
 
 
+def site_folder(args: argparse.Namespace) -> Path:
+    """``--folder``, else the folder of ``--scans`` dense scans of ``--points`` points, made on first use."""
+    if args.folder is not None:
+        return Path(args.folder)
+    folder = RESULTS / f"memory-{args.scans}x{args.points}"
+    if not any(folder.glob("*.ply")):
+        folder.mkdir(parents=True, exist_ok=True)
+        make_folder(folder, args.scans, args.points)
+    return folder
+
+
 def align(folder: Path, out: Path, memory: str) -> dict:
     cmd = [sys.executable, "-m", "engine.cli", "align", str(folder), "-o", str(out), "-q"]
     cmd += ["--scan-memory", memory]
@@ -68,10 +79,7 @@ def main() -> int:
     ap.add_argument("--folder", type=Path, default=None, help="An existing folder of scans instead.")
     args = ap.parse_args()
     setup_logging()
-    folder = args.folder or RESULTS / f"memory-{args.scans}x{args.points}"
-    if args.folder is None and not any(folder.glob("*.ply")):
-        folder.mkdir(parents=True, exist_ok=True)
-        make_folder(folder, args.scans, args.points)
+    folder = site_folder(args)
     files = sorted(folder.glob("*.ply"))
     total_mb = sum(f.stat().st_size for f in files) / 1e6
     from engine.evaluation import load_poses

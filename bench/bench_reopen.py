@@ -28,7 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.bench_memory import make_folder  # noqa: E402
+from bench.bench_memory import site_folder  # noqa: E402
 from bench.common import RESULTS, setup_logging, table  # noqa: E402
 
 _VIEWER = """
@@ -66,10 +66,7 @@ def main() -> int:
     ap.add_argument("--fresh", action="store_true", help="Align again (else a project from an earlier run is kept).")
     args = ap.parse_args()
     setup_logging()
-    folder = args.folder or RESULTS / f"memory-{args.scans}x{args.points}"
-    if args.folder is None and not any(folder.glob("*.ply")):
-        folder.mkdir(parents=True, exist_ok=True)
-        make_folder(folder, args.scans, args.points)
+    folder = site_folder(args)
     runs = RESULTS / "reopen-runs" / folder.name
     project, work = runs / "site.wedproj", runs / "site_results"
     if args.fresh or not project.is_file():

@@ -71,9 +71,7 @@ def main() -> int:
     args = ap.parse_args()
     setup_logging()
     rows = []
-    for ds in real_datasets():
-        if args.only and args.only not in ds.name:
-            continue
+    for ds in real_datasets(args.only):
         _init(str(ds.folder), str(ds.gt_path))
         pairs = list(itertools.combinations(list(_STATE["pipe"].working), 2))
         with Pool(args.workers, initializer=_init, initargs=(str(ds.folder), str(ds.gt_path))) as pool:

@@ -33,8 +33,8 @@ class Dataset:
     kind: str  # "real" or "synthetic"
 
 
-def real_datasets() -> list[Dataset]:
-    """Every folder of ../shared/data with a gt_world_from_scan.json."""
+def real_datasets(only: str | None = None) -> list[Dataset]:
+    """Every folder of ../shared/data with a gt_world_from_scan.json (``only``: those whose name has it)."""
     root = shared_data()
     if root is None:
         log.warning("../shared/data not found (set WEDNESDAY_SHARED_DATA): real datasets skipped")
@@ -42,7 +42,7 @@ def real_datasets() -> list[Dataset]:
     out = []
     for d in sorted(root.iterdir()):
         gt = d / "gt_world_from_scan.json"
-        if d.is_dir() and gt.is_file():
+        if d.is_dir() and gt.is_file() and (not only or only in d.name):
             out.append(Dataset(d.name, d, gt, "real"))
     return out
 

@@ -50,7 +50,7 @@ def alignment_poses(source: Path) -> tuple[dict[str, np.ndarray], dict[str, bool
 
     with Project.open(source, read_only=True) as proj:
         nodes, _ = proj.graph_state()
-        units = proj.meta().get("units", "m")
+        units = proj.meta_value("units") or "m"
         # global poses exist once a stage after pairwise has a result (stale ones too: an edit since then)
         posed = [st for st, (status, result, _err) in proj.stage_records().items()
                  if st != "pairwise" and result is not None and status in ("done", "stale")]

@@ -4,6 +4,7 @@ text files a user hands in besides the scans (picks, transforms, targets, contro
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import os
@@ -11,6 +12,18 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
+
+
+@functools.cache
+def code_digest(*modules: str) -> str:
+    """A digest of the source files of the named modules (``"engine.preprocess"``), for cache keys: what
+    other code made is never taken for what this code would make."""
+    import importlib
+
+    h = hashlib.sha256()
+    for name in modules:
+        h.update(Path(str(importlib.import_module(name).__file__)).read_bytes())
+    return h.hexdigest()[:16]
 
 
 @contextlib.contextmanager

@@ -30,6 +30,7 @@ import numpy as np
 from engine.cache import config_key, load_working_scan, save_working_scan
 from engine.config import STAGE_NAMES, PipelineConfig
 from engine.errors import Cancelled, ConfigError, EdgeError, ScanReadError, StageError, WednesdayError
+from engine.fileio import code_digest
 from engine.geometry import make_transform
 from engine.graph import PoseGraph
 from engine.pairs import select_pairs
@@ -101,21 +102,7 @@ def _flipped(result: Any) -> Any:
 def _prepare_code_version() -> str:
     """A digest of the code that makes working copies: a changed ``engine/preprocess.py`` (or the
     downsampling in ``engine/resolution.py``) never loads working copies the old code made."""
-    global _PREPARE_CODE
-    if _PREPARE_CODE is None:
-        import hashlib
-
-        import engine.preprocess
-        import engine.resolution
-
-        h = hashlib.sha256()
-        for mod in (engine.preprocess, engine.resolution):
-            h.update(Path(str(mod.__file__)).read_bytes())
-        _PREPARE_CODE = h.hexdigest()[:16]
-    return _PREPARE_CODE
-
-
-_PREPARE_CODE: str | None = None
+    return code_digest("engine.preprocess", "engine.resolution")
 
 
 def _extent(s: Scan | ScanHandle) -> float:

@@ -490,13 +490,19 @@ class Project:
             else:
                 c.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, value))
 
+    def meta_value(self, key: str) -> str | None:
+        """One project-level value (None when absent), without reading the others (the scan descriptions
+        are large)."""
+        row = self._conn.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
+        return None if row is None else str(row[0])
+
     def _meta_json(self, key: str) -> Any | None:
         """A project-level JSON value (None when absent, or damaged: with a warning)."""
-        row = self._conn.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
-        if row is None:
+        text = self.meta_value(key)
+        if text is None:
             return None
         try:
-            return json.loads(row[0])
+            return json.loads(text)
         except ValueError as exc:
             log.warning("project %s: %s unreadable (%s); it is made again", self.path, key, exc)
             return None
@@ -521,17 +527,17 @@ class Project:
     def work_folder(self) -> Path | None:
         """The work folder recorded for the project (its working copies, previews and pair cache: what lets
         a reopen read no scan), when it still exists and can be written; None otherwise."""
-        row = self._conn.execute("SELECT value FROM meta WHERE key = 'work_dir'").fetchone()
-        if row is None:
+        text = self.meta_value("work_dir")
+        if text is None:
             return None
-        folder = Path(row[0])
+        folder = Path(text)
         return folder if folder.is_dir() and os.access(folder, os.W_OK | os.X_OK) else None
 
     def georeference_file(self) -> Path | None:
         """The georeference file for this project's scans, if it exists on disk: the one recorded
         (``set_meta("georef_file", ...)``, the GUI's save), else ``NAME.georef.json`` beside the project
         (`wednesday georef`'s default). Exports only offer it: it is applied when asked for."""
-        rec = self.meta().get("georef_file")
+        rec = self.meta_value("georef_file")
         found = [Path(rec)] if rec else []
         found.append(self.path.with_name(self.path.stem + ".georef.json"))
         return next((f for f in found if f.is_file()), None)
@@ -572,7 +578,7 @@ class Project:
 
     @property
     def scan_folder(self) -> Path | None:
-        v = self.meta().get("scan_folder")
+        v = self.meta_value("scan_folder")
         return Path(v) if v else None
 
     def check_scans(self) -> list[ScanProblem]:
@@ -901,16 +907,15 @@ def load_pipeline(project: Project, work_dir: str | Path | None = None, progress
             progress.finish()
         scans.log_summary(str(project.path))
         pipe = Pipeline(scans, config, work_dir=wd)
-        pipe.project = project
+    pipe.project = project
+    if described is None:
         pipe.store_descriptions()
         pipe.store_previews()
     records_by_stage = project.stage_records()
     nodes, edges = project.graph_state()
     if records_by_stage.get("pairwise", ("pending", None, None))[0] == "done":
         # pair results come from the project itself (no registration runs)
-        pipe.project = project
         pipe.run_stage("pairwise", progress)
-    pipe.project = project
     for key, record in project.hand_records().items():
         pipe.put_hand_record(key, record, save=False)
     for n, (T, included) in nodes.items():

@@ -18,6 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from engine.config import ResolutionConfig
+from engine.fileio import code_digest
 
 log = logging.getLogger(__name__)
 
@@ -199,18 +200,9 @@ class ResolutionSurvey:
         return res
 
 
-_CODE: str | None = None
-
-
 def _code_digest() -> str:
     """A digest of this module: resolutions chosen by other code are chosen again."""
-    global _CODE
-    if _CODE is None:
-        import hashlib
-        from pathlib import Path
-
-        _CODE = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:16]
-    return _CODE
+    return code_digest(__name__)
 
 
 def choose_resolution(

@@ -62,3 +62,20 @@ def close_elsewhere(proc: subprocess.Popen) -> None:  # type: ignore[type-arg]
     """The other process closes its project and exits."""
     proc.communicate("", timeout=30)
     assert proc.returncode == 0
+
+
+@contextmanager
+def logging_kept() -> Iterator[None]:
+    """The commands set up the root logger for a terminal; put pytest's handlers back afterwards."""
+    import logging
+
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    try:
+        yield
+    finally:
+        for h in list(root.handlers):
+            root.removeHandler(h)
+        for h in handlers:
+            root.addHandler(h)
+        root.setLevel(level)

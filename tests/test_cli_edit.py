@@ -5,14 +5,12 @@ from __future__ import annotations
 
 import csv
 import json
-import logging
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import close_elsewhere, project_held_elsewhere
+from helpers import close_elsewhere, logging_kept, project_held_elsewhere
 from typer.testing import CliRunner
 
 from engine.cli import app
@@ -100,19 +98,6 @@ def test_transform_files(tmp_path: Path) -> None:
 
 
 # ---------------------------------------------------------------------------------------- commands
-@contextmanager
-def _logging_kept() -> Iterator[None]:
-    """The commands set up the root logger for a terminal; put pytest's handlers back afterwards."""
-    root = logging.getLogger()
-    handlers, level = list(root.handlers), root.level
-    try:
-        yield
-    finally:
-        for h in list(root.handlers):
-            root.removeHandler(h)
-        for h in handlers:
-            root.addHandler(h)
-        root.setLevel(level)
 
 
 @pytest.fixture
@@ -121,7 +106,7 @@ def cli() -> Iterator[Callable[..., str]]:
     runner = CliRunner()
 
     def run(*args: object, code: int = 0) -> str:
-        with _logging_kept():
+        with logging_kept():
             res = runner.invoke(app, [str(a) for a in args])
         out = res.output + (res.stderr if res.stderr_bytes is not None else "")
         assert res.exit_code == code, f"{args}: exit {res.exit_code}\n{out}\n{res.exception!r}"
@@ -139,7 +124,7 @@ def aligned(tmp_path_factory: pytest.TempPathFactory) -> tuple:  # type: ignore[
     save_dataset(ds, base / "chain")
     cfg = base / "config.yaml"
     cfg.write_text("pairwise:\n  workers: 1\n")
-    with _logging_kept():
+    with logging_kept():
         res = CliRunner().invoke(app, ["align", str(base / "chain"), "-o", str(base / "out"), "-c", str(cfg), "-q",
                                        "--project", str(base / "chain.wedproj")])
     assert res.exit_code == 0, res.output

@@ -486,8 +486,7 @@ def test_the_command_line_uses_the_project_work_folder(
     """`edges`, `export` and `resume` on a project the GUI made: its working copies come from the work folder
     the project records (before, `export` prepared every scan again in a temporary folder, and `edges` and
     `resume` in PROJECT_results)."""
-    import logging
-
+    from helpers import logging_kept
     from typer.testing import CliRunner
 
     import engine.pipeline as pipeline_mod
@@ -503,20 +502,12 @@ def test_the_command_line_uses_the_project_work_folder(
 
     monkeypatch.setattr(pipeline_mod, "prepare_scan", counted)
     runner = CliRunner()
-    root = logging.getLogger()
-    handlers, level = list(root.handlers), root.level
-    try:
-        for args in (["edges", project], ["resume", project, "-q", "--out", tmp_path / "res"],
-                     ["export", project, "-f", "ply", "-o", tmp_path / "exp", "-q"]):
+    for args in (["edges", project], ["resume", project, "-q", "--out", tmp_path / "res"],
+                 ["export", project, "-f", "ply", "-o", tmp_path / "exp", "-q"]):
+        with logging_kept():
             res = runner.invoke(app, [str(a) for a in args])
-            assert res.exit_code == 0, res.output
-            assert prepared == [], args
-    finally:
-        for h in list(root.handlers):
-            root.removeHandler(h)
-        for h in handlers:
-            root.addHandler(h)
-        root.setLevel(level)
+        assert res.exit_code == 0, res.output
+        assert prepared == [], args
     assert not (tmp_path / "res" / "cache").exists()  # the results there, the caches where they were
     assert sorted(reads) == sorted(_poses)  # read once each: by the export, for their full points
     assert list((tmp_path / "exp").glob("*.ply"))
