@@ -61,10 +61,6 @@ def alignment_poses(source: Path) -> tuple[dict[str, np.ndarray], dict[str, bool
             source.with_name(source.stem + ".georef.json"))
 
 
-def _fmt(v: float | None, spec: str) -> str:
-    return "-" if v is None else format(v, spec)
-
-
 def georef_cmd(
     source: Annotated[Path, typer.Argument(help="The results folder of `wednesday align`, or a project file.")],
     targets: Annotated[
@@ -98,7 +94,7 @@ def georef_cmd(
     from engine.cli_edit import _command
 
     with _command(verbose):
-        from engine.georef import fit_georeference, read_control, read_targets
+        from engine.georef import TABLE_COLUMNS, fit_georeference, read_control, read_targets
 
         poses, included, units, default_out = alignment_poses(source)
         geo = fit_georeference(
@@ -110,10 +106,8 @@ def georef_cmd(
     u = units
     typer.echo(f"{len(geo.used)} control points fitted ({geo.mode}), RMS {geo.rms:.4g} {u}, max {geo.max_error:.4g} {u}, "
                f"geometry factor {geo.geometry_factor:.2g}")
-    header = ["target", "fit", "scans", f"dX {u}", f"dY {u}", f"dZ {u}", f"|d| {u}", f"leave-one-out {u}",
-              f"spread {u}"]
-    rows = [[p.target, "yes" if p.used else "check", str(len(p.scans)), *(f"{x:+.4f}" for x in p.residual),
-             f"{p.error:.4f}", _fmt(p.loo_error, ".4f"), f"{p.spread:.4f}" if len(p.scans) > 1 else "-"]
+    header = [*TABLE_COLUMNS[:3], *(f"{c} {u}" for c in TABLE_COLUMNS[3:])]
+    rows = [[p.target, "yes" if p.used else "check", str(len(p.scans)), *p.table_cells(lambda x: f"{x:.4f}")]
             for p in geo.points]
     widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
     for r in [header, *rows]:

@@ -31,7 +31,7 @@ import json
 import logging
 import math
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -67,6 +67,24 @@ class TargetObservation:
     line: int | None = None
 
 
+#: the columns of a control-point table: the CLI, the GUI and the report write the same ones
+TABLE_COLUMNS = ["target", "in fit", "scans", "dX", "dY", "dZ", "|d|", "leave-one-out", "spread"]
+
+
+def residual_cells(residual: Iterable[float], error: float, loo_error: float | None, spread: float, n_scans: int,
+                   value: Callable[[float], str], missing: str = "-") -> list[str]:
+    """The cells of a control-point table after its first three columns (``TABLE_COLUMNS``), each length
+    written by ``value``: the residual's components signed, its length, the leave-one-out residual, and the
+    spread of a target picked in several scans (``missing`` where there is none)."""
+
+    def signed(x: float) -> str:
+        text = value(float(x))
+        return text if text.startswith("-") else "+" + text
+
+    return [*(signed(x) for x in residual), value(error), missing if loo_error is None else value(loo_error),
+            value(spread) if n_scans > 1 else missing]
+
+
 @dataclass
 class ControlPointFit:
     """One control point after the fit (site units = world units)."""
@@ -87,6 +105,10 @@ class ControlPointFit:
     @property
     def loo_error(self) -> float | None:
         return None if self.loo_residual is None else float(np.linalg.norm(self.loo_residual))
+
+    def table_cells(self, value: Callable[[float], str], missing: str = "-") -> list[str]:
+        """:func:`residual_cells` of this point."""
+        return residual_cells(self.residual, self.error, self.loo_error, self.spread, len(self.scans), value, missing)
 
 
 @dataclass

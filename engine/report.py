@@ -32,6 +32,7 @@ import numpy as np
 from engine import __version__
 from engine.errors import ExportError, WednesdayError
 from engine.geometry import transform_points
+from engine.georef import TABLE_COLUMNS, residual_cells
 
 log = logging.getLogger(__name__)
 
@@ -503,18 +504,12 @@ def scan_rows(data: dict[str, Any]) -> list[list[str]]:
     return rows
 
 
-GEOREF_COLUMNS = ["target", "in fit", "scans", "dX", "dY", "dZ", "|d|", "leave-one-out", "spread"]
-
-
 def georef_rows(data: dict[str, Any]) -> list[list[str]]:
     g = data.get("georef") or {}
-    rows = []
-    for p in g.get("points", []):
-        rows.append([p["target"], "yes" if p["used"] else "check only", ", ".join(p["scans"]),
-                     *(f"{v:+.4f}" for v in p["residual"]), f"{p['error']:.4f}",
-                     "–" if p.get("loo_error") is None else f"{p['loo_error']:.4f}",
-                     f"{p['spread']:.4f}" if len(p["scans"]) > 1 else "–"])
-    return rows
+    return [[p["target"], "yes" if p["used"] else "check only", ", ".join(p["scans"]),
+             *residual_cells(p["residual"], p["error"], p.get("loo_error"), p["spread"], len(p["scans"]),
+                             lambda x: f"{x:.4f}", missing="–")]
+            for p in g.get("points", [])]
 
 
 def georef_summary(data: dict[str, Any]) -> list[str]:
@@ -662,7 +657,7 @@ def render_html(data: dict[str, Any]) -> str:
         scans=scan_rows(data),
         stage_columns=STAGE_COLUMNS,
         stages=stage_rows(data),
-        georef_columns=GEOREF_COLUMNS,
+        georef_columns=TABLE_COLUMNS,
         georef=georef_rows(data),
         georef_summary=georef_summary(data),
         data_json=data_json,
@@ -738,7 +733,7 @@ def render_pdf(data: dict[str, Any], path: Path) -> None:
         _table_pages(pdf, "Per-scan residuals", SCAN_COLUMNS, scan_rows(data), [24, 9, 6, 8, 9, 9, 9, 9, 9, 24])
         if data.get("georef"):
             _text_page(pdf, "Georeference", georef_summary(data))
-            _table_pages(pdf, "Georeference: control points", GEOREF_COLUMNS, georef_rows(data),
+            _table_pages(pdf, "Georeference: control points", TABLE_COLUMNS, georef_rows(data),
                          [14, 9, 34, 10, 10, 10, 10, 12, 10])
         lines = []
         for row in stage_rows(data):

@@ -249,6 +249,11 @@ def test_cli_georef_then_export_in_the_site_frame(tmp_path: Path) -> None:
              str(tmp_path / "control.txt"), "--tolerance", "0.001")
     assert r.returncode == 0, r.stderr
     assert "4 control points fitted (rigid)" in r.stdout and "every control point within" in r.stdout
+    header = next(line for line in r.stdout.splitlines() if line.startswith("target"))
+    assert header.split() == ["target", "in", "fit", "scans", "dX", "m", "dY", "m", "dZ", "m", "|d|", "m",
+                              "leave-one-out", "m", "spread", "m"]
+    row = next(line for line in r.stdout.splitlines() if line.startswith("P0 "))
+    assert len(row.split()) == 9 and row.split()[3].startswith(("+", "-"))  # one cell per column, signed dX
     georef = results / "georef.json"
     np.testing.assert_allclose(read_site_from_world(georef), S, atol=1e-6)
     # the registration report adds the control-point table
@@ -314,3 +319,15 @@ def test_cli_georef_then_export_in_the_site_frame(tmp_path: Path) -> None:
              "--out", str(tmp_path / "g3.json"))
     assert r.returncode == 1 and "millimetres" in r.stderr and "hint:" in r.stderr
     assert not (tmp_path / "g3.json").exists()
+
+
+def test_control_point_table_cells() -> None:
+    from engine.georef import TABLE_COLUMNS, ControlPointFit, residual_cells
+
+    p = ControlPointFit("P1", np.zeros(3), np.zeros(3), ["a", "b"], spread=0.002, used=True,
+                        residual=np.array([0.001, -0.002, 0.0]), loo_residual=np.array([0.0, 0.0, 0.004]))
+    cells = p.table_cells(lambda x: f"{x * 1000:.1f}")
+    assert len(cells) == len(TABLE_COLUMNS) - 3
+    assert cells == ["+1.0", "-2.0", "+0.0", "2.2", "4.0", "2.0"]
+    # one scan: no spread; no leave-one-out fit: no residual for it
+    assert residual_cells([0.0, 0.0, 0.0], 0.0, None, 0.0, 1, str, missing="–")[-2:] == ["–", "–"]

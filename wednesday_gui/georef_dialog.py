@@ -10,10 +10,11 @@ from typing import Any
 from PySide6 import QtCore, QtWidgets
 
 from engine.errors import WednesdayError
+from engine.georef import TABLE_COLUMNS
 from wednesday_gui import fmt
 from wednesday_gui.controller import Controller
 
-COLUMNS = ["target", "in fit", "scans", "dX", "dY", "dZ", "|d|", "leave-one-out", "spread"]
+COLUMNS = TABLE_COLUMNS
 
 
 class GeorefDialog(QtWidgets.QDialog):
@@ -175,13 +176,11 @@ class GeorefDialog(QtWidgets.QDialog):
         self.table.setRowCount(len(geo.points))
         units = self.session.units
 
-        def v(x: float, signed: bool = False) -> str:  # in the table's unit (mm for scans in metres)
-            text = fmt.length_value(x, units)
-            return f"+{text}" if signed and not text.startswith("-") else text
+        def v(x: float) -> str:  # in the table's unit (mm for scans in metres)
+            return fmt.length_value(x, units)
 
         for r, p in enumerate(geo.points):
-            cells = [p.target, "", str(len(p.scans)), *(v(x, True) for x in p.residual), v(p.error),
-                     "-" if p.loo_error is None else v(p.loo_error), v(p.spread) if len(p.scans) > 1 else "-"]
+            cells = [p.target, "", str(len(p.scans)), *p.table_cells(v)]
             for col, text in enumerate(cells):
                 item = QtWidgets.QTableWidgetItem(text)
                 if col == 1:
