@@ -7,6 +7,7 @@ cache under bench/results/<dataset>/cache), then, side by side on the same edges
 * **R+TA** (rotation averaging + translation averaging), **R+TR+TA** (Wednesday's default global stages),
   **R+TA+D** and **R+TR+TA+D** (the diffusion refinement after them);
 * **R+TR+TA+D, no guidance** (the denoiser alone: what the learned prior does by itself);
+* **R+TR+TA+D, no dense check** (accepted whenever the edge loss goes down, as before the dense check);
 * baselines from the R+TR+TA poses on the same enabled edges and correspondences: **direct minimisation of
   the same truncated edge loss** (L-BFGS over all poses, the reference fixed: what the guidance optimises,
   without diffusion) and **multi-view point-to-plane ICP** (correspondences re-found on the fine clouds under
@@ -70,6 +71,8 @@ def variants(weights: str | None, extra: dict | None = None) -> dict[str, Pipeli
         "R+TR+TA+D": cfg(stages=WITH_D),
         "R+TR+TA+D, no guidance": PipelineConfig.from_dict(
             {"stages": WITH_D, "diffusion_refinement": {**d, "guidance_scale": 0.0}}),
+        "R+TR+TA+D, no dense check": PipelineConfig.from_dict(
+            {"stages": WITH_D, "diffusion_refinement": {**d, "dense_check": False}}),
     }
 
 
@@ -217,6 +220,8 @@ def run_dataset(ds: Dataset, weights: str | None, extra: dict | None) -> list[di
             t_d = r.seconds
             note = (f"{'accepted' if s['accepted'] else 'REJECTED'}: L {s['edge_loss_before']:.5g} -> "
                     f"{s['edge_loss_after']:.5g} (step {s['start_step']}, sigma {s['start_sigma']:.3g})")
+            if s.get("dense_fit_before") is not None:
+                note += f", dense fit {s['dense_fit_before']:.4f} -> {s['dense_fit_after']:.4f}"
             if not s["accepted"]:
                 rep = evaluate(r.refined, gt, [5.0], ["2%"], size, units)
                 note += f"; the rejected poses: RE {rep.rotation_mean_deg:.4f} TE {rep.translation_mean:.5f}"

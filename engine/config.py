@@ -217,6 +217,12 @@ class DiffusionRefinementConfig(_Section):
     eta: float = Field(
         0.0, ge=0, le=1, description="reverse-step stochasticity: 0 = deterministic DDIM, 1 = ancestral DDPM sampling"
     )
+    dense_check: bool = Field(
+        True,
+        description="accept a refinement only if it also keeps or improves the dense fit of the enabled edges: "
+        "point-to-plane residuals of the fine clouds, correspondences re-found under the poses (the edge loss "
+        "uses the pairwise stage's correspondences, which the guidance can over-fit)",
+    )
 
 
 class PipelineConfig(_Section):

@@ -120,6 +120,36 @@ def test_rejected_refinement_keeps_the_previous_poses(dataset, tmp_path, weights
     assert row[3].startswith("refinement NOT accepted: the previous poses were kept")
 
 
+def _biased(pl: Pipeline, offset: float, seed: int = 4) -> Pipeline:
+    """The pipeline's edges with every target correspondence moved by ``offset`` in a random direction."""
+    rng = np.random.default_rng(seed)
+    for e in pl.graph.edges:
+        d = rng.normal(size=3)
+        e.target_points = e.target_points + offset * d / np.linalg.norm(d)
+    return pl
+
+
+def test_a_refinement_that_overfits_the_correspondences_fails_the_dense_check(dataset, tmp_path, weights):
+    """Correspondences off by most of a fine voxel (as a biased matcher leaves them): the guidance lowers the
+    edge loss by moving the scans away from the truth, and the dense fit of the clouds themselves says so."""
+    start = dataset.gt_world_from_scan
+    pl = _pipeline(dataset, tmp_path, weights, start)
+    offset = 0.8 * pl.resolution.fine_voxel
+    res = _biased(pl, offset).run_stage("diffusion_refinement")
+    s = res.summary
+    assert s["edge_loss_after"] < s["edge_loss_before"]  # the edge loss alone would accept it
+    assert s["accepted"] is False and "dense fit of the enabled edges got worse" in s["reason"]
+    assert s["dense_fit_after"] > s["dense_fit_before"]
+    for n in dataset.names:
+        np.testing.assert_allclose(pl.graph.pose(n), start[n], atol=1e-12)
+    # without the check, the same refinement is accepted and moves the scans
+    off = _biased(_pipeline(dataset, tmp_path / "off", weights, start, dense_check=False), offset)
+    r = off.run_stage("diffusion_refinement")
+    assert r.summary["accepted"] is True and r.summary["dense_fit_before"] is None
+    assert r.summary["edge_loss_after"] == pytest.approx(s["edge_loss_after"])
+    assert max(np.abs(off.graph.pose(n) - start[n]).max() for n in dataset.names) > 0.1 * offset
+
+
 def test_missing_weights_fail_with_a_typed_error(dataset, tmp_path):
     pl = _pipeline(dataset, tmp_path, tmp_path / "missing.pt")
     with pytest.raises(StageError, match="missing.pt: file not found") as info:

@@ -17,7 +17,11 @@ The stage is therefore not in the default stage list.
 
 Honesty: the stage reports ``L`` before and after (``summary["edge_loss_before"]`` / ``["edge_loss_after"]``).
 If the refined poses do not lower ``L``, the previous poses are kept and ``summary["accepted"]`` is False
-with the reason. Either way the edges' residuals are recorded under ``"diffusion_refinement"``.
+with the reason. ``L`` is measured on the correspondences the pairwise stage stored, which the guidance can
+over-fit; so a refinement that lowers it is also checked against the scans themselves (``dense_check``,
+:class:`DenseFit`: point-to-plane residuals of the enabled edges' fine clouds, correspondences re-found
+under the poses), and kept only if that fit does not get worse (``summary["dense_fit_before"]`` /
+``["dense_fit_after"]``). Either way the edges' residuals are recorded under ``"diffusion_refinement"``.
 
 The run is a deterministic function of the inputs, the weights and the pipeline seed.
 """
@@ -71,6 +75,10 @@ class DiffusionInputs:
         The working voxel (``gamma`` and the guidance strength are relative to it).
     seed:
         Seed of the sampling noise.
+    clouds:
+        Fine points and unit normals of every scan (scan frame) for the dense check; empty = no dense check.
+    fine_voxel:
+        The fine voxel of ``clouds`` (the dense check's truncation).
     """
 
     names: list[str]
@@ -81,6 +89,8 @@ class DiffusionInputs:
     scale: float
     voxel: float
     seed: int = 0
+    clouds: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    fine_voxel: float = 0.0
 
 
 @dataclass
@@ -94,6 +104,9 @@ class DiffusionResult(StageResult):
     reason: str = ""
     edge_loss_before: float = 0.0
     edge_loss_after: float = 0.0
+    #: the dense fit of the enabled edges (:func:`dense_fit`) before / after; None where it was not measured
+    dense_fit_before: float | None = None
+    dense_fit_after: float | None = None
     #: RMSE of every edge with correspondences before / after the refinement (after: the refined poses, even
     #: when they were not accepted)
     rmse_before: dict[EdgeKey, float] = field(default_factory=dict)
@@ -175,19 +188,31 @@ def run(
         L1 = loss.loss_of_poses(P1)
         r1 = loss.rmse_of_poses(P1)
     finite = bool(np.isfinite(P1).all() and np.isfinite(L1))
+    D0 = D1 = None
     if not finite:
         accepted, reason = False, "the refinement produced non-finite poses; the previous poses are kept"
     elif loss.num_edges == 0:
         accepted, reason = False, "no edge has correspondences, so the edge loss cannot tell; the previous poses are kept"
     elif L1 < L0:
         accepted, reason = True, f"edge loss lowered from {L0:.6g} to {L1:.6g}"
+        if config.dense_check and inputs.clouds and inputs.fine_voxel > 0:
+            pairs = [(s, t) for s, t, _, _ in inputs.edges]
+            fit = DenseFit(inputs.clouds, pairs, inputs.voxel, inputs.fine_voxel)
+            D0 = fit({n: P0[i] for i, n in enumerate(names)})
+            D1 = fit({n: P1[i] for i, n in enumerate(names)})
+            if D1 > D0:
+                accepted = False
+                reason += (f", but the dense fit of the enabled edges got worse ({D0:.4g} -> {D1:.4g} fine voxels "
+                           "RMS, correspondences re-found on the fine clouds); the previous poses are kept")
+            else:
+                reason += f"; the dense fit of the enabled edges kept or improved ({D0:.4g} -> {D1:.4g} fine voxels)"
     else:
         accepted, reason = False, f"edge loss not lowered ({L0:.6g} -> {L1:.6g}); the previous poses are kept"
     poses = {n: (P1[i] if accepted else P0[i]).copy() for i, n in enumerate(names)}
     res = DiffusionResult(
         stage=NAME, seconds=tm["seconds"], poses=poses, refined={n: P1[i].copy() for i, n in enumerate(names)},
         accepted=accepted, reason=reason,
-        edge_loss_before=L0, edge_loss_after=L1,
+        edge_loss_before=L0, edge_loss_after=L1, dense_fit_before=D0, dense_fit_after=D1,
         rmse_before={k: float(v) for k, v in zip(keys, r0, strict=True)},
         rmse_after={k: float(v) for k, v in zip(keys, r1, strict=True)},
         sigma_trace=list(trace.sigmas), loss_trace=list(trace.losses),
@@ -199,6 +224,8 @@ def run(
         "reason": reason,
         "edge_loss_before": L0,
         "edge_loss_after": L1,
+        "dense_fit_before": D0,
+        "dense_fit_after": D1,
         "edges": loss.num_edges,
         "edges_without_correspondences": loss.skipped,
         "truncated_before": int((r0 >= gamma).sum()),
@@ -220,6 +247,42 @@ def run(
         L0, L1, loss.num_edges, "accepted" if accepted else "NOT accepted, previous poses kept", res.seconds,
     )
     return res
+
+
+class DenseFit:
+    """How well the poses fit the edges' scans themselves, independent of the stored correspondences.
+
+    For each ``(source, target)`` pair, the source's fine points are taken into the target's frame under the
+    poses and matched to the target's nearest fine point within ``radius``; each match's point-to-plane
+    distance is truncated at ``truncation``. A pair's value is the RMS of those, in units of
+    ``truncation`` (a pair with fewer than ``MIN_MATCHES`` matches counts as 1, the truncation); the fit is
+    the mean over the pairs. Lower is better; 0 is a perfect fit."""
+
+    MIN_MATCHES = 20
+
+    def __init__(self, clouds: dict[str, tuple[np.ndarray, np.ndarray]], pairs: list[tuple[str, str]],
+                 radius: float, truncation: float) -> None:
+        from scipy.spatial import cKDTree
+
+        self.clouds, self.pairs = clouds, pairs
+        self.radius, self.truncation = float(radius), float(truncation)
+        self.trees = {t: cKDTree(clouds[t][0]) for _, t in pairs}
+
+    def __call__(self, world_from_scan: dict[str, np.ndarray]) -> float:
+        from engine.geometry import invert, transform_points
+
+        values = []
+        for s, t in self.pairs:
+            x = transform_points(invert(world_from_scan[t]) @ world_from_scan[s], self.clouds[s][0])
+            d, j = self.trees[t].query(x, distance_upper_bound=self.radius)
+            m = np.isfinite(d)
+            if m.sum() < self.MIN_MATCHES:
+                values.append(1.0)
+                continue
+            q, nq = self.clouds[t][0][j[m]], self.clouds[t][1][j[m]]
+            r = np.minimum(np.abs(np.einsum("ij,ij->i", x[m] - q, nq)), self.truncation) / self.truncation
+            values.append(float(np.sqrt(np.mean(r * r))))
+        return float(np.mean(values)) if values else 0.0
 
 
 def start_step(config: DiffusionRefinementConfig, model: DiffusionModel, voxel: float, scale: float) -> int:
@@ -264,6 +327,8 @@ def pipeline_inputs(pipeline: Any, extractor_features: str, feature_dim: int) ->
     return DiffusionInputs(
         names=names, initial={n: graph.pose(n) for n in names}, reference=pipeline._reference(), edges=edges,
         features=feats, scale=scale, voxel=voxel, seed=int(pipeline.config.seed),
+        clouds={n: (pipeline.working[n].fine, pipeline.working[n].fine_normals) for n in names},
+        fine_voxel=float(pipeline.resolution.fine_voxel),
     )
 
 
