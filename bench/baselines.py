@@ -194,3 +194,76 @@ def ground_truth_started_edges(pipeline: Pipeline, gt: dict[str, np.ndarray], se
         e.auto_disabled = False
         e.source_points, e.target_points = edge_correspondences(s, t, T, 2.0 * fv, cfg.max_correspondences, seed)
     return other
+
+
+def dense_multiview_icp(
+    clouds: dict[str, tuple[np.ndarray, np.ndarray]],
+    initial: dict[str, np.ndarray],
+    reference: str,
+    max_distance: float,
+    iterations: int = 40,
+    tolerance: float = 1e-7,
+    min_matches: int = 100,
+) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """A diagnostic of what the scans themselves support: joint point-to-plane ICP of every pair of scans.
+
+    ``clouds`` maps each scan to its points and unit normals (scan frame). Each Gauss-Newton iteration
+    re-finds the nearest neighbours of every pair within ``max_distance`` under the current poses, weights
+    the point-to-plane residuals with a Cauchy kernel (scale ``max_distance / 4``) and solves for a left
+    increment of all poses at once, ``reference`` fixed. It stops when the largest increment (radians and
+    scene units together) is below ``tolerance``.
+
+    Started at the ground truth, it shows where the data's own optimum lies relative to the ground truth:
+    a method that minimises any residual of the scans cannot be expected closer than that. Returns the
+    poses and ``{"iterations", "last_step", "weighted_rms"}``."""
+    import itertools
+
+    from scipy.spatial import cKDTree
+    from scipy.spatial.transform import Rotation
+
+    from engine.geometry import invert, transform_points
+
+    names = list(clouds)
+    k_ref = names.index(reference)
+    trees = {n: cKDTree(clouds[n][0]) for n in names}
+    T = [np.asarray(initial[n], dtype=np.float64).copy() for n in names]
+    c = max_distance / 4.0
+    step, rms, done = np.inf, float("nan"), 0
+    for it in range(1, iterations + 1):
+        H = np.zeros((6 * len(names), 6 * len(names)))
+        g = np.zeros(6 * len(names))
+        wr2 = wsum = 0.0
+        for i, j in itertools.combinations(range(len(names)), 2):
+            pi, ni = clouds[names[i]]
+            ps = transform_points(invert(T[i]) @ T[j], clouds[names[j]][0])
+            d, idx = trees[names[i]].query(ps, distance_upper_bound=max_distance)
+            m = np.isfinite(d)
+            if m.sum() < min_matches:
+                continue
+            R, t = T[i][:3, :3], T[i][:3, 3]
+            pw, qw, nw = ps[m] @ R.T + t, pi[idx[m]] @ R.T + t, ni[idx[m]] @ R.T
+            r = np.einsum("ij,ij->i", pw - qw, nw)
+            w = 1.0 / (1.0 + (r / c) ** 2)
+            # the same left increment of both poses leaves r unchanged (the normal turns with scan i)
+            Jj = np.hstack([np.cross(pw, nw), nw])
+            J = {j: Jj, i: -Jj}
+            for a, b in itertools.product((i, j), repeat=2):
+                H[6 * a:6 * a + 6, 6 * b:6 * b + 6] += (J[a] * w[:, None]).T @ J[b]
+            for a in (i, j):
+                g[6 * a:6 * a + 6] += (J[a] * w[:, None]).T @ r
+            wr2 += float((w * r * r).sum())
+            wsum += float(w.sum())
+        free = np.array([k // 6 != k_ref for k in range(len(g))])
+        x = np.zeros_like(g)
+        x[free] = -np.linalg.lstsq(H[np.ix_(free, free)], g[free], rcond=None)[0]
+        for k in range(len(names)):
+            dT = np.eye(4)
+            dT[:3, :3] = Rotation.from_rotvec(x[6 * k:6 * k + 3]).as_matrix()
+            dT[:3, 3] = x[6 * k + 3:6 * k + 6]
+            T[k] = dT @ T[k]
+        step = float(np.abs(x).max())
+        rms = float(np.sqrt(wr2 / wsum)) if wsum else float("nan")
+        done = it
+        if step < tolerance:
+            break
+    return {n: T[k] for k, n in enumerate(names)}, {"iterations": done, "last_step": step, "weighted_rms": rms}

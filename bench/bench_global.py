@@ -8,6 +8,9 @@ once (cached under bench/results/<dataset>/), then each multiway method runs on 
 * R+TR+TA: Wednesday (rotation averaging, translation re-estimation, translation averaging)
 * Shonan+TR+TA: gtsam Shonan averaging instead of L1+IRLS rotation averaging
 * Open3D multiway: pose graph + global_optimization (LM, line process) from the spanning-tree poses
+* diagnostics that use the ground truth: the global stages on GT-started edges, and a dense multi-view
+  point-to-plane ICP of all pairs (bench.baselines.dense_multiview_icp) started at the ground truth and at
+  Wednesday's poses: where the scans' own optimum lies relative to the ground truth
 
 Metrics: mean/median rotation and translation errors over all pairs derived from the absolute poses,
 registration recall (5 deg / 2 % of the scene size), and wall time per stage. A micro-benchmark compares
@@ -29,7 +32,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.baselines import ground_truth_started_edges, open3d_full_recipe, open3d_multiway  # noqa: E402
+from bench.baselines import (  # noqa: E402
+    dense_multiview_icp,
+    ground_truth_started_edges,
+    open3d_full_recipe,
+    open3d_multiway,
+)
 from bench.common import (  # noqa: E402
     RESULTS,
     Dataset,
@@ -152,6 +160,17 @@ def run_dataset(ds: Dataset, workers: int, full_recipe: bool = True) -> tuple[li
     oracle.run()
     record("R+TR+TA on GT-started edges (diagnostic)", oracle.poses(), stage_times(oracle),
            note=f"every pair: the matcher's ICP from the GT pose, verified; {len(oracle.graph.enabled_edges())} accepted")
+    # diagnostic of the ground truth itself: joint point-to-plane ICP of all pairs of the fine clouds,
+    # from the ground truth and from Wednesday's poses: where the scans' own optimum lies
+    clouds = {n: (pipe.working[n].fine, pipe.working[n].fine_normals) for n in pipe.graph.included_names()}
+    starts = [("GT", gt)] + ([(WEDNESDAY, ran[WEDNESDAY].poses())] if WEDNESDAY in ran else [])
+    for label, start in starts:
+        with stopwatch() as tm:
+            poses, info = dense_multiview_icp(clouds, start, pipe._reference(), pipe.resolution.fine_voxel)
+        state = "converged" if info["last_step"] < 1e-7 else f"not converged, last step {info['last_step']:.1e}"
+        record(f"dense multi-view ICP from {label.split(' (')[0]} (diagnostic)", poses,
+               {"dense_multiview_icp": tm["s"]},
+               note=f"all pairs, fine clouds, within 1 fine voxel; {info['iterations']} iterations, {state}")
     edge_rows = [edge_accuracy(ds.name, "Wednesday: accepted by the matcher", pipe, gt)]
     if WEDNESDAY in ran:
         edge_rows.append(edge_accuracy(ds.name, "Wednesday: enabled after R+TR+TA", ran[WEDNESDAY], gt))
@@ -274,7 +293,10 @@ def main() -> int:
         "(LM + line process) on Wednesday's pairwise edges (for the rows on the edges without the GICP polish: on "
         "those edges); O3D-full: the whole Open3D recipe with its own "
         "RANSAC+ICP pairs. 'pairwise s': the pairwise stage's compute time (sum of per-pair times / workers); "
-        "'3 stages': rotation averaging + translation re-estimation + translation averaging.\n\n```\n"
+        "'3 stages': rotation averaging + translation re-estimation + translation averaging. The rows marked "
+        "(diagnostic) use the ground truth and are not methods: 'dense multi-view ICP from GT' starts a joint "
+        "point-to-plane ICP of all pairs of the fine clouds at the ground truth and shows how far from it the "
+        "scans' own optimum lies.\n\n```\n"
         + text + "\n```\n\n"
         + protocol_section(rows)
         + "## Translation re-estimation vs exhaustive RANSAC (real edges, global rotations)\n\n```\n" + mtext + "\n```\n\n"
