@@ -539,7 +539,9 @@ def stage_rows(data: dict[str, Any]) -> list[list[str]]:
     for s in data["stages"]:
         summary = fmt(s["summary"]) if s["summary"] else ""
         if s["stage"] == "diffusion_refinement" and s["summary"] and "accepted" in s["summary"]:
-            verdict = ("refinement ACCEPTED (lower edge loss)" if s["summary"]["accepted"]
+            checked = s["summary"].get("dense_fit_before") is not None
+            verdict = (f"refinement ACCEPTED (lower edge loss{', dense fit no worse' if checked else ''})"
+                       if s["summary"]["accepted"]
                        else "refinement NOT accepted: the previous poses were kept")
             summary = f"{verdict}; {summary}"
         if s["error"]:

@@ -57,7 +57,10 @@ def short_summary(stage: str, s: dict[str, Any], units: str) -> str:
                     f"{s.get('truncated_edges', 0)} edges truncated")
         if stage == "diffusion_refinement":
             verdict = "accepted" if s["accepted"] else "NOT accepted (previous poses kept)"
-            return f"{verdict}: edge loss {s['edge_loss_before']:.4g} → {s['edge_loss_after']:.4g}"
+            text = f"{verdict}: edge loss {s['edge_loss_before']:.4g} → {s['edge_loss_after']:.4g}"
+            if s.get("dense_fit_before") is not None:
+                text += f", dense fit {s['dense_fit_before']:.4g} → {s['dense_fit_after']:.4g}"
+            return text
     except (KeyError, TypeError, ValueError):
         pass
     items = [f"{k} {fmt.summary_value(v)}" for k, v in s.items() if isinstance(v, int | float)][:2]

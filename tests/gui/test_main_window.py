@@ -483,6 +483,9 @@ def test_stage_summary_says_whether_the_refinement_was_accepted() -> None:
     yes = short_summary("diffusion_refinement", {"accepted": True, "edge_loss_before": 2.27, "edge_loss_after": 2.1}, "m")
     assert no == "NOT accepted (previous poses kept): edge loss 2.27 → 2.5"
     assert yes == "accepted: edge loss 2.27 → 2.1"
+    dense = short_summary("diffusion_refinement", {"accepted": False, "edge_loss_before": 2.27, "edge_loss_after": 2.1,
+                                                   "dense_fit_before": 0.26, "dense_fit_after": 0.29}, "m")
+    assert dense == "NOT accepted (previous poses kept): edge loss 2.27 → 2.1, dense fit 0.26 → 0.29"
 
 
 def test_align_a_pair_by_hand_from_picks(ran_window, qtbot, tmp_path: Path) -> None:  # noqa: ANN001
