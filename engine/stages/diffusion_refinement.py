@@ -12,8 +12,8 @@ edges (:mod:`engine.diffusion.guidance`). The stage refines; it does not re-solv
 What to expect (bench/bench_diffusion.py, assets/diffusion/README.md): at the accuracy the earlier stages
 reach, ``L`` no longer ranks poses by their true accuracy -- on synthetic scenes with exact ground truth, and
 on both real datasets, the true poses score a *higher* ``L`` than the translation-averaging result -- so a
-refinement that lowers ``L`` from there is accepted by the rule below yet usually moves away from the truth.
-The stage is therefore not in the default stage list.
+refinement that lowers ``L`` from there usually moves away from the truth. The dense check below rejects it
+on the bunny (its poses fit the scans worse); on 3DMatch it passes. The stage is not in the default stage list.
 
 Honesty: the stage reports ``L`` before and after (``summary["edge_loss_before"]`` / ``["edge_loss_after"]``).
 If the refined poses do not lower ``L``, the previous poses are kept and ``summary["accepted"]`` is False
