@@ -24,6 +24,7 @@ from __future__ import annotations
 import atexit
 import errno
 import getpass
+import hashlib
 import json
 import logging
 import os
@@ -287,6 +288,10 @@ class Project:
         self._lock_key = lock_key
         #: a snapshot in memory (:meth:`open` with ``read_only``): nothing reaches the file
         self.read_only = read_only
+        #: for a snapshot: a file (in the work folder) that keeps the scan descriptions and the resolution
+        #: survey the snapshot cannot keep, so that the next read-only open of an earlier version's project
+        #: does not read the scans again (set by :func:`load_pipeline`; see :meth:`kept`)
+        self.kept_path: Path | None = None
         self._closed = False
 
     @property
@@ -511,6 +516,7 @@ class Project:
         """What is known of each scan beyond its file (``engine.scan_source.ScanHandle.describe``): with it,
         and the resolution survey, a reopen knows the scans without reading them."""
         self.set_meta("scan_descriptions", json.dumps(descriptions))
+        self._keep("scan_descriptions", descriptions)
 
     def scan_descriptions(self) -> dict[str, dict[str, Any]]:
         found = self._meta_json("scan_descriptions")
@@ -519,6 +525,36 @@ class Project:
     def save_survey(self, state: dict[str, Any]) -> None:
         """The resolution survey's state (``engine.resolution.ResolutionSurvey.state``)."""
         self.set_meta("resolution_survey", json.dumps(state))
+        self._keep("resolution_survey", state)
+
+    def kept(self) -> dict[str, Any]:
+        """What :attr:`kept_path` holds for this project (``scan_descriptions``, ``resolution_survey``); empty
+        when there is no such file or it is unreadable or another project's."""
+        if self.kept_path is None:
+            return {}
+        try:
+            doc = json.loads(self.kept_path.read_text(encoding="utf-8"))
+            if isinstance(doc, dict) and doc.get("project") == str(self.path.resolve()):
+                return doc
+        except FileNotFoundError:
+            pass
+        except (OSError, ValueError) as exc:
+            log.warning("%s: not used (%s)", self.kept_path, exc)
+        return {}
+
+    def _keep(self, key: str, value: Any) -> None:
+        """A snapshot's write of ``key`` also goes to :attr:`kept_path` (best effort)."""
+        if not self.read_only or self.kept_path is None:
+            return
+        from engine.fileio import atomic_write_json
+
+        doc = self.kept() or {"project": str(self.path.resolve())}
+        doc[key] = value
+        try:
+            self.kept_path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(self.kept_path, doc)
+        except OSError as exc:
+            log.warning("could not keep the scan descriptions in %s (%s)", self.kept_path, exc)
 
     def survey_state(self) -> dict[str, Any] | None:
         found = self._meta_json("resolution_survey")
@@ -817,14 +853,26 @@ def new_project(path: str | Path, pipeline: Any, folder: str | Path, overwrite: 
     return project
 
 
-def _described_scans(project: Project, records: list[ScanRecord], seed: int) -> Any | None:
+def _kept_path(project: Project, work_dir: Path) -> Path:
+    """:attr:`Project.kept_path` of a snapshot: a file in the work folder, named by the project's path."""
+    key = hashlib.sha256(str(project.path.resolve()).encode()).hexdigest()[:16]
+    return work_dir / "cache" / "descriptions" / f"{key}.json"
+
+
+def _described_scans(project: Project, records: list[ScanRecord], seed: int,
+                     kept: dict[str, Any] | None = None) -> Any | None:
     """The project's scans as handles known without their points (a :class:`engine.scan_source.ScanSet`
     with its resolution survey, or a list when the survey must be made again), or None when the project
-    lacks a description of some scan, or one that fits its record."""
+    lacks a description of some scan, or one that fits its record. ``kept``: use the descriptions and
+    survey of :meth:`Project.kept` instead of the project's."""
     from engine.resolution import ResolutionSurvey
     from engine.scan_source import ScanHandle, ScanSet
 
-    descriptions = project.scan_descriptions()
+    descriptions: Any = project.scan_descriptions() if kept is None else kept.get("scan_descriptions")
+    state: Any = project.survey_state() if kept is None else kept.get("resolution_survey")
+    if not isinstance(descriptions, dict):
+        return None
+    state = state if isinstance(state, dict) else None
     handles = []
     for r in records:
         d = descriptions.get(r.name)
@@ -836,7 +884,6 @@ def _described_scans(project: Project, records: list[ScanRecord], seed: int) -> 
             log.warning("project %s: scan %s: description unreadable (%s); reading the scans", project.path,
                         r.name, exc)
             return None
-    state = project.survey_state()
     if state is not None:
         try:
             survey = ResolutionSurvey.from_state(state)
@@ -884,6 +931,10 @@ def load_pipeline(project: Project, work_dir: str | Path | None = None, progress
         project.work_folder() or project.path.with_name(project.path.name + ".work"))
     project.set_meta("work_dir", str(wd.resolve()))
     described = _described_scans(project, records, config.seed)
+    if project.read_only:
+        project.kept_path = _kept_path(project, wd)
+        if described is None:  # an earlier version's project: what an earlier read-only open kept, if any
+            described = _described_scans(project, records, config.seed, project.kept())
     if described is not None:
         # known from the project: no scan is read here (only later, for what is not cached in the work folder)
         pipe = Pipeline(described, config, work_dir=wd)

@@ -5,6 +5,7 @@ is needed, and the results are the same as when every scan is read."""
 from __future__ import annotations
 
 import json
+import shutil
 import sqlite3
 from collections.abc import Iterator
 from pathlib import Path
@@ -181,6 +182,46 @@ def test_a_project_without_descriptions_reads_its_scans_once_and_keeps_them(
         s.close()
 
 
+def test_a_read_only_open_of_a_project_without_descriptions_reads_its_scans_once(
+    made: tuple[Path, Path, dict[str, np.ndarray]], reads: list[str]
+) -> None:
+    """A read-only snapshot cannot upgrade the project: the work folder keeps the descriptions instead."""
+    project, work, poses = made
+    _set_meta(project, "scan_descriptions", None)  # as written before projects kept them
+    _set_meta(project, "resolution_survey", None)
+    for k in range(2):
+        reads.clear()
+        s = Session(_config(), cache_dir=lambda _f: work, preload_display=False)
+        s.open_project(project, read_only=True)
+        try:
+            assert sorted(reads) == (sorted(poses) if k == 0 else [])
+            for n, T in poses.items():
+                np.testing.assert_allclose(s.poses()[n], T, rtol=0, atol=1e-12)
+            assert len(s.edge_rows()) > 0
+        finally:
+            s.close()
+    assert _meta(project, "scan_descriptions") is None  # nothing written into the project
+    kept = list((work / "cache" / "descriptions").glob("*.json"))
+    assert len(kept) == 1
+    # kept descriptions that no longer fit a scan are not used: that scan's project is read again
+    doc = json.loads(kept[0].read_text())
+    first = next(iter(doc["scan_descriptions"]))
+    doc["scan_descriptions"][first]["fingerprint"] = "0" * 16
+    kept[0].write_text(json.dumps(doc))
+    reads.clear()
+    s = Session(_config(), cache_dir=lambda _f: work, preload_display=False)
+    s.open_project(project, read_only=True)
+    s.close()
+    assert sorted(reads) == sorted(poses)
+    kept[0].write_text("{ not json")  # damaged: not used, and made again
+    reads.clear()
+    s = Session(_config(), cache_dir=lambda _f: work, preload_display=False)
+    s.open_project(project, read_only=True)
+    s.close()
+    assert sorted(reads) == sorted(poses)
+    assert json.loads(kept[0].read_text())["scan_descriptions"].keys() == doc["scan_descriptions"].keys()
+
+
 def test_damaged_or_stale_descriptions_are_not_trusted(
     made: tuple[Path, Path, dict[str, np.ndarray]], reads: list[str], caplog: pytest.LogCaptureFixture
 ) -> None:
@@ -194,6 +235,8 @@ def test_damaged_or_stale_descriptions_are_not_trusted(
     s.close()
     assert sorted(reads) == sorted(poses)  # a description that does not fit its record: every scan read
     reads.clear()
+    # what that read-only open kept in the work folder would be used next (it fits): the project's own here
+    shutil.rmtree(work / "cache" / "descriptions")
     broken = {**descriptions, name: {"fingerprint": descriptions[name]["fingerprint"]}}
     _set_meta(project, "scan_descriptions", json.dumps(broken))
     _set_meta(project, "resolution_survey", "{not json")
