@@ -334,7 +334,6 @@ def test_the_project_finds_its_own_work_folder(
     s.open_project(project)
     s.close()
     assert reads == [] and not elsewhere.exists()
-    import shutil
 
     shutil.rmtree(work)  # gone: this session's own folder, where every scan is read and prepared again
     s = Session(_config(), cache_dir=lambda _f: elsewhere)
@@ -456,7 +455,6 @@ def test_a_scan_whose_file_is_gone_shows_nothing_and_is_not_read_again(
     made: tuple[Path, Path, dict[str, np.ndarray]], scan_folder: Path, tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture,
 ) -> None:
-    import shutil
 
     from engine.scan_source import ScanHandle
 
