@@ -198,6 +198,49 @@ def test_gicp_polish_converges_to_the_truth_and_can_be_turned_off(room) -> None:
     assert d.max() <= r.metrics["inlier_threshold"] + 1e-12
 
 
+def test_scans_in_georeferenced_coordinates_register(room, tmp_path: Path) -> None:
+    """Scans already in one site frame kilometres from its origin (UTM-like coordinates, the pairs' true
+    relative pose near the identity): every pair that registers in the scans' own frames registers there,
+    to the same accuracy. ICP turns about the frame's origin, so the matcher moves such clouds next to it."""
+    import dataclasses
+
+    from engine.geometry import pose_errors, transform_points
+    from engine.matching.classical import origin_shift
+
+    folder, ds = room
+    scans = {s.name: s for s in read_folder(folder).scans}
+    utm = np.array([512345.0, 4123456.0, 210.0])
+    site = {n: dataclasses.replace(s, points=transform_points(ds.gt_world_from_scan[n], s.points) + utm)
+            for n, s in scans.items()}
+    assert np.linalg.norm(origin_shift(site["scan_001.ply"].points) - site["scan_001.ply"].points.mean(0)) == 0
+    assert not origin_shift(scans["scan_001.ply"].points).any()  # around its origin: nothing moves
+    cfg = _cfg()
+    res = choose_resolution([s.points for s in scans.values()], cfg.resolution)
+    own = {n: prepare_scan(s, res, cfg.pairwise.classical) for n, s in scans.items()}
+    geo = {n: prepare_scan(s, res, cfg.pairwise.classical) for n, s in site.items()}
+    checked = 0
+    for src, tgt in ds.parents.items():
+        if tgt is None:
+            continue
+        a = register_pair(own[src], own[tgt], res, cfg.pairwise.classical, cfg.pairwise.verification)
+        if not a.accepted:
+            continue
+        b = register_pair(geo[src], geo[tgt], res, cfg.pairwise.classical, cfg.pairwise.verification)
+        assert b.accepted, (src, tgt, b.reason)
+        # the true pose in the site frame is the identity; kilometres from the origin a translation error
+        # means little, so the error is how far the pose moves the scan's own points
+        rot = pose_errors(b.target_from_source, np.eye(4))[0]
+        pts = site[src].points
+        moved = np.linalg.norm(transform_points(b.target_from_source, pts) - pts, axis=1).max()
+        x = scans[src].points  # the same error in the scans' own frames
+        own_moved = np.linalg.norm(transform_points(a.target_from_source, x)
+                                   - transform_points(ds.gt_target_from_source(src, tgt), x), axis=1).max()
+        assert rot < 1.0 and moved < 0.5 * res.voxel, (src, tgt, rot, moved)
+        assert moved < 2 * own_moved + 0.05 * res.voxel, (src, tgt, moved, own_moved)
+        checked += 1
+    assert checked >= 3
+
+
 def _blob(name: str, rng, centre, n=3000) -> Scan:
     pts = rng.normal(size=(n, 3)) * 0.3 + centre
     return Scan(name, Path(name), pts)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.spatial.distance import cdist
@@ -135,25 +136,57 @@ def _distinct(Hs: np.ndarray, counts: np.ndarray, limit: int, rot_deg: float, tr
     return keep
 
 
+#: a cloud whose centroid lies this many of its RMS radii from its frame's origin is moved next to it for ICP
+FAR_FROM_ORIGIN = 10.0
+
+
+def origin_shift(points: np.ndarray) -> np.ndarray:
+    """The translation ICP subtracts from a cloud: its centroid when the cloud lies far from its frame's origin
+    (more than ``FAR_FROM_ORIGIN`` RMS radii; georeferenced coordinates, kilometres away and metres across),
+    else zero. ICP's rotation steps turn about the origin: far from it they are ill-conditioned (a step of
+    a few degrees moves the points by metres beyond the linear model) and the registration fails."""
+    if len(points) == 0:
+        return np.zeros(3)
+    c = points.mean(axis=0)
+    radius = float(np.sqrt(((points - c) ** 2).sum(axis=1).mean()))
+    return c if float(np.linalg.norm(c)) > FAR_FROM_ORIGIN * max(radius, 1e-300) else np.zeros(3)
+
+
+def _shifted_icp(source_pts: np.ndarray, target_pts: np.ndarray, init: np.ndarray, run: Any) -> np.ndarray:
+    """``run(source, target, init)`` (an open3d ICP: target_from_source) on the clouds moved by
+    :func:`origin_shift`, its result taken back to the clouds' own frames."""
+    cs, ct = origin_shift(source_pts), origin_shift(target_pts)
+    Ts, Tt = np.eye(4), np.eye(4)
+    Ts[:3, 3], Tt[:3, 3] = cs, -ct  # source = Ts @ source', target' = Tt @ target
+    init_shifted = Tt @ np.asarray(init, dtype=np.float64) @ Ts
+    out = np.asarray(run(source_pts - cs, target_pts - ct, init_shifted), dtype=np.float64)
+    return invert(Tt) @ out @ invert(Ts)
+
+
 def point_to_plane_icp(source_pts: np.ndarray, target_pts: np.ndarray, target_normals: np.ndarray, init: np.ndarray,
                        max_dist: float, iterations: int, robust: bool = False) -> np.ndarray:
-    """Point-to-plane ICP (open3d); ``robust`` adds a Tukey kernel at half the distance threshold."""
+    """Point-to-plane ICP (open3d); ``robust`` adds a Tukey kernel at half the distance threshold. Clouds far
+    from their origin are registered next to it (:func:`origin_shift`)."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
-    s = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source_pts))
-    t = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target_pts))
-    t.normals = o3d.utility.Vector3dVector(target_normals)
     est = (
         reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=0.5 * max_dist))
         if robust
         else reg.TransformationEstimationPointToPlane()
     )
-    r = reg.registration_icp(
-        s, t, max_dist, init, est,
-        reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations),
-    )
-    return np.asarray(r.transformation).copy()
+
+    def run(sp: np.ndarray, tp: np.ndarray, T0: np.ndarray) -> np.ndarray:
+        s = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sp))
+        t = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tp))
+        t.normals = o3d.utility.Vector3dVector(target_normals)
+        r = reg.registration_icp(
+            s, t, max_dist, T0, est,
+            reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations),
+        )
+        return np.asarray(r.transformation).copy()
+
+    return _shifted_icp(source_pts, target_pts, init, run)
 
 
 def refine_fine(source: WorkingScan, target: WorkingScan, T: np.ndarray, voxel: float,
@@ -186,14 +219,17 @@ def polish(source: WorkingScan, target: WorkingScan, T: np.ndarray, voxel: float
     import open3d as o3d
 
     reg = o3d.pipelines.registration
-    s = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source.fine))
-    t = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target.fine))
-    r = reg.registration_generalized_icp(
-        s, t, config.icp_final_distance_factor * voxel, np.asarray(T, dtype=np.float64),
-        reg.TransformationEstimationForGeneralizedICP(),
-        reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=config.icp_iterations),
-    )
-    out = np.asarray(r.transformation, dtype=np.float64).copy()
+
+    def run(sp: np.ndarray, tp: np.ndarray, T0: np.ndarray) -> np.ndarray:
+        s = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sp))
+        t = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tp))
+        r = reg.registration_generalized_icp(
+            s, t, config.icp_final_distance_factor * voxel, T0, reg.TransformationEstimationForGeneralizedICP(),
+            reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=config.icp_iterations),
+        )
+        return np.asarray(r.transformation, dtype=np.float64).copy()
+
+    out = _shifted_icp(source.fine, target.fine, T, run)
     if not np.isfinite(out).all():
         return np.asarray(T, dtype=np.float64)
     return out
