@@ -129,6 +129,9 @@ class PoseGraph:
         #: connectivity is that of the other scans
         self.excluded: set[str] = set(excluded)
         self._listeners: list[GraphListener] = []
+        #: per scan, the point of its frame where :meth:`edge_consistency` measures the translation (absent:
+        #: the frame's origin); the pipeline sets the centre of a scan far from its origin (``Pipeline._anchors``)
+        self.anchors: dict[str, np.ndarray] = {}
         for n in names:
             self.add_node(n)
 
@@ -314,8 +317,9 @@ class PoseGraph:
     def edge_consistency(self, edge: Edge) -> dict[str, float]:
         """How well an edge agrees with the current global poses.
 
-        ``rotation_deg``: angle of ``inv(edge) @ relative(global)``; ``translation``: distance between
-        the edge's and the global relative translation; ``rmse``: RMS distance of the edge's
+        ``rotation_deg``: angle of ``inv(edge) @ relative(global)``; ``translation``: how far apart the edge
+        and the global relative pose put the source's anchor (:attr:`anchors`; the frame's origin, so the
+        distance between the two relative translations, for a scan that lies around it); ``rmse``: RMS distance of the edge's
         correspondences mapped with the global poses (in the target frame); ``inlier_rmse`` is the
         same over the correspondences that the edge itself fits (its own inliers).
         """
@@ -323,6 +327,10 @@ class PoseGraph:
 
         T_glob = invert(self.pose(edge.target)) @ self.pose(edge.source)
         rot, trans = pose_errors(T_glob, edge.target_from_source)
+        a = self.anchors.get(edge.source)
+        if a is not None and a.any():
+            trans = float(np.linalg.norm(T_glob[:3, :3] @ a + T_glob[:3, 3]
+                                         - edge.target_from_source[:3, :3] @ a - edge.target_from_source[:3, 3]))
         out = {"rotation_deg": rot, "translation": trans}
         if edge.num_correspondences:
             d = np.linalg.norm(transform_points(T_glob, edge.source_points) - edge.target_points, axis=1)
@@ -350,6 +358,7 @@ class PoseGraph:
     # ------------------------------------------------------------------ misc
     def copy(self) -> PoseGraph:
         g = PoseGraph(disconnected=self.disconnected, excluded=self.excluded)
+        g.anchors = {n: a.copy() for n, a in self.anchors.items()}
         for n, node in self.nodes.items():
             g.nodes[n] = Node(n, node.world_from_scan.copy(), node.included, node.num_points)
         for k, e in self._edges.items():

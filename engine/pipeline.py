@@ -31,7 +31,7 @@ from engine.cache import config_key, load_working_scan, save_working_scan
 from engine.config import STAGE_NAMES, PipelineConfig
 from engine.errors import Cancelled, ConfigError, EdgeError, ScanReadError, StageError, WednesdayError
 from engine.fileio import code_digest
-from engine.geometry import make_transform
+from engine.geometry import invert, make_transform
 from engine.graph import PoseGraph
 from engine.pairs import select_pairs
 from engine.preprocess import WorkingScan, prepare_scan
@@ -207,6 +207,7 @@ class Pipeline:
         self.work_dir = Path(work_dir) if work_dir is not None else Path(tempfile.mkdtemp(prefix="wednesday-"))
         _check_excluded(self.config, names)
         self.graph = PoseGraph(names, disconnected=self.config.disconnected, excluded=self.config.excluded_scans)
+        self.graph.anchors = {n: a for n, a in self._anchors().items() if a.any()}
         for h in handles:
             if h.prior is not None:
                 self.graph.nodes[h.name].world_from_scan = h.prior.copy()
@@ -862,6 +863,7 @@ class Pipeline:
                 e.user_set = True
                 graph.add_edge(e)
         graph._listeners = self.graph._listeners
+        graph.anchors = self.graph.anchors
         self.graph = graph
         self._emit("graph", graph=graph)
         return result
@@ -879,19 +881,26 @@ class Pipeline:
         self._check_connected()
         ref = self._reference()
         v = self.resolution.voxel if self.resolution else 1.0
+        # the tree works in the scans' frames moved to their anchors (see _anchors): its translation
+        # tolerances then measure the data, not rotation errors times the distance to a far origin
+        C = {n: make_transform(np.eye(3), a) for n, a in self._anchors().items()}
         edges = [
-            st.TreeEdge(e.source, e.target, e.target_from_source, self._edge_base_weight(e), forced=e.user_set)
+            st.TreeEdge(e.source, e.target, invert(C[e.target]) @ e.target_from_source @ C[e.source],
+                        self._edge_base_weight(e), forced=e.user_set)
             for e in self.graph.enabled_edges()
         ]
+        evidence = self._pair_evidence() if self.config.spanning_tree.verify_merges else None
         inputs = st.TreeInputs(
             names=self.graph.included_names(), edges=edges, reference=ref,
-            reference_pose=self._reference_pose(ref),
+            reference_pose=self._reference_pose(ref) @ C[ref],
             cycle_rotation_deg=5.0, cycle_translation=3.0 * v,
             inconsistent_rotation_deg=self.config.spanning_tree.inconsistent_rotation_deg,
             inconsistent_translation=self.config.spanning_tree.inconsistent_translation_factor * v,
-            pair_evidence=self._pair_evidence() if self.config.spanning_tree.verify_merges else None,
+            pair_evidence=None if evidence is None else (
+                lambda a, b, T: evidence(a, b, C[a] @ T @ invert(C[b]))),
         )
         result = st.run(inputs, self.config.spanning_tree, progress)
+        result.poses = {n: T @ invert(C[n]) for n, T in result.poses.items()}
         for key, (c, b) in result.cycles.items():
             e = self.graph.edge(*key)
             e.metrics["consistent_triangles"] = c
@@ -991,17 +1000,43 @@ class Pipeline:
             return rot
         return {n: self.graph.pose(n)[:3, :3] for n in self.graph.included_names()}
 
+    def _anchors(self) -> dict[str, np.ndarray]:
+        """The point of each scan's frame that the translation stages place: the frame's origin, except for a
+        scan far from it (georeferenced coordinates: the centre of its box lies more than ``FAR_FROM_ORIGIN``
+        half-diagonals away), whose centre stands in for it. Rotations are never exact, and placing a
+        point kilometres from the data would multiply their errors by kilometres. Translation re-estimation
+        and averaging work with the anchors' displacements ``X_s - X_t`` (``X = R c + t``), and the poses
+        come back as ``t = X - R c``; with every anchor at the origin they are the frames' translations."""
+        from engine.matching.classical import FAR_FROM_ORIGIN
+
+        out = {}
+        for n in self.info:
+            info = self.info.get(n)
+            c = np.zeros(3)
+            if info is not None and info.bounds is not None:
+                lo, hi = (np.asarray(b, dtype=np.float64) for b in info.bounds)
+                centre = 0.5 * (lo + hi)
+                if np.linalg.norm(centre) > FAR_FROM_ORIGIN * max(0.5 * float(np.linalg.norm(hi - lo)), 1e-300):
+                    c = centre
+            out[n] = c
+        return out
+
     def _run_translation_reestimation(self, progress: Progress) -> StageResult:
         from engine.stages import translation_reestimation as tr
 
         self._check_connected()
         assert self.resolution is not None
         edges = self.graph.enabled_edges()
+        c = self._anchors()
+
+        def shifted(e: Any) -> np.ndarray:  # target_from_source between the frames centred on the anchors
+            return make_transform(np.eye(3), -c[e.target]) @ e.target_from_source @ make_transform(np.eye(3), c[e.source])
+
         inputs = tr.TranslationInputs(
-            edges=[(e.source, e.target, e.source_points, e.target_points) for e in edges],
+            edges=[(e.source, e.target, e.source_points - c[e.source], e.target_points - c[e.target]) for e in edges],
             rotations=self._rotations(),
             eps=self.config.translation_reestimation.epsilon_factor * self.resolution.voxel,
-            target_from_source={e.key: e.target_from_source for e in edges},
+            target_from_source={e.key: shifted(e) for e in edges},
         )
         result = tr.run(inputs, self.config.translation_reestimation, progress)
         for e in edges:
@@ -1018,23 +1053,25 @@ class Pipeline:
         R = self._rotations()
         edges = self.graph.enabled_edges()
         reestimated = self.gstate.edge_translations
+        c = self._anchors()  # positions X = R c + t of the anchors (the frames' origins but far from them)
         obs = []
         for e in edges:
             d = reestimated.get(e.key)
-            if d is None:  # no re-estimation: the edge's own translation, rotated into the world
-                d = R[e.target] @ e.target_from_source[:3, 3]
+            if d is None:  # no re-estimation: the edge's own, rotated into the world: X_s - X_t = R_t (T c_s - c_t)
+                T = e.target_from_source
+                d = R[e.target] @ (T[:3, :3] @ c[e.source] + T[:3, 3] - c[e.target])
             obs.append((e.source, e.target, d))
         names = self.graph.included_names()
         inputs = ta.PositionInputs(
             names=names, edges=obs,
-            initial={n: self.graph.pose(n)[:3, 3] for n in names},
+            initial={n: R[n] @ c[n] + self.graph.pose(n)[:3, 3] for n in names},
             reference=ref,
             scale=self.config.translation_averaging.loss_scale_factor * v,
             truncation=self.config.translation_averaging.truncation_factor * v,
             prior_weights=[max(e.weight, 1e-3) for e in edges],
         )
         result = ta.run(inputs, self.config.translation_averaging, progress)
-        poses = {n: make_transform(R[n], result.positions[n]) for n in names}
+        poses = {n: make_transform(R[n], result.positions[n] - R[n] @ c[n]) for n in names}
         self.graph.set_poses(poses)
         self.graph.record_residuals("translation_averaging")
         return result

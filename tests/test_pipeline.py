@@ -12,7 +12,7 @@ import yaml
 from engine.config import PipelineConfig
 from engine.errors import Cancelled, ConfigError, DisconnectedGraphError, InvalidScanError, ScanReadError
 from engine.evaluation import evaluate
-from engine.geometry import make_transform, random_rotation
+from engine.geometry import invert, make_transform, random_rotation
 from engine.io import read_folder
 from engine.matching.classical import register_pair
 from engine.outputs import write_results
@@ -239,6 +239,56 @@ def test_scans_in_georeferenced_coordinates_register(room, tmp_path: Path) -> No
         assert moved < 2 * own_moved + 0.05 * res.voxel, (src, tgt, moved, own_moved)
         checked += 1
     assert checked >= 3
+
+
+def _georeferenced(ds, scans: list[Scan], offset: np.ndarray, seed: int = 3) -> tuple[list[Scan], dict]:
+    """The scans in one site frame placed at ``offset``, each turned by up to 3 deg about the room's centre
+    (a rough georeference), and their true poses in that frame."""
+    import dataclasses
+
+    from engine.geometry import transform_points
+
+    G = ds.gt_world_from_scan
+    rng = np.random.default_rng(seed)
+    centre = np.concatenate([transform_points(G[s.name], s.points) for s in scans]).mean(axis=0) + offset
+    out, truth = [], {}
+    for s in scans:
+        Q = (make_transform(np.eye(3), centre) @ make_transform(random_rotation(rng, np.radians(3.0)), np.zeros(3))
+             @ make_transform(np.eye(3), -centre))
+        out.append(dataclasses.replace(s, points=transform_points(Q @ make_transform(np.eye(3), offset) @ G[s.name],
+                                                                  s.points)))
+        truth[s.name] = invert(Q)
+    return out, truth
+
+
+def test_a_georeferenced_survey_aligns_as_next_to_its_origin(room, tmp_path: Path) -> None:
+    """The whole pipeline on the room in a rough site frame, once around the frame's origin and once at UTM
+    coordinates: both reach the truth alike. The translation stages and the tree's tolerances measure at each
+    scan's centre there, not at an origin kilometres away. (The two runs differ a little: the voxel grid
+    falls differently on the points, so a pair near the matcher's thresholds can go either way.)"""
+    from engine.geometry import pose_errors, transform_points
+
+    folder, ds = room
+    scans = read_folder(folder).scans
+    errors = []  # per run: the largest rotation error (deg) and the farthest a point is put from the truth
+    for offset in (np.zeros(3), np.array([512345.0, 4123456.0, 210.0])):
+        site, truth = _georeferenced(ds, scans, offset)
+        pipe = Pipeline(site, _cfg(), work_dir=tmp_path / str(len(errors)))
+        pipe.run()
+        assert all(pipe.status[s] == StageStatus.DONE for s in pipe.stages)
+        P, ref = pipe.poses(), pipe._reference()
+        rel = {s.name: (invert(P[ref]) @ P[s.name], invert(truth[ref]) @ truth[s.name]) for s in site}
+        rot = max(pose_errors(*rel[s.name])[0] for s in site)
+        moved = max(np.linalg.norm(transform_points(rel[s.name][0], s.points)
+                                   - transform_points(rel[s.name][1], s.points), axis=1).max() for s in site)
+        errors.append((rot, moved))
+        far = pipe
+    (near_rot, near_moved), (far_rot, far_moved) = errors
+    assert all(np.linalg.norm(a) > 1e6 for a in far.graph.anchors.values()) and len(far.graph.anchors) == len(scans)
+    # measured: near 0.051 deg / 3.5 mm, far 0.054 deg / 4.0 mm (0.084 deg / 5.5 mm placing the frames' origins)
+    assert far_rot < 1.3 * near_rot + 0.01 and far_moved < 1.3 * near_moved + 0.0005, errors
+    for e in far.graph.enabled_edges():  # residuals measured at the scans, not at the far origin
+        assert e.residuals["translation_averaging"]["translation"] < 0.1, e.key
 
 
 def _blob(name: str, rng, centre, n=3000) -> Scan:
