@@ -226,6 +226,9 @@ def _run_and_write(pipe, out: Path, export_formats: list[str], per_scan: bool, q
             res = pipe.results.get(s)
             secs = f"{res.seconds:8.2f} s" if res is not None else " " * 10
             log.info("  %-26s %-8s %s", s, pipe.status[s].value, secs)
+        if "previous" in paths:
+            typer.secho(f"the finished alignment this folder held is kept in {paths['previous']}",
+                        fg=typer.colors.YELLOW, err=True)
         typer.echo(f"poses: {paths['poses']}")
         typer.echo(f"graph: {paths['graph']}")
         typer.echo(f"config: {paths['config']}")
@@ -388,7 +391,7 @@ def _export_and_report(  # type: ignore[no-untyped-def]
 
     units = next(iter(pipe.info.values())).units if pipe.info else "m"
     try:
-        write_pose_tables(pipe.graph, out, units)
+        write_pose_tables(pipe.graph, out, units, unfinished=pipe.unfinished())
     except WednesdayError as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
         code = code or 1
@@ -449,7 +452,7 @@ def export_cmd(
     """Export a finished alignment (RESULTS + its scan folder) as merged / per-scan clouds and pose tables."""
     _setup_logging(verbose)
     from engine.errors import Cancelled, ConfigError, WednesdayError
-    from engine.export import ExportRequest, export_results, write_pose_tables
+    from engine.export import ExportRequest, check_finished, export_results, write_pose_tables
     from engine.export.results import load_results_graph
     from engine.progress import TqdmProgress
 
@@ -482,6 +485,7 @@ def export_cmd(
                 # the working copies from the project's work folder where it still is (nothing prepared again)
                 work = proj.work_folder() or Path(tempfile.mkdtemp(prefix="wednesday-export-"))
                 pipe = load_pipeline(proj, work_dir=work)
+                check_finished(pipe, dest)
                 files = export_alignment(pipe, req, progress)
                 units = next(iter(pipe.info.values())).units if pipe.info else "m"
                 files += write_pose_tables(pipe.graph, dest, units=units, site_from_world=site)

@@ -42,6 +42,12 @@ def alignment_poses(source: Path) -> tuple[dict[str, np.ndarray], dict[str, bool
             final = json.loads((source / "summary.json").read_text(encoding="utf-8")).get("final_stage", "?")
         except (OSError, ValueError, AttributeError):
             final = "?"  # a folder without its summary (written by hand): its poses are taken as they are
+        from engine.outputs import alignment_unfinished
+
+        unfinished = alignment_unfinished(source)
+        if unfinished is not None:
+            raise GeorefError(f"the alignment in this folder did not finish ({unfinished})", source,
+                              "Fix the problem and align the scans again.")
         if final in (None, "pairwise"):
             raise GeorefError("the alignment in this folder has no global poses (no stage after pairwise finished)",
                               source, "Align the scans first (`wednesday align`).")

@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,8 @@ import numpy as np
 from engine import __version__
 from engine.fileio import atomic_write_json
 from engine.graph import Edge, PoseGraph
+
+log = logging.getLogger(__name__)
 
 POSE_CONVENTION = "p_world = world_from_scan @ [x, y, z, 1]^T (4x4, row-major; maps scan coordinates into the world)"
 SITE_CONVENTION = ("p_site = site_from_scan @ [x, y, z, 1]^T (4x4, row-major; georeferenced: site_from_scan = "
@@ -41,26 +44,64 @@ def _clean(v: Any) -> Any:
     return v
 
 
-def poses_document(graph: PoseGraph, units: str = "m", site_from_world: np.ndarray | None = None) -> dict[str, Any]:
+def poses_document(graph: PoseGraph, units: str = "m", site_from_world: np.ndarray | None = None,
+                   unfinished: str | None = None) -> dict[str, Any]:
     """``poses.json``; with ``site_from_world`` (a georeference) the poses are ``site_from_scan``, under a
-    ``site_from_scan`` key, and the document says so."""
+    ``site_from_scan`` key, and the document says so. ``unfinished`` (``Pipeline.unfinished``): the run did
+    not finish, so the poses are not an alignment; the document says ``"complete": false`` and why, and
+    export refuses it (:func:`alignment_unfinished`)."""
+    doc: dict[str, Any] = {"convention": POSE_CONVENTION if site_from_world is None else SITE_CONVENTION,
+                           "units": units, "complete": unfinished is None}
+    if unfinished is not None:
+        doc["unfinished"] = unfinished
     if site_from_world is None:
-        return {
-            "convention": POSE_CONVENTION,
-            "units": units,
-            # ``included`` false: the scan is not in the alignment (left out by the user, or not connected), and
-            # its pose is the last one it had
-            "scans": [{"name": n, "world_from_scan": node.world_from_scan.tolist(), "included": node.included}
-                      for n, node in graph.nodes.items()],
-        }
+        # ``included`` false: the scan is not in the alignment (left out by the user, or not connected), and
+        # its pose is the last one it had
+        doc["scans"] = [{"name": n, "world_from_scan": node.world_from_scan.tolist(), "included": node.included}
+                        for n, node in graph.nodes.items()]
+        return doc
     S = np.asarray(site_from_world, dtype=np.float64)
-    return {
-        "convention": SITE_CONVENTION,
-        "units": units,
-        "site_from_world": S.tolist(),
-        "scans": [{"name": n, "site_from_scan": (S @ node.world_from_scan).tolist(), "included": node.included}
-                  for n, node in graph.nodes.items()],
-    }
+    doc["site_from_world"] = S.tolist()
+    doc["scans"] = [{"name": n, "site_from_scan": (S @ node.world_from_scan).tolist(), "included": node.included}
+                    for n, node in graph.nodes.items()]
+    return doc
+
+
+def alignment_unfinished(results_dir: str | Path) -> str | None:
+    """Why the poses of a results folder are not an alignment (its ``poses.json`` says the run did not
+    finish), or None (finished, or written before the file said)."""
+    import json
+
+    try:
+        doc = json.loads((Path(results_dir) / "poses.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None  # the readers name an unreadable file
+    if isinstance(doc, dict) and doc.get("complete") is False:
+        return str(doc.get("unfinished") or "the run did not finish")
+    return None
+
+
+#: the files of a results folder that describe one run (kept together in ``previous/``, see write_results)
+RESULT_FILES = ("poses.json", "poses.csv", "graph.json", "config.yaml", "summary.json", "report.html",
+                "report.pdf", "stages")
+
+
+def _keep_previous(out: Path) -> Path | None:
+    """Before an unfinished run writes into ``out``: move a finished run's result files there into
+    ``out/previous`` (replacing what that held), so that a failed or cancelled re-run never overwrites a
+    finished alignment. Returns the folder, or None when ``out`` holds no finished alignment."""
+    import shutil
+
+    if not (out / "poses.json").is_file() or alignment_unfinished(out) is not None:
+        return None
+    prev = out / "previous"
+    if prev.exists():
+        shutil.rmtree(prev)
+    prev.mkdir()
+    for name in RESULT_FILES:
+        if (out / name).exists():
+            (out / name).rename(prev / name)
+    return prev
 
 
 def edge_document(e: Edge) -> dict[str, Any]:
@@ -116,7 +157,15 @@ def write_results(pipeline: Any, out_dir: str | Path) -> dict[str, Path]:
         "config": out / "config.yaml",
         "summary": out / "summary.json",
     }
-    atomic_write_json(paths["poses"], poses_document(pipeline.graph, units))
+    unfinished = pipeline.unfinished()
+    if unfinished is not None:
+        prev = _keep_previous(out)
+        if prev is not None:
+            paths["previous"] = prev
+            log.warning(
+                "this run did not finish (%s): the finished alignment that %s held is kept in %s", unfinished, out,
+                prev)
+    atomic_write_json(paths["poses"], poses_document(pipeline.graph, units, unfinished=unfinished))
     atomic_write_json(paths["graph"], graph_document(pipeline.graph))
     pipeline.config.save(paths["config"])
     stage_rows = []
@@ -140,6 +189,8 @@ def write_results(pipeline: Any, out_dir: str | Path) -> dict[str, Path]:
         "resolution": pipeline.resolution.to_dict() if pipeline.resolution else None,
         "scene_size": scene_size(pipeline),
         "final_stage": pipeline.final_stage(),
+        "complete": unfinished is None,
+        "unfinished": unfinished,
         "left_out_scans": pipeline.left_out,
         "excluded_scans": list(pipeline.config.excluded_scans),
         "edges": {

@@ -1110,6 +1110,20 @@ class Pipeline:
     def poses(self) -> dict[str, np.ndarray]:
         return self.graph.poses()
 
+    def unfinished(self) -> str | None:
+        """Why the poses are not an alignment yet: the first stage that failed, is pending or did not end
+        (``"spanning_tree failed"``), or None when every stage is done or skipped. Stale stages (edits since
+        the run) do not count: the poses are those of the last run (:meth:`stale_stages`)."""
+        for s in self.stages:
+            st = self.status[s]
+            if st in (StageStatus.FAILED, StageStatus.PENDING, StageStatus.RUNNING):
+                return f"{s} {'did not end' if st == StageStatus.RUNNING else st.value}"
+        return None
+
+    def stale_stages(self) -> list[str]:
+        """The stages whose result predates an edit (they run again on the next run)."""
+        return [s for s in self.stages if self.status[s] == StageStatus.STALE]
+
     def final_stage(self) -> str | None:
         done = [s for s in self.stages if self.status[s] == StageStatus.DONE]
         return done[-1] if done else None

@@ -482,7 +482,7 @@ class EdgeOverlay:
 
 
 # ------------------------------------------------------------------------------------------- exports
-_EXPORT_API = ("ExportRequest", "export_alignment", "write_pose_tables")
+_EXPORT_API = ("ExportRequest", "check_finished", "export_alignment", "write_pose_tables")
 
 
 def _export_module() -> Any:
@@ -1571,6 +1571,7 @@ class Session:
                     out.paths.extend(write_results(p, out_dir).values())
                 if options.pose_tables or options.formats:
                     mod = _export_module()
+                    mod.check_finished(p, out_dir)  # an unfinished run's poses are not an alignment
                     if options.pose_tables:
                         out.paths.extend(mod.write_pose_tables(p.graph, out_dir, units=self.units,
                                                                site_from_world=site))

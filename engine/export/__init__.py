@@ -9,7 +9,14 @@ cancelled export leaves nothing behind. Exports stream scan by scan (see :mod:`e
 """
 
 from engine.export.decimate import SpacingDecimator, VoxelDecimator
-from engine.export.exporter import PER_SCAN_DIR, choose_offset, export_alignment, export_results, run_export
+from engine.export.exporter import (
+    PER_SCAN_DIR,
+    check_finished,
+    choose_offset,
+    export_alignment,
+    export_results,
+    run_export,
+)
 from engine.export.poses import read_pose_csv, row_to_pose, write_pose_tables
 from engine.export.request import FORMATS, ExportRequest, parse_formats
 from engine.export.results import load_results_graph, load_results_pipeline
@@ -24,6 +31,7 @@ __all__ = [
     "SpacingDecimator",
     "VoxelDecimator",
     "choose_offset",
+    "check_finished",
     "export_alignment",
     "export_results",
     "items_from_pipeline",

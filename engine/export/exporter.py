@@ -153,6 +153,20 @@ def export_alignment(pipeline: Any, request: ExportRequest, progress: Progress |
     return run_export(items, loader, request, progress, units=units)
 
 
+def check_finished(pipeline: Any, dest: str | Path) -> None:
+    """What the user-facing exports (CLI, GUI) check first: an ``ExportError`` when the pipeline's run did not
+    finish (``Pipeline.unfinished``: its poses are not an alignment), a warning when edits since the run
+    are not in its poses (stale stages). :func:`export_alignment` itself exports whatever poses it is given."""
+    unfinished = pipeline.unfinished()
+    if unfinished is not None:
+        raise ExportError(dest, f"the alignment did not finish ({unfinished}), so its poses are not an alignment; "
+                          "run it to the end first")
+    stale = pipeline.stale_stages()
+    if stale:
+        log.warning("exporting the poses of the last run: edits since then are not in them (stale: %s); run the "
+                    "stages again to include them", ", ".join(stale))
+
+
 def export_results(
     results_dir: str | Path, scan_folder: str | Path, request: ExportRequest, progress: Progress | None = None
 ) -> list[Path]:
@@ -160,6 +174,12 @@ def export_results(
 
     Scans are read one at a time from ``scan_folder``; see :func:`export_alignment` for the rest.
     """
+    from engine.outputs import alignment_unfinished
+
+    unfinished = alignment_unfinished(results_dir)
+    if unfinished is not None:
+        raise ExportError(request.out_dir, f"the alignment in {results_dir} did not finish ({unfinished}), so its "
+                          "poses are not an alignment; fix the problem and run it again")
     items = items_from_results(results_dir, scan_folder, request.scans)
     units = "m"
     try:

@@ -54,7 +54,7 @@ def read_pose_csv(path: str | Path) -> dict[str, dict[str, str]]:
 
 
 def write_pose_tables(graph: PoseGraph, out_dir: str | Path, units: str = "m",
-                      site_from_world: np.ndarray | None = None) -> list[Path]:
+                      site_from_world: np.ndarray | None = None, unfinished: str | None = None) -> list[Path]:
     """Write ``poses.json``, ``poses.csv`` and ``graph.json`` into ``out_dir``.
 
     Parameters
@@ -67,6 +67,8 @@ def write_pose_tables(graph: PoseGraph, out_dir: str | Path, units: str = "m",
         Length unit of the translations, recorded in ``poses.json``.
     site_from_world:
         A georeference: the pose tables hold ``site_from_scan = site_from_world @ world_from_scan``.
+    unfinished:
+        Why the poses are not an alignment yet (``Pipeline.unfinished``), recorded in ``poses.json``.
 
     Returns
     -------
@@ -89,7 +91,7 @@ def write_pose_tables(graph: PoseGraph, out_dir: str | Path, units: str = "m",
     current = paths[0]
     try:
         out.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(paths[0], poses_document(graph, units, site_from_world))
+        atomic_write_json(paths[0], poses_document(graph, units, site_from_world, unfinished))
         current = paths[1]
         atomic_write_text(paths[1], buf.getvalue())
         current = paths[2]
