@@ -78,8 +78,17 @@ def _setup_logging(verbose: bool, log_file: Path | None = None, level: int = log
     console.setLevel(logging.DEBUG if verbose else level)
     root.addHandler(console)
     if log_file is not None:
-        log_file.parent.mkdir(parents=True, exist_ok=True)
-        fh = logging.FileHandler(log_file, mode="a")
+        try:
+            if log_file.parent.exists() and not log_file.parent.is_dir():
+                raise NotADirectoryError(f"{log_file.parent} is a file, not a folder")
+            log_file.parent.mkdir(parents=True, exist_ok=True)
+            fh = logging.FileHandler(log_file, mode="a")
+        except OSError as exc:
+            reason = exc.strerror or str(exc)
+            typer.secho(f"error: cannot write into the results folder {log_file.parent}: {reason}",
+                        fg=typer.colors.RED, err=True)
+            typer.secho("hint: choose another folder with --out", fg=typer.colors.YELLOW, err=True)
+            raise typer.Exit(2) from None
         fh.setLevel(logging.DEBUG)
         fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
         root.addHandler(fh)
@@ -136,7 +145,7 @@ def align(
 ) -> None:
     """Register all scans of SCAN_FOLDER into one frame; write poses.json, graph.json, config.yaml."""
     _setup_logging(verbose, out / "wednesday.log")
-    from engine.errors import WednesdayError
+    from engine.errors import UsageError, WednesdayError
     from engine.io import read_folder
     from engine.pipeline import Pipeline
     from engine.progress import TqdmProgress
@@ -163,10 +172,15 @@ def align(
             if workers is not None:
                 pw["workers"] = workers
             cfg = cfg.from_dict({**cfg.model_dump(), "pairwise": pw})
+        if scan_folder.is_dir() and out.resolve() == scan_folder.resolve():
+            raise UsageError("the results folder is the scan folder: what a run writes there (an export's "
+                             "merged.ply, say) would be read as a scan by the next run; choose another --out",
+                             out)
         scan_set = ScanSet.start(cfg.seed, None if scan_memory is None else parse_bytes(scan_memory))
         reading = TqdmProgress(disable=quiet)
         try:
-            folder = read_folder(scan_folder, recursive=recursive, into=scan_set, progress=reading)
+            # a results folder inside the scan folder holds no scans (its exports, its work copies)
+            folder = read_folder(scan_folder, recursive=recursive, into=scan_set, progress=reading, exclude=[out])
         except KeyboardInterrupt:
             reading.finish()
             typer.secho("cancelled while reading the scans: nothing was written", fg=typer.colors.YELLOW, err=True)
@@ -179,6 +193,7 @@ def align(
         log.info("read %d scans from %s", n, scan_folder)
         scan_set.log_summary(str(scan_folder))
         pipe = Pipeline(scan_set, cfg, work_dir=out)
+        pipe.unread_files = [{"file": str(e.path), "reason": e.reason} for e in folder.errors]
         if project is not None:
             from engine.errors import ProjectError
             from engine.project import new_project
@@ -367,7 +382,7 @@ def dump_config(
 # ==========================================================================================================
 def _export_formats(text: str | None) -> list[str]:
     """``--export ply,e57,laz`` -> validated format names (``ConfigError`` for an unknown one)."""
-    from engine.errors import ConfigError
+    from engine.errors import UsageError
     from engine.export import FORMATS, parse_formats
 
     if text is None:
@@ -375,7 +390,7 @@ def _export_formats(text: str | None) -> list[str]:
     formats = parse_formats(text)
     bad = [f for f in formats if f not in FORMATS]
     if bad or not formats:
-        raise ConfigError(f"unknown export format(s) {bad or [text]}; known: {', '.join(FORMATS)}")
+        raise UsageError(f"unknown export format(s) {bad or [text]}; known: {', '.join(FORMATS)}")
     return formats
 
 
@@ -451,7 +466,7 @@ def export_cmd(
 ) -> None:
     """Export a finished alignment (RESULTS + its scan folder) as merged / per-scan clouds and pose tables."""
     _setup_logging(verbose)
-    from engine.errors import Cancelled, ConfigError, WednesdayError
+    from engine.errors import Cancelled, UsageError, WednesdayError
     from engine.export import ExportRequest, check_finished, export_results, write_pose_tables
     from engine.export.results import load_results_graph
     from engine.progress import TqdmProgress
@@ -459,7 +474,7 @@ def export_cmd(
     progress = TqdmProgress(disable=quiet)
     try:
         if voxel is not None and spacing is not None:
-            raise ConfigError("use either --voxel or --spacing")
+            raise UsageError("use either --voxel or --spacing")
         site, offered = None, None
         if georef is not None:  # checked against the poses it will be applied to
             from engine.cli_georef import alignment_poses
@@ -491,7 +506,7 @@ def export_cmd(
                 files += write_pose_tables(pipe.graph, dest, units=units, site_from_world=site)
         else:
             if scans is None:
-                raise ConfigError("--scans FOLDER is needed to export a results folder")
+                raise UsageError("--scans FOLDER is needed to export a results folder")
             files = export_results(results, scans, req, progress)
             from engine.evaluation import load_poses
 

@@ -205,7 +205,7 @@ def _results_rows(folder: Path) -> tuple[list[Any], str, list[str]]:
     import json
 
     from engine.config import STAGE_NAMES
-    from engine.errors import ConfigError
+    from engine.errors import UsageError
     from engine.export.results import load_results_graph
     from engine.session import edge_row_of
 
@@ -213,7 +213,7 @@ def _results_rows(folder: Path) -> tuple[list[Any], str, list[str]]:
     try:
         units = str(json.loads((folder / "poses.json").read_text()).get("units", "m"))
     except (OSError, ValueError, AttributeError) as exc:
-        raise ConfigError(f"cannot read poses.json: {exc}", folder) from None
+        raise UsageError(f"cannot read poses.json: {exc}", folder) from None
     rows = [edge_row_of(e, STAGE_NAMES, graph) for e in graph.edges]
     used = [r for r in rows if r.used]
     rmse = [v for v in (r.global_rmse for r in used) if v is not None]
@@ -234,7 +234,7 @@ def edges_cmd(
     sort: Annotated[
         str, typer.Option("--sort", help="worst (largest RMSE under the global poses first), weight, overlap or name.")
     ] = "worst",
-    limit: Annotated[int | None, typer.Option("--limit", "-n", help="Show only the first N rows.")] = None,
+    limit: Annotated[int | None, typer.Option("--limit", "-n", min=0, help="Show only the first N rows.")] = None,
     csv_path: Annotated[Path | None, typer.Option("--csv", help="Also write every listed edge to this CSV.")] = None,
     verbose: Verbose = False,
 ) -> None:
@@ -487,7 +487,7 @@ def _step(project: Path, steps: int, undo: bool, verbose: bool) -> None:
 @edit_app.command("undo")
 def undo_cmd(
     project: ProjectArg,
-    steps: Annotated[int, typer.Option("--steps", "-n", help="How many edits to undo.")] = 1,
+    steps: Annotated[int, typer.Option("--steps", "-n", min=1, help="How many edits to undo.")] = 1,
     verbose: Verbose = False,
 ) -> None:
     """Undo the last edit(s) of the project (also those made in the GUI)."""
@@ -497,7 +497,7 @@ def undo_cmd(
 @edit_app.command("redo")
 def redo_cmd(
     project: ProjectArg,
-    steps: Annotated[int, typer.Option("--steps", "-n", help="How many edits to redo.")] = 1,
+    steps: Annotated[int, typer.Option("--steps", "-n", min=1, help="How many edits to redo.")] = 1,
     verbose: Verbose = False,
 ) -> None:
     """Redo the edit(s) undone last."""

@@ -23,19 +23,19 @@ EXIT_TOLERANCE = 3
 
 def alignment_poses(source: Path) -> tuple[dict[str, np.ndarray], dict[str, bool], str, Path]:
     """Poses, inclusion flags, units and the default output path of a results folder or a project."""
-    from engine.errors import ConfigError, GeorefError
+    from engine.errors import GeorefError, UsageError
 
     if source.is_dir():
         path = source / "poses.json"
         try:
             doc = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, ValueError) as exc:
-            raise ConfigError(f"cannot read poses.json: {exc}", source) from None
+            raise UsageError(f"cannot read poses.json: {exc}", source) from None
         from engine.evaluation import parse_poses
 
         poses, units = parse_poses(doc, path)
         if "site_from_world" in doc:
-            raise ConfigError("these poses are already georeferenced (an export's poses.json); use the results "
+            raise UsageError("these poses are already georeferenced (an export's poses.json); use the results "
                               "folder of `wednesday align` or the project", path)
         included = {str(e["name"]): bool(e.get("included", True)) for e in doc.get("scans", [])}
         try:

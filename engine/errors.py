@@ -86,6 +86,15 @@ class ConfigError(WednesdayError):
         super().__init__(f"invalid configuration{where}: {reason}")
 
 
+class UsageError(ConfigError):
+    """A command's argument or value cannot be used: a threshold, a missing option, a file handed in that is
+    not what the command reads. A ``ConfigError`` (handled alike), worded without "invalid configuration"."""
+
+    def __init__(self, reason: str, path: str | Path | None = None):
+        super().__init__(reason, path)
+        self.args = (f"{self.path}: {reason}" if self.path else reason,)
+
+
 class StageError(WednesdayError):
     """A pipeline stage failed; wraps the underlying cause."""
 

@@ -9,13 +9,14 @@ pairs within both thresholds. Gauge and world frame do not matter.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from engine.errors import ConfigError
+from engine.errors import UsageError
 from engine.geometry import invert, pose_errors, validate_transform
 
 
@@ -72,7 +73,7 @@ def load_poses(path: str | Path) -> tuple[dict[str, np.ndarray], str]:
     try:
         data = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"cannot read poses: {exc}", path) from None
+        raise UsageError(f"cannot read poses: {exc}", path) from None
     return parse_poses(data, path)
 
 
@@ -90,16 +91,21 @@ def parse_poses(data: Any, path: Path) -> tuple[dict[str, np.ndarray], str]:
         for name, T in data["world_from_scan"].items():
             poses[str(name)] = validate_transform(T, f"{path.name}: {name}", tol=1e-3)
     else:
-        raise ConfigError("expected {'scans': [...]} or {'world_from_scan': {...}}", path)
+        raise UsageError("expected {'scans': [...]} or {'world_from_scan': {...}}", path)
     return poses, units
 
 
 def parse_threshold(text: str) -> tuple[float, bool]:
     """``"0.05"`` -> (0.05, absolute); ``"2%"`` -> (0.02, fraction of the scene size)."""
     t = text.strip()
-    if t.endswith("%"):
-        return float(t[:-1]) / 100.0, True
-    return float(t), False
+    rel = t.endswith("%")
+    try:
+        value = float(t[:-1] if rel else t)
+    except ValueError:
+        raise UsageError(f"translation threshold {text!r} is not a number (e.g. 0.05, or 2% of the scene size)") from None
+    if not math.isfinite(value) or value <= 0:
+        raise UsageError(f"translation threshold {text!r} must be a positive number")
+    return (value / 100.0, True) if rel else (value, False)
 
 
 def evaluate(
@@ -113,8 +119,16 @@ def evaluate(
     """Compare all pairwise relative poses; recall for every (rotation, translation) threshold pair."""
     rotation_thresholds = rotation_thresholds or [5.0]
     translation_thresholds = translation_thresholds or (["2%"] if scene_size else ["0.1"])
+    bad = [r for r in rotation_thresholds if not (math.isfinite(r) and r > 0)]
+    if bad:
+        raise UsageError(f"rotation threshold {bad[0]:g} must be a positive number of degrees")
     names = [n for n in gt if n in estimate]
     missing = [n for n in gt if n not in estimate]
+    if len(names) < 2:
+        raise UsageError(
+            f"the estimate and the ground truth share {len(names)} scan name(s) ({', '.join(names) or 'none'}), so "
+            f"there is no pair to compare; ground truth names: {', '.join(list(gt)[:4])}"
+            f"{'...' if len(gt) > 4 else ''}; estimate: {', '.join(list(estimate)[:4])}{'...' if len(estimate) > 4 else ''}")
     errs: list[PairError] = []
     for i, a in enumerate(names):
         for b in names[i + 1 :]:
@@ -127,7 +141,7 @@ def evaluate(
         for tt in translation_thresholds:
             val, rel = parse_threshold(tt)
             if rel and not scene_size:
-                raise ConfigError(f"threshold {tt} is relative to the scene size, which is unknown")
+                raise UsageError(f"threshold {tt} is relative to the scene size, which is unknown")
             thr = val * scene_size if rel and scene_size else val
             label = f"{rt:g} deg / {tt}" + (f" ({thr:.4g} {units})" if rel else f" {units}")
             ok = (R <= rt) & (Tr <= thr)
@@ -191,18 +205,18 @@ def _numeric_blocks(path: Path, rows: int) -> list[tuple[int, int, np.ndarray]]:
     try:
         lines = [ln.split() for ln in path.read_text().splitlines() if ln.strip()]
     except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"cannot read benchmark file: {exc}", path) from None
+        raise UsageError(f"cannot read benchmark file: {exc}", path) from None
     if len(lines) % (rows + 1):
-        raise ConfigError(f"expected blocks of 1 + {rows} lines, got {len(lines)} lines", path)
+        raise UsageError(f"expected blocks of 1 + {rows} lines, got {len(lines)} lines", path)
     out = []
     for k in range(0, len(lines), rows + 1):
         try:
             i, j = int(lines[k][0]), int(lines[k][1])
             M = np.array([[float(x) for x in r] for r in lines[k + 1 : k + 1 + rows]])
         except (ValueError, IndexError):
-            raise ConfigError(f"malformed block at line {k + 1}", path) from None
+            raise UsageError(f"malformed block at line {k + 1}", path) from None
         if M.shape != (rows, rows) or not np.isfinite(M).all():
-            raise ConfigError(f"block at line {k + 1}: expected a finite {rows}-row matrix", path)
+            raise UsageError(f"block at line {k + 1}: expected a finite {rows}-row matrix", path)
         out.append((i, j, M))
     return out
 
@@ -246,7 +260,7 @@ def evaluate_benchmark_pairs(
             errs.append((False, 180.0, float("inf")))
             continue
         if (i, j) not in infos:
-            raise ConfigError(f"pair {i} {j} of {log_path.name} has no information matrix", info_path)
+            raise UsageError(f"pair {i} {j} of {log_path.name} has no information matrix", info_path)
         E = invert(estimate[by_stem[a]]) @ estimate[by_stem[b]]
         ok = _redwood_rmse2(invert(M) @ E, infos[(i, j)]) <= rmse_threshold**2
         r, t = pose_errors(E, M)

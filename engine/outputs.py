@@ -192,6 +192,8 @@ def write_results(pipeline: Any, out_dir: str | Path) -> dict[str, Path]:
         "complete": unfinished is None,
         "unfinished": unfinished,
         "left_out_scans": pipeline.left_out,
+        # files of the scan folder that could not be read (not in the alignment at all), with why
+        "unread_files": list(getattr(pipeline, "unread_files", [])),
         "excluded_scans": list(pipeline.config.excluded_scans),
         "edges": {
             "candidates": len(pipeline.graph.edges),

@@ -205,6 +205,9 @@ class Pipeline:
             for h in handles
         }
         self.work_dir = Path(work_dir) if work_dir is not None else Path(tempfile.mkdtemp(prefix="wednesday-"))
+        #: files of the scan folder that could not be read, ``{"file", "reason"}`` (set by whoever read the
+        #: folder; recorded in summary.json and the report, since those scans are not in the alignment)
+        self.unread_files: list[dict[str, str]] = []
         _check_excluded(self.config, names)
         self.graph = PoseGraph(names, disconnected=self.config.disconnected, excluded=self.config.excluded_scans)
         self.graph.anchors = {n: a for n, a in self._anchors().items() if a.any()}

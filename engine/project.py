@@ -639,8 +639,11 @@ class Project:
 
     def relocate(self, new_folder: str | Path) -> list[ScanProblem]:
         """Point the scans at ``new_folder`` (same relative paths), keeping them only if their hashes
-        match. Returns the problems that remain (the project is updated for the scans that match)."""
+        match. Returns the problems that remain (the project is updated for the scans that match).
+        ``ProjectError`` when ``new_folder`` is not a folder."""
         new_folder = Path(new_folder).resolve()
+        if not new_folder.is_dir():
+            raise ProjectError(self.path, f"cannot relocate the scans to {new_folder}: no such folder")
         remaining = []
         with self._tx() as c:
             for s in self.scans():

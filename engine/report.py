@@ -333,6 +333,9 @@ def collect_report(pipeline: Any, title: str | None = None) -> dict[str, Any]:
         # every scan not in the alignment: left out by the user (``excluded``) or not connected to the rest
         "left_out": [n for n, nd in graph.nodes.items() if not nd.included],
         "excluded": [n for n in graph.nodes if n in graph.excluded],
+        # files of the scan folder that could not be read, so are not in the alignment at all
+        "unread": [f"{u['file']} ({u['reason']})" for u in getattr(pipeline, "unread_files", [])],
+        "unfinished": pipeline.unfinished(),
         "overlap_threshold": thr,
         "counts": {
             "scans": len(pipeline.info),
@@ -576,13 +579,15 @@ img { max-width: 100%; } .meta td:first-child { font-weight: bold; }
 <tr><td>scans</td><td>{{ d.counts.scans }} ({{ d.counts.included }} in the aligned graph)</td></tr>
 <tr><td>edges</td><td>{{ d.counts.edges }} candidates, {{ d.counts.accepted }} accepted,
  {{ d.counts.enabled }} enabled</td></tr>
-<tr><td>final stage</td><td>{{ d.final_stage or "none" }}</td></tr>
+<tr><td>final stage</td><td>{{ d.final_stage or "none" }}{% if d.unfinished %}: the run did NOT finish
+ ({{ d.unfinished }}), these poses are not an alignment{% endif %}</td></tr>
 <tr><td>units</td><td>{{ d.units }}</td></tr>
 <tr><td>scene size</td><td>{{ fmt(d.scene_size) }}</td></tr>
 {% if d.resolution %}<tr><td>working resolution</td><td>voxel {{ fmt(d.resolution.voxel) }},
  fine voxel {{ fmt(d.resolution.fine_voxel) }} ({{ d.resolution.source }})</td></tr>{% endif %}
 <tr><td>left out</td><td>{{ d.left_out | join(", ") if d.left_out else "none" }}{% if d.excluded %}
  (by the user: {{ d.excluded | join(", ") }}){% endif %}</td></tr>
+<tr><td>files not read</td><td>{{ d.unread | join("; ") if d.unread else "none" }}</td></tr>
 <tr><td>total stage time</td><td>{{ fmt(d.total_seconds, 3) }} s</td></tr>
 </table>
 
@@ -717,10 +722,12 @@ def render_pdf(data: dict[str, Any], path: Path) -> None:
         f"scans: {data['counts']['scans']} ({data['counts']['included']} in the aligned graph)",
         f"edges: {data['counts']['edges']} candidates, {data['counts']['accepted']} accepted, "
         f"{data['counts']['enabled']} enabled",
-        f"final stage: {data['final_stage'] or 'none'}",
+        f"final stage: {data['final_stage'] or 'none'}"
+        + (f": the run did NOT finish ({data['unfinished']})" if data.get("unfinished") else ""),
         f"units: {data['units']}   scene size: {fmt(data['scene_size'])}",
         f"left out: {', '.join(data['left_out']) if data['left_out'] else 'none'}"
         + (f" (by the user: {', '.join(data['excluded'])})" if data.get("excluded") else ""),
+        f"files not read: {'; '.join(data['unread']) if data.get('unread') else 'none'}",
         f"total stage time: {fmt(data['total_seconds'], 3)} s",
     ]
     meta = {"Title": data["title"], "Creator": f"Wednesday {data['versions']['wednesday']}"}

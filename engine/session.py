@@ -703,6 +703,7 @@ class Session:
             scans.log_summary(str(folder))
             work = self._work_dir_for(folder)
             pipeline = Pipeline(scans, cfg, work_dir=work)
+            pipeline.unread_files = [{"file": str(e.path), "reason": e.reason} for e in result.errors]
             self._drop_pipeline()
             self._install(pipeline, folder, result)
             log.info(

@@ -100,6 +100,8 @@ def test_changed_and_moved_scans_are_reported_and_relocated(scan_folder: Path, t
     moved = tmp_path / "moved"
     folder.rename(moved)
     assert {p.problem for p in proj.check_scans()} == {"missing"}
+    with pytest.raises(ProjectError, match="no such folder"):  # a mistyped folder is said, not ignored
+        proj.relocate(tmp_path / "nope")
     assert proj.relocate(moved) == []
     assert proj.check_scans() == []
     assert proj.scan_folder == moved.resolve()

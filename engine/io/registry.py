@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -181,14 +181,19 @@ def looks_like_point_text(path: Path, probe_bytes: int = 65536) -> bool:
     return bool(numeric) and len(set(numeric)) == 1 and len(numeric) >= 0.9 * len(rows)
 
 
-def list_scan_files(folder: str | Path, recursive: bool = False) -> tuple[list[Path], list[Path]]:
-    """Files in ``folder`` with a registered reader, and the other (unsupported) files, both sorted."""
+def list_scan_files(folder: str | Path, recursive: bool = False,
+                    exclude: Sequence[str | Path] = ()) -> tuple[list[Path], list[Path]]:
+    """Files in ``folder`` with a registered reader, and the other (unsupported) files, both sorted. Files
+    inside a folder of ``exclude`` (a results folder written into the scan folder) are not listed."""
     _ensure_builtin_readers()
     folder = Path(folder)
     it = folder.rglob("*") if recursive else folder.iterdir()
+    skip = [Path(x).resolve() for x in exclude]
     supported, unsupported = [], []
     for p in sorted(it):
         if not p.is_file() or _is_ignorable(p):
+            continue
+        if skip and any(p.resolve().is_relative_to(x) for x in skip):
             continue
         ext = p.suffix.lower()
         if ext in _READERS and (ext not in _TEXT_EXTENSIONS or looks_like_point_text(p)):
@@ -199,7 +204,8 @@ def list_scan_files(folder: str | Path, recursive: bool = False) -> tuple[list[P
 
 
 def read_folder(folder: str | Path, recursive: bool = False, strict: bool = False,
-                into: ScanSet | None = None, progress: Progress | None = None) -> FolderReadResult:
+                into: ScanSet | None = None, progress: Progress | None = None,
+                exclude: Sequence[str | Path] = ()) -> FolderReadResult:
     """Read every scan file in a folder.
 
     Unsupported files are listed in ``skipped`` (with a warning). Unreadable files are collected in
@@ -209,11 +215,14 @@ def read_folder(folder: str | Path, recursive: bool = False, strict: bool = Fals
     ``into``: the scans go into this :class:`engine.scan_source.ScanSet` one file at a time (checked,
     described, and held or released within its memory budget) instead of into ``scans``. ``progress``:
     one step per file, checked for cancellation before each (``Cancelled``: nothing is returned).
+    ``exclude``: folders whose files are not scans (see :func:`list_scan_files`).
     """
     folder = Path(folder)
     if not folder.is_dir():
-        raise ScanReadError(folder, "not a folder")
-    supported, unsupported = list_scan_files(folder, recursive)
+        err = ScanReadError(folder, "no such folder" if not folder.exists() else "a file, not a folder")
+        err.hint = "Give the folder that holds the scan files."
+        raise err
+    supported, unsupported = list_scan_files(folder, recursive, exclude)
     result = FolderReadResult(folder=folder, skipped=unsupported)
     first = 0 if into is None else len(into.handles)
     for p in unsupported:

@@ -1,0 +1,93 @@
+"""Mistakes a user makes on the command line get a clear message and an exit code, never a traceback, and
+what a run could not use is recorded with the results."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from engine.io import read_folder
+from engine.synthetic import make_dataset, save_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "engine.cli", *args], capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "PYTHONUNBUFFERED": "1"}, cwd=ROOT)
+
+
+@pytest.fixture(scope="module")
+def scans(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    folder = tmp_path_factory.mktemp("u") / "scans"
+    save_dataset(make_dataset(kind="room", n_scans=3, seed=4, points_per_scan=4000, overlap="random",
+                              overlap_range=(0.5, 0.9)), folder)
+    return folder
+
+
+def _poses(path: Path, names: list[str]) -> Path:
+    eye = [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]
+    path.write_text(json.dumps({"world_from_scan": {n: eye for n in names}}))
+    return path
+
+
+def test_eval_refuses_bad_thresholds_and_unrelated_files(tmp_path: Path) -> None:
+    a = _poses(tmp_path / "a.json", ["s1", "s2", "s3"])
+    b = _poses(tmp_path / "b.json", ["t1", "t2"])
+    for args, said in ((["--trans", "abc"], "translation threshold 'abc' is not a number"),
+                       (["--rot", "-5"], "rotation threshold -5 must be a positive"),
+                       (["--trans", "0"], "must be a positive number")):
+        r = _cli("eval", str(a), "--gt", str(a), *args)
+        assert r.returncode == 1 and said in r.stderr and "Traceback" not in r.stderr, r.stderr
+    r = _cli("eval", str(a), "--gt", str(b))  # no scan in common: no pair, not a perfect score
+    assert r.returncode == 1 and "share 0 scan name" in r.stderr and "Traceback" not in r.stderr
+    assert "invalid configuration" not in r.stderr
+    assert not (tmp_path / "eval.json").exists()
+
+
+def test_align_refuses_results_folders_it_cannot_use(scans: Path, tmp_path: Path) -> None:
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    r = _cli("align", str(scans), "-o", str(afile), "-q")
+    assert r.returncode == 2 and "is a file, not a folder" in r.stderr and "Traceback" not in r.stderr
+    r = _cli("align", str(scans), "-o", str(scans), "-q")
+    assert r.returncode == 1 and "the results folder is the scan folder" in r.stderr
+    r = _cli("align", str(tmp_path / "nope"), "-o", str(tmp_path / "out"), "-q")
+    assert r.returncode == 1 and "no such folder" in r.stderr and "re-export" not in r.stderr
+    r = _cli("edges", str(tmp_path / "x.wedproj"), "-n", "-1")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
+def test_a_results_folder_inside_the_scan_folder_is_not_read_as_scans(scans: Path, tmp_path: Path) -> None:
+    import shutil
+
+    folder = tmp_path / "site"
+    shutil.copytree(scans, folder)
+    out = folder / "results"
+    out.mkdir()
+    shutil.copy(folder / "scan_000.ply", out / "merged.ply")  # what an export left there
+    names = read_folder(folder, recursive=True, exclude=[out]).names
+    assert names == sorted(p.name for p in scans.iterdir() if p.suffix == ".ply")
+    assert "results/merged.ply" in read_folder(folder, recursive=True).names
+
+
+def test_unreadable_files_are_recorded_with_the_results(scans: Path, tmp_path: Path) -> None:
+    import shutil
+
+    folder = tmp_path / "scans"
+    shutil.copytree(scans, folder)
+    data = (folder / "scan_002.ply").read_bytes()
+    (folder / "broken.ply").write_bytes(data[: len(data) // 3])  # truncated
+    out = tmp_path / "out"
+    r = _cli("align", str(folder), "-o", str(out), "-q", "--workers", "1")
+    assert r.returncode == 0, r.stderr
+    assert "broken.ply" in r.stderr  # said while it runs
+    unread = json.loads((out / "summary.json").read_text())["unread_files"]
+    assert [Path(u["file"]).name for u in unread] == ["broken.ply"] and "truncated" in unread[0]["reason"]
+    html = (out / "report.html").read_text()
+    assert "files not read" in html and "broken.ply" in html
