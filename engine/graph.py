@@ -34,6 +34,9 @@ class Node:
     #: False for scans left out because they are not connected to the main component
     included: bool = True
     num_points: int = 0
+    #: content fingerprint of the scan (``engine.cache.scan_fingerprint``; "" unknown): a results folder keeps
+    #: it so that an export or report from it notices a scan file changed since the alignment
+    fingerprint: str = ""
 
 
 @dataclass
@@ -360,7 +363,7 @@ class PoseGraph:
         g = PoseGraph(disconnected=self.disconnected, excluded=self.excluded)
         g.anchors = {n: a.copy() for n, a in self.anchors.items()}
         for n, node in self.nodes.items():
-            g.nodes[n] = Node(n, node.world_from_scan.copy(), node.included, node.num_points)
+            g.nodes[n] = Node(n, node.world_from_scan.copy(), node.included, node.num_points, node.fingerprint)
         for k, e in self._edges.items():
             g._edges[k] = e.copy_as()
         return g

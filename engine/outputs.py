@@ -137,7 +137,8 @@ def graph_document(graph: PoseGraph) -> dict[str, Any]:
     return {
         "convention": EDGE_CONVENTION,
         "scans": [
-            {"name": n, "included": node.included, "excluded": n in graph.excluded, "num_points": node.num_points}
+            {"name": n, "included": node.included, "excluded": n in graph.excluded, "num_points": node.num_points,
+             **({"fingerprint": node.fingerprint} if node.fingerprint else {})}
             for n, node in graph.nodes.items()
         ],
         "edges": [edge_document(e) for e in graph.edges],

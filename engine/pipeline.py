@@ -215,6 +215,7 @@ class Pipeline:
             if h.prior is not None:
                 self.graph.nodes[h.name].world_from_scan = h.prior.copy()
             self.graph.nodes[h.name].num_points = h.num_points
+            self.graph.nodes[h.name].fingerprint = h.fingerprint
         self.working: dict[str, WorkingScan] = {}
         #: the file holding each working copy (the worker processes load them from there)
         self.working_files: dict[str, Path] = {}
@@ -852,6 +853,7 @@ class Pipeline:
         for n, node in self.graph.nodes.items():
             graph.nodes[n].world_from_scan = node.world_from_scan
             graph.nodes[n].num_points = node.num_points
+            graph.nodes[n].fingerprint = node.fingerprint
         for r in result.results:
             hand = self.hand.get((r.source, r.target))
             e = result_of(self, hand).to_edge() if hand is not None else r.to_edge()

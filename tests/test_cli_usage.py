@@ -91,3 +91,28 @@ def test_unreadable_files_are_recorded_with_the_results(scans: Path, tmp_path: P
     assert [Path(u["file"]).name for u in unread] == ["broken.ply"] and "truncated" in unread[0]["reason"]
     html = (out / "report.html").read_text()
     assert "files not read" in html and "broken.ply" in html
+
+
+def test_a_scan_changed_since_the_alignment_is_caught_by_export_and_report(scans: Path, tmp_path: Path) -> None:
+    import shutil
+
+    import numpy as np
+
+    from engine.io.ply import write_ply
+
+    folder = tmp_path / "scans"
+    shutil.copytree(scans, folder)
+    out = tmp_path / "out"
+    r = _cli("align", str(folder), "-o", str(out), "-q", "--workers", "1")
+    assert r.returncode == 0, r.stderr
+    assert all(s.get("fingerprint") for s in json.loads((out / "graph.json").read_text())["scans"])
+    # the same number of points, one of them moved by a centimetre: only the content tells
+    s = read_folder(folder).scans[1]
+    pts = s.points.copy()
+    pts[0] += np.array([0.01, 0.0, 0.0])
+    write_ply(folder / s.name, pts, colors=s.colors)
+    r = _cli("export", str(out), "--scans", str(folder), "-f", "ply", "-o", str(tmp_path / "x"), "-q")
+    assert r.returncode == 1 and "changed since it was aligned" in r.stderr and s.name in r.stderr
+    assert not (tmp_path / "x" / "merged.ply").exists()
+    r = _cli("report", str(out), "--scans", str(folder), "--no-pdf")
+    assert r.returncode == 1 and "changed since the alignment" in r.stderr and s.name in r.stderr

@@ -55,6 +55,7 @@ def load_results_graph(results_dir: str | Path) -> Any:
         if node is not None:
             node.included = bool(s.get("included", True))
             node.num_points = int(s.get("num_points") or 0)
+            node.fingerprint = str(s.get("fingerprint") or "")
             if s.get("excluded"):
                 graph.excluded.add(node.name)
     for e in doc.get("edges", []):
@@ -157,10 +158,15 @@ def load_results_pipeline(results_dir: str | Path, scan_folder: str | Path) -> A
         del scan
     if missing:
         raise ExportError(scan_folder, f"scans of {poses_path} not found: {', '.join(missing)}")
+    restored = load_results_graph(results_dir)
+    changed = [h.name for h in handles if h.name in restored.nodes and restored.nodes[h.name].fingerprint
+               and restored.nodes[h.name].fingerprint != h.fingerprint]
+    if changed:
+        raise ExportError(scan_folder, f"scans changed since the alignment in {results_dir}: {', '.join(changed)} "
+                          "(their content differs from what was aligned); give the scan folder that was aligned")
     pipe = Pipeline(handles, config, work_dir=results_dir, keep_scans=False)
     pipe.resolution = resolution
     pipe.working = working
-    restored = load_results_graph(results_dir)
     for n, node in restored.nodes.items():
         if n in pipe.graph.nodes:
             pipe.graph.nodes[n].world_from_scan = node.world_from_scan

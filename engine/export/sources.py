@@ -279,6 +279,7 @@ def items_from_results(
         raise ExportError(poses_path, str(exc)) from exc
     included = {n: True for n in poses}
     counts: dict[str, int] = {}
+    fingerprints: dict[str, str] = {}
     gpath = results_dir / "graph.json"
     if gpath.is_file():
         try:
@@ -287,6 +288,8 @@ def items_from_results(
                 included[str(s["name"])] = bool(s.get("included", True))
                 if s.get("num_points"):
                     counts[str(s["name"])] = int(s["num_points"])
+                if s.get("fingerprint"):  # checked after the scan is read again (ScanLoader)
+                    fingerprints[str(s["name"])] = str(s["fingerprint"])
         except (OSError, ValueError, KeyError, TypeError) as exc:
             log.warning("ignoring unreadable %s (%s)", gpath, exc)
     order = list(poses)
@@ -314,6 +317,7 @@ def items_from_results(
                 source_path=path,
                 index_in_file=idx,
                 num_points=counts.get(n),
+                fingerprint=fingerprints.get(n),
             )
         )
     if missing:
