@@ -128,7 +128,7 @@ def align(
         bool, typer.Option("--largest-component", help="Continue with the largest connected group of scans.")
     ] = False,
     recursive: Annotated[bool, typer.Option("--recursive", help="Also read scans in sub-folders.")] = False,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
     export: Annotated[
         str | None, typer.Option("--export", help="Also export OUT/merged.<ext>, e.g. ply,e57,laz (or las).")
@@ -185,8 +185,6 @@ def align(
             reading.finish()
             typer.secho("cancelled while reading the scans: nothing was written", fg=typer.colors.YELLOW, err=True)
             raise typer.Exit(130) from None
-        for err in folder.errors:
-            typer.secho(f"warning: {err} -- continuing without it", fg=typer.colors.YELLOW, err=True)
         n = len(scan_set.handles)
         if n < 2:
             raise WednesdayError(f"{scan_folder}: need at least two readable scans, found {n}")
@@ -264,7 +262,7 @@ def resume(
     ] = None,
     export: Annotated[str | None, typer.Option("--export", help="Also export merged.<ext>, e.g. ply,e57.")] = None,
     per_scan: Annotated[bool, typer.Option("--per-scan", help="With --export: also one file per scan.")] = False,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
 ) -> None:
     """Open a project, run what is pending or stale (finished stages and pair results are reused)."""
@@ -461,7 +459,7 @@ def export_cmd(
         Path | None, typer.Option("--georef", help="A georeference file of `wednesday georef`: clouds and pose "
                                   "tables in the site frame.")
     ] = None,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Export a finished alignment (RESULTS + its scan folder) as merged / per-scan clouds and pose tables."""
@@ -537,7 +535,7 @@ def report_cmd(
         Path | None, typer.Option("--georef", help="A georeference file of `wednesday georef`: add its "
                                   "control-point table.")
     ] = None,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).")] = False,
 ) -> None:
     """(Re)write the registration report (report.html, report.pdf) of a finished alignment."""
     _setup_logging(verbose)

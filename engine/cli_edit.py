@@ -43,7 +43,7 @@ ProjectArg = Annotated[Path, typer.Argument(help="Project file written by `align
 ProjectOrResults = Annotated[
     Path, typer.Argument(help="A project file, or the results folder of `wednesday align` (read only).")
 ]
-Verbose = Annotated[bool, typer.Option("--verbose", "-v")]
+Verbose = Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).")]
 
 #: edge states as `wednesday edges --state` names them (``EdgeRow.state`` plus the user's overrides)
 STATES = ("enabled", "unused", "override", "by-hand", "disabled", "auto-disabled", "rejected")

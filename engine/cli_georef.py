@@ -94,7 +94,7 @@ def georef_cmd(
         Path | None, typer.Option("--out", "-o", help="The georeference file (default: RESULTS/georef.json, or "
                                   "PROJECT.georef.json beside a project).")
     ] = None,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).")] = False,
 ) -> None:
     """Georeference an alignment: fit site_from_world to surveyed control points and report their residuals."""
     from engine.cli_edit import _command

@@ -920,6 +920,16 @@ def load_pipeline(project: Project, work_dir: str | Path | None = None, progress
     from engine.stages.base import StageStatus
 
     problems = project.check_scans()
+    records = project.scans()
+    if problems and len(problems) < len(records):
+        # some files missing (not the whole folder moved): the project still opens, since each scan is known
+        # from the project and its working copy is in the work folder; what needs the points of a missing
+        # scan (an export of it, a run that prepares it again) fails naming it. A changed file stops it,
+        # unless only looking (read-only): results would mix two versions of the scan
+        for p in problems:
+            log.warning("project %s: scan %s is %s (%s); relocate the scans if they moved", project.path, p.name,
+                        p.problem, p.path)
+        problems = [] if project.read_only else [p for p in problems if p.problem != "missing"]
     if problems:
         err = ProjectError(
             project.path,
@@ -928,7 +938,6 @@ def load_pipeline(project: Project, work_dir: str | Path | None = None, progress
         err.hint = "Relocate the scan folder (File > Relocate scans, or `wednesday resume --relocate FOLDER`)."
         err.problems = problems  # type: ignore[attr-defined]
         raise err
-    records = project.scans()
     config = project.load_config()
     wd = Path(work_dir) if work_dir is not None else (
         project.work_folder() or project.path.with_name(project.path.name + ".work"))

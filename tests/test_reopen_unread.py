@@ -582,3 +582,46 @@ def test_an_edit_of_edges_writes_those_edges_and_the_scans_it_leaves_out(
     assert nodes[lone][1] is False
     assert all(edges[k]["enabled"] is False and edges[k]["user_set"] for k in keys)
     assert sum(e["enabled"] for e in edges.values()) == len(edges) - 3
+
+
+def test_a_missing_scan_file_does_not_lock_the_project(scan_folder: Path, tmp_path: Path) -> None:
+    """One scan file gone (not the whole folder moved): the project still lists, edits and exports the
+    other scans; what needs the missing scan's points says which scan. A changed file still stops writing."""
+    from engine.errors import ProjectError, WednesdayError
+    from engine.session import ExportOptions
+
+    folder = tmp_path / "scans"
+    shutil.copytree(scan_folder, folder)
+    work = tmp_path / "work"
+    s = Session(_config(), cache_dir=lambda _f: work)
+    s.open_folder(folder)
+    assert s.run_all().ok
+    project = tmp_path / "p.wedproj"
+    s.new_project(project)
+    names = s.scan_names
+    s.close()
+    gone = folder / names[-1]
+    data = gone.read_bytes()
+    gone.unlink()
+    s = Session(_config(), cache_dir=lambda _f: work, preload_display=False)
+    s.open_project(project)  # for writing: opens, with a warning naming the scan
+    try:
+        assert len(s.edge_rows()) > 0
+        out = s.export(ExportOptions(out_dir=tmp_path / "x", formats=("ply",)))
+        assert isinstance(out.error, WednesdayError) and names[-1] in str(out.error)
+        s.set_scans_excluded([names[-1]], True)  # the way out: leave it out of the alignment, and run again
+        assert s.run_all().ok
+        out = s.export(ExportOptions(out_dir=tmp_path / "y", formats=("ply",)))
+        assert out.error is None and (tmp_path / "y" / "merged.ply").is_file()
+    finally:
+        s.close()
+    # a changed file (same name, other content) still stops an open for writing, not a look
+    gone.write_bytes(data[:-64] + bytes(64))
+    s = Session(_config(), cache_dir=lambda _f: work, preload_display=False)
+    try:
+        with pytest.raises(ProjectError, match="changed"):
+            s.open_project(project)
+        s.open_project(project, read_only=True)
+        assert len(s.edge_rows()) > 0
+    finally:
+        s.close()

@@ -244,7 +244,7 @@ def read_folder(folder: str | Path, recursive: bool = False, strict: bool = Fals
         except ScanReadError as exc:
             if strict:
                 raise
-            log.error("%s", exc)
+            log.error("%s -- continuing without it", exc)
             result.errors.append(exc)
         if progress is not None:
             progress.advance()
