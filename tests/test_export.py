@@ -303,6 +303,28 @@ def test_e57_merged_only(tmp_path):
 
 
 # ------------------------------------------------------------------------------------ per-scan files
+def test_a_new_export_into_the_same_folder_replaces_the_files_of_the_one_before(tmp_path):
+    """Only the files the earlier export wrote (its manifest) are removed, and only those this one does not
+    write again: a scan left out since does not keep its old per-scan file beside the new ones."""
+    scans = _scans(n=500)
+    pipe = _pipeline(scans, tmp_path)
+    out = tmp_path / "out"
+    first = export_alignment(pipe, ExportRequest(formats=["ply"], out_dir=out, per_scan=True))
+    old = out / "per_scan" / "station_02.ply"
+    assert old in first
+    (out / "notes.txt").write_text("mine")  # the user's own file in the folder
+    (out / "per_scan" / "extra.ply").write_bytes(old.read_bytes())  # not written by an export
+    second = export_alignment(pipe, ExportRequest(formats=["ply"], out_dir=out, per_scan=True,
+                                                  scans=[scans[0].name, scans[1].name]))
+    assert not old.exists() and old not in second
+    assert (out / "per_scan" / "station_00.ply").is_file() and (out / "merged.ply").is_file()
+    assert (out / "notes.txt").read_text() == "mine" and (out / "per_scan" / "extra.ply").is_file()
+    # per-scan files no longer asked for go too (a failed or cancelled export removes nothing: it commits nothing)
+    third = export_alignment(pipe, ExportRequest(formats=["ply"], out_dir=out, merged=True, per_scan=False))
+    assert not (out / "per_scan" / "station_00.ply").exists() and third == [out / "merged.ply",
+                                                                            out / "merged.export.json"]
+
+
 def test_per_scan_files_in_every_format(tmp_path):
     e57 = pytest.importorskip("e57")  # the independent reader (requirements/test.txt)
     import laspy

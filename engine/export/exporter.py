@@ -311,7 +311,9 @@ def run_export(
             tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
         except OSError as exc:
             raise ExportError(manifest, exc.strerror or str(exc)) from None
+        previous = _previous_export_files(manifest, out)
         paths = staging.commit()
+        _remove_superseded(previous, paths)
     except BaseException:
         for w in open_writers:
             w.abort()
@@ -327,6 +329,40 @@ def run_export(
         f", {total_out} points merged" if merged else "",
     )
     return paths
+
+
+def _previous_export_files(manifest: Path, out: Path) -> list[Path]:
+    """The files an earlier export with this manifest wrote into ``out`` (from its manifest; none when there
+    is none or it is unreadable). Only those can be superseded: nothing else in the folder is touched."""
+    try:
+        doc = json.loads(manifest.read_text(encoding="utf-8"))
+        rels = [str(f["path"]) for f in doc.get("files", [])]
+    except FileNotFoundError:
+        return []
+    except (OSError, ValueError, TypeError, KeyError, AttributeError) as exc:
+        log.warning("%s: unreadable (%s); files of the export before are left as they are", manifest, exc)
+        return []
+    root = out.resolve()
+    found = []
+    for rel in rels:
+        p = (out / rel).resolve()
+        if p.is_relative_to(root) and p.is_file():
+            found.append(p)
+    return found
+
+
+def _remove_superseded(previous: list[Path], written: list[Path]) -> None:
+    """After an export: remove the files the export before it wrote into the same folder and this one did
+    not (a scan left out since, per-scan files no longer asked for), so the folder holds one export."""
+    now = {p.resolve() for p in written}
+    for p in previous:
+        if p in now:
+            continue
+        try:
+            p.unlink()
+            log.info("removed %s: written by the previous export into this folder, not part of this one", p)
+        except OSError as exc:
+            log.warning("could not remove %s, left by the previous export into this folder (%s)", p, exc)
 
 
 def _subset(chunk: Chunk, idx: np.ndarray | None) -> Chunk:
