@@ -86,7 +86,8 @@ def test_unreadable_files_are_recorded_with_the_results(scans: Path, tmp_path: P
     out = tmp_path / "out"
     r = _cli("align", str(folder), "-o", str(out), "-q", "--workers", "1")
     assert r.returncode == 0, r.stderr
-    assert "broken.ply" in r.stderr  # said while it runs
+    said = "".join((r.stdout + r.stderr).split())  # the console log wraps long lines
+    assert "broken.ply" in said and "continuingwithoutit" in said  # said while it runs
     unread = json.loads((out / "summary.json").read_text())["unread_files"]
     assert [Path(u["file"]).name for u in unread] == ["broken.ply"] and "truncated" in unread[0]["reason"]
     html = (out / "report.html").read_text()

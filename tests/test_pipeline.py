@@ -66,7 +66,7 @@ def test_room_poses_within_tolerance(room, room_run) -> None:
 def test_outputs_have_the_documented_shape(room_run, tmp_path: Path) -> None:
     paths = write_results(room_run, tmp_path)
     poses = json.loads(paths["poses"].read_text())
-    assert set(poses) == {"convention", "units", "scans"}
+    assert set(poses) == {"convention", "units", "complete", "scans"} and poses["complete"] is True
     assert [s["name"] for s in poses["scans"]] == list(room_run.info)
     assert all(np.array(s["world_from_scan"]).shape == (4, 4) for s in poses["scans"])
     graph = json.loads(paths["graph"].read_text())

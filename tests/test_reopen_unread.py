@@ -43,18 +43,23 @@ def reads(monkeypatch: pytest.MonkeyPatch) -> list[str]:
     return seen
 
 
-@pytest.fixture()
-def made(scan_folder: Path, tmp_path: Path) -> tuple[Path, Path, dict[str, np.ndarray]]:
-    """A project of the four scans with every stage run: (project, work folder, poses)."""
+def _make_project(folder: Path, tmp_path: Path) -> tuple[Path, Path, dict[str, np.ndarray]]:
+    """A project of the scans of ``folder`` with every stage run: (project, work folder, poses)."""
     work = tmp_path / "work"
     s = Session(_config(), cache_dir=lambda _f: work)
-    s.open_folder(scan_folder)
+    s.open_folder(folder)
     assert s.run_all().ok
     project = tmp_path / "p.wedproj"
     s.new_project(project)
     poses = s.poses()
     s.close()
     return project, work, poses
+
+
+@pytest.fixture()
+def made(scan_folder: Path, tmp_path: Path) -> tuple[Path, Path, dict[str, np.ndarray]]:
+    """A project of the four scans with every stage run: (project, work folder, poses)."""
+    return _make_project(scan_folder, tmp_path)
 
 
 def _meta(project: Path, key: str) -> str | None:
@@ -75,6 +80,12 @@ def _set_meta(project: Path, key: str, value: str | None) -> None:
             c.execute("DELETE FROM meta WHERE key = ?", (key,))
         else:
             c.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, value))
+
+
+def _as_an_earlier_version(project: Path) -> None:
+    """The project as written before projects kept their scans' descriptions."""
+    _set_meta(project, "scan_descriptions", None)
+    _set_meta(project, "resolution_survey", None)
 
 
 def test_a_project_reopens_and_lists_its_edges_without_reading_a_scan(
@@ -164,8 +175,7 @@ def test_a_project_without_descriptions_reads_its_scans_once_and_keeps_them(
     made: tuple[Path, Path, dict[str, np.ndarray]], reads: list[str]
 ) -> None:
     project, work, poses = made
-    _set_meta(project, "scan_descriptions", None)  # as written before projects kept them
-    _set_meta(project, "resolution_survey", None)
+    _as_an_earlier_version(project)
     s = Session(_config(), cache_dir=lambda _f: work, preload_display=False)
     s.open_project(project)
     s.close()
@@ -187,8 +197,7 @@ def test_a_read_only_open_of_a_project_without_descriptions_reads_its_scans_once
 ) -> None:
     """A read-only snapshot cannot upgrade the project: the work folder keeps the descriptions instead."""
     project, work, poses = made
-    _set_meta(project, "scan_descriptions", None)  # as written before projects kept them
-    _set_meta(project, "resolution_survey", None)
+    _as_an_earlier_version(project)
     for k in range(2):
         reads.clear()
         s = Session(_config(), cache_dir=lambda _f: work, preload_display=False)
@@ -592,14 +601,8 @@ def test_a_missing_scan_file_does_not_lock_the_project(scan_folder: Path, tmp_pa
 
     folder = tmp_path / "scans"
     shutil.copytree(scan_folder, folder)
-    work = tmp_path / "work"
-    s = Session(_config(), cache_dir=lambda _f: work)
-    s.open_folder(folder)
-    assert s.run_all().ok
-    project = tmp_path / "p.wedproj"
-    s.new_project(project)
-    names = s.scan_names
-    s.close()
+    project, work, poses = _make_project(folder, tmp_path)
+    names = sorted(poses)
     gone = folder / names[-1]
     data = gone.read_bytes()
     gone.unlink()
