@@ -172,6 +172,12 @@ def align(
             if workers is not None:
                 pw["workers"] = workers
             cfg = cfg.from_dict({**cfg.model_dump(), "pairwise": pw})
+        if project is not None and project.exists():  # said before any scan is read
+            from engine.errors import ProjectError
+
+            perr = ProjectError(project, "already exists")
+            perr.hint = f"continue it with `wednesday resume {project}`, or choose another file"
+            raise perr
         if scan_folder.is_dir() and out.resolve() == scan_folder.resolve():
             raise UsageError("the results folder is the scan folder: what a run writes there (an export's "
                              "merged.ply, say) would be read as a scan by the next run; choose another --out",
@@ -193,13 +199,8 @@ def align(
         pipe = Pipeline(scan_set, cfg, work_dir=out)
         pipe.unread_files = [{"file": str(e.path), "reason": e.reason} for e in folder.errors]
         if project is not None:
-            from engine.errors import ProjectError
             from engine.project import new_project
 
-            if project.exists():
-                perr = ProjectError(project, "already exists")
-                perr.hint = f"continue it with `wednesday resume {project}`, or choose another file"
-                raise perr
             new_project(project, pipe, scan_folder)
             log.info("recording into project %s", project)
     except WednesdayError as exc:
@@ -527,9 +528,12 @@ def export_cmd(
 
 @app.command("report")
 def report_cmd(
-    results: Annotated[Path, typer.Argument(help="Results folder of `wednesday align`.")],
-    scans: Annotated[Path, typer.Option("--scans", help="The scan folder that was aligned.")],
-    out: Annotated[Path | None, typer.Option("--out", "-o", help="Where to write (default: RESULTS).")] = None,
+    results: Annotated[Path, typer.Argument(help="Results folder of `wednesday align`, or a project file.")],
+    scans: Annotated[
+        Path | None, typer.Option("--scans", help="The scan folder that was aligned (for a results folder).")
+    ] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Where to write (default: RESULTS; for a "
+                                             "project PROJECT_results beside it).")] = None,
     pdf: Annotated[bool, typer.Option("--pdf/--no-pdf", help="Also write report.pdf.")] = True,
     georef: Annotated[
         Path | None, typer.Option("--georef", help="A georeference file of `wednesday georef`: add its "
@@ -539,13 +543,23 @@ def report_cmd(
 ) -> None:
     """(Re)write the registration report (report.html, report.pdf) of a finished alignment."""
     _setup_logging(verbose)
-    from engine.errors import WednesdayError
+    from engine.errors import UsageError, WednesdayError
     from engine.export.results import load_results_pipeline
     from engine.report import write_report
 
     try:
-        pipe = load_results_pipeline(results, scans)
-        paths = write_report(pipe, out or results, pdf=pdf, georef=georef)
+        if results.is_file():  # a project: a snapshot, its scans known from it (none read)
+            from engine.project import Project, load_pipeline
+
+            with Project.open(results, read_only=True) as proj:
+                pipe = load_pipeline(proj, work_dir=proj.work_folder())
+                paths = write_report(pipe, out or results.with_name(results.stem + "_results"), pdf=pdf,
+                                     georef=georef)
+        else:
+            if scans is None:
+                raise UsageError("--scans FOLDER is needed for the report of a results folder")
+            pipe = load_results_pipeline(results, scans)
+            paths = write_report(pipe, out or results, pdf=pdf, georef=georef)
     except WednesdayError as exc:
         _fail(exc)
         return

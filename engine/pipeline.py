@@ -204,6 +204,15 @@ class Pipeline:
                              h.units, dict(h.metadata), h.bounds, h.has_colors, h.has_intensity)
             for h in handles
         }
+        same: dict[tuple, list[str]] = {}  # the point count and the exact box: a copied file
+        for n, info in self.info.items():
+            if info.bounds is not None:
+                key = (info.num_points, *np.asarray(info.bounds, dtype=np.float64).ravel().tolist())
+                same.setdefault(key, []).append(n)
+        for twins in same.values():
+            if len(twins) > 1:  # a copy of a scan aligns onto itself and adds nothing
+                log.warning("scans %s have the same number of points and the same bounds: copies of one scan? "
+                            "Keep one of them", " and ".join(twins))
         self.work_dir = Path(work_dir) if work_dir is not None else Path(tempfile.mkdtemp(prefix="wednesday-"))
         #: files of the scan folder that could not be read, ``{"file", "reason"}`` (set by whoever read the
         #: folder; recorded in summary.json and the report, since those scans are not in the alignment)

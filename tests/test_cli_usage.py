@@ -117,3 +117,35 @@ def test_a_scan_changed_since_the_alignment_is_caught_by_export_and_report(scans
     assert not (tmp_path / "x" / "merged.ply").exists()
     r = _cli("report", str(out), "--scans", str(folder), "--no-pdf")
     assert r.returncode == 1 and "changed since the alignment" in r.stderr and s.name in r.stderr
+
+
+def test_report_of_a_project_and_align_refusing_an_existing_project_first(scans: Path, tmp_path: Path) -> None:
+    project = tmp_path / "p.wedproj"
+    r = _cli("align", str(scans), "-o", str(tmp_path / "out"), "-p", str(project), "-q", "--workers", "1")
+    assert r.returncode == 0, r.stderr
+    r = _cli("report", str(project), "--no-pdf")
+    assert r.returncode == 0, r.stderr
+    html = (tmp_path / "p_results" / "report.html").read_text()
+    assert "Registration report" in html and "scan_000.ply" in html
+    r = _cli("report", str(tmp_path / "out"), "--no-pdf")  # a results folder needs its scans
+    assert r.returncode == 1 and "--scans FOLDER is needed" in r.stderr
+    # an existing project is refused before any scan is read
+    r = _cli("align", str(tmp_path / "nope"), "-o", str(tmp_path / "out2"), "-p", str(project), "-q")
+    assert r.returncode == 1 and "already exists" in r.stderr and "nope" not in r.stderr
+
+
+def test_copies_of_a_scan_are_pointed_out(scans: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    import shutil
+
+    from engine.pipeline import Pipeline
+
+    folder = tmp_path / "scans"
+    shutil.copytree(scans, folder)
+    shutil.copy(folder / "scan_001.ply", folder / "scan_001 copy.ply")
+    with caplog.at_level("WARNING"):
+        Pipeline(read_folder(folder).scans, work_dir=tmp_path / "w")
+    assert "scan_001 copy.ply and scan_001.ply have the same number of points" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        Pipeline(read_folder(scans).scans, work_dir=tmp_path / "w2")
+    assert "same number of points" not in caplog.text
