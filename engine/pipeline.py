@@ -897,7 +897,7 @@ class Pipeline:
         v = self.resolution.voxel if self.resolution else 1.0
         # the tree works in the scans' frames moved to their anchors (see _anchors): its translation
         # tolerances then measure the data, not rotation errors times the distance to a far origin
-        C = {n: make_transform(np.eye(3), a) for n, a in self._anchors().items()}
+        C = self._anchor_frames()
         edges = [
             st.TreeEdge(e.source, e.target, invert(C[e.target]) @ e.target_from_source @ C[e.source],
                         self._edge_base_weight(e), forced=e.user_set)
@@ -1024,10 +1024,9 @@ class Pipeline:
         from engine.matching.classical import FAR_FROM_ORIGIN
 
         out = {}
-        for n in self.info:
-            info = self.info.get(n)
+        for n, info in self.info.items():
             c = np.zeros(3)
-            if info is not None and info.bounds is not None:
+            if info.bounds is not None:
                 lo, hi = (np.asarray(b, dtype=np.float64) for b in info.bounds)
                 centre = 0.5 * (lo + hi)
                 if np.linalg.norm(centre) > FAR_FROM_ORIGIN * max(0.5 * float(np.linalg.norm(hi - lo)), 1e-300):
@@ -1035,22 +1034,23 @@ class Pipeline:
             out[n] = c
         return out
 
+    def _anchor_frames(self) -> dict[str, np.ndarray]:
+        """Per scan, ``C`` (a translation by its anchor, :meth:`_anchors`): the scan's frame moved to its anchor
+        maps by ``C`` into the scan's own frame; an edge between such frames is ``inv(C_t) @ T @ C_s``."""
+        return {n: make_transform(np.eye(3), a) for n, a in self._anchors().items()}
+
     def _run_translation_reestimation(self, progress: Progress) -> StageResult:
         from engine.stages import translation_reestimation as tr
 
         self._check_connected()
         assert self.resolution is not None
         edges = self.graph.enabled_edges()
-        c = self._anchors()
-
-        def shifted(e: Any) -> np.ndarray:  # target_from_source between the frames centred on the anchors
-            return make_transform(np.eye(3), -c[e.target]) @ e.target_from_source @ make_transform(np.eye(3), c[e.source])
-
+        c, C = self._anchors(), self._anchor_frames()  # the scans' frames moved to their anchors
         inputs = tr.TranslationInputs(
             edges=[(e.source, e.target, e.source_points - c[e.source], e.target_points - c[e.target]) for e in edges],
             rotations=self._rotations(),
             eps=self.config.translation_reestimation.epsilon_factor * self.resolution.voxel,
-            target_from_source={e.key: shifted(e) for e in edges},
+            target_from_source={e.key: invert(C[e.target]) @ e.target_from_source @ C[e.source] for e in edges},
         )
         result = tr.run(inputs, self.config.translation_reestimation, progress)
         for e in edges:
