@@ -552,7 +552,7 @@ def report_cmd(
             from engine.project import Project, load_pipeline
 
             with Project.open(results, read_only=True) as proj:
-                pipe = load_pipeline(proj, work_dir=proj.work_folder())
+                pipe = load_pipeline(proj)  # the project's work folder: its working copies, none prepared
                 paths = write_report(pipe, out or results.with_name(results.stem + "_results"), pdf=pdf,
                                      georef=georef)
         else:

@@ -53,6 +53,19 @@ def validate_transform(T: object, name: str = "transform", *, tol: float = _ORTH
     return out
 
 
+#: a cloud whose centre lies this many of its radii from its frame's origin counts as far from it
+#: (georeferenced coordinates: kilometres away, metres across)
+FAR_FROM_ORIGIN = 10.0
+
+
+def far_anchor(centre: np.ndarray, radius: float) -> np.ndarray:
+    """``centre`` when a cloud of that centre and radius lies far from its frame's origin (more than
+    ``FAR_FROM_ORIGIN`` radii), else the origin (zeros). ICP and the translation stages work about this point:
+    about an origin kilometres away, rotation errors are multiplied by kilometres."""
+    c = np.asarray(centre, dtype=np.float64)
+    return c.copy() if float(np.linalg.norm(c)) > FAR_FROM_ORIGIN * max(float(radius), 1e-300) else np.zeros(3)
+
+
 def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Assemble a 4x4 transform from a rotation ``(3, 3)`` and a translation ``(3,)``."""
     T = np.eye(4)

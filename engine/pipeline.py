@@ -31,7 +31,7 @@ from engine.cache import config_key, load_working_scan, save_working_scan
 from engine.config import STAGE_NAMES, PipelineConfig
 from engine.errors import Cancelled, ConfigError, EdgeError, ScanReadError, StageError, WednesdayError
 from engine.fileio import code_digest
-from engine.geometry import invert, make_transform
+from engine.geometry import far_anchor, invert, make_transform
 from engine.graph import PoseGraph
 from engine.pairs import select_pairs
 from engine.preprocess import WorkingScan, prepare_scan
@@ -86,6 +86,19 @@ class ScanInfo:
 
 
 _UNIT_FACTORS = {1000.0: "mm vs m", 100.0: "cm vs m", 3.28084: "ft vs m", 39.3701: "in vs m"}
+
+
+def _far_anchors(info: dict[str, ScanInfo]) -> dict[str, np.ndarray]:
+    """The centre of each scan whose box lies far from its frame's origin (georeferenced coordinates,
+    :func:`engine.geometry.far_anchor` with the box's half-diagonal as radius); scans near it are absent."""
+    out = {}
+    for n, i in info.items():
+        if i.bounds is not None:
+            lo, hi = (np.asarray(b, dtype=np.float64) for b in i.bounds)
+            a = far_anchor(0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo)))
+            if a.any():
+                out[n] = a
+    return out
 
 
 def _flipped(result: Any) -> Any:
@@ -219,7 +232,7 @@ class Pipeline:
         self.unread_files: list[dict[str, str]] = []
         _check_excluded(self.config, names)
         self.graph = PoseGraph(names, disconnected=self.config.disconnected, excluded=self.config.excluded_scans)
-        self.graph.anchors = {n: a for n, a in self._anchors().items() if a.any()}
+        self.graph.anchors = _far_anchors(self.info)
         for h in handles:
             if h.prior is not None:
                 self.graph.nodes[h.name].world_from_scan = h.prior.copy()
@@ -1015,24 +1028,12 @@ class Pipeline:
         return {n: self.graph.pose(n)[:3, :3] for n in self.graph.included_names()}
 
     def _anchors(self) -> dict[str, np.ndarray]:
-        """The point of each scan's frame that the translation stages place: the frame's origin, except for a
-        scan far from it (georeferenced coordinates: the centre of its box lies more than ``FAR_FROM_ORIGIN``
-        half-diagonals away), whose centre stands in for it. Rotations are never exact, and placing a
-        point kilometres from the data would multiply their errors by kilometres. Translation re-estimation
-        and averaging work with the anchors' displacements ``X_s - X_t`` (``X = R c + t``), and the poses
-        come back as ``t = X - R c``; with every anchor at the origin they are the frames' translations."""
-        from engine.matching.classical import FAR_FROM_ORIGIN
-
-        out = {}
-        for n, info in self.info.items():
-            c = np.zeros(3)
-            if info.bounds is not None:
-                lo, hi = (np.asarray(b, dtype=np.float64) for b in info.bounds)
-                centre = 0.5 * (lo + hi)
-                if np.linalg.norm(centre) > FAR_FROM_ORIGIN * max(0.5 * float(np.linalg.norm(hi - lo)), 1e-300):
-                    c = centre
-            out[n] = c
-        return out
+        """The point of each scan's frame that the translation stages place (``graph.anchors``, set from the
+        scans' boxes when the pipeline is made, see :func:`_far_anchors`): the frame's origin, except for a scan
+        far from it, whose centre stands in for it. Translation re-estimation and averaging work with the
+        anchors' displacements ``X_s - X_t`` (``X = R c + t``), and the poses come back as ``t = X - R c``; with
+        every anchor at the origin they are the frames' translations."""
+        return {n: self.graph.anchors.get(n, np.zeros(3)) for n in self.info}
 
     def _anchor_frames(self) -> dict[str, np.ndarray]:
         """Per scan, ``C`` (a translation by its anchor, :meth:`_anchors`): the scan's frame moved to its anchor

@@ -23,7 +23,7 @@ import numpy as np
 from scipy.spatial.distance import cdist
 
 from engine.config import ClassicalMatcherConfig, VerificationConfig
-from engine.geometry import invert, pose_errors, transform_points
+from engine.geometry import far_anchor, invert, pose_errors, transform_points
 from engine.matching.decision import Candidate, judge
 from engine.matching.result import PairResult
 from engine.preprocess import WorkingScan
@@ -136,20 +136,15 @@ def _distinct(Hs: np.ndarray, counts: np.ndarray, limit: int, rot_deg: float, tr
     return keep
 
 
-#: a cloud whose centroid lies this many of its RMS radii from its frame's origin is moved next to it for ICP
-FAR_FROM_ORIGIN = 10.0
-
-
 def origin_shift(points: np.ndarray) -> np.ndarray:
     """The translation ICP subtracts from a cloud: its centroid when the cloud lies far from its frame's origin
-    (more than ``FAR_FROM_ORIGIN`` RMS radii; georeferenced coordinates, kilometres away and metres across),
-    else zero. ICP's rotation steps turn about the origin: far from it they are ill-conditioned (a step of
-    a few degrees moves the points by metres beyond the linear model) and the registration fails."""
+    (:func:`engine.geometry.far_anchor`, radius the RMS distance from the centroid), else zero. ICP's rotation
+    steps turn about the origin: far from it they are ill-conditioned (a step of a few degrees moves the
+    points by metres beyond the linear model) and the registration fails."""
     if len(points) == 0:
         return np.zeros(3)
     c = points.mean(axis=0)
-    radius = float(np.sqrt(((points - c) ** 2).sum(axis=1).mean()))
-    return c if float(np.linalg.norm(c)) > FAR_FROM_ORIGIN * max(radius, 1e-300) else np.zeros(3)
+    return far_anchor(c, float(np.sqrt(((points - c) ** 2).sum(axis=1).mean())))
 
 
 def _shifted_icp(source_pts: np.ndarray, target_pts: np.ndarray, init: np.ndarray, run: Any) -> np.ndarray:
