@@ -248,6 +248,9 @@ class Pipeline:
         self.left_out: list[str] = []
         #: pairs aligned by hand: the alignment record per edge key (engine.manual.record_of)
         self.hand: dict[tuple[str, str], dict[str, Any]] = {}
+        #: per stage after pairwise: the digest of what the user controls (config, edges, hand alignments)
+        #: when it last finished (see :meth:`inputs_digest`); an edit that brings them back undoes staleness
+        self.ran_with: dict[str, str] = {}
         self._listeners: list[Listener] = []
         #: an open engine.project.Project that records every result and change (None: not persisted)
         self.project: Any | None = None
@@ -414,12 +417,48 @@ class Pipeline:
             self.mark_stale(first)
 
     def mark_stale(self, first: str) -> None:
-        """Mark ``first`` and every later stage that had run as stale."""
+        """Mark ``first`` and every later stage that had run as stale; then give back their status to the
+        stages whose inputs are again those they last ran with (:meth:`restore_unchanged`)."""
         hit = False
         for s in self.stages:
             hit = hit or s == first
             if hit and self.status[s] in (StageStatus.DONE, StageStatus.FAILED):
                 self._set_status(s, StageStatus.STALE)
+        self.restore_unchanged()
+
+    def inputs_digest(self) -> str:
+        """A digest of everything the user controls that the stages after pairwise read: the whole config,
+        each edge's pair transform and the user's decision on it (an edge the automatic checks turned off
+        counts as on: the spanning tree takes those decisions again), and the pairs aligned by hand."""
+        import hashlib
+        import json
+
+        h = hashlib.sha256(json.dumps(self.config.model_dump(mode="json"), sort_keys=True).encode())
+        for e in sorted(self.graph.edges, key=lambda e: e.key):
+            on = e.enabled or (e.auto_disabled and not e.user_set)
+            h.update(f"{e.source}\0{e.target}\0{int(on)}{int(e.user_set)}".encode())
+            h.update(np.ascontiguousarray(e.target_from_source, dtype=np.float64).tobytes())
+        h.update(json.dumps(sorted(f"{a}\0{b}" for a, b in self.hand)).encode())
+        return h.hexdigest()
+
+    def restore_unchanged(self) -> None:
+        """A stale stage after pairwise is done again when its inputs are back to those it last finished
+        with (an edit undone, a parameter set back) and every stage before it is done or
+        skipped: its result, and the poses in the graph, are those of that run."""
+        if self.status.get("pairwise") != StageStatus.DONE or not self.ran_with:
+            return
+        digest = None
+        for s in self.stages:
+            if s == "pairwise":
+                continue
+            st = self.status[s]
+            if st == StageStatus.STALE and s in self.results and self.ran_with.get(s) is not None:
+                digest = digest or self.inputs_digest()
+                if self.ran_with[s] == digest:
+                    self._set_status(s, StageStatus.DONE)
+                    st = StageStatus.DONE
+            if st not in (StageStatus.DONE, StageStatus.SKIPPED):
+                return
 
     def set_edge_enabled(self, source: str, target: str, enabled: bool) -> list[str]:
         """Enable/disable an edge as the user's decision (connectivity rechecked); the global stages become
@@ -688,6 +727,7 @@ class Pipeline:
         self.set_config(self.config.model_copy(update={"skip": skip}))
         self.mark_stale(stage)
         self._set_status(stage, StageStatus.SKIPPED if skipped else StageStatus.STALE)
+        self.restore_unchanged()
         if record:
             self._record_edit("stage_skipped", {"stage": stage, "skipped": skipped, "text": text})
 
@@ -811,6 +851,8 @@ class Pipeline:
         # 5. translation averaging
         # 6. diffusion refinement
         runner = getattr(self, f"_run_{stage}")
+        if self.ran_with.pop(stage, None) is not None and self.project is not None:
+            self.project.save_ran_with(self.ran_with)  # a run that does not finish leaves nothing to come back to
         self._set_status(stage, StageStatus.RUNNING)
         self.errors.pop(stage, None)
         t0 = time.perf_counter()
@@ -831,6 +873,10 @@ class Pipeline:
             raise err from exc
         result.seconds = result.seconds or (time.perf_counter() - t0)
         self.results[stage] = result
+        if stage != "pairwise":
+            self.ran_with[stage] = self.inputs_digest()
+            if self.project is not None:
+                self.project.save_ran_with(self.ran_with)
         self._set_status(stage, StageStatus.DONE)
         # later stages that already ran are now out of date
         later = self.stages[self.stages.index(stage) + 1 :]

@@ -522,6 +522,14 @@ class Project:
         found = self._meta_json("scan_descriptions")
         return found if isinstance(found, dict) else {}
 
+    def save_ran_with(self, digests: dict[str, str]) -> None:
+        """Per stage, the digest of the inputs it last finished with (``Pipeline.ran_with``)."""
+        self.set_meta("stage_inputs", json.dumps(digests))
+
+    def ran_with(self) -> dict[str, str]:
+        found = self._meta_json("stage_inputs")
+        return {str(k): str(v) for k, v in found.items()} if isinstance(found, dict) else {}
+
     def save_survey(self, state: dict[str, Any]) -> None:
         """The resolution survey's state (``engine.resolution.ResolutionSurvey.state``)."""
         self.set_meta("resolution_survey", json.dumps(state))
@@ -1005,6 +1013,7 @@ def load_pipeline(project: Project, work_dir: str | Path | None = None, progress
         pipe.status[stage] = status_
         if result is not None:
             pipe.results[stage] = result
+    pipe.ran_with = {s: d for s, d in project.ran_with().items() if s in pipe.results}
     project.save_graph(pipe.graph)
     project.save_statuses({s: st.value for s, st in pipe.status.items()})
     return pipe

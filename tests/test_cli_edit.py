@@ -225,6 +225,21 @@ def test_disable_undo_redo_and_resume(cli, aligned: tuple, tmp_path: Path) -> No
     assert "'nowhere.ply' is not a scan of this project" in out and "hint:" in out
 
 
+def test_an_undone_edit_leaves_nothing_to_resume_after_a_reopen(cli, aligned: tuple, tmp_path: Path) -> None:  # type: ignore[no-untyped-def,type-arg]
+    """Disable, undo (each command opens the project anew): the stages are done again, as the project says."""
+    project = _copy(aligned[0], tmp_path)
+    rows = _rows(project)
+    enabled = [k for k, r in rows.items() if r.enabled]
+    key = next(k for k in enabled if _connected([j for j in enabled if j != k]))
+    assert "stale:" in cli("edit", "disable", project, *key)
+    out = cli("edit", "undo", project)
+    assert "undone: Disable edge" in out and "stale" not in out
+    head = cli("edges", project, "-n", "0").splitlines()[0]
+    assert "stale" not in head
+    assert "stages done: pairwise, spanning_tree, rotation_averaging, translation_reestimation, translation_averaging" in head
+    assert "stale:" in cli("edit", "redo", project)
+
+
 def test_align_a_rejected_pair_from_a_picks_file(cli, aligned: tuple, tmp_path: Path) -> None:  # type: ignore[no-untyped-def,type-arg]
     project, gt, overlap = aligned
     project = _copy(project, tmp_path)

@@ -183,6 +183,49 @@ def test_disable_worst_edge_then_reoptimise_without_pairwise(ran: tuple[Session,
     assert s.edge_row(row.key).enabled
 
 
+def test_an_edit_undone_or_reverted_by_hand_leaves_the_stages_done(ran: tuple[Session, Recorder]) -> None:
+    """Staleness follows the inputs: an edit undone, or a parameter changed and changed back, brings the
+    stages back to done, with the poses of the run; a new run has nothing to do. Turning an edge off and on
+    again by hand is a change: the user's decision on it is kept (the spanning tree keeps such an edge)."""
+    s, _ = ran
+    assert s.run_all().ok
+    before = s.poses()
+    row = removable_edge(s)
+    s.set_edge_enabled(row.key, False)
+    assert [s.stage_row(st).status for st in GLOBAL] == [StageStatus.STALE] * 4
+    s.undo()
+    assert [s.stage_row(st).status for st in GLOBAL] == [StageStatus.DONE] * 4
+    s.redo()
+    assert [s.stage_row(st).status for st in GLOBAL] == [StageStatus.STALE] * 4
+    s.undo()
+    assert [s.stage_row(st).status for st in GLOBAL] == [StageStatus.DONE] * 4
+    assert s.run_all().stages_run == []
+    after = s.poses()
+    assert all(np.array_equal(before[n], after[n]) for n in before)
+    # a parameter of one stage: that stage and the later ones, then back
+    cfg = s.config
+    ta = cfg.translation_averaging
+    s.set_config(cfg.model_copy(update={"translation_averaging": ta.model_copy(
+        update={"max_iterations": ta.max_iterations + 1})}))
+    assert s.stage_row("translation_averaging").status == StageStatus.STALE
+    assert s.stage_row("rotation_averaging").status == StageStatus.DONE
+    s.undo()
+    assert s.stage_row("translation_averaging").status == StageStatus.DONE
+    s.set_edge_enabled(row.key, False)
+    s.set_edge_enabled(row.key, True)  # by hand: now the user's decision
+    assert s.edge_row(row.key).enabled
+    assert [s.stage_row(st).status for st in GLOBAL] == [StageStatus.STALE] * 4
+    s.undo()
+    s.undo()
+    assert [s.stage_row(st).status for st in GLOBAL] == [StageStatus.DONE] * 4
+    # an edit whose stages then ran is not undone by the undo: the run used other inputs
+    s.set_edge_enabled(row.key, False)
+    assert s.run_all().ok
+    s.undo()
+    assert [s.stage_row(st).status for st in GLOBAL] == [StageStatus.STALE] * 4
+    assert s.run_all().ok
+
+
 def test_disconnecting_edit_is_refused_and_leaves_everything_unchanged(ran: tuple[Session, Recorder]) -> None:
     s, _ = ran
     name = s.scan_names[-1]
