@@ -365,8 +365,13 @@ class Project:
         """The project's database copied into memory (SQLite's backup API: a consistent state, even while
         another connection writes)."""
         mem = sqlite3.connect(":memory:", isolation_level=None, check_same_thread=False)
+        key = cls._hold_if_idle(path)
         try:
-            src = sqlite3.connect(path.resolve().as_uri() + "?mode=ro", uri=True, timeout=30.0)
+            # nobody writing and no journal left: the file is read as it is, and SQLite makes no -wal/-shm
+            # files beside it (a read-only connection cannot remove them after)
+            idle = key is not None and not Path(f"{path}-wal").exists()
+            src = sqlite3.connect(path.resolve().as_uri() + ("?immutable=1" if idle else "?mode=ro"), uri=True,
+                                  timeout=30.0)
             try:
                 src.backup(mem)
             finally:
@@ -374,9 +379,24 @@ class Project:
         except sqlite3.DatabaseError as exc:
             mem.close()
             raise ProjectError(path, f"not a project file or damaged ({exc})") from None
+        finally:
+            if key is not None:
+                _release(key)
         mem.execute("PRAGMA foreign_keys=ON")
         mem.isolation_level = ""  # type: ignore[assignment]
         return mem
+
+    @staticmethod
+    def _hold_if_idle(path: Path) -> Path | None:
+        """The project's lock, taken for a moment when no program (this one included) has the project open
+        for writing; None otherwise."""
+        with _HELD_GUARD:
+            if path.resolve() in _HELD or Path(f"{path}-wal").exists() or not os.access(path.parent, os.W_OK):
+                return None
+        try:
+            return _acquire(path)
+        except ProjectError:
+            return None
 
     @classmethod
     def _finish_open(cls, path: Path, conn: sqlite3.Connection, key: Path | None, read_only: bool = False) -> Project:

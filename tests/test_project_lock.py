@@ -126,6 +126,25 @@ def test_a_read_only_snapshot_writes_nothing(project: Path, held: subprocess.Pop
         assert p.edits() == []
 
 
+def test_a_read_only_snapshot_leaves_no_file_beside_the_project(project: Path) -> None:
+    with Project.open(project) as p:
+        p.push_edit("reference", {"after": {"reference_scan": "x"}})
+    with Project.open(project, read_only=True) as p:
+        assert len(p.edits()) == 1
+    assert [f.name for f in project.parent.iterdir()] == [project.name]  # no -wal, -shm or lock file left
+
+
+def test_a_read_only_snapshot_sees_what_a_writer_has_committed(project: Path) -> None:
+    with Project.open(project) as writer:
+        writer.push_edit("reference", {"after": {"reference_scan": "x"}})  # in the journal, not checkpointed
+        assert Path(f"{project}-wal").exists()
+        with Project.open(project, read_only=True) as p:
+            assert len(p.edits()) == 1
+        writer.push_edit("reference", {"after": {"reference_scan": "y"}})
+    with Project.open(project, read_only=True) as p:
+        assert len(p.edits()) == 2
+
+
 def test_a_folder_that_takes_no_lock_file_opens_without_one(project: Path, caplog: pytest.LogCaptureFixture,
                                                              monkeypatch: pytest.MonkeyPatch) -> None:
     real_open = os.open
@@ -193,7 +212,7 @@ def test_odd_characters_in_the_path(tmp_path: Path) -> None:
         assert len(p.edits()) == 1
     with Project.open(path) as p:
         assert p.locked and len(p.edits()) == 1
-    assert sorted(f.name for f in folder.iterdir() if not f.name.endswith(("-wal", "-shm"))) == ["p #1.wedproj"]
+    assert sorted(f.name for f in folder.iterdir()) == ["p #1.wedproj"]
     assert [f.name for f in tmp_path.iterdir()] == [folder.name]  # no stray file from a half-read path
 
 
