@@ -90,7 +90,9 @@ class WorkingScan:
 
 
 def _normals(points: np.ndarray, radius: float, max_nn: int = 30) -> Any:
-    import open3d as o3d
+    from engine.o3dutil import open3d
+
+    o3d = open3d()
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
@@ -113,7 +115,9 @@ def prepare_scan(
     with_features: bool = True,
 ) -> WorkingScan:
     """Downsample, estimate normals and FPFH features, and build the visibility model of one scan."""
-    import open3d as o3d
+    from engine.o3dutil import open3d
+
+    o3d = open3d()
 
     v, fv = resolution.voxel, resolution.fine_voxel
     pts = scan.points

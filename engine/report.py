@@ -128,7 +128,9 @@ def _state(e: Any) -> str:
 
 # ------------------------------------------------------------------------------ per-scan residuals
 def _estimate_normals(points: np.ndarray, radius: float) -> np.ndarray:
-    import open3d as o3d
+    from engine.o3dutil import open3d
+
+    o3d = open3d()
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=30))

@@ -162,7 +162,9 @@ def point_to_plane_icp(source_pts: np.ndarray, target_pts: np.ndarray, target_no
                        max_dist: float, iterations: int, robust: bool = False) -> np.ndarray:
     """Point-to-plane ICP (open3d); ``robust`` adds a Tukey kernel at half the distance threshold. Clouds far
     from their origin are registered next to it (:func:`origin_shift`)."""
-    import open3d as o3d
+    from engine.o3dutil import open3d
+
+    o3d = open3d()
 
     reg = o3d.pipelines.registration
     est = (
@@ -211,7 +213,9 @@ def polish(source: WorkingScan, target: WorkingScan, T: np.ndarray, voxel: float
     0.016 at the point-to-plane pose, and no pose that failed passes after the polish."""
     if config.polish == "none":
         return np.asarray(T, dtype=np.float64)
-    import open3d as o3d
+    from engine.o3dutil import open3d
+
+    o3d = open3d()
 
     reg = o3d.pipelines.registration
 

@@ -87,7 +87,9 @@ def _fpfh(ws: WorkingScan, voxel: float) -> np.ndarray:
     f = ws.features
     if f is not None and len(f) == len(ws.coarse) and np.any(f):
         return f
-    import open3d as o3d
+    from engine.o3dutil import open3d
+
+    o3d = open3d()
 
     from engine.config import ClassicalMatcherConfig
 

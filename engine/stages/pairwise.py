@@ -65,7 +65,9 @@ def _init_worker(
     config: PairwiseConfig,
     seed: int,
 ) -> None:
-    import open3d as o3d
+    from engine.o3dutil import open3d
+
+    o3d = open3d()
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     _WORKER.clear()
