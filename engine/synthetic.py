@@ -43,15 +43,16 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-import open3d as o3d
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
 from scipy.spatial import cKDTree
 
 from engine.geometry import invert, make_transform, quaternion_to_rotation, so3_exp, so3_log, transform_points
+from engine.o3dutil import open3d
 from engine.scan import Scan
 
 log = logging.getLogger(__name__)
+o3d = open3d()
 
 __all__ = [
     "GT_CONVENTION",
@@ -85,7 +86,7 @@ SensorKind = Literal["rgbd", "terrestrial"]
 # =====================================================================================================
 
 
-def _tensor(a: np.ndarray) -> o3d.core.Tensor:
+def _tensor(a: np.ndarray) -> Any:
     """An ``open3d.core.Tensor`` sharing the numpy array's dtype."""
     return o3d.core.Tensor(a)  # type: ignore[call-overload]
 
@@ -128,7 +129,7 @@ class SceneMesh:
     def num_vertices(self) -> int:
         return int(self.vertices.shape[0])
 
-    def raycasting_scene(self) -> o3d.t.geometry.RaycastingScene:
+    def raycasting_scene(self) -> Any:
         """The (cached) ``open3d.t.geometry.RaycastingScene`` holding this mesh (geometry id 0)."""
         if self._scene is None:
             scene = o3d.t.geometry.RaycastingScene()
@@ -160,7 +161,7 @@ class SceneMesh:
         """Axis-aligned bounding box ``(min, max)`` of the vertices."""
         return self.vertices.min(axis=0), self.vertices.max(axis=0)
 
-    def to_open3d(self) -> o3d.geometry.TriangleMesh:
+    def to_open3d(self) -> Any:
         """A legacy ``open3d.geometry.TriangleMesh`` (vertex colours averaged from the faces)."""
         m = o3d.geometry.TriangleMesh(
             o3d.utility.Vector3dVector(self.vertices),
