@@ -403,7 +403,7 @@ def _export_and_report(  # type: ignore[no-untyped-def]
     from engine.progress import TqdmProgress
     from engine.report import write_report
 
-    units = next(iter(pipe.info.values())).units if pipe.info else "m"
+    units = pipe.units
     try:
         write_pose_tables(pipe.graph, out, units, unfinished=pipe.unfinished())
     except WednesdayError as exc:
@@ -501,7 +501,7 @@ def export_cmd(
                 pipe = load_pipeline(proj, work_dir=work)
                 check_finished(pipe, dest)
                 files = export_alignment(pipe, req, progress)
-                units = next(iter(pipe.info.values())).units if pipe.info else "m"
+                units = pipe.units
                 files += write_pose_tables(pipe.graph, dest, units=units, site_from_world=site)
         else:
             if scans is None:

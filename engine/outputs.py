@@ -151,7 +151,7 @@ def write_results(pipeline: Any, out_dir: str | Path) -> dict[str, Path]:
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    units = next(iter(pipeline.info.values())).units if pipeline.info else "m"
+    units = pipeline.units
     paths = {
         "poses": out / "poses.json",
         "graph": out / "graph.json",
@@ -194,7 +194,7 @@ def write_results(pipeline: Any, out_dir: str | Path) -> dict[str, Path]:
         "unfinished": unfinished,
         "left_out_scans": pipeline.left_out,
         # files of the scan folder that could not be read (not in the alignment at all), with why
-        "unread_files": list(getattr(pipeline, "unread_files", [])),
+        "unread_files": list(pipeline.unread_files),
         "excluded_scans": list(pipeline.config.excluded_scans),
         "edges": {
             "candidates": len(pipeline.graph.edges),

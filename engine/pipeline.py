@@ -377,6 +377,11 @@ class Pipeline:
     def stages(self) -> list[str]:
         return [s for s in STAGE_NAMES if s in self.config.stages]
 
+    @property
+    def units(self) -> str:
+        """The scans' length unit (all scans of a pipeline share one; "m" when there are none)."""
+        return next(iter(self.info.values())).units if self.info else "m"
+
     # --------------------------------------------------------------- changes
     def set_config(self, config: PipelineConfig) -> None:
         """Replace the config; the first stage whose inputs changed, and every later one, become stale.

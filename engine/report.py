@@ -267,7 +267,7 @@ def collect_report(pipeline: Any, title: str | None = None) -> dict[str, Any]:
 
     graph = pipeline.graph
     stages = list(pipeline.stages)
-    units = next(iter(pipeline.info.values())).units if pipeline.info else "m"
+    units = pipeline.units
     residuals, thr = scan_residuals(pipeline)
     scans = []
     for n, info in pipeline.info.items():
@@ -336,7 +336,7 @@ def collect_report(pipeline: Any, title: str | None = None) -> dict[str, Any]:
         "left_out": [n for n, nd in graph.nodes.items() if not nd.included],
         "excluded": [n for n in graph.nodes if n in graph.excluded],
         # files of the scan folder that could not be read, so are not in the alignment at all
-        "unread": [f"{u['file']} ({u['reason']})" for u in getattr(pipeline, "unread_files", [])],
+        "unread": [f"{u['file']} ({u['reason']})" for u in pipeline.unread_files],
         "unfinished": pipeline.unfinished(),
         "overlap_threshold": thr,
         "counts": {

@@ -665,9 +665,7 @@ class Session:
 
     @property
     def units(self) -> str:
-        if self.pipeline is None or not self.pipeline.info:
-            return "m"
-        return next(iter(self.pipeline.info.values())).units
+        return "m" if self.pipeline is None else self.pipeline.units
 
     # --------------------------------------------------------------------------------------- loading
     def open_folder(

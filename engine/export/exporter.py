@@ -149,7 +149,7 @@ def export_alignment(pipeline: Any, request: ExportRequest, progress: Progress |
     """
     items = items_from_pipeline(pipeline, request.scans, request.out_dir)
     loader = ScanLoader(pipeline.scans, verify=request.verify_sources)
-    units = next(iter(pipeline.info.values())).units if pipeline.info else "m"
+    units = pipeline.units
     return run_export(items, loader, request, progress, units=units)
 
 
