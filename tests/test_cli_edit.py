@@ -370,6 +370,13 @@ def test_align_with_a_scan_left_out(cli, aligned: tuple, tmp_path: Path) -> None
     assert len(rows) == len(graph["edges"])
     assert all(r[2] == "unused" for r in rows if names[-1] in r[:2] and r[2] not in ("rejected", "disabled"))
     assert any(r[2] == "unused" for r in rows) and any(r[2] == "enabled" for r in rows)
+    # an edge the automatic checks turned off is listed as such (graph.json says so in its state)
+    edge = next(e for e in graph["edges"] if e["state"] == "enabled" and names[-1] not in (e["source"], e["target"]))
+    edge.update(enabled=False, state="auto-disabled", disabled_reason="contradicts the verified spanning tree")
+    (tmp_path / "out" / "graph.json").write_text(json.dumps(graph))
+    out = cli("edges", tmp_path / "out", "--state", "auto-disabled")
+    listed = [ln.split()[:3] for ln in out.splitlines() if ln.startswith(edge["source"])]
+    assert listed == [[edge["source"], edge["target"], "auto-disabled"]], out
 
 
 def test_georef_of_a_project_reads_only_its_poses(cli, aligned: tuple, tmp_path: Path) -> None:  # type: ignore[no-untyped-def,type-arg]

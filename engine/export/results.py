@@ -69,6 +69,7 @@ def load_results_graph(results_dir: str | Path) -> Any:
                     enabled=bool(e.get("enabled", True)), weight=float(e.get("weight", 1.0)),
                     residuals={k: dict(v) for k, v in (e.get("residuals") or {}).items()},
                     user_set=bool(e.get("user_set", False)),
+                    auto_disabled=e.get("state") == "auto-disabled",
                     disabled_reason=str(e.get("disabled_reason") or ""),
                 )
             )
