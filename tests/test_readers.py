@@ -926,3 +926,21 @@ def test_real_3dmatch_binary_double_ply() -> None:
     raw = p.read_bytes()
     body = raw[raw.index(b"end_header\n") + len(b"end_header\n") :]
     np.testing.assert_array_equal(s.points, np.frombuffer(body, dtype="<f8").reshape(-1, 3))
+
+
+def test_written_files_get_the_usual_permissions(tmp_path: Path) -> None:
+    """Files are written through a private temporary file, but end with 0666 minus the umask, like any
+    file a program makes (a surveyor shares exports)."""
+    import os
+
+    pts = np.random.default_rng(0).normal(size=(50, 3))
+    paths = [write_ply(tmp_path / "a.ply", pts), write_pcd(tmp_path / "a.pcd", pts),
+             write_las(tmp_path / "a.las", pts), write_e57(tmp_path / "a.e57", [(pts, np.eye(4))])]
+    umask = os.umask(0o022)
+    try:
+        paths.append(write_pcd(tmp_path / "b.pcd", pts))
+    finally:
+        os.umask(umask)
+    for p in paths[:-1]:
+        assert (Path(p).stat().st_mode & 0o777) == (0o666 & ~umask), p
+    assert (Path(paths[-1]).stat().st_mode & 0o777) == 0o644
