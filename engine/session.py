@@ -482,7 +482,7 @@ class EdgeOverlay:
 
 
 # ------------------------------------------------------------------------------------------- exports
-_EXPORT_API = ("ExportRequest", "check_finished", "export_alignment", "write_pose_tables")
+_EXPORT_API = ("ExportRequest", "check_finished", "export_alignment", "previous_export", "write_pose_tables")
 
 
 def _export_module() -> Any:
@@ -769,6 +769,16 @@ class Session:
         self._emit_history()
 
     # ------------------------------------------------------------------------------------ projects
+    @property
+    def unsaved_work(self) -> bool:
+        """Whether closing the open folder would lose work: it is in no project file, and a stage has run or
+        an edit was made (the pair results stay in the cache, but the stages' results and the edits go)."""
+        p = self.pipeline
+        if p is None or self.project is not None:
+            return False
+        return bool(self.history) or any(
+            st in (StageStatus.DONE, StageStatus.STALE, StageStatus.FAILED) for st in p.status.values())
+
     @property
     def project_file(self) -> Path | None:
         """The open project file (None: no project; the work is in memory only)."""
@@ -1557,25 +1567,32 @@ class Session:
             pr = CallbackProgress(self._progress_callback(progress), token=token)
             t0 = time.perf_counter()
             try:
+                # everything is checked before anything is written: a refused export leaves no file
+                if not (options.formats or options.pose_tables or options.analysis_files):
+                    err = ConfigError("export settings: nothing to export (no format, pose tables or analysis "
+                                      "files chosen)")
+                    err.hint = "Choose at least one format, the pose tables or the analysis files."
+                    raise err
                 site = None
-                if options.georef is not None:  # checked first: a refused one leaves nothing written
+                if options.georef is not None:
                     from engine.georef import read_site_from_world
 
                     site = read_site_from_world(options.georef, p.graph.poses())
                 out_dir = Path(options.out_dir)
+                mod = _export_module() if (options.pose_tables or options.formats) else None
+                req = self._export_request(mod, options, out_dir, site) if options.formats else None
+                if mod is not None:
+                    mod.check_finished(p, out_dir)  # an unfinished run's poses are not an alignment
                 out_dir.mkdir(parents=True, exist_ok=True)
                 if options.analysis_files:
                     from engine.outputs import write_results
 
                     out.paths.extend(write_results(p, out_dir).values())
-                if options.pose_tables or options.formats:
-                    mod = _export_module()
-                    mod.check_finished(p, out_dir)  # an unfinished run's poses are not an alignment
+                if mod is not None:
                     if options.pose_tables:
                         out.paths.extend(mod.write_pose_tables(p.graph, out_dir, units=self.units,
                                                                site_from_world=site))
-                    if options.formats:
-                        req = self._export_request(mod, options, out_dir, site)
+                    if req is not None:
                         out.paths.extend(mod.export_alignment(p, req, pr))
             except Cancelled:
                 out.cancelled = True
@@ -1594,25 +1611,46 @@ class Session:
         self._emit("export_finished", outcome=out)
         return out
 
+    def export_warnings(self, options: ExportOptions) -> list[str]:
+        """What a user should know before this export runs (none: go ahead): the alignment is out of date
+        (edits since the last run), or the folder holds an earlier export whose files this one replaces
+        (those it does not write again are removed)."""
+        p = self.pipeline
+        if p is None:
+            return []
+        out: list[str] = []
+        stale = p.stale_stages()
+        if stale and (options.formats or options.pose_tables):
+            out.append(f"The alignment is out of date: edits since the last run are not in its poses (stale: "
+                       f"{', '.join(stale)}). Re-optimise first to export them.")
+        if options.formats:
+            earlier = _export_module().previous_export(options.out_dir)
+            if earlier:
+                names = ", ".join(str(f.relative_to(Path(options.out_dir).resolve())) for f in earlier[:6])
+                more = f" and {len(earlier) - 6} more" if len(earlier) > 6 else ""
+                out.append(f"{options.out_dir} holds an earlier export ({len(earlier)} files: {names}{more}). This "
+                           "export replaces it: the files it does not write again are removed.")
+        return out
+
     @staticmethod
     def _export_request(mod: Any, options: ExportOptions, out_dir: Path, site: np.ndarray | None = None) -> Any:
-        from pydantic import ValidationError
-
-        try:
-            return mod.ExportRequest(
-                formats=list(options.formats), out_dir=out_dir, merged=options.merged,
-                per_scan=options.per_scan, voxel=options.voxel,
-                site_from_world=None if site is None else site.tolist(),
-            )
-        except ValidationError as exc:
-            msgs = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
-            raise ConfigError(f"export settings: {msgs}") from None
+        # a bad value raises ConfigError ("export settings: ..."), with a hint
+        return mod.ExportRequest(
+            formats=list(options.formats), out_dir=out_dir, merged=options.merged,
+            per_scan=options.per_scan, voxel=options.voxel,
+            site_from_world=None if site is None else site.tolist(),
+        )
 
     def write_results(self, out_dir: str | Path) -> dict[str, Path]:
         """poses.json, graph.json, config.yaml, summary.json and stages/ (see ``engine.outputs``)."""
+        from engine.errors import ExportError
         from engine.outputs import write_results
 
-        return write_results(self._require_idle("write results"), out_dir)
+        p = self._require_idle("write results")
+        try:
+            return write_results(p, out_dir)
+        except OSError as exc:  # a folder that cannot be made or written: named, like every export error
+            raise ExportError(getattr(exc, "filename", None) or out_dir, exc.strerror or str(exc)) from None
 
     def write_report(self, out_dir: str | Path, pdf: bool = True, title: str | None = None) -> list[Path]:
         """The registration report (``engine.report``): ``report.html`` and, with ``pdf``, ``report.pdf`` in

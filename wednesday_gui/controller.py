@@ -143,6 +143,8 @@ class Controller(QtCore.QObject):
         call this once it is loaded."""
         if self._busy_refusal():
             return False
+        if not self.keep_unsaved_work(lambda: self.open_folder(folder, then_run, then)):
+            return False
         folder = Path(folder)
         if folder.is_file():
             folder = folder.parent
@@ -190,6 +192,57 @@ class Controller(QtCore.QObject):
         if self.interactive:
             self._box(rep, ())
 
+    # ---------------------------------------------------------------------------------- unsaved work
+    def choose_unsaved(self, folder_name: str) -> str:
+        """Ask what to do with the open folder's unsaved work: "save", "discard" or "" (cancel). Tests
+        replace this, as they do the file choosers."""
+        box = QtWidgets.QMessageBox(self.window)
+        box.setIcon(QtWidgets.QMessageBox.Icon.Warning)
+        box.setWindowTitle("Unsaved work")
+        box.setText(f"<b>The alignment of {folder_name} is not saved.</b>")
+        box.setInformativeText("Its results and edits are only in memory. Save them in a project file first?")
+        save = box.addButton("Save as Project…", QtWidgets.QMessageBox.ButtonRole.AcceptRole)
+        discard = box.addButton("Discard", QtWidgets.QMessageBox.ButtonRole.DestructiveRole)
+        box.addButton(QtWidgets.QMessageBox.StandardButton.Cancel)
+        box.setDefaultButton(save)
+        box.exec()
+        clicked = box.clickedButton()
+        return "save" if clicked is save else "discard" if clicked is discard else ""
+
+    def confirm(self, title: str, text: str, go: str) -> bool:
+        """Ask before going on with something the user should know about: True when they press ``go``.
+        Without a user to ask (``interactive`` off) it goes on, with the text in the log. Tests replace this."""
+        if not self.interactive:
+            log.warning("%s: %s", title, text)
+            return True
+        box = QtWidgets.QMessageBox(self.window)
+        box.setIcon(QtWidgets.QMessageBox.Icon.Warning)
+        box.setWindowTitle(title)
+        box.setText(f"<b>{title}</b>")
+        box.setInformativeText(text)
+        go_button = box.addButton(go, QtWidgets.QMessageBox.ButtonRole.AcceptRole)
+        box.addButton(QtWidgets.QMessageBox.StandardButton.Cancel)
+        box.exec()
+        return box.clickedButton() is go_button
+
+    def keep_unsaved_work(self, then: Callable[[], Any]) -> bool:
+        """Before the open folder's work goes (another folder or project opens, the window closes): True to
+        go on now. With unsaved work (:attr:`Session.unsaved_work`) the user chooses: save it as a project
+        (``then`` runs once it is saved), discard it (go on), or cancel (nothing happens)."""
+        if not self.session.unsaved_work:
+            return True
+        name = self.session.folder.name if self.session.folder is not None else "this folder"
+        if not self.interactive:
+            log.warning("the unsaved alignment of %s is discarded", name)
+            return True
+        answer = self.choose_unsaved(name)
+        if answer == "discard":
+            log.info("the unsaved alignment of %s is discarded", name)
+            return True
+        if answer == "save":
+            self.ask_new_project(then=then)
+        return False
+
     def ask_open_folder(self) -> None:
         start = str(self.settings.value("lastDir", str(Path.home())))
         folder = self.choose_directory("Open scan folder", start)
@@ -214,7 +267,8 @@ class Controller(QtCore.QObject):
         return str(f.parent if f is not None else self.settings.value("projectDir", str(Path.home())))
 
     # -------------------------------------------------------------------------------------- projects
-    def _project_done(self, verb: str) -> Callable[[Any, BaseException | None], None]:
+    def _project_done(self, verb: str, then: Callable[[], Any] | None = None
+                      ) -> Callable[[Any, BaseException | None], None]:
         def done(result: Any, error: BaseException | None) -> None:
             if error is not None:
                 self.show_error(error, f"{verb} the project")
@@ -224,11 +278,14 @@ class Controller(QtCore.QObject):
             self.settings.setValue("projectDir", str(path.parent))
             self.message.emit(f"Project {path.name}: every change is saved to it at once.", 10000)
             self.project_opened.emit(path)
+            if then is not None:
+                QtCore.QTimer.singleShot(0, then)
 
         return done
 
-    def ask_new_project(self) -> None:
-        """New Project…: for the open folder, or first choose the scan folder."""
+    def ask_new_project(self, then: Callable[[], Any] | None = None) -> None:
+        """New Project…: for the open folder, or first choose the scan folder. ``then``: what to do once the
+        project is written."""
         if self._busy_refusal():
             return
         folder: str | None = None
@@ -244,16 +301,16 @@ class Controller(QtCore.QObject):
         if not path:
             return
         if folder:
-            self.open_folder(folder, then=lambda: self.new_project(path))
+            self.open_folder(folder, then=lambda: self.new_project(path, then=then))
         else:
-            self.new_project(path)
+            self.new_project(path, then=then)
 
     @staticmethod
     def _with_suffix(path: str | Path) -> Path:
         path = Path(path)
         return path if path.suffix else path.with_suffix(PROJECT_SUFFIX)
 
-    def new_project(self, path: str | Path) -> bool:
+    def new_project(self, path: str | Path, then: Callable[[], Any] | None = None) -> bool:
         """Record the open folder's work (and from now on every change) in a new project file (replaced if it
         exists: the file dialog has asked)."""
         if self._busy_refusal():
@@ -261,7 +318,7 @@ class Controller(QtCore.QObject):
         path = self._with_suffix(path)
         self.message.emit(f"Creating project {path.name} …", 0)
         return self.runner.start("creating the project", lambda: self.session.new_project(path, overwrite=True),
-                                 self._project_done("creating"))
+                                 self._project_done("creating", then))
 
     def ask_open_project(self) -> None:
         path = self.choose_open_file("Open project", self._project_dir(), self.PROJECT_FILTER)
@@ -272,6 +329,8 @@ class Controller(QtCore.QObject):
         """Open a project in the worker thread (its scans are read and prepared again, with progress). Moved
         or changed scans: the message offers to relocate them."""
         if self._busy_refusal():
+            return False
+        if not self.keep_unsaved_work(lambda: self.open_project(path, then_run)):
             return False
         path = Path(path)
         self.message.emit(f"Opening project {path.name} …", 0)

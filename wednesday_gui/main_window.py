@@ -683,6 +683,9 @@ class MainWindow(QtWidgets.QMainWindow):
         self.settings.sync()
 
     def closeEvent(self, ev: QtGui.QCloseEvent) -> None:  # noqa: N802
+        if not self.controller.keep_unsaved_work(self.close):
+            ev.ignore()
+            return
         if self.controller.busy:
             self.session.cancel()
             if not self.controller.runner.wait(60000):

@@ -22,6 +22,8 @@ def make_window(qapp, budget: int = 400_000, cache_dir: Path | None = None, rest
 
     w = MainWindow(Session(cache_dir=cache_dir), point_budget=budget, restore=restore)
     w.controller.interactive = True
+    w.controller.choose_unsaved = lambda _name: "discard"  # tests that ask set their own answers
+    w.controller.confirm = lambda *_a: True
     if not restore:
         w.resize(1280, 860)
     w.show()

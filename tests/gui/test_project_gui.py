@@ -216,3 +216,48 @@ def test_a_project_open_in_another_program_is_refused_by_name(qapp, qtbot, sampl
         assert w.session.project_file == path
     finally:
         close_window(qapp, w)
+
+
+def test_unsaved_work_is_not_dropped_without_asking(qapp, qtbot, sample_folder: Path, tmp_path: Path) -> None:  # noqa: ANN001
+    """An aligned folder with an edit and no project: opening another folder or closing the window asks
+    first. Cancel keeps everything; Save as Project… writes the project, then goes on."""
+    w = make_window(qapp)
+    asked: list[str] = []
+    answer = [""]
+
+    def choose(name: str) -> str:
+        asked.append(name)
+        return answer[0]
+
+    try:
+        with qtbot.waitSignal(w.controller.opened, timeout=300_000):
+            w.open_folder(sample_folder)
+        assert not w.session.unsaved_work  # read, nothing run: nothing to lose
+        with qtbot.waitSignal(w.controller.run_finished, timeout=600_000):
+            w.actions["run_all"].trigger()
+        qtbot.waitUntil(lambda: not w.controller.busy, timeout=10_000)
+        key = removable_edge(w.session)
+        assert w.controller.set_edge_enabled(key, False)
+        assert w.session.unsaved_work
+        w.controller.choose_unsaved = choose
+        # cancel: another folder does not open, the window does not close, the edit is still there
+        assert not w.open_folder(tmp_path)
+        assert not w.close() and w.isVisible()
+        assert asked == [sample_folder.name] * 2
+        assert w.session.folder == sample_folder and not w.session.edge_row(key).enabled
+        # save: the project file is written (the file dialog's answer), then the window closes
+        path = tmp_path / "kept.wedproj"
+        answer_dialogs(w, save_file=path)
+        answer[0] = "save"
+        with qtbot.waitSignal(w.controller.project_opened, timeout=300_000):
+            assert not w.close()
+        qtbot.waitUntil(lambda: not w.isVisible(), timeout=30_000)
+        assert len(asked) == 3
+    finally:
+        close_window(qapp, w)
+    s = Session(cache_dir=tmp_path / "c")
+    s.open_project(path, read_only=True)
+    try:
+        assert not s.edge_row(key).enabled and s.history
+    finally:
+        s.close()
