@@ -429,3 +429,40 @@ def test_georeference_needs_global_poses(folder: Path, cache_dir: Path, tmp_path
     with pytest.raises(GeorefError, match="no global poses") as ei:
         s.georeference(tmp_path / "t.csv", tmp_path / "c.txt")
     assert "Run" in ei.value.hint
+
+
+def test_export_settings_are_checked_before_anything_is_written(ran: tuple[Session, Recorder], tmp_path: Path) -> None:
+    s, _ = ran
+    for opts, what in [
+        (ExportOptions(out_dir=tmp_path / "inf", formats=("ply",), voxel=float("inf")), "voxel"),
+        (ExportOptions(out_dir=tmp_path / "nan", formats=("ply",), voxel=float("nan")), "voxel"),
+        (ExportOptions(out_dir=tmp_path / "neither", formats=("ply",), merged=False, per_scan=False), "nothing to export"),
+        (ExportOptions(out_dir=tmp_path / "none", formats=(), pose_tables=False, analysis_files=False), "nothing to export"),
+    ]:
+        out = s.export(opts)
+        assert isinstance(out.error, ConfigError) and what in str(out.error), (opts, out.error)
+        assert out.error.hint
+        assert not opts.out_dir.exists()  # refused before the folder or any analysis file was made
+
+
+def test_export_warnings_name_an_out_of_date_alignment_and_an_earlier_export(ran: tuple[Session, Recorder],
+                                                                            tmp_path: Path) -> None:
+    s, _ = ran
+    assert s.run_all().ok
+    opts = ExportOptions(out_dir=tmp_path / "x", formats=("ply",))
+    assert s.export_warnings(opts) == []
+    if not export_available()[0]:
+        pytest.skip("export not available")
+    assert s.export(opts).ok
+    warnings = s.export_warnings(opts)
+    assert len(warnings) == 1 and "earlier export" in warnings[0] and "merged.ply" in warnings[0]
+    row = removable_edge(s)
+    s.set_edge_enabled(row.key, False)
+    try:
+        warnings = s.export_warnings(ExportOptions(out_dir=tmp_path / "y", formats=("ply",)))
+        assert len(warnings) == 1 and "out of date" in warnings[0] and "spanning_tree" in warnings[0]
+        # the analysis files alone describe the graph as it is: nothing to warn about
+        assert s.export_warnings(ExportOptions(out_dir=tmp_path / "y", formats=(), pose_tables=False)) == []
+    finally:
+        s.undo()
+    assert s.export_warnings(ExportOptions(out_dir=tmp_path / "y", formats=("ply",))) == []

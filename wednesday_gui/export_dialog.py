@@ -137,6 +137,10 @@ class ExportDialog(QtWidgets.QDialog):
         if not self.out_edit.text().strip():
             self.status.setText("Choose an output folder.")
             return False
+        warnings = self.session.export_warnings(opts)
+        if warnings and not self.controller.confirm("Before exporting", "\n\n".join(warnings), "Export anyway"):
+            self.status.setText("Not exported.")
+            return False
         self.controller.settings.setValue("exportDir", str(opts.out_dir))
         self.outcome = None
         self.status.setText("Exporting …")

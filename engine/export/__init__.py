@@ -15,6 +15,7 @@ from engine.export.exporter import (
     choose_offset,
     export_alignment,
     export_results,
+    previous_export,
     run_export,
 )
 from engine.export.poses import read_pose_csv, row_to_pose, write_pose_tables
@@ -39,6 +40,7 @@ __all__ = [
     "load_results_graph",
     "load_results_pipeline",
     "parse_formats",
+    "previous_export",
     "read_pose_csv",
     "row_to_pose",
     "run_export",

@@ -331,6 +331,15 @@ def run_export(
     return paths
 
 
+def previous_export(out_dir: str | Path, stem: str = "merged") -> list[Path]:
+    """The files of an earlier export in ``out_dir`` (from its manifest ``<stem>.export.json``, which is
+    listed too when it exists): an export into the folder replaces them."""
+    out = Path(out_dir)
+    manifest = out / f"{stem}.export.json"
+    files = _previous_export_files(manifest, out)
+    return files + ([manifest.resolve()] if manifest.is_file() else [])
+
+
 def _previous_export_files(manifest: Path, out: Path) -> list[Path]:
     """The files an earlier export with this manifest wrote into ``out`` (from its manifest; none when there
     is none or it is unreadable). Only those can be superseded: nothing else in the folder is touched."""

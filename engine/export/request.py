@@ -95,7 +95,7 @@ class ExportRequest(BaseModel):
         the files are in the site's coordinate system. ``None``: the alignment's world frame.
     """
 
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
     formats: list[ExportFormat] = Field(min_length=1)
     out_dir: Path
@@ -160,7 +160,9 @@ class ExportRequest(BaseModel):
             msgs = "; ".join(
                 f"{'.'.join(str(p) for p in e['loc']) or 'request'}: {e['msg']}" for e in exc.errors()
             )
-            raise ConfigError(f"export request: {msgs}") from None
+            err = ConfigError(f"export settings: {msgs}")
+            err.hint = "Correct the export settings (folder, formats, merged or per scan, voxel) and export again."
+            raise err from None
 
     @classmethod
     def create(cls, **values: Any) -> ExportRequest:

@@ -340,6 +340,13 @@ def test_export_dialog(ran_window, qtbot, tmp_path: Path) -> None:  # noqa: ANN0
         assert outcome.ok, outcome.error
         assert any(p.suffix == ".ply" for p in outcome.paths)
         assert "Wrote" in dlg.status.text()
+        # into the same folder again: the user is asked first, as the earlier export is replaced
+        asked: list[str] = []
+        w.controller.confirm = lambda title, text, go: asked.append(text) is None and False
+        assert not dlg.start()
+        assert "Not exported" in dlg.status.text() and "earlier export" in asked[0] and "merged.ply" in asked[0]
+        assert (tmp_path / "out" / "merged.ply").is_file()
+        w.controller.confirm = lambda *_a: True
     else:
         assert "not available" in dlg.note.text()
         assert outcome.error is not None
