@@ -316,6 +316,10 @@ class Project:
                     p.unlink(missing_ok=True)
                 except OSError as exc:
                     raise ProjectError(path, f"cannot replace the existing file: {exc.strerror or exc}") from None
+            try:
+                path.touch(exist_ok=False)  # a folder that takes no new file is named as such, not as "damaged"
+            except OSError as exc:
+                raise ProjectError(path, f"cannot create the project file: {exc.strerror or exc}") from None
             conn = cls._connect(path)
             try:
                 with conn:

@@ -99,7 +99,7 @@ def describe(exc: BaseException, context: str = "") -> Report:
     if isinstance(exc, ExportUnavailableError):
         return Report("Export not available", str(exc), hint)
     if isinstance(exc, ExportError):
-        return Report(f"Cannot export {exc.path.name}", f"{exc.path}\n\n{exc.reason}",
+        return Report(f"Cannot write {exc.path.name}", f"{exc.path}\n\n{exc.reason}",
                       hint or "Choose another output folder (with free space and write permission).")
     if isinstance(exc, SessionBusyError):
         return Report("Busy", str(exc), hint, warning=True)
