@@ -41,7 +41,7 @@ def dataclass_from_dict(cls: type[_D], data: dict[str, Any], what: str, tuples: 
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
 class ResolutionConfig(_Section):

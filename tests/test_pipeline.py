@@ -383,3 +383,21 @@ def test_prior_poses_fix_the_frame(room, tmp_path: Path) -> None:
     np.testing.assert_allclose(pipe.poses()[ref], G @ ds.gt_world_from_scan[ref], atol=1e-9)
     for s in scans:
         assert np.linalg.norm(pipe.poses()[s.name][:3, 3] - s.world_from_scan_prior[:3, 3]) < 0.05
+
+
+def test_config_refuses_nan_and_inf() -> None:
+    """A NaN or infinite parameter is an error naming it (from a file, the GUI form or the CLI alike), not a
+    run that fails later for another reason."""
+    from engine.config import PipelineConfig
+    from engine.errors import ConfigError
+
+    for section, key in [("resolution", "voxel_size"), ("pairwise", "verification.min_score"),
+                         ("rotation_averaging", "kernel_scale_deg")]:
+        for bad in (float("nan"), float("inf")):
+            head, _, leaf = key.rpartition(".")
+            value: dict = {leaf: bad}
+            if head:
+                value = {head: value}
+            with pytest.raises((ConfigError, ValueError)) as info:
+                PipelineConfig.from_dict({section: value})
+            assert leaf in str(info.value)
