@@ -146,6 +146,8 @@ class ConfigForm(QtWidgets.QWidget):
         self._layout.setContentsMargins(0, 0, 0, 0)
         self._body: QtWidgets.QWidget | None = None
         self._sections: list[tuple[str, BaseModel]] = []
+        #: what each field showed when the values were set (the baseline of :meth:`edits`)
+        self._shown: dict[tuple[str, ...], Any] = {}
         self.dirty = False
 
     def set_sections(self, sections: list[tuple[str, BaseModel]]) -> None:
@@ -199,6 +201,7 @@ class ConfigForm(QtWidgets.QWidget):
             for part in path[1:]:
                 obj = getattr(obj, part)
             f.set(obj)
+        self._shown = {path: f.get() for path, f in self._fields.items()}
         self.dirty = False
 
     def _on_change(self, *_: Any) -> None:
@@ -213,6 +216,20 @@ class ConfigForm(QtWidgets.QWidget):
                 d = d.setdefault(part, {})
             d[path[-1]] = f.get()
         return out
+
+    def edits(self) -> dict[tuple[str, ...], Any]:
+        """The fields the user changed since the values were set, as typed (not validated): to put back
+        with :meth:`restore`, over the values of that time or newer ones."""
+        return {path: v for path, f in self._fields.items() if (v := f.get()) != self._shown.get(path)}
+
+    def restore(self, edits: dict[tuple[str, ...], Any]) -> None:
+        """Put back what :meth:`edits` took (a field it does not know is left out); the form is dirty."""
+        for path, value in edits.items():
+            f = self._fields.get(path)
+            if f is not None:
+                f.set(value)
+        self.dirty = True
+        self.changed.emit()
 
     def field(self, *path: str) -> QtWidgets.QWidget:
         return self._fields[tuple(path)].widget

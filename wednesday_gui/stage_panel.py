@@ -147,6 +147,9 @@ class StagePanel(QtWidgets.QWidget):
         lay.addWidget(self.params_box, 1)
         controller.bridge.event.connect(self._on_event)
         self._form_stage: str | None = None
+        #: parameters edited and not applied yet, per stage: kept while another stage is shown, or while the
+        #: form is rebuilt after another change (skip, undo), until applied or reset
+        self._drafts: dict[str, dict[tuple[str, ...], Any]] = {}
         self.rebuild()
 
     # --------------------------------------------------------------------------------------- helpers
@@ -268,13 +271,29 @@ class StagePanel(QtWidgets.QWidget):
         if stage is None:
             return
         if stage != self._form_stage or force:
+            if self._form_stage is not None and self.form.dirty and self.form.edits():
+                self._drafts[self._form_stage] = self.form.edits()
             self.form.set_sections(self._sections_for(stage))
             self._form_stage = stage
-            self.params_box.setTitle(f"Parameters: {fmt.stage_title(stage)}")
+            draft = self._drafts.pop(stage, None)
+            if draft:
+                self.form.restore(draft)
         self._form_changed()
 
     def _form_changed(self) -> None:
         self.apply_btn.setEnabled(self.form.dirty and self.session.has_project and not self.session.busy)
+        stage = self._form_stage
+        if stage is not None:
+            pending = ", ".join(fmt.stage_title(s) for s in self._drafts)
+            self.params_box.setTitle(f"Parameters: {fmt.stage_title(stage)}"
+                                     + (" (not applied)" if self.form.dirty else "")
+                                     + (f" · not applied yet: {pending}" if pending else ""))
+
+    @property
+    def unapplied(self) -> list[str]:
+        """The stages with parameters edited and not applied (the one shown included)."""
+        shown = [self._form_stage] if self._form_stage is not None and self.form.dirty else []
+        return shown + [s for s in self._drafts if s not in shown]
 
     def _update_buttons(self) -> None:
         idle = self.session.has_project and not self.session.busy
@@ -306,6 +325,7 @@ class StagePanel(QtWidgets.QWidget):
         err = self.controller.apply_config(self.form.values(), fixes=[("Reset to defaults", self._reset)])
         if err is None:
             self.form.dirty = False
+            self._drafts.pop(stage, None)
             self.form.set_values(self._sections_for(stage))
         else:
             self.form.mark_error(str(getattr(err, "reason", err)))
@@ -319,6 +339,7 @@ class StagePanel(QtWidgets.QWidget):
         for key, _ in self._sections_for(stage):
             self.controller.reset_section(key)
         self.form.dirty = False
+        self._drafts.pop(stage, None)
         self._load_form(stage, force=True)
 
     def context_menu(self, stage: str) -> QtWidgets.QMenu:

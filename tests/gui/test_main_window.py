@@ -225,6 +225,32 @@ def test_disconnecting_an_edge_explains_and_offers_a_fix(ran_window, qtbot) -> N
     assert s.global_numbers().connected
 
 
+def test_unapplied_parameters_survive_showing_another_stage_and_a_skip(ran_window, qtbot) -> None:  # noqa: ANN001
+    w = ran_window
+    s = w.session
+    panel = w.stage_panel
+    panel.select_stage("rotation_averaging")
+    combo = panel.form.field("rotation_averaging", "kernel")
+    combo.setCurrentIndex(combo.findText("huber"))
+    scale = panel.form.field("rotation_averaging", "kernel_scale_deg")
+    scale.setText("2.5")
+    scale.textEdited.emit("2.5")
+    assert "(not applied)" in panel.params_box.title()
+    panel.select_stage("translation_averaging")
+    assert panel.unapplied == ["rotation_averaging"] and "not applied yet: " in panel.params_box.title()
+    # another change rebuilds the form: a skip of this stage, undone
+    qtbot.mouseClick(panel.skip_btn, QtCore.Qt.MouseButton.LeftButton)
+    w.actions["undo"].trigger()
+    panel.select_stage("rotation_averaging")
+    assert panel.form.field("rotation_averaging", "kernel").currentText() == "huber"
+    assert panel.form.field("rotation_averaging", "kernel_scale_deg").text() == "2.5"
+    assert panel.form.dirty and panel.apply_btn.isEnabled()
+    assert s.config.rotation_averaging.kernel == "cauchy"  # not applied until Apply
+    panel._reset()
+    assert panel.unapplied == [] and panel.form.field("rotation_averaging", "kernel").currentText() == "cauchy"
+    assert "not applied" not in panel.params_box.title()
+
+
 def test_parameters_form_skip_and_reference(ran_window, qtbot) -> None:  # noqa: ANN001
     w = ran_window
     s = w.session
