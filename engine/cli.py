@@ -124,6 +124,10 @@ def align(
     exclude: Annotated[
         list[str] | None, typer.Option("--exclude", help="Leave this scan out of the alignment (repeatable).")
     ] = None,
+    units: Annotated[
+        str | None, typer.Option("--units", help="Length unit of the scans' coordinates for labels and files: m, "
+                                 "cm, mm, ft, us-ft or in (default: what the files say, else m).")
+    ] = None,
     largest_component: Annotated[
         bool, typer.Option("--largest-component", help="Continue with the largest connected group of scans.")
     ] = False,
@@ -161,6 +165,8 @@ def align(
             updates["reference_scan"] = reference
         if largest_component:
             updates["disconnected"] = "largest_component"
+        if units is not None:
+            updates["units"] = units
         if exclude:
             updates["excluded_scans"] = list(dict.fromkeys([*cfg.excluded_scans, *exclude]))
         if updates:

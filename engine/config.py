@@ -236,6 +236,10 @@ class PipelineConfig(_Section):
         description="scans left out of the alignment by the user (kept in the project, their pairs unused)",
     )
     units_check: bool = Field(True, description="refuse a scan whose size is off by a units-like factor")
+    units: Literal["m", "cm", "mm", "ft", "us-ft", "in"] | None = Field(
+        None, description="length unit of the scans' coordinates, for labels and files (null: what the files "
+        "say, else metres); no computation depends on it",
+    )
     skip: list[str] = Field(default_factory=list, description="stages to skip (their input passes through)")
     stages: list[str] = Field(
         default_factory=lambda: [

@@ -379,7 +379,10 @@ class Pipeline:
 
     @property
     def units(self) -> str:
-        """The scans' length unit (all scans of a pipeline share one; "m" when there are none)."""
+        """The scans' length unit: the config's ``units``, else what the files say (all scans of a pipeline
+        share one), else "m"."""
+        if self.config.units is not None:
+            return self.config.units
         return next(iter(self.info.values())).units if self.info else "m"
 
     # --------------------------------------------------------------- changes
@@ -438,7 +441,8 @@ class Pipeline:
         import hashlib
         import json
 
-        h = hashlib.sha256(json.dumps(self.config.model_dump(mode="json"), sort_keys=True).encode())
+        cfg = self.config.model_dump(mode="json", exclude={"units"})  # a label: no stage reads it
+        h = hashlib.sha256(json.dumps(cfg, sort_keys=True).encode())
         for e in sorted(self.graph.edges, key=lambda e: e.key):
             on = e.enabled or (e.auto_disabled and not e.user_set)
             h.update(f"{e.source}\0{e.target}\0{int(on)}{int(e.user_set)}".encode())

@@ -1417,8 +1417,11 @@ class Session:
         p = self._require_idle("change parameters")
         if config == p.config:
             return
+        units = p.units
         if p.edit_config(config.model_dump(mode="json"), "parameters", text):
             self._emit("config", config=p.config)
+            if p.units != units:  # every length shown changes its label
+                self._emit("graph", rows=self.edge_rows(), poses=self.poses())
             self._edited()
 
     def update_config(self, sections: dict[str, dict[str, Any]], text: str | None = None) -> PipelineConfig:
@@ -1438,6 +1441,11 @@ class Session:
         cfg = PipelineConfig.from_dict(data)
         self.set_config(cfg, text or f"Change {', '.join(sections)} parameters")
         return cfg
+
+    def set_units(self, units: str | None) -> None:
+        """The length unit of the scans' coordinates, for labels and files (None: what the files say, else
+        metres). Undoable; nothing becomes stale, as no computation depends on it."""
+        self.update_config({"units": units}, f"Scan units: {units or 'from the files'}")  # type: ignore[dict-item]
 
     def reset_section(self, section: str) -> None:
         """Put one config section back to its default values (undoable)."""

@@ -149,3 +149,12 @@ def test_copies_of_a_scan_are_pointed_out(scans: Path, tmp_path: Path, caplog: p
     with caplog.at_level("WARNING"):
         Pipeline(read_folder(scans).scans, work_dir=tmp_path / "w2")
     assert "same number of points" not in caplog.text
+
+
+def test_align_with_units_writes_them_and_refuses_unknown_ones(scans: Path, tmp_path: Path) -> None:
+    r = _cli("align", str(scans), "-o", str(tmp_path / "bad"), "-q", "--units", "furlong")
+    assert r.returncode == 1 and "units" in r.stderr and "'mm'" in r.stderr and "Traceback" not in r.stderr
+    r = _cli("align", str(scans), "-o", str(tmp_path / "mm"), "-q", "--units", "mm")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "mm" / "poses.json").read_text())["units"] == "mm"
+    assert "units: mm" in (tmp_path / "mm" / "config.yaml").read_text()

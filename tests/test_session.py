@@ -466,3 +466,25 @@ def test_export_warnings_name_an_out_of_date_alignment_and_an_earlier_export(ran
     finally:
         s.undo()
     assert s.export_warnings(ExportOptions(out_dir=tmp_path / "y", formats=("ply",))) == []
+
+
+def test_scan_units_are_a_label_that_changes_no_result(ran: tuple[Session, Recorder], tmp_path: Path) -> None:
+    s, rec = ran
+    assert s.run_all().ok
+    status = {r.name: r.status for r in s.stage_rows()}
+    poses = s.poses()
+    rec.clear()
+    s.set_units("mm")
+    assert s.units == "mm" and s.config.units == "mm"
+    assert {r.name: r.status for r in s.stage_rows()} == status  # nothing to re-run
+    assert rec.of("graph"), "the views are told to redraw their lengths"
+    import json
+
+    s.write_results(tmp_path)
+    assert json.loads((tmp_path / "poses.json").read_text())["units"] == "mm"
+    assert "Scan units: mm" in s.undo_text
+    s.undo()
+    assert s.units == "m" and s.config.units is None
+    assert all(np.array_equal(poses[n], s.poses()[n]) for n in poses)
+    with pytest.raises(ConfigError, match="units"):
+        s.set_units("furlong")

@@ -593,6 +593,12 @@ class Controller(QtCore.QObject):
             return
         self.message.emit(f"Redone: {text}" if text else "Nothing to redo", 5000)
 
+    def set_units(self, units: str | None) -> bool:
+        ok = self._guard(lambda: self.session.set_units(units))
+        if ok:
+            self.message.emit(f"Lengths are shown in {self.session.units}.", 6000)
+        return ok
+
     def set_reference(self, name: str | None) -> bool:
         ok = self._guard(lambda: self.session.set_reference(name))
         if ok:

@@ -40,6 +40,8 @@ from wednesday_gui.view3d import COLOR_MODES, SceneView
 log = logging.getLogger(__name__)
 
 POINT_BUDGETS = {"0.5 million": 500_000, "1.5 million": 1_500_000, "3 million": 3_000_000, "6 million": 6_000_000}
+UNITS = {"From the files (else metres)": None, "Metres": "m", "Centimetres": "cm", "Millimetres": "mm",
+         "International feet": "ft", "US survey feet": "us-ft", "Inches": "in"}
 
 SHORTCUTS_HELP = """
 <table cellpadding='3'>
@@ -256,6 +258,16 @@ class MainWindow(QtWidgets.QMainWindow):
         e.addSeparator()
         for k in ("worst", "disable_edge", "enable_edge", "hand_align", "hand_revert", "reference", "exclude_scan"):
             e.addAction(a[k])
+        e.addSeparator()
+        units = e.addMenu("Scan &units")
+        units.setToolTip("The length unit of the scans' coordinates: what every length is shown and written in")
+        units.setObjectName("unitsMenu")
+        self.units_group = QtGui.QActionGroup(self)
+        for label, u in UNITS.items():
+            act = units.addAction(label, lambda u=u: self.controller.set_units(u))
+            act.setCheckable(True)
+            act.setData(u)
+            self.units_group.addAction(act)
         r = mb.addMenu("&Run")
         for k in ("run_all", "run_from", "run_one", "cancel"):
             r.addAction(a[k])
@@ -438,6 +450,10 @@ class MainWindow(QtWidgets.QMainWindow):
         busy = self.controller.busy or s.busy
         has = s.has_project
         a = self.actions
+        chosen = s.config.units if has else None
+        for act in self.units_group.actions():
+            act.setChecked(act.data() == chosen)
+            act.setEnabled(has and not busy)
         a["undo"].setEnabled(s.can_undo and not busy)
         a["redo"].setEnabled(s.can_redo and not busy)
         a["undo"].setText(f"&Undo {s.undo_text}" if s.undo_text else "&Undo")

@@ -13,7 +13,7 @@ pytest.importorskip("pyvistaqt", reason="GUI tests need pyvistaqt (pip install -
 
 from gui_helpers import close_window, make_window, stage_texts  # noqa: E402
 from helpers import GLOBAL  # noqa: E402
-from PySide6 import QtCore, QtGui  # noqa: E402
+from PySide6 import QtCore, QtGui, QtWidgets  # noqa: E402
 
 
 def test_settings_are_kept_out_of_the_users_home(isolated_settings: Path) -> None:
@@ -596,3 +596,21 @@ def test_align_a_pair_by_hand_from_picks(ran_window, qtbot, tmp_path: Path) -> N
     assert not s.edge_row(key).by_hand
     with qtbot.waitSignal(w.controller.run_finished, timeout=300_000):
         w.actions["run_all"].trigger()
+
+
+def test_scan_units_menu_relabels_every_length(ran_window, qtbot) -> None:  # noqa: ANN001
+    w = ran_window
+    menu = w.findChild(QtWidgets.QMenu, "unitsMenu")
+    acts = {a.data(): a for a in menu.actions()}
+    assert acts[None].isChecked() and w.session.units == "m"
+    model = w.edge_table.model
+    col = next(c for c in range(model.columnCount()) if "Global RMSE" in str(model.headerData(
+        c, QtCore.Qt.Orientation.Horizontal, QtCore.Qt.ItemDataRole.DisplayRole)))
+    before = float(model.data(model.index(0, col), QtCore.Qt.ItemDataRole.DisplayRole))
+    acts["mm"].trigger()
+    assert w.session.units == "mm" and acts["mm"].isChecked()
+    after = float(model.data(model.index(0, col), QtCore.Qt.ItemDataRole.DisplayRole))
+    assert after == pytest.approx(before / 1000, rel=1e-2)  # metres were shown as mm; now the numbers are mm
+    assert set(stage_texts(w).values()) == {"done"}
+    w.actions["undo"].trigger()
+    assert w.session.units == "m" and acts[None].isChecked()
