@@ -12,7 +12,7 @@ from typing import Any
 from PySide6 import QtCore, QtWidgets
 
 from engine.config import PipelineConfig
-from engine.errors import Cancelled, DisconnectedGraphError, StageError, WednesdayError
+from engine.errors import Cancelled, DisconnectedGraphError, InvalidScanError, StageError, WednesdayError
 from engine.graph import EdgeKey
 from engine.session import (
     PROJECT_SUFFIX,
@@ -138,13 +138,15 @@ class Controller(QtCore.QObject):
         return self.open_folder(path, then_run=then_run)
 
     def open_folder(self, folder: str | Path, then_run: bool = False,
-                    then: Callable[[], Any] | None = None) -> bool:
+                    then: Callable[[], Any] | None = None, config: PipelineConfig | None = None) -> bool:
         """Read a folder in the worker thread; ``then_run``: run the pipeline once it is loaded; ``then``:
-        call this once it is loaded."""
+        call this once it is loaded; ``config``: open with it (default: :attr:`config_for_open`, else the
+        default configuration)."""
         if self._busy_refusal():
             return False
-        if not self.keep_unsaved_work(lambda: self.open_folder(folder, then_run, then)):
+        if not self.keep_unsaved_work(lambda: self.open_folder(folder, then_run, then, config)):
             return False
+        cfg = config or self.config_for_open
         folder = Path(folder)
         if folder.is_file():
             folder = folder.parent
@@ -157,7 +159,9 @@ class Controller(QtCore.QObject):
                 return
             if error is not None:
                 self.open_failed.emit(error)
-                self.show_error(error, fixes=[("Open another folder…", self.ask_open_folder)])
+                self.message.emit(f"{folder.name} did not open; nothing changed.", 8000)
+                self.show_error(error, fixes=[*self._open_fixes(folder, error, cfg),
+                                              ("Open another folder…", self.ask_open_folder)])
                 return
             add_recent_folder(self.settings, folder)
             n = len(self.session.scan_names)
@@ -173,9 +177,21 @@ class Controller(QtCore.QObject):
 
         return self.runner.start(
             f"reading {folder.name}",
-            lambda: self.session.open_folder(folder, config=self.config_for_open),
+            lambda: self.session.open_folder(folder, config=cfg),
             done,
         )
+
+    def _open_fixes(self, folder: Path, error: BaseException, config: PipelineConfig | None) -> list[Fix]:
+        """What the user can do about a folder that did not open: a scan in other units than the rest can
+        be left out, or the check turned off for this folder."""
+        if not (isinstance(error, InvalidScanError) and "mixed units" in error.reason):
+            return []
+        base = config or PipelineConfig()
+        name = error.scan
+        return [(f"Leave {name} out", lambda: self.open_folder(folder, config=base.model_copy(
+                    update={"excluded_scans": [*base.excluded_scans, name]}))),
+                ("Open anyway (no units check)",
+                 lambda: self.open_folder(folder, config=base.model_copy(update={"units_check": False})))]
 
     def _report_unreadable(self, errors: Sequence[WednesdayError]) -> None:
         lines = [f"{Path(getattr(e, 'path', '?')).name}: {getattr(e, 'reason', e)}" for e in errors]
@@ -343,6 +359,7 @@ class Controller(QtCore.QObject):
         def done(result: Any, error: BaseException | None) -> None:
             if error is not None:
                 self.project_failed.emit(error)
+                self.message.emit("The project did not open; nothing changed.", 8000)
                 fixes: list[Fix] = [("Open another project…", self.ask_open_project)]
                 if isinstance(error, ScansMovedError):
                     fixes.insert(0, ("Relocate scans…", self.ask_relocate))

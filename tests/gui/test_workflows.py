@@ -147,3 +147,35 @@ def test_app_reports_missing_folder_argument() -> None:
 
 
 _ = QtWidgets  # the QApplication comes from pytest-qt's qapp fixture
+
+
+def test_a_scan_in_other_units_can_be_left_out_or_kept(qapp, qtbot, sample_folder: Path, tmp_path: Path) -> None:  # noqa: ANN001
+    from engine.io import read_scan_file
+    from engine.io.ply import write_ply
+
+    scans = sorted(p for p in sample_folder.iterdir() if p.suffix in (".pcd", ".ply"))
+    folder = tmp_path / "units"
+    folder.mkdir()
+    for p in scans[:3]:
+        shutil.copy(p, folder)
+    mm = read_scan_file(scans[3])[0]
+    write_ply(folder / "in_mm.ply", mm.points * 1000.0)
+    w = make_window(qapp, cache_dir=tmp_path / "cache")
+    try:
+        with qtbot.waitSignal(w.controller.error_reported, timeout=60_000) as blocker:
+            w.open_folder(folder)
+        assert "mixed units" in blocker.args[0].text
+        assert "did not open" in w.statusBar().currentMessage()
+        fixes = w.controller.last_box.property("fixes")
+        assert fixes[:2] == ["Leave in_mm.ply out", "Open anyway (no units check)"]
+        with qtbot.waitSignal(w.controller.opened, timeout=60_000):
+            assert w.controller.trigger_fix("Leave in_mm.ply out")
+        assert w.session.config.excluded_scans == ["in_mm.ply"] and len(w.session.scan_names) == 4
+        with qtbot.waitSignal(w.controller.error_reported, timeout=60_000):
+            w.open_folder(folder)
+        with qtbot.waitSignal(w.controller.opened, timeout=60_000):
+            assert w.controller.trigger_fix("Open anyway (no units check)")
+        assert w.session.config.excluded_scans == [] and not w.session.config.units_check
+        assert len(w.session.scan_names) == 4
+    finally:
+        close_window(qapp, w)
