@@ -559,6 +559,7 @@ class Controller(QtCore.QObject):
         """Align a pair by hand (``Session.align_pair_by_hand``) and say what came out; None on an error
         (shown). The ICP of one pair takes a fraction of a second, so it runs here."""
         a, b = key
+        was_enabled = self.session.edge_row(key).enabled if self.session.has_project else True
         QtWidgets.QApplication.setOverrideCursor(QtCore.Qt.CursorShape.WaitCursor)
         try:
             row = self.session.align_pair_by_hand(key, **options)
@@ -575,8 +576,9 @@ class Controller(QtCore.QObject):
             "rejected:", "verification would reject it:")
         self.message.emit(
             f"{a} – {b} aligned by hand: overlap {fmt.fraction(row.overlap)}, RMSE "
-            f"{fmt.length(row.fit_rmse, self.session.units)}; {verdict}. Global stages are stale: press F5 to "
-            "re-optimise.", 0)
+            f"{fmt.length(row.fit_rmse, self.session.units)}; {verdict}"
+            + ("; the edge, disabled before, is enabled again" if row.enabled and not was_enabled else "")
+            + ". Global stages are stale: press F5 to re-optimise.", 0)
         return row
 
     def revert_hand_alignment(self, key: EdgeKey) -> bool:

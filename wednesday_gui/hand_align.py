@@ -174,12 +174,14 @@ class HandAlignDialog(QtWidgets.QDialog):
         S, T = self.pairs()
         residuals: np.ndarray | None = None
         self.fit_label.setText("")
+        fits = False
         if len(S) >= 3:
             try:
                 _, residuals = fit_point_pairs(S, T, source=self.key[0], target=self.key[1])
                 rms = float(np.sqrt(np.mean(residuals**2)))
                 self.fit_label.setText(f"{len(S)} pairs: fit RMS {fmt.length(rms, self.session.units)}, "
                                        f"worst pair {fmt.length(float(residuals.max()), self.session.units)}")
+                fits = True
             except WednesdayError as exc:
                 self.fit_label.setText(str(exc))
         n = max(len(self.picks["source"]), len(self.picks["target"]))
@@ -199,7 +201,7 @@ class HandAlignDialog(QtWidgets.QDialog):
                                       point_color=COLORS[side], point_size=12, font_size=14,
                                       render_points_as_spheres=True, always_visible=True, render=False)
             view.render()
-        self.apply_picks.setEnabled(len(S) >= 3 and len(self.picks["source"]) == len(self.picks["target"]))
+        self.apply_picks.setEnabled(fits and len(self.picks["source"]) == len(self.picks["target"]))
         self.undo_pick.setEnabled(bool(self.picks["source"] or self.picks["target"]))
         self.clear.setEnabled(bool(self.picks["source"] or self.picks["target"]))
         self.save.setEnabled(len(S) > 0)

@@ -5,6 +5,7 @@ it only shows and edits; the session does the work."""
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from pathlib import Path
@@ -388,6 +389,12 @@ class MainWindow(QtWidgets.QMainWindow):
         if event in ("opened", "closed"):
             self._update_title()
             self._update_saved()
+            # a hand alignment belongs to a pair of the scans that were open
+            dlg = getattr(self, "hand_dialog", None)
+            if dlg is not None:
+                self.hand_dialog = None
+                with contextlib.suppress(RuntimeError):  # already closed (and deleted)
+                    dlg.reject()
 
     def _opened(self, folder: Path) -> None:
         self._update_title()

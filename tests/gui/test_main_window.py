@@ -590,6 +590,12 @@ def test_align_a_pair_by_hand_from_picks(ran_window, qtbot, tmp_path: Path) -> N
     assert dlg.isVisible() and len(dlg.picks["source"]) == 2
     assert "2 point pairs picked; at least 3" in w.controller.last_box.informativeText()
     w.controller.last_box.close()
+    # three picks on one line: the fit says so, and Apply from the picks stays off
+    dlg.clear_picks()
+    for t in (0.0, 0.1, 0.2):
+        dlg.add_pick("source", chosen[0] + t)
+        dlg.add_pick("target", chosen[0] + t)
+    assert not dlg.apply_picks.isEnabled() and "line" in dlg.fit_label.text()
     dlg.reject()
     w.actions["undo"].trigger()  # the revert
     w.actions["undo"].trigger()  # the hand alignment

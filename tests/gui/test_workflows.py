@@ -179,3 +179,21 @@ def test_a_scan_in_other_units_can_be_left_out_or_kept(qapp, qtbot, sample_folde
         assert len(w.session.scan_names) == 4
     finally:
         close_window(qapp, w)
+
+
+def test_the_hand_alignment_dialog_closes_with_its_scans(qapp, qtbot, sample_folder: Path, tmp_path: Path) -> None:  # noqa: ANN001
+    w = make_window(qapp, cache_dir=tmp_path / "cache")
+    try:
+        with qtbot.waitSignal(w.controller.opened, timeout=60_000):
+            w.open_folder(sample_folder)
+        with qtbot.waitSignal(w.controller.run_finished, timeout=600_000):
+            w.actions["run_all"].trigger()
+        qtbot.waitUntil(lambda: not w.controller.busy, timeout=10_000)
+        dlg = w.show_hand_align(w.session.worst_edges(1)[0].key)
+        assert dlg is not None and dlg.isVisible()
+        with qtbot.waitSignal(w.controller.opened, timeout=60_000):
+            w.open_folder(sample_folder)  # the unsaved work is discarded (the tests' answer)
+        assert w.hand_dialog is None
+        qtbot.waitUntil(lambda: not dlg.isVisible(), timeout=5_000)
+    finally:
+        close_window(qapp, w)
