@@ -524,7 +524,7 @@ def _compare_poses(doc: dict[str, Any], world_from_scan: Mapping[str, np.ndarray
         moved = float(np.linalg.norm(np.mean(pts, axis=0) - np.asarray(then, dtype=np.float64).reshape(3)))
         if moved > tol:
             raise GeorefError(f"the alignment changed since the georeference was fitted: target {target!r} is "
-                              f"{moved:.4g} away from where the fit had it", path, hint)
+                              f"{moved:.4g} {doc.get('units') or 'm'} away from where the fit had it", path, hint)
 
 
 __all__ = ["CONVENTION", "ControlPointFit", "GeorefError", "Georeference", "TargetObservation", "fit_georeference",

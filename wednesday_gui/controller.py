@@ -133,8 +133,8 @@ class Controller(QtCore.QObject):
     def open_path(self, path: str | Path, then_run: bool = False) -> bool:
         """A project file opens as a project, anything else as a scan folder (a scan file: its folder)."""
         path = Path(path)
-        if path.is_file() and looks_like_project(path):
-            return self.open_project(path, then_run=then_run)
+        if (path.is_file() and looks_like_project(path)) or (not path.exists() and path.suffix == PROJECT_SUFFIX):
+            return self.open_project(path, then_run=then_run)  # a missing project is named as such
         return self.open_folder(path, then_run=then_run)
 
     def open_folder(self, folder: str | Path, then_run: bool = False,
@@ -479,7 +479,8 @@ class Controller(QtCore.QObject):
             self.show_error(outcome.error, fixes=self._fixes_for(outcome.error))
             self.message.emit(f"Stopped: {outcome.error}", 0)
         elif outcome.cancelled:
-            self.message.emit("Cancelled. Finished work (registered pairs, completed stages) is kept.", 10000)
+            self.message.emit("Cancelled. Completed stages are kept, and the pairs registered so far are cached: the "
+                              "next run reuses them.", 10000)
         elif not outcome.stages_run:
             self.message.emit("Everything is up to date: nothing to run.", 6000)
         else:

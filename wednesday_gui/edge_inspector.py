@@ -97,7 +97,7 @@ class EdgeInspector(QtWidgets.QWidget):
         lay.addWidget(top)
         lay.addWidget(self.plotter, 1)
         controller.bridge.event.connect(self._on_event)
-        self.show_edge(None)
+        self.show_edge(None, force=True)  # hides the buttons and tables of a selected edge
 
     # ---------------------------------------------------------------------------------------- events
     def _on_event(self, event: str, info: dict[str, Any]) -> None:
@@ -170,7 +170,7 @@ class EdgeInspector(QtWidgets.QWidget):
             ("fit RMSE", fmt.length(r.fit_rmse, units)),
             ("global RMSE", fmt.length(r.global_rmse, units)),
             ("score", num("score", lambda v: f"{v:.3f}")),
-            ("weight", f"{r.weight:.2f}"),
+            ("weight", f"{r.weight:.2f}" if r.used else "– (not used)"),
             ("free-space violation", num("free_space_violation", fmt.fraction)),
             ("feature support", num("feature_support", lambda v: f"{int(v)}")),
         ]

@@ -74,7 +74,7 @@ class ExportDialog(QtWidgets.QDialog):
         form.addRow("Formats", fmt_row)
         form.addRow("", self.merged)
         form.addRow("", self.per_scan)
-        form.addRow("Voxel", self.voxel)
+        form.addRow(f"Voxel ({self.session.units})", self.voxel)
         form.addRow("Site frame", georef_row)
         form.addRow("Also", self.poses)
         form.addRow("", self.analysis)
@@ -111,7 +111,7 @@ class ExportDialog(QtWidgets.QDialog):
         text = self.voxel.text().strip()
         voxel = float(text) if text else None
         return ExportOptions(
-            out_dir=Path(self.out_edit.text()).expanduser(), formats=formats, merged=self.merged.isChecked(),
+            out_dir=Path(self.out_edit.text()).expanduser().absolute(), formats=formats, merged=self.merged.isChecked(),
             per_scan=self.per_scan.isChecked(), voxel=voxel, pose_tables=self.poses.isChecked() and self.available,
             analysis_files=self.analysis.isChecked(),
             georef=Path(self.georef.text().strip()).expanduser() if self.georef.text().strip() else None,
@@ -167,7 +167,8 @@ class ExportDialog(QtWidgets.QDialog):
         if outcome.ok:
             names = "\n".join(f"  {p.name}" for p in outcome.paths[:14])
             more = f"\n  … {len(outcome.paths) - 14} more" if len(outcome.paths) > 14 else ""
-            self.status.setText(f"Wrote {len(outcome.paths)} files:\n{names}{more}")
+            self.status.setText(f"Wrote {len(outcome.paths)} files into {Path(self.out_edit.text()).expanduser().absolute()}:"
+                                f"\n{names}{more}")
         elif outcome.cancelled:
             self.status.setText("Cancelled.")
         else:

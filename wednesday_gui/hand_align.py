@@ -66,7 +66,8 @@ class HandAlignDialog(QtWidgets.QDialog):
         self.table = QtWidgets.QTableWidget(0, 3)
         self.table.setObjectName("handPairs")
         u = fmt.length_unit(self.session.units)
-        self.table.setHorizontalHeaderLabels(["source point", "target point", f"fit residual ({u})"])
+        L = self.session.units  # noqa: N806
+        self.table.setHorizontalHeaderLabels([f"source point ({L})", f"target point ({L})", f"fit residual ({u})"])
         self.table.horizontalHeader().setSectionResizeMode(QtWidgets.QHeaderView.ResizeMode.Stretch)
         self.table.setEditTriggers(QtWidgets.QAbstractItemView.EditTrigger.NoEditTriggers)
         self.table.setMaximumHeight(150)
@@ -191,7 +192,7 @@ class HandAlignDialog(QtWidgets.QDialog):
                 pts = self.picks[side]
                 text = "  ".join(f"{v:.3f}" for v in pts[i]) if i < len(pts) else "(pick it)"
                 self.table.setItem(i, c, QtWidgets.QTableWidgetItem(text))
-            r = fmt.length(float(residuals[i]), self.session.units) if residuals is not None and i < len(S) else ""
+            r = fmt.length_value(float(residuals[i]), self.session.units) if residuals is not None and i < len(S) else ""
             self.table.setItem(i, 2, QtWidgets.QTableWidgetItem(r))
         for side, view in self.views.items():
             view.remove_actor("picks", render=False)

@@ -49,7 +49,10 @@ SHORTCUTS_HELP = """
 <tr><td><b>Ctrl+O</b></td><td>open a scan folder (or drop one on the window)</td></tr>
 <tr><td><b>Ctrl+N</b>, <b>Ctrl+Shift+O</b></td><td>new project, open a project (every change is saved to it at
 once)</td></tr>
+<tr><td><b>Ctrl+S</b></td><td>save: a new project for the open folder (with a project, every change is saved
+already)</td></tr>
 <tr><td><b>Ctrl+Shift+S</b>, <b>Ctrl+W</b></td><td>save the project as, close the project</td></tr>
+<tr><td><b>Ctrl+Alt+S</b>, <b>Ctrl+R</b></td><td>save the results files into a folder, write the report</td></tr>
 <tr><td><b>F5</b></td><td>run all / re-optimise (only what is pending or stale)</td></tr>
 <tr><td><b>Shift+F5</b></td><td>run from the selected stage</td></tr>
 <tr><td><b>Ctrl+F5</b></td><td>run only the selected stage</td></tr>
@@ -63,6 +66,9 @@ once)</td></tr>
 <tr><td><b>G</b></td><td>pose graph in 3D on/off</td></tr>
 <tr><td><b>R</b></td><td>reset the 3D camera</td></tr>
 <tr><td><b>Ctrl+E</b></td><td>export</td></tr>
+<tr><td><b>Ctrl+H</b>, <b>Ctrl+L</b></td><td>align the selected pair by hand, leave the selected scan out / bring
+it back</td></tr>
+<tr><td><b>Ctrl+Q</b></td><td>quit (asks first when the work is in no project)</td></tr>
 </table>
 """
 
@@ -184,7 +190,10 @@ class MainWindow(QtWidgets.QMainWindow):
                      "Export the aligned clouds (PLY, E57, LAZ), the poses and the analysis files")
         self._action("georef", "&Georeference…", self.show_georef, None,
                      "Fit the site frame to surveyed control points; the export can then write in it")
-        self._action("save_results", "Save &results…", self.save_results, "Ctrl+S",
+        self._action("save", "&Save", self.save, K.Save,
+                     "Keep the work in a project file (New Project…); with a project open, every change is "
+                     "saved already")
+        self._action("save_results", "Save &results…", self.save_results, "Ctrl+Alt+S",
                      "Write poses.json, graph.json, summary.json and config.yaml into a folder")
         self._action("quit", "&Quit", self.close, K.Quit)
         self._action("undo", "&Undo", c.undo, K.Undo, "Undo the last edit")
@@ -214,8 +223,9 @@ class MainWindow(QtWidgets.QMainWindow):
                      "Leave the selected scan out of the alignment (its pairs stay, its edges go unused), or bring "
                      "it back")
         for i, (mode, label) in enumerate(COLOR_MODES.items()):
-            self._action(f"color_{mode}", f"Colour by {label.lower()}", lambda _=False, m=mode: self.set_color_mode(m),
-                         f"Ctrl+{i + 1}", f"Colour the points by {label.lower()}")
+            name = label if label.isupper() else label.lower()  # "RGB" stays an acronym
+            self._action(f"color_{mode}", f"Colour by {name}", lambda _=False, m=mode: self.set_color_mode(m),
+                         f"Ctrl+{i + 1}", f"Colour the points by {name}")
         self._action("bigger", "Bigger points", lambda: self.point_size.setValue(self.point_size.value() + 1),
                      ["+", "="], "Bigger points")
         self._action("smaller", "Smaller points", lambda: self.point_size.setValue(self.point_size.value() - 1), "-",
@@ -237,6 +247,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.recent_projects_menu = f.addMenu("Recent pro&jects")
         self.recent_projects_menu.setObjectName("recentProjectsMenu")
         self.recent_projects_menu.aboutToShow.connect(self._fill_recent_projects)
+        f.addAction(a["save"])
         f.addAction(a["save_project_as"])
         f.addAction(a["close_project"])
         f.addAction(a["relocate"])
@@ -465,6 +476,8 @@ class MainWindow(QtWidgets.QMainWindow):
         a["redo"].setEnabled(s.can_redo and not busy)
         a["undo"].setText(f"&Undo {s.undo_text}" if s.undo_text else "&Undo")
         a["redo"].setText(f"&Redo {s.redo_text}" if s.redo_text else "&Redo")
+        a["undo"].setIconText("Undo")  # the tool bar keeps its width; the menu and the tooltip say what
+        a["redo"].setIconText("Redo")
         a["undo"].setToolTip(f"Undo: {s.undo_text} (Ctrl+Z)" if s.undo_text else "Nothing to undo")
         a["redo"].setToolTip(f"Redo: {s.redo_text} (Ctrl+Shift+Z)" if s.redo_text else "Nothing to redo")
         for k in ("run_all", "run_from", "run_one", "export", "georef", "save_results", "reference", "report"):
@@ -629,6 +642,14 @@ class MainWindow(QtWidgets.QMainWindow):
         dlg.show()
         self.export_dialog = dlg
         return dlg
+
+    def save(self) -> None:
+        if self.session.project_file is not None:
+            self._message(f"Every change is saved to {self.session.project_file} already.", 6000)
+        elif self.session.has_project:
+            self.controller.ask_new_project()
+        else:
+            self._message("Open a scan folder first.", 5000)
 
     def save_results(self) -> None:
         start = str(self.settings.value("resultsDir", str(Path.home())))

@@ -32,6 +32,15 @@ def test_empty_window(qtbot, qapp) -> None:  # noqa: ANN001
         assert w.actions["undo"].shortcut() == QtGui.QKeySequence(QtGui.QKeySequence.StandardKey.Undo)
         assert w.actions["redo"].shortcuts()[0] == QtGui.QKeySequence("Ctrl+Shift+Z")
         assert all(a.toolTip() for a in w.actions.values())
+        # no edge selected: the inspector shows none of a selected edge's buttons
+        assert not w.inspector.zoom_btn.isVisibleTo(w) and not w.inspector.toggle_btn.isVisibleTo(w)
+        assert w.actions["save"].shortcut() == QtGui.QKeySequence(QtGui.QKeySequence.StandardKey.Save)
+        assert w.actions["color_rgb"].text() == "Colour by RGB"
+        # a project file that is not there is named as a project, not as a folder
+        with qtbot.waitSignal(w.controller.error_reported, timeout=10_000) as blocker:
+            w.open_folder("/nowhere/missing.wedproj")
+        assert "folder" not in blocker.args[0].text.lower() and "missing.wedproj" in blocker.args[0].title
+        assert "did not open" in w.statusBar().currentMessage()
     finally:
         close_window(qapp, w)
 
