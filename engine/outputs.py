@@ -195,6 +195,7 @@ def write_results(pipeline: Any, out_dir: str | Path) -> dict[str, Path]:
         "left_out_scans": pipeline.left_out,
         # files of the scan folder that could not be read (not in the alignment at all), with why
         "unread_files": list(pipeline.unread_files),
+        "notices": list(pipeline.notices),
         "excluded_scans": list(pipeline.config.excluded_scans),
         "edges": {
             "candidates": len(pipeline.graph.edges),

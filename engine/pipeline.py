@@ -217,6 +217,16 @@ class Pipeline:
                              h.units, dict(h.metadata), h.bounds, h.has_colors, h.has_intensity)
             for h in handles
         }
+        #: what a user should look at in the scans read (copies of a scan, points dropped), one line each;
+        #: logged as warnings too, and shown by the GUI once the folder is open
+        self.notices: list[str] = []
+        for n, info in self.info.items():
+            dropped = int(info.metadata.get("dropped_invalid_points", 0) or 0)
+            if dropped:
+                total = dropped + info.num_points
+                self.notices.append(f"{n}: {dropped:,} of {total:,} points had NaN or infinite coordinates and "
+                                    "were left out")
+                log.warning("%s", self.notices[-1])
         same: dict[tuple, list[str]] = {}  # the point count and the exact box: a copied file
         for n, info in self.info.items():
             if info.bounds is not None:
@@ -224,8 +234,9 @@ class Pipeline:
                 same.setdefault(key, []).append(n)
         for twins in same.values():
             if len(twins) > 1:  # a copy of a scan aligns onto itself and adds nothing
-                log.warning("scans %s have the same number of points and the same bounds: copies of one scan? "
-                            "Keep one of them", " and ".join(twins))
+                self.notices.append(f"{' and '.join(twins)} have the same number of points and the same bounds: "
+                                    "copies of one scan? Keep one of them")
+                log.warning("scans %s", self.notices[-1])
         self.work_dir = Path(work_dir) if work_dir is not None else Path(tempfile.mkdtemp(prefix="wednesday-"))
         #: files of the scan folder that could not be read, ``{"file", "reason"}`` (set by whoever read the
         #: folder; recorded in summary.json and the report, since those scans are not in the alignment)

@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from engine.io import read_folder
@@ -143,12 +144,33 @@ def test_copies_of_a_scan_are_pointed_out(scans: Path, tmp_path: Path, caplog: p
     shutil.copytree(scans, folder)
     shutil.copy(folder / "scan_001.ply", folder / "scan_001 copy.ply")
     with caplog.at_level("WARNING"):
-        Pipeline(read_folder(folder).scans, work_dir=tmp_path / "w")
+        pipe = Pipeline(read_folder(folder).scans, work_dir=tmp_path / "w")
     assert "scan_001 copy.ply and scan_001.ply have the same number of points" in caplog.text
+    assert len(pipe.notices) == 1 and "copies of one scan?" in pipe.notices[0]
     caplog.clear()
     with caplog.at_level("WARNING"):
-        Pipeline(read_folder(scans).scans, work_dir=tmp_path / "w2")
-    assert "same number of points" not in caplog.text
+        pipe = Pipeline(read_folder(scans).scans, work_dir=tmp_path / "w2")
+    assert "same number of points" not in caplog.text and pipe.notices == []
+
+
+def test_points_with_nan_coordinates_are_pointed_out(scans: Path, tmp_path: Path) -> None:
+    from engine.io import read_scan_file
+    from engine.io.ply import write_ply
+    from engine.outputs import write_results
+    from engine.pipeline import Pipeline
+
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    for p in sorted(scans.glob("*.ply")):
+        pts = read_scan_file(p)[0].points.copy()
+        if p.name == "scan_002.ply":
+            pts[:100] = np.nan
+        write_ply(folder / p.name, pts)
+    pipe = Pipeline(read_folder(folder).scans, work_dir=tmp_path / "w")
+    assert len(pipe.notices) == 1 and pipe.notices[0].startswith("scan_002.ply: 100 of ")
+    assert "NaN or infinite coordinates" in pipe.notices[0]
+    write_results(pipe, tmp_path / "out")
+    assert json.loads((tmp_path / "out" / "summary.json").read_text())["notices"] == pipe.notices
 
 
 def test_align_with_units_writes_them_and_refuses_unknown_ones(scans: Path, tmp_path: Path) -> None:

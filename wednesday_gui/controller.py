@@ -167,9 +167,10 @@ class Controller(QtCore.QObject):
             n = len(self.session.scan_names)
             self.message.emit(f"Opened {folder.name}: {n} scans. Press F5 to align them.", 10000)
             self.opened.emit(folder)
+            notices = list(self.session.pipeline.notices) if self.session.pipeline is not None else []
             bad = self.session.unreadable
-            if bad:
-                self._report_unreadable(bad)
+            if bad or notices:
+                self._report_unreadable(bad, notices)
             if then is not None:
                 then()
             elif then_run:
@@ -193,14 +194,22 @@ class Controller(QtCore.QObject):
                 ("Open anyway (no units check)",
                  lambda: self.open_folder(folder, config=base.model_copy(update={"units_check": False})))]
 
-    def _report_unreadable(self, errors: Sequence[WednesdayError]) -> None:
+    def _report_unreadable(self, errors: Sequence[WednesdayError], notices: Sequence[str] = ()) -> None:
+        """One message after a folder opened: the files that could not be read, and what is worth a look in
+        the scans that were (``Pipeline.notices``)."""
         lines = [f"{Path(getattr(e, 'path', '?')).name}: {getattr(e, 'reason', e)}" for e in errors]
+        text = ""
+        if errors:
+            text = ("The other scans were loaded. Unreadable:\n" + "\n".join(f"  {ln}" for ln in lines[:12])
+                    + ("\n  …" if len(lines) > 12 else ""))
+        if notices:
+            text += ("\n\n" if text else "") + "Worth a look:\n" + "\n".join(f"  {n}" for n in notices[:12])
+        n = len(errors)
         rep = Report(
-            f"{len(errors)} file{'s' if len(errors) != 1 else ''} could not be read",
-            "The other scans were loaded. Unreadable:\n" + "\n".join(f"  {ln}" for ln in lines[:12])
-            + ("\n  …" if len(lines) > 12 else ""),
-            str(getattr(errors[0], "hint", "")),
-            "\n".join(str(e) for e in errors),
+            f"{n} file{'s' if n != 1 else ''} could not be read" if errors else "The scans are open, with notes",
+            text,
+            str(getattr(errors[0], "hint", "")) if errors else "",
+            "\n".join([*(str(e) for e in errors), *notices]),
             warning=True,
         )
         log.warning("%s", rep.text)

@@ -197,3 +197,22 @@ def test_the_hand_alignment_dialog_closes_with_its_scans(qapp, qtbot, sample_fol
         qtbot.waitUntil(lambda: not dlg.isVisible(), timeout=5_000)
     finally:
         close_window(qapp, w)
+
+
+def test_notes_on_the_scans_are_shown_once_the_folder_is_open(qapp, qtbot, sample_folder: Path, tmp_path: Path) -> None:  # noqa: ANN001
+    scans = sorted(p for p in sample_folder.iterdir() if p.suffix in (".pcd", ".ply"))
+    folder = tmp_path / "copies"
+    folder.mkdir()
+    for p in scans[:3]:
+        shutil.copy(p, folder)
+    shutil.copy(scans[0], folder / f"copy of {scans[0].name}")
+    w = make_window(qapp, cache_dir=tmp_path / "cache")
+    try:
+        with qtbot.waitSignal(w.controller.error_reported, timeout=60_000) as blocker:
+            w.open_folder(folder)
+        rep = blocker.args[0]
+        assert rep.warning and rep.title == "The scans are open, with notes"
+        assert "copies of one scan?" in rep.text and scans[0].name in rep.text
+        assert len(w.session.scan_names) == 4
+    finally:
+        close_window(qapp, w)
