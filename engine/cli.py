@@ -53,7 +53,7 @@ def _version(value: bool) -> None:
 @app.callback()
 def main_callback(
     version: Annotated[
-        bool, typer.Option("--version", callback=_version, is_eager=True, help="Show versions and exit.")
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Show versions and exit.", metavar="")
     ] = False,
 ) -> None:
     """Wednesday: multiway point cloud mosaicking."""
@@ -114,7 +114,7 @@ def _load_config(config: Path | None):  # type: ignore[no-untyped-def]
 
 @app.command()
 def align(
-    scan_folder: Annotated[Path, typer.Argument(help="Folder of scans (PLY, PCD, XYZ/TXT/CSV/PTS, LAS/LAZ, E57).")],
+    scan_folder: Annotated[Path, typer.Argument(help="Folder of scans (PLY, PCD, XYZ/TXT/CSV/PTS, LAS/LAZ, E57).", metavar="SCAN_FOLDER")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Results folder (created).")],
     config: Annotated[Path | None, typer.Option("--config", "-c", help="YAML config (see dump-config).")] = None,
     skip: Annotated[list[str] | None, typer.Option("--skip", help="Stage to skip (repeatable).")] = None,
@@ -129,15 +129,15 @@ def align(
                                  "cm, mm, ft, us-ft or in (default: what the files say, else m).")
     ] = None,
     largest_component: Annotated[
-        bool, typer.Option("--largest-component", help="Continue with the largest connected group of scans.")
+        bool, typer.Option("--largest-component", help="Continue with the largest connected group of scans.", metavar="")
     ] = False,
-    recursive: Annotated[bool, typer.Option("--recursive", help="Also read scans in sub-folders.")] = False,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).")] = False,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
+    recursive: Annotated[bool, typer.Option("--recursive", help="Also read scans in sub-folders.", metavar="")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).", metavar="")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.", metavar="")] = False,
     export: Annotated[
         str | None, typer.Option("--export", help="Also export OUT/merged.<ext>, e.g. ply,e57,laz (or las).")
     ] = None,
-    per_scan: Annotated[bool, typer.Option("--per-scan", help="With --export: also one file per scan.")] = False,
+    per_scan: Annotated[bool, typer.Option("--per-scan", help="With --export: also one file per scan.", metavar="")] = False,
     project: Annotated[
         Path | None, typer.Option("--project", "-p", help="Also record everything in this project file (new).")
     ] = None,
@@ -262,15 +262,15 @@ def _run_and_write(pipe, out: Path, export_formats: list[str], per_scan: bool, q
 
 @app.command()
 def resume(
-    project: Annotated[Path, typer.Argument(help="Project file written by `align --project` or the GUI.")],
+    project: Annotated[Path, typer.Argument(help="Project file written by `align --project` or the GUI.", metavar="PROJECT")],
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Results folder (default: next to PROJECT).")] = None,
     relocate: Annotated[
         Path | None, typer.Option("--relocate", help="The scans moved: their folder is now this one.")
     ] = None,
     export: Annotated[str | None, typer.Option("--export", help="Also export merged.<ext>, e.g. ply,e57.")] = None,
-    per_scan: Annotated[bool, typer.Option("--per-scan", help="With --export: also one file per scan.")] = False,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).")] = False,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")] = False,
+    per_scan: Annotated[bool, typer.Option("--per-scan", help="With --export: also one file per scan.", metavar="")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).", metavar="")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.", metavar="")] = False,
 ) -> None:
     """Open a project, run what is pending or stale (finished stages and pair results are reused)."""
     out = out or project.with_name(project.stem + "_results")
@@ -302,7 +302,7 @@ def resume(
 
 @app.command("eval")
 def eval_cmd(
-    poses: Annotated[Path, typer.Argument(help="poses.json written by `wednesday align`.")],
+    poses: Annotated[Path, typer.Argument(help="poses.json written by `wednesday align`.", metavar="POSES")],
     gt: Annotated[Path, typer.Option("--gt", help="Ground truth (gt_world_from_scan.json layout).")],
     scans: Annotated[
         Path | None, typer.Option("--scans", help="Scan folder: scene size from the scans under the GT poses.")
@@ -443,20 +443,20 @@ def _export_and_report(  # type: ignore[no-untyped-def]
 @app.command("export")
 def export_cmd(
     results: Annotated[
-        Path, typer.Argument(help="A project file, or the results folder of `wednesday align` (its poses.json).")
+        Path, typer.Argument(help="A project file, or the results folder of `wednesday align` (its poses.json).", metavar="RESULTS")
     ],
     fmt: Annotated[str, typer.Option("--format", "-f", help="Formats, e.g. ply,las,laz,e57.")],
     dest: Annotated[Path, typer.Option("--out", "-o", help="Destination folder (created).")],
-    per_scan: Annotated[bool, typer.Option("--per-scan", help="Also one transformed file per scan.")] = False,
-    no_merged: Annotated[bool, typer.Option("--no-merged", help="Only the per-scan files.")] = False,
+    per_scan: Annotated[bool, typer.Option("--per-scan", help="Also one transformed file per scan.", metavar="")] = False,
+    no_merged: Annotated[bool, typer.Option("--no-merged", help="Only the per-scan files.", metavar="")] = False,
     only: Annotated[list[str] | None, typer.Option("--scan", help="Export only this scan (repeatable).")] = None,
     voxel: Annotated[float | None, typer.Option("--voxel", help="Decimate: first point per voxel.")] = None,
     spacing: Annotated[float | None, typer.Option("--spacing", help="Decimate: minimum point spacing.")] = None,
-    float32: Annotated[bool, typer.Option("--ply-float32", help="PLY float coordinates + offset.")] = False,
+    float32: Annotated[bool, typer.Option("--ply-float32", help="PLY float coordinates + offset.", metavar="")] = False,
     e57_merged: Annotated[
-        bool, typer.Option("--e57-merged", help="E57: also a single merged data3D after the per-scan ones.")
+        bool, typer.Option("--e57-merged", help="E57: also a single merged data3D after the per-scan ones.", metavar="")
     ] = False,
-    e57_merged_only: Annotated[bool, typer.Option("--e57-merged-only", help="E57: only a merged data3D.")] = False,
+    e57_merged_only: Annotated[bool, typer.Option("--e57-merged-only", help="E57: only a merged data3D.", metavar="")] = False,
     scans: Annotated[
         Path | None, typer.Option("--scans", help="The scan folder that was aligned (for a results folder).")
     ] = None,
@@ -466,8 +466,8 @@ def export_cmd(
         Path | None, typer.Option("--georef", help="A georeference file of `wednesday georef`: clouds and pose "
                                   "tables in the site frame.")
     ] = None,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).")] = False,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).", metavar="")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.", metavar="")] = False,
 ) -> None:
     """Export a finished alignment (RESULTS + its scan folder) as merged / per-scan clouds and pose tables."""
     _setup_logging(verbose)
@@ -534,18 +534,18 @@ def export_cmd(
 
 @app.command("report")
 def report_cmd(
-    results: Annotated[Path, typer.Argument(help="Results folder of `wednesday align`, or a project file.")],
+    results: Annotated[Path, typer.Argument(help="Results folder of `wednesday align`, or a project file.", metavar="RESULTS")],
     scans: Annotated[
         Path | None, typer.Option("--scans", help="The scan folder that was aligned (for a results folder).")
     ] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Where to write (default: RESULTS; for a "
                                              "project PROJECT_results beside it).")] = None,
-    pdf: Annotated[bool, typer.Option("--pdf/--no-pdf", help="Also write report.pdf.")] = True,
+    pdf: Annotated[bool, typer.Option("--pdf/--no-pdf", help="Also write report.pdf.", metavar="")] = True,
     georef: Annotated[
         Path | None, typer.Option("--georef", help="A georeference file of `wednesday georef`: add its "
                                   "control-point table.")
     ] = None,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).", metavar="")] = False,
 ) -> None:
     """(Re)write the registration report (report.html, report.pdf) of a finished alignment."""
     _setup_logging(verbose)
@@ -582,7 +582,7 @@ def report_cmd(
 )
 def train_cmd(
     ctx: typer.Context,
-    model: Annotated[str, typer.Argument(help="odin (pairwise matcher) or diffusion (pose-graph refinement).")],
+    model: Annotated[str, typer.Argument(help="odin (pairwise matcher) or diffusion (pose-graph refinement).", metavar="MODEL")],
 ) -> None:
     """Train a model: `wednesday train odin --help`, `wednesday train diffusion --help` for its options."""
     import importlib
@@ -602,7 +602,7 @@ def train_cmd(
     except ImportError as exc:
         typer.secho(f"error: training for {model!r} is not available ({exc})", fg=typer.colors.RED, err=True)
         raise typer.Exit(1) from None
-    raise typer.Exit(int(mod.main(list(ctx.args)) or 0))
+    raise typer.Exit(int(mod.main(list(ctx.args), prog=f"wednesday train {model}") or 0))
 
 
 # Inspecting and correcting a project (engine.cli_edit): `wednesday edges`, `wednesday edit ...`

@@ -39,11 +39,14 @@ edit_app = typer.Typer(
     add_completion=False,
 )
 
-ProjectArg = Annotated[Path, typer.Argument(help="Project file written by `align --project` or the GUI.")]
+ProjectArg = Annotated[Path, typer.Argument(help="Project file written by `align --project` or the GUI.",
+                                           metavar="PROJECT")]
 ProjectOrResults = Annotated[
-    Path, typer.Argument(help="A project file, or the results folder of `wednesday align` (read only).")
+    Path, typer.Argument(help="A project file, or the results folder of `wednesday align` (read only).",
+                         metavar="PROJECT|RESULTS")
 ]
-Verbose = Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).")]
+Verbose = Annotated[bool, typer.Option("--verbose", "-v", metavar="",
+                                       help="Debug messages on the console (the log file always has them).")]
 
 #: edge states as `wednesday edges --state` names them (``EdgeRow.state`` plus the user's overrides)
 STATES = ("enabled", "unused", "override", "by-hand", "disabled", "auto-disabled", "rejected")
@@ -320,7 +323,7 @@ def _set_enabled(project: Path, scans: list[str], enabled: bool, verbose: bool) 
 @edit_app.command("disable")
 def disable_cmd(
     project: ProjectArg,
-    scans: Annotated[list[str], typer.Argument(help="The edges as pairs of scan names: SOURCE TARGET [SOURCE TARGET ...].")],
+    scans: Annotated[list[str], typer.Argument(help="The edges as pairs of scan names: SOURCE TARGET [SOURCE TARGET ...].", metavar="SCANS")],
     verbose: Verbose = False,
 ) -> None:
     """Disable edges (one undoable edit). Refused, with nothing changed, when it would split the graph."""
@@ -330,7 +333,7 @@ def disable_cmd(
 @edit_app.command("enable")
 def enable_cmd(
     project: ProjectArg,
-    scans: Annotated[list[str], typer.Argument(help="The edges as pairs of scan names: SOURCE TARGET [SOURCE TARGET ...].")],
+    scans: Annotated[list[str], typer.Argument(help="The edges as pairs of scan names: SOURCE TARGET [SOURCE TARGET ...].", metavar="SCANS")],
     verbose: Verbose = False,
 ) -> None:
     """Enable edges (one undoable edit); a pair that verification rejected is enabled as your override."""
@@ -353,7 +356,7 @@ def _set_excluded(project: Path, scans: list[str], excluded: bool, verbose: bool
 @edit_app.command("exclude")
 def exclude_cmd(
     project: ProjectArg,
-    scans: Annotated[list[str], typer.Argument(help="The scans to leave out.")],
+    scans: Annotated[list[str], typer.Argument(help="The scans to leave out.", metavar="SCANS")],
     verbose: Verbose = False,
 ) -> None:
     """Leave scans out of the alignment (undoable): their pair results stay, their edges go unused, and
@@ -364,7 +367,7 @@ def exclude_cmd(
 @edit_app.command("include")
 def include_cmd(
     project: ProjectArg,
-    scans: Annotated[list[str], typer.Argument(help="The scans to bring back.")],
+    scans: Annotated[list[str], typer.Argument(help="The scans to bring back.", metavar="SCANS")],
     verbose: Verbose = False,
 ) -> None:
     """Bring scans that were left out back into the alignment (undoable)."""
@@ -374,20 +377,20 @@ def include_cmd(
 @edit_app.command("align")
 def align_cmd(
     project: ProjectArg,
-    source: Annotated[str, typer.Argument(help="The scan to move (its points go into TARGET's frame).")],
-    target: Annotated[str, typer.Argument(help="The scan it is aligned to.")],
+    source: Annotated[str, typer.Argument(help="The scan to move (its points go into TARGET's frame).", metavar="SOURCE")],
+    target: Annotated[str, typer.Argument(help="The scan it is aligned to.", metavar="TARGET")],
     picks: Annotated[
         Path | None, typer.Option("--picks", help="Picked point pairs: one per line, source x y z, target x y z, "
                                   "each in its scan's own frame and units (at least 3, not on one line).")
     ] = None,
     from_poses: Annotated[
-        bool, typer.Option("--from-poses", help="Start from where the current global poses put the two scans.")
+        bool, typer.Option("--from-poses", help="Start from where the current global poses put the two scans.", metavar="")
     ] = False,
     matrix: Annotated[
         Path | None, typer.Option("--matrix", help="Start from this 4x4 target_from_source (text or JSON).")
     ] = None,
-    no_icp: Annotated[bool, typer.Option("--no-icp", help="Take the start as it is (no fine ICP).")] = False,
-    dry_run: Annotated[bool, typer.Option("--dry-run", help="Show the result; change nothing.")] = False,
+    no_icp: Annotated[bool, typer.Option("--no-icp", help="Take the start as it is (no fine ICP).", metavar="")] = False,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Show the result; change nothing.", metavar="")] = False,
     verbose: Verbose = False,
 ) -> None:
     """Align one pair by hand; the result becomes the pair's edge, enabled as your decision (undoable)."""
@@ -439,8 +442,8 @@ def align_cmd(
 @edit_app.command("give-back")
 def give_back_cmd(
     project: ProjectArg,
-    source: Annotated[str, typer.Argument(help="One scan of the pair.")],
-    target: Annotated[str, typer.Argument(help="The other scan.")],
+    source: Annotated[str, typer.Argument(help="One scan of the pair.", metavar="SOURCE")],
+    target: Annotated[str, typer.Argument(help="The other scan.", metavar="TARGET")],
     verbose: Verbose = False,
 ) -> None:
     """Give a pair aligned by hand its pairwise result back (undoable)."""
@@ -454,7 +457,7 @@ def give_back_cmd(
 @edit_app.command("reference")
 def reference_cmd(
     project: ProjectArg,
-    name: Annotated[str | None, typer.Argument(help="The scan whose pose fixes the frame (none: the first scan).")] = None,
+    name: Annotated[str | None, typer.Argument(help="The scan whose pose fixes the frame (none: the first scan).", metavar="NAME")] = None,
     verbose: Verbose = False,
 ) -> None:
     """Choose the scan that fixes the frame (undoable)."""

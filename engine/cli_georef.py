@@ -68,7 +68,7 @@ def alignment_poses(source: Path) -> tuple[dict[str, np.ndarray], dict[str, bool
 
 
 def georef_cmd(
-    source: Annotated[Path, typer.Argument(help="The results folder of `wednesday align`, or a project file.")],
+    source: Annotated[Path, typer.Argument(help="The results folder of `wednesday align`, or a project file.", metavar="SOURCE")],
     targets: Annotated[
         Path, typer.Option("--targets", "-t", help="Targets picked in the scans: lines 'target, scan, x, y, z' "
                            "(scan-local coordinates).")
@@ -78,10 +78,10 @@ def georef_cmd(
     ],
     level: Annotated[
         bool, typer.Option("--level", help="Levelled scanners: fit only a rotation about z and a translation "
-                           "(two control points suffice).")
+                           "(two control points suffice).", metavar="")
     ] = False,
     northing_first: Annotated[
-        bool, typer.Option("--northing-first", help="The control file lists N, E, H (read as X = E, Y = N).")
+        bool, typer.Option("--northing-first", help="The control file lists N, E, H (read as X = E, Y = N).", metavar="")
     ] = False,
     leave_out: Annotated[
         list[str] | None, typer.Option("--leave-out", help="A control point to check but not fit (repeatable).")
@@ -94,7 +94,7 @@ def georef_cmd(
         Path | None, typer.Option("--out", "-o", help="The georeference file (default: RESULTS/georef.json, or "
                                   "PROJECT.georef.json beside a project).")
     ] = None,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).", metavar="")] = False,
 ) -> None:
     """Georeference an alignment: fit site_from_world to surveyed control points and report their residuals."""
     from engine.cli_edit import _command

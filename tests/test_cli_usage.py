@@ -180,3 +180,13 @@ def test_align_with_units_writes_them_and_refuses_unknown_ones(scans: Path, tmp_
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "mm" / "poses.json").read_text())["units"] == "mm"
     assert "units: mm" in (tmp_path / "mm" / "config.yaml").read_text()
+
+
+def test_help_texts_show_flags_as_flags_and_name_the_commands() -> None:
+    r = _cli("align", "--help")
+    assert r.returncode == 0 and "SCAN_FOLDER" in r.stdout
+    flags = [ln for ln in r.stdout.splitlines() if "--largest-component" in ln or "--per-scan" in ln]
+    assert len(flags) == 2 and not any("<bool>" in ln for ln in flags), flags
+    for model in ("odin", "diffusion"):
+        r = _cli("train", model, "--help")
+        assert r.returncode == 0 and r.stdout.startswith(f"usage: wednesday train {model} "), r.stdout[:200]

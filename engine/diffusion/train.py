@@ -42,8 +42,8 @@ from engine.errors import ConfigError, WednesdayError
 log = logging.getLogger("engine.diffusion.train")
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="python -m engine.diffusion.train", description=__doc__.split("\n\n")[0])
+def parse_args(argv: list[str] | None, prog: str = "python -m engine.diffusion.train") -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path("runs/diffusion"), help="run folder (checkpoint, metrics, weights)")
     ap.add_argument("--data", type=Path, default=None, help="training data folder (default OUT/data)")
     ap.add_argument("--export", type=Path, default=None, help="copy the final weights here")
@@ -280,9 +280,9 @@ def train(args: argparse.Namespace) -> Path:
     return path
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Command-line entry point; returns the exit status."""
-    args = parse_args(argv)
+def main(argv: list[str] | None = None, prog: str = "python -m engine.diffusion.train") -> int:
+    """Command-line entry point (``prog``: the command's name in its usage); returns the exit status."""
+    args = parse_args(argv, prog)
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:

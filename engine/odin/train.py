@@ -271,9 +271,9 @@ def train(config: TrainConfig, out: Path, data: Path | None = None, resume: bool
     return save_weights(net, out / "odin.pt", meta)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Command line entry point; returns the exit status."""
-    ap = argparse.ArgumentParser(prog="python -m engine.odin.train", description="Train the ODIN pairwise matcher.")
+def main(argv: list[str] | None = None, prog: str = "python -m engine.odin.train") -> int:
+    """Command line entry point (``prog``: the command's name in its usage); returns the exit status."""
+    ap = argparse.ArgumentParser(prog=prog, description="Train the ODIN pairwise matcher.")
     ap.add_argument("--config", type=Path, default=None, help="training config (YAML); default: built-in defaults")
     ap.add_argument("--out", type=Path, required=True, help="run folder (checkpoint, metrics, weights)")
     ap.add_argument("--data", type=Path, default=None, help="training data folder (default OUT/data; built if missing)")
