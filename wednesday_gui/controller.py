@@ -493,9 +493,9 @@ class Controller(QtCore.QObject):
         elif not outcome.stages_run:
             self.message.emit("Everything is up to date: nothing to run.", 6000)
         else:
-            self.message.emit(
-                f"Done: {', '.join(outcome.stages_run).replace('_', ' ')} in {fmt.seconds(outcome.seconds)}", 10000
-            )
+            ran = outcome.stages_run  # short: the status bar's right side holds the graph's numbers
+            what = fmt.stage_title(ran[0]) if len(ran) == 1 else f"{len(ran)} stages"
+            self.message.emit(f"Done: {what} in {fmt.seconds(outcome.seconds)}", 10000)
         self.run_finished.emit(outcome)
 
     def _fixes_for(self, exc: WednesdayError) -> list[Fix]:
