@@ -5,7 +5,8 @@
 #   make run     setup, then the GUI on assets/sample when a display exists, else a headless alignment
 #   make lint    ruff + mypy
 #   make bench   run the benchmarks (bench/bench_*.py; BENCH=... BENCH_ARGS=... to choose)
-#   make clean   remove caches and outputs (keeps .venv); `make distclean` also removes .venv
+#   make clean   remove caches and outputs (keeps .venv and bench/results); `make distclean` also removes .venv
+#   make clean-bench   remove bench/results (the benchmark results and their cached pair results)
 #
 # Every target is idempotent: a second `make setup` only re-checks the system packages (dpkg -s)
 # and finds the stamp file up to date.
@@ -36,7 +37,7 @@ APT_PACKAGES := libusb-1.0-0 xvfb xauth libxcb-icccm4 libxcb-keysyms1 libxcb-ima
 	libxcb-render-util0 libxcb-xinerama0 libxcb-xkb1 libxkbcommon-x11-0 libxcb-cursor0 \
 	libgl1 libegl1 libglib2.0-0 libfontconfig1 libdbus-1-3
 
-.PHONY: help setup system test run lint bench clean distclean
+.PHONY: help setup system test run lint bench clean clean-bench distclean
 
 help:
 	@sed -n '/^$$/q; 2,$$s/^# \{0,1\}//p' $(firstword $(MAKEFILE_LIST))
@@ -88,7 +89,7 @@ run: setup
 	    echo "the GUI (wednesday_gui.app) is not importable: running the headless alignment instead"; \
 	  fi; \
 	  $(VENV)/bin/wednesday align $(SAMPLE) --out $(SAMPLE_OUT); \
-	  echo "results: $(SAMPLE_OUT)/ (poses.json, graph.json, config.yaml, summary.json, stages/, wednesday.log)"; \
+	  echo "results: $(SAMPLE_OUT)/ (poses.json, poses.csv, graph.json, config.yaml, summary.json, report.html, report.pdf, stages/, wednesday.log)"; \
 	fi
 
 lint: setup
@@ -99,10 +100,15 @@ bench: setup
 	@if [ -z "$(strip $(BENCH))" ]; then echo "no benchmark scripts yet (bench/bench_*.py)"; fi
 	@for b in $(BENCH); do echo "== $$b $(BENCH_ARGS)"; $(PY) "$$b" $(BENCH_ARGS); done
 
+# bench/results is kept: it holds the benchmark results the README quotes and the cached pair results
+# that later benchmark runs reuse (slow to compute again). `make clean-bench` removes it.
 clean:
-	rm -rf out build dist .pytest_cache .ruff_cache .mypy_cache .wednesday-cache bench/results
+	rm -rf out build dist .pytest_cache .ruff_cache .mypy_cache .wednesday-cache
 	find . -path ./$(VENV) -prune -o -name __pycache__ -type d -prune -exec rm -rf {} +
 	find . -path ./$(VENV) -prune -o -name '*.egg-info' -type d -prune -exec rm -rf {} +
+
+clean-bench:
+	rm -rf bench/results
 
 distclean: clean
 	rm -rf $(VENV)

@@ -18,6 +18,9 @@ absolute poses, engine.evaluation.evaluate), recall at 5 deg / 2 % of the scene 
 of the result, wall time of the global stages and of the refinement; for D whether it was accepted.
 
     python bench/bench_diffusion.py [--only NAME] [--weights PATH] [--out bench/results/diffusion.md]
+
+With ``--only NAME`` the results go to bench/results/diffusion-NAME.md and .json (unless ``--out`` says
+otherwise), so the full table in diffusion.md stays as it is.
 """
 
 from __future__ import annotations
@@ -40,9 +43,11 @@ from bench.common import (  # noqa: E402
     protocol_metrics,
     protocol_section,
     real_datasets,
+    results_path,
     setup_logging,
     stopwatch,
     table,
+    write_results,
 )
 from engine.config import PipelineConfig  # noqa: E402
 from engine.diffusion.guidance import EdgeLoss, so3_exp  # noqa: E402
@@ -250,7 +255,8 @@ def main() -> int:
     ap.add_argument("--weights", default=None, help="denoiser weights (default: the shipped ones)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a diffusion_refinement setting (repeatable)")
-    ap.add_argument("--out", type=Path, default=RESULTS / "diffusion.md")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="Markdown report (default: bench/results/diffusion.md; with --only: diffusion-NAME.md)")
     args = ap.parse_args()
     setup_logging()
     extra = {}
@@ -290,9 +296,7 @@ def main() -> int:
     if extra:
         report += f"\ndiffusion_refinement overrides: {extra}\n"
     print(report)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(report)
-    args.out.with_suffix(".json").write_text(json.dumps({"rows": rows, "overrides": extra}, indent=1, default=str))
+    write_results(args.out or results_path("diffusion", args.only), report, {"rows": rows, "overrides": extra})
     return 0
 
 

@@ -8,7 +8,8 @@ project's record of one edit of ``--edited`` edges:
 * ``save_edges``: the edited edges and the nodes' inclusion flags (what it does now).
 
 Prints the best of ``--repeat`` times of each, their ratio, and whether the two leave the same graph state in
-the project.
+the project, and writes them to bench/results/edits.md and .json (edits-<scans>x<edges>x<edited>x<repeat>.md/.json
+for other arguments).
 
     python bench/bench_edits.py [--scans 1000] [--edges 10000] [--edited 20] [--repeat 5]
 """
@@ -25,7 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import setup_logging, table  # noqa: E402
+from bench.common import results_path, setup_logging, table, write_results  # noqa: E402
 
 
 def make_graph(n_scans: int, n_edges: int, seed: int = 0):  # type: ignore[no-untyped-def]  # noqa: ANN201
@@ -84,10 +85,18 @@ def main() -> int:
     (na, ea), (nb, eb) = states
     same = ea == eb and na.keys() == nb.keys() and all(
         na[n][1] == nb[n][1] and np.array_equal(na[n][0], nb[n][0]) for n in na)
-    print(f"{args.scans} scans, {len(g.edges)} edges, an edit of {len(edited)} edges, best of {args.repeat}")
-    print(table(rows, [("what", "what is written", ""), ("s", "seconds", ".4f")]))
-    print(f"ratio (now / before): {rows[1]['s'] / rows[0]['s']:.4f}; the same graph state in the project: "
-          f"{'yes' if same else 'NO'}")
+    ratio = rows[1]["s"] / rows[0]["s"]
+    report = (
+        f"# What an edit of edges writes to a large project\n\n"
+        f"{args.scans} scans, {len(g.edges)} edges, an edit of {len(edited)} edges, best of {args.repeat}\n\n"
+        f"```\n{table(rows, [('what', 'what is written', ''), ('s', 'seconds', '.4f')])}\n```\n\n"
+        f"ratio (now / before): {ratio:.4f}; the same graph state in the project: {'yes' if same else 'NO'}\n"
+    )
+    print(report)
+    params = (args.scans, args.edges, args.edited, args.repeat)
+    write_results(results_path("edits", None if params == (1000, 10_000, 20, 5) else "x".join(map(str, params))),
+                  report, {"scans": args.scans, "edges": len(g.edges), "edited": len(edited), "repeat": args.repeat,
+                           "rows": rows, "ratio": ratio, "same_graph_state": same})
     return 0 if same else 1
 
 

@@ -17,12 +17,14 @@ registration recall (5 deg / 2 % of the scene size), and wall time per stage. A 
 translation re-estimation (grid branch-and-bound) with exhaustive RANSAC on the real edges.
 
     python bench/bench_global.py [--only NAME] [--no-synthetic] [--out bench/results/global.md]
+
+With ``--only NAME`` the results go to bench/results/global-NAME.md and .json (unless ``--out`` says
+otherwise), so the full table in global.md stays as it is.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -45,10 +47,12 @@ from bench.common import (  # noqa: E402
     protocol_metrics,
     protocol_section,
     real_datasets,
+    results_path,
     setup_logging,
     stopwatch,
     synthetic_datasets,
     table,
+    write_results,
 )
 from engine.config import PipelineConfig  # noqa: E402
 from engine.errors import WednesdayError  # noqa: E402
@@ -237,7 +241,8 @@ def main() -> int:
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--workers", type=int, default=0)
     ap.add_argument("--no-full-recipe", action="store_true", help="skip the Open3D recipe with its own pairs")
-    ap.add_argument("--out", type=Path, default=RESULTS / "global.md")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="Markdown report (default: bench/results/global.md; with --only: global-NAME.md)")
     args = ap.parse_args()
     setup_logging()
     datasets = real_datasets() + ([] if args.no_synthetic else synthetic_datasets())
@@ -310,9 +315,7 @@ def main() -> int:
         "## Stage times\n\n```\n" + "\n".join(stage_lines) + "\n```\n"
     )
     print(report)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(report)
-    (args.out.with_suffix(".json")).write_text(json.dumps({"rows": rows, "micro": micro, "edges": edges}, indent=1, default=str))
+    write_results(args.out or results_path("global", args.only), report, {"rows": rows, "micro": micro, "edges": edges})
     return 0
 
 

@@ -5,6 +5,8 @@ Pair results are cached per matcher under bench/results/<dataset>/ (classical) a
 bench/results/<dataset>-odin/ (ODIN), so a second run only re-runs the global stages.
 
     python bench/bench_matchers.py [--only NAME]
+
+Results: bench/results/matchers.md and .json; with ``--only NAME``, matchers-NAME.md and .json.
 """
 
 from __future__ import annotations
@@ -16,7 +18,16 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import RESULTS, log, real_datasets, setup_logging, stopwatch, table  # noqa: E402
+from bench.common import (  # noqa: E402
+    RESULTS,
+    log,
+    real_datasets,
+    results_path,
+    setup_logging,
+    stopwatch,
+    table,
+    write_results,
+)
 from engine.config import PipelineConfig  # noqa: E402
 from engine.errors import WednesdayError  # noqa: E402
 from engine.evaluation import evaluate, load_poses, scene_size_of  # noqa: E402
@@ -27,7 +38,7 @@ from engine.pipeline import Pipeline  # noqa: E402
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--only")
+    ap.add_argument("--only", help="run only datasets whose name contains this (results: matchers-NAME.md)")
     ap.add_argument("--workers", type=int, default=0)
     args = ap.parse_args()
     setup_logging()
@@ -67,10 +78,9 @@ def main() -> int:
             ("te_med", "TE med", ".4f"), ("recall", "recall", ".3f"), ("note", "note", "")]
     text = table(rows, cols)
     print(text)
-    (RESULTS / "matchers.md").write_text(
-        "# Multiway with each pairwise matcher (full pipeline, R+TR+TA)\n\nRecall at 5 deg / 2% of the scene "
-        "size; errors over all pairs of scans.\n\n```\n" + text + "\n```\n"
-    )
+    write_results(results_path("matchers", args.only),
+                  "# Multiway with each pairwise matcher (full pipeline, R+TR+TA)\n\nRecall at 5 deg / 2% of the scene "
+                  "size; errors over all pairs of scans.\n\n```\n" + text + "\n```\n", {"rows": rows})
     return 0
 
 

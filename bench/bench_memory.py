@@ -8,7 +8,9 @@ in the same run, by the real CLI in a child process:
 * one at a time: ``--scan-memory 0`` (each scan is read, measured and released; read again to prepare it).
 
 Prints each run's peak resident memory (the largest process), wall time, the ratio of the two, and the
-largest difference between the two runs' poses (the results are meant to be the same).
+largest difference between the two runs' poses (the results are meant to be the same), and writes them to
+bench/results/memory.md and .json (memory-<scans>x<points>.md/.json, or memory-<folder name>.md/.json, for
+other --scans, --points or --folder).
 
     python bench/bench_memory.py [--scans 12] [--points 6000000] [--folder DIR]
 """
@@ -26,7 +28,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import RESULTS, setup_logging, table  # noqa: E402
+from bench.common import RESULTS, results_path, setup_logging, table, write_results  # noqa: E402
 
 _MEASURE = (
     "import resource, subprocess, sys; r = subprocess.run(sys.argv[1:]);"
@@ -95,10 +97,18 @@ def main() -> int:
     a, b = (poses[r["mode"]] for r in rows)
     diff = max(float(np.abs(a[n] - b[n]).max()) for n in a)
     text = table(rows, [("mode", "mode", ""), ("peak_gb", "peak RSS GB", ".2f"), ("wall_s", "wall s", ".1f")])
-    print(f"{len(files)} scans, {total_mb:.0f} MB of PLY in {folder}")
-    print(text)
-    print(f"peak memory ratio (one at a time / held): {rows[1]['peak_gb'] / rows[0]['peak_gb']:.3f}; "
-          f"wall time ratio: {rows[1]['wall_s'] / rows[0]['wall_s']:.3f}; largest pose difference: {diff:.3g}")
+    peak_ratio, wall_ratio = rows[1]["peak_gb"] / rows[0]["peak_gb"], rows[1]["wall_s"] / rows[0]["wall_s"]
+    report = (
+        f"# Memory of large scans: `wednesday align` with every scan held against one at a time\n\n"
+        f"{len(files)} scans, {total_mb:.0f} MB of PLY in {folder}\n\n```\n{text}\n```\n\n"
+        f"peak memory ratio (one at a time / held): {peak_ratio:.3f}; wall time ratio: {wall_ratio:.3f}; "
+        f"largest pose difference: {diff:.3g}\n"
+    )
+    print(report)
+    default = args.folder is None and (args.scans, args.points) == (12, 6_000_000)
+    write_results(results_path("memory", None if default else folder.name.removeprefix("memory-")), report,
+                  {"folder": str(folder), "scans": len(files), "ply_mb": total_mb, "rows": rows,
+                   "peak_ratio": peak_ratio, "wall_ratio": wall_ratio, "max_pose_difference": diff})
     return 0
 
 

@@ -21,7 +21,7 @@ from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import RESULTS, real_datasets, setup_logging, table  # noqa: E402
+from bench.common import RESULTS, real_datasets, setup_logging, table, write_results  # noqa: E402
 from engine.config import CandidatePairsConfig, PipelineConfig  # noqa: E402
 from engine.evaluation import evaluate, load_poses, scene_size_of  # noqa: E402
 from engine.geometry import transform_points  # noqa: E402
@@ -77,10 +77,11 @@ def main() -> int:
                           ("recall", "recall", ".3f"), ("re_ratio", "RE/all pairs", ".2f"),
                           ("te_ratio", "TE/all pairs", ".2f")])
     print(ftext)
-    (RESULTS / "pairs.md").write_text(
+    write_results(
+        RESULTS / "pairs.md",
         "# Candidate pairs\n\n```\n" + text + "\n```\n\n## The whole pipeline: knn candidates against all pairs\n\n"
         "Errors over all pairs of scans, recall at 5 deg / 2 % of the scene size, translations in scene units.\n\n"
-        "```\n" + ftext + "\n```\n")
+        "```\n" + ftext + "\n```\n", {"candidates": rows, "pipeline": final})
     return 0
 
 

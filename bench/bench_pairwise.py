@@ -29,7 +29,6 @@ Ratios are against the classical matcher.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -40,7 +39,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import RESULTS, log, setup_logging, shared_data, table  # noqa: E402
+from bench.common import RESULTS, log, setup_logging, shared_data, table, write_results  # noqa: E402
 from engine.config import ClassicalMatcherConfig, ResolutionConfig, VerificationConfig  # noqa: E402
 from engine.geometry import pose_errors, transform_points  # noqa: E402
 from engine.io import read_scan_file  # noqa: E402
@@ -193,13 +192,10 @@ def main(argv: list[str] | None = None) -> int:
             ("sec_ratio", "time/classical", ".2f"), ("acc", "accepted ok/all", "")]
     txt = table(rows, cols)
     print(txt)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     head = (f"# Pairwise benchmark ({SCENE})\n\nvoxel {res.voxel:.4f} m, seed {args.seed}, "
             f"{time.strftime('%Y-%m-%d %H:%M')}\n\n```\n")
-    args.out.write_text(head + txt + "\n```\n")
-    args.out.with_suffix(".json").write_text(json.dumps(
-        {"summary": rows, "pairs": {f"{b}/{m}": v for (b, m), v in per.items()}}, indent=1, default=float))
-    log.info("written %s", args.out)
+    write_results(args.out, head + txt + "\n```\n",
+                  {"summary": rows, "pairs": {f"{b}/{m}": v for (b, m), v in per.items()}}, default=float)
     return 0
 
 

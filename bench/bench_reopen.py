@@ -11,7 +11,9 @@ files are in the page cache for both):
   the previews read from every scan file, against the previews kept in the work folder.
 
 Both copies share the work folder, so neither prepares a working copy again. Prints the wall times, their
-ratios, and whether the two listings and the two sets of display points are the same.
+ratios, and whether the two listings and the two sets of display points are the same, and writes them to
+bench/results/reopen.md and .json (reopen-<scans>x<points>.md/.json, or reopen-<folder name>.md/.json, for
+other --scans, --points or --folder).
 
     python bench/bench_reopen.py [--scans 12] [--points 6000000] [--folder DIR] [--fresh]
 """
@@ -29,7 +31,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.bench_memory import site_folder  # noqa: E402
-from bench.common import RESULTS, setup_logging, table  # noqa: E402
+from bench.common import RESULTS, results_path, setup_logging, table, write_results  # noqa: E402
 
 _VIEWER = """
 import hashlib, sys, time
@@ -93,6 +95,10 @@ def main() -> int:
         best: dict[str, float] = {}
         for _ in range(2):
             for label, p in (("scans read again", old), ("known from the project", project)):
+                # a read-only open keeps the scan descriptions it had to make in the work folder
+                # (cache/descriptions/), and the next open of the same copy uses them: remove them, so that
+                # every open of the old copy reads its scans again, as earlier versions did
+                shutil.rmtree(work / "cache" / "descriptions", ignore_errors=True)
                 wall, out = _timed(cmd_of(p))
                 out = out.replace(str(p), "PROJECT").replace(p.stem, "PROJECT")
                 if what.startswith("viewer"):
@@ -105,10 +111,18 @@ def main() -> int:
                      "ratio": best["known from the project"] / best["scans read again"],
                      "same": "yes" if same else "NO"})
     files = sorted(folder.glob("*.ply"))
-    print(f"{len(files)} scans, {sum(f.stat().st_size for f in files) / 1e6:.0f} MB of PLY in {folder}")
-    print(table(rows, [("what", "command", ""), ("old", "scans read again s", ".2f"),
-                       ("new", "known from the project s", ".2f"), ("ratio", "ratio", ".3f"),
-                       ("same", "same output", "")]))
+    total_mb = sum(f.stat().st_size for f in files) / 1e6
+    text = table(rows, [("what", "command", ""), ("old", "scans read again s", ".2f"),
+                        ("new", "known from the project s", ".2f"), ("ratio", "ratio", ".3f"),
+                        ("same", "same output", "")])
+    report = (
+        f"# Reopening a large project: the scans known from the project against the scans read again\n\n"
+        f"{len(files)} scans, {total_mb:.0f} MB of PLY in {folder}; best of two\n\n```\n{text}\n```\n"
+    )
+    print(report)
+    default = args.folder is None and (args.scans, args.points) == (12, 6_000_000)
+    write_results(results_path("reopen", None if default else folder.name.removeprefix("memory-")), report,
+                  {"folder": str(folder), "scans": len(files), "ply_mb": total_mb, "rows": rows})
     return 0
 
 

@@ -19,7 +19,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import RESULTS, setup_logging, table  # noqa: E402
+from bench.common import RESULTS, setup_logging, table, write_results  # noqa: E402
 from engine.config import PipelineConfig  # noqa: E402
 from engine.evaluation import evaluate  # noqa: E402
 from engine.pipeline import Pipeline  # noqa: E402
@@ -66,7 +66,8 @@ def main() -> int:
         f"R+TR+TA RE {rep.rotation_mean_deg:.2f} deg / TE {rep.translation_mean:.3f} (scene 200 m)\n"
     )
     print(out)
-    (RESULTS / "scale.md").write_text(out)
+    write_results(RESULTS / "scale.md", out, {"scans": args.scans, "edges": args.edges, "seed": args.seed,
+                                              "build_s": t_build, "stages": rows, "three_s": three})
     return 0
 
 

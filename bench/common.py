@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import os
+import re
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -17,6 +20,24 @@ REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "bench" / "results"
 
 log = logging.getLogger("bench")
+
+
+def results_path(name: str, only: str | None = None) -> Path:
+    """``bench/results/<name>.md``; for a run restricted by ``--only NAME``, ``<name>-NAME.md``, so that a
+    partial run never replaces the full table."""
+    if only:
+        name = f"{name}-{re.sub(r'[^A-Za-z0-9._-]+', '_', only)}"
+    return RESULTS / f"{name}.md"
+
+
+def write_results(md_path: Path, report: str, data: object, default: Callable[[Any], Any] = str) -> Path:
+    """Write a benchmark's Markdown report to ``md_path`` and its data beside it (same name, ``.json``;
+    ``default`` turns what JSON cannot hold into something it can)."""
+    md_path.parent.mkdir(parents=True, exist_ok=True)
+    md_path.write_text(report)
+    md_path.with_suffix(".json").write_text(json.dumps(data, indent=1, default=default))
+    log.info("written %s and %s", md_path, md_path.with_suffix(".json").name)
+    return md_path
 
 
 def shared_data() -> Path | None:
