@@ -215,7 +215,7 @@ class EdgeInspector(QtWidgets.QWidget):
                 )
             rmse, med = ov.overlap_rmse, ov.overlap_median
             self.plotter.add_text(
-                f"{label}\nmedian {fmt.length(med, units)} · RMSE {fmt.length(rmse, units)}",
+                f"{label}\nmedian {fmt.length(med, units, like=rmse)} · RMSE {fmt.length(rmse, units)}",
                 position="upper_left", font_size=9, color="#e0e0e0", name="title",
             )
         self.plotter.subplot(0, 0)

@@ -6,12 +6,14 @@ import math
 from typing import Any
 
 
-def length(value: float | None, units: str = "m", digits: int = 1) -> str:
-    """A length for people: millimetres below 1 m when the scans are in metres."""
+def length(value: float | None, units: str = "m", digits: int = 1, like: float | None = None) -> str:
+    """A length for people: millimetres below 1 m when the scans are in metres. ``like``: choose the unit
+    by this value instead (lengths side by side in one label share a unit)."""
     if value is None or not math.isfinite(value):
         return "–"
     if units == "m":
-        if abs(value) < 1.0:
+        scale = value if like is None or not math.isfinite(like) else like
+        if abs(scale) < 1.0:
             return f"{value * 1000:.{digits}f} mm"
         return f"{value:.3f} m"
     return f"{value:.4g} {units}"

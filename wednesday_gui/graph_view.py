@@ -367,7 +367,8 @@ class PoseGraphView(QtWidgets.QWidget):
             r, g, b = cmap_rgb(float(t))
             stops.append(f"<span style='color: rgb({int(r * 255)},{int(g * 255)},{int(b * 255)})'>■</span>")
         if voxel:
-            scale = (f"{fmt.length(RESIDUAL_GOOD * voxel, units)} {''.join(stops)} "
+            scale = (f"{fmt.length(RESIDUAL_GOOD * voxel, units, like=(RESIDUAL_GOOD + RESIDUAL_SPAN) * voxel)} "
+                     f"{''.join(stops)} "
                      f"{fmt.length((RESIDUAL_GOOD + RESIDUAL_SPAN) * voxel, units)}")
         else:
             scale = "".join(stops)
