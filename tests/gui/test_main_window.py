@@ -234,13 +234,18 @@ def test_disconnecting_an_edge_explains_and_offers_a_fix(ran_window, qtbot) -> N
     assert s.global_numbers().connected
 
 
+def _choose_huber(panel):  # noqa: ANN001, ANN202
+    """Rotation averaging's form with the Huber kernel chosen (not applied)."""
+    panel.select_stage("rotation_averaging")
+    combo = panel.form.field("rotation_averaging", "kernel")
+    combo.setCurrentIndex(combo.findText("huber"))
+
+
 def test_unapplied_parameters_survive_showing_another_stage_and_a_skip(ran_window, qtbot) -> None:  # noqa: ANN001
     w = ran_window
     s = w.session
     panel = w.stage_panel
-    panel.select_stage("rotation_averaging")
-    combo = panel.form.field("rotation_averaging", "kernel")
-    combo.setCurrentIndex(combo.findText("huber"))
+    _choose_huber(panel)
     scale = panel.form.field("rotation_averaging", "kernel_scale_deg")
     scale.setText("2.5")
     scale.textEdited.emit("2.5")
@@ -264,9 +269,7 @@ def test_parameters_form_skip_and_reference(ran_window, qtbot) -> None:  # noqa:
     w = ran_window
     s = w.session
     panel = w.stage_panel
-    panel.select_stage("rotation_averaging")
-    combo = panel.form.field("rotation_averaging", "kernel")
-    combo.setCurrentIndex(combo.findText("huber"))
+    _choose_huber(panel)
     assert panel.apply_btn.isEnabled()
     qtbot.mouseClick(panel.apply_btn, QtCore.Qt.MouseButton.LeftButton)
     assert s.config.rotation_averaging.kernel == "huber"

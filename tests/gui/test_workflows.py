@@ -149,15 +149,21 @@ def test_app_reports_missing_folder_argument() -> None:
 _ = QtWidgets  # the QApplication comes from pytest-qt's qapp fixture
 
 
+def _three_scans_of(sample_folder: Path, folder: Path) -> list[Path]:
+    """``folder`` made with the first three scans of the sample; returns all the sample's scans."""
+    scans = sorted(p for p in sample_folder.iterdir() if p.suffix in (".pcd", ".ply"))
+    folder.mkdir()
+    for p in scans[:3]:
+        shutil.copy(p, folder)
+    return scans
+
+
 def test_a_scan_in_other_units_can_be_left_out_or_kept(qapp, qtbot, sample_folder: Path, tmp_path: Path) -> None:  # noqa: ANN001
     from engine.io import read_scan_file
     from engine.io.ply import write_ply
 
-    scans = sorted(p for p in sample_folder.iterdir() if p.suffix in (".pcd", ".ply"))
     folder = tmp_path / "units"
-    folder.mkdir()
-    for p in scans[:3]:
-        shutil.copy(p, folder)
+    scans = _three_scans_of(sample_folder, folder)
     mm = read_scan_file(scans[3])[0]
     write_ply(folder / "in_mm.ply", mm.points * 1000.0)
     w = make_window(qapp, cache_dir=tmp_path / "cache")
@@ -200,11 +206,8 @@ def test_the_hand_alignment_dialog_closes_with_its_scans(qapp, qtbot, sample_fol
 
 
 def test_notes_on_the_scans_are_shown_once_the_folder_is_open(qapp, qtbot, sample_folder: Path, tmp_path: Path) -> None:  # noqa: ANN001
-    scans = sorted(p for p in sample_folder.iterdir() if p.suffix in (".pcd", ".ply"))
     folder = tmp_path / "copies"
-    folder.mkdir()
-    for p in scans[:3]:
-        shutil.copy(p, folder)
+    scans = _three_scans_of(sample_folder, folder)
     shutil.copy(scans[0], folder / f"copy of {scans[0].name}")
     w = make_window(qapp, cache_dir=tmp_path / "cache")
     try:
