@@ -243,12 +243,17 @@ class EdgeFilterProxy(QtCore.QSortFilterProxyModel):
         self.text = ""
 
     def set_mode(self, mode: str) -> None:
-        self.mode = mode
-        self.invalidateFilter()
+        self._refilter(lambda: setattr(self, "mode", mode))
 
     def set_text(self, text: str) -> None:
-        self.text = text.strip().lower()
-        self.invalidateFilter()
+        self._refilter(lambda: setattr(self, "text", text.strip().lower()))
+
+    def _refilter(self, change: Any) -> None:
+        """Apply ``change`` to the filter and filter again (Qt 6.9's begin/endFilterChange: its
+        invalidateFilter is deprecated)."""
+        self.beginFilterChange()
+        change()
+        self.endFilterChange()
 
     def filterAcceptsRow(self, source_row: int, source_parent: QtCore.QModelIndex | QtCore.QPersistentModelIndex) -> bool:  # noqa: N802
         model = self.sourceModel()
@@ -293,13 +298,13 @@ class EdgeTable(QtWidgets.QWidget):
         self.filter = QtWidgets.QComboBox()
         self.filter.addItems(list(EdgeFilterProxy.FILTERS))
         self.filter.setToolTip("Which edges to list")
-        self.filter.currentTextChanged.connect(self.proxy.set_mode)
+        self.filter.currentTextChanged.connect(lambda mode: self._filter(self.proxy.set_mode, mode))
         self.filter.setSizeAdjustPolicy(QtWidgets.QComboBox.SizeAdjustPolicy.AdjustToMinimumContentsLengthWithIcon)
         self.filter.setMinimumContentsLength(6)
         self.search = QtWidgets.QLineEdit()
         self.search.setPlaceholderText("Filter by scan name")
         self.search.setClearButtonEnabled(True)
-        self.search.textChanged.connect(self.proxy.set_text)
+        self.search.textChanged.connect(lambda text: self._filter(self.proxy.set_text, text))
         self.worst_btn = QtWidgets.QPushButton("Worst edge")
         self.worst_btn.setToolTip("Select the enabled edge that agrees least with the global poses (W)")
         self.worst_btn.clicked.connect(self.controller.select_worst_edge)
@@ -391,6 +396,16 @@ class EdgeTable(QtWidgets.QWidget):
             return
         self.controller.select_edge(self.selected_key())
         self._update_buttons()
+
+    def _filter(self, set_filter: Any, value: str) -> None:
+        """Change the filter. The selected edge stays selected (in the inspector, the graph) while the filter
+        hides its row, and its row is selected again once it is listed again."""
+        self._selecting = True
+        try:
+            set_filter(value)
+        finally:
+            self._selecting = False
+        self.show_selection(self.session.selected_edge)
 
     def selected_key(self) -> EdgeKey | None:
         rows = self.view.selectionModel().selectedRows()

@@ -94,6 +94,16 @@ def test_worst_edge_is_selected_everywhere(ran_window, qtbot) -> None:  # noqa: 
     from wednesday_gui.edge_table import KEY_ROLE
 
     assert w.edge_table.proxy.data(top, KEY_ROLE) == worst[0].key
+    # a filter that hides the selected edge keeps it selected (inspector, graph); clearing it shows it again
+    key = worst[1].key
+    other = next(n for n in w.session.scan_names if n not in key)
+    w.edge_table.search.setText(other)
+    listed = {w.edge_table.proxy.data(w.edge_table.proxy.index(i, 0), KEY_ROLE)
+              for i in range(w.edge_table.proxy.rowCount())}
+    assert listed and key not in listed and w.edge_table.selected_key() is None
+    assert w.session.selected_edge == key and w.inspector.key == key
+    w.edge_table.search.setText("")
+    assert w.edge_table.selected_key() == key
 
 
 def test_select_edges_in_the_graph_and_in_3d(ran_window, qtbot) -> None:  # noqa: ANN001
