@@ -275,6 +275,7 @@ class Pipeline:
         each edge change at once. ``write_all`` first writes the current state."""
         self.project = project
         if write_all:
+            project.save_ran_with(self.ran_with)
             project.set_meta("work_dir", str(self.work_dir.resolve()))  # where a reopen finds the caches
             self.store_descriptions()
             self.store_previews()
@@ -452,7 +453,8 @@ class Pipeline:
         import hashlib
         import json
 
-        cfg = self.config.model_dump(mode="json", exclude={"units"})  # a label: no stage reads it
+        # units is a label; units_check is read when the scans are; neither is an input of these stages
+        cfg = self.config.model_dump(mode="json", exclude={"units", "units_check"})
         h = hashlib.sha256(json.dumps(cfg, sort_keys=True).encode())
         for e in sorted(self.graph.edges, key=lambda e: e.key):
             on = e.enabled or (e.auto_disabled and not e.user_set)
@@ -898,8 +900,11 @@ class Pipeline:
             if self.project is not None:
                 self.project.save_ran_with(self.ran_with)
         self._set_status(stage, StageStatus.DONE)
-        # later stages that already ran are now out of date
+        # later stages that already ran are now out of date, for good: their results were made from the
+        # earlier run of this stage (pairwise, say, rebuilds the graph), so no edit can make them current again
         later = self.stages[self.stages.index(stage) + 1 :]
+        if any(self.ran_with.pop(s, None) is not None for s in later) and self.project is not None:
+            self.project.save_ran_with(self.ran_with)
         for s in later:
             if self.status[s] in (StageStatus.DONE, StageStatus.FAILED):
                 self._set_status(s, StageStatus.STALE)
@@ -1054,17 +1059,18 @@ class Pipeline:
         self._check_connected()
         ref = self._reference()
         edges = self.graph.enabled_edges()
+        base = self._base_poses()
         inputs = ra.RotationInputs(
             names=self.graph.included_names(),
             edges=[(e.source, e.target, e.target_from_source[:3, :3]) for e in edges],
-            initial=self.graph.poses(),
+            initial=base,
             reference=ref,
             noise_deg=self._triangle_noise(),
         )
         result = ra.run(inputs, self.config.rotation_averaging, progress)
         for e in edges:
             e.weight = result.weights[e.key]
-        poses = {n: make_transform(R, self.graph.pose(n)[:3, 3]) for n, R in result.rotations.items()}
+        poses = {n: make_transform(R, base[n][:3, 3]) for n, R in result.rotations.items()}
         self.graph.set_poses(poses)
         self.graph.record_residuals("rotation_averaging")
         return result
@@ -1091,7 +1097,17 @@ class Pipeline:
         rot = self.gstate.rotations
         if rot is not None:
             return rot
-        return {n: self.graph.pose(n)[:3, :3] for n in self.graph.included_names()}
+        base = self._base_poses()
+        return {n: base[n][:3, :3] for n in self.graph.included_names()}
+
+    def _base_poses(self) -> dict[str, np.ndarray]:
+        """The poses the stages after the spanning tree start from: the spanning tree's when it is done, else
+        each scan's prior (identity without one). That is what a run from scratch starts from, whatever poses
+        the graph holds from an earlier run: a stage run again, or run after a skipped one, gets the same
+        input as in a fresh run (rotation averaging's rotations come through :attr:`gstate`)."""
+        tree = self.results.get("spanning_tree")
+        poses = tree.poses if tree is not None and self.status.get("spanning_tree") == StageStatus.DONE else {}  # type: ignore[attr-defined]
+        return {n: (poses[n] if n in poses else self._reference_pose(n)) for n in self.info}
 
     def _anchors(self) -> dict[str, np.ndarray]:
         """The point of each scan's frame that the translation stages place (``graph.anchors``, set from the
@@ -1132,6 +1148,7 @@ class Pipeline:
         ref = self._reference()
         v = self.resolution.voxel if self.resolution else 1.0
         R = self._rotations()
+        base = self._base_poses()
         edges = self.graph.enabled_edges()
         reestimated = self.gstate.edge_translations
         c = self._anchors()  # positions X = R c + t of the anchors (the frames' origins but far from them)
@@ -1143,13 +1160,15 @@ class Pipeline:
                 d = R[e.target] @ (T[:3, :3] @ c[e.source] + T[:3, 3] - c[e.target])
             obs.append((e.source, e.target, d))
         names = self.graph.included_names()
+        ra = self.results.get("rotation_averaging")  # its trust weights; 1 when it is skipped (as from scratch)
+        w = ra.weights if ra is not None and self.status["rotation_averaging"] == StageStatus.DONE else {}  # type: ignore[attr-defined]
         inputs = ta.PositionInputs(
             names=names, edges=obs,
-            initial={n: R[n] @ c[n] + self.graph.pose(n)[:3, 3] for n in names},
+            initial={n: R[n] @ c[n] + base[n][:3, 3] for n in names},
             reference=ref,
             scale=self.config.translation_averaging.loss_scale_factor * v,
             truncation=self.config.translation_averaging.truncation_factor * v,
-            prior_weights=[max(e.weight, 1e-3) for e in edges],
+            prior_weights=[max(w.get(e.key, 1.0), 1e-3) for e in edges],
         )
         result = ta.run(inputs, self.config.translation_averaging, progress)
         poses = {n: make_transform(R[n], result.positions[n] - R[n] @ c[n]) for n in names}

@@ -869,8 +869,9 @@ class Session:
                 written += 1
         for stage in p.stages:
             st = p.status[stage]
-            if st == StageStatus.DONE and stage in p.results:
-                project.save_stage(stage, "done", p.results[stage], None, p.graph)
+            if st in (StageStatus.DONE, StageStatus.STALE) and stage in p.results:
+                # a stale stage's result too: an undone edit can make it current again (Pipeline.ran_with)
+                project.save_stage(stage, st.value, p.results[stage], None, p.graph)
             elif st == StageStatus.FAILED:
                 err = p.errors.get(stage)
                 project.save_stage(stage, "failed", None, str(err) if err else None, p.graph)

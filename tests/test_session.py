@@ -488,3 +488,63 @@ def test_scan_units_are_a_label_that_changes_no_result(ran: tuple[Session, Recor
     assert all(np.array_equal(poses[n], s.poses()[n]) for n in poses)
     with pytest.raises(ConfigError, match="units"):
         s.set_units("furlong")
+
+
+def _fresh(folder: Path, cache_dir: Path, skip: tuple[str, ...] = ()) -> Session:
+    s = Session(cache_dir=cache_dir)  # pairs come from the module's cache: no registration runs again
+    s.open_folder(folder)
+    for stage in skip:
+        s.set_skipped(stage, True)
+    assert s.run_all().ok
+    return s
+
+
+def _same_poses(a: Session, b: Session) -> bool:
+    pa, pb = a.poses(), b.poses()
+    return pa.keys() == pb.keys() and all(np.array_equal(pa[n], pb[n]) for n in pa)
+
+
+def test_a_stage_run_again_or_after_a_skip_gets_the_input_of_a_fresh_run(folder: Path, cache_dir: Path) -> None:
+    """The graph's poses from an earlier run never leak into a stage: skipping rotation averaging after a
+    full run gives the poses of a run that skipped it from the start, and a stage run again alone gives the
+    poses it gave before, bit for bit."""
+    s = _fresh(folder, cache_dir)
+    full = s.poses()
+    s.run_one("translation_averaging")
+    assert all(np.array_equal(full[n], s.poses()[n]) for n in full)
+    s.set_skipped("rotation_averaging", True)
+    assert s.run_all().ok
+    assert _same_poses(s, _fresh(folder, cache_dir, skip=("rotation_averaging",)))
+    assert not all(np.array_equal(full[n], s.poses()[n]) for n in full)  # the skip changed something
+    s.set_skipped("rotation_averaging", False)
+    assert s.run_all().ok
+    assert all(np.array_equal(full[n], s.poses()[n]) for n in full)
+    s.close()
+
+
+def test_after_pairwise_runs_again_no_edit_brings_the_global_stages_back(folder: Path, cache_dir: Path) -> None:
+    s = _fresh(folder, cache_dir)
+    s.run_one("pairwise")  # rebuilds the graph: the global stages' results were made from the one before
+    row = removable_edge(s)
+    s.set_edge_enabled(row.key, False)
+    s.undo()
+    assert [s.stage_row(st).status for st in GLOBAL] == [StageStatus.STALE] * 4
+    s.close()
+
+
+def test_an_undo_after_saving_the_work_as_a_project_and_reopening_it(folder: Path, cache_dir: Path,
+                                                                    tmp_path: Path) -> None:
+    s = _fresh(folder, cache_dir)
+    path = tmp_path / "kept.wedproj"
+    s.new_project(path)
+    row = removable_edge(s)
+    s.set_edge_enabled(row.key, False)
+    s.close()
+    s = Session(cache_dir=cache_dir)
+    s.open_project(path)
+    try:
+        assert [s.stage_row(st).status for st in GLOBAL] == [StageStatus.STALE] * 4
+        s.undo()
+        assert [s.stage_row(st).status for st in GLOBAL] == [StageStatus.DONE] * 4
+    finally:
+        s.close()
