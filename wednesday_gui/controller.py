@@ -375,6 +375,9 @@ class Controller(QtCore.QObject):
                 self.show_error(error, "opening the project", fixes)
                 return
             finish(result, None)
+            notices = list(self.session.pipeline.notices) if self.session.pipeline is not None else []
+            if notices:
+                self._report_unreadable([], notices)
             if then_run:
                 self.run("run_all")
 

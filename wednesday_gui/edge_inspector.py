@@ -150,6 +150,8 @@ class EdgeInspector(QtWidgets.QWidget):
 
     def _show_numbers(self, r: EdgeRow) -> None:
         units = self.session.units
+        u = fmt.length_unit(units)  # the headers follow the unit (the files' or Edit > Scan units)
+        self.residuals.setHorizontalHeaderLabels(["after stage", "Δr (°)", f"Δt ({u})", f"RMSE ({u})"])
         state = {"enabled": "#1e8c3a", "unused": "#707070", "disabled": "#707070", "auto-disabled": "#b5651d",
                  "rejected": "#c62828"}.get(r.state, "#000000")
         why = r.why or (r.reason if r.enabled else "")

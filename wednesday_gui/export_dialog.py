@@ -74,7 +74,8 @@ class ExportDialog(QtWidgets.QDialog):
         form.addRow("Formats", fmt_row)
         form.addRow("", self.merged)
         form.addRow("", self.per_scan)
-        form.addRow(f"Voxel ({self.session.units})", self.voxel)
+        self.voxel_label = QtWidgets.QLabel(f"Voxel ({self.session.units})")
+        form.addRow(self.voxel_label, self.voxel)
         form.addRow("Site frame", georef_row)
         form.addRow("Also", self.poses)
         form.addRow("", self.analysis)
@@ -151,6 +152,8 @@ class ExportDialog(QtWidgets.QDialog):
         return ok
 
     def _on_event(self, event: str, info: dict[str, Any]) -> None:
+        if event == "config":  # the scan units may have changed: the voxel is read in them
+            self.voxel_label.setText(f"Voxel ({self.session.units})")
         if event == "progress" and self.cancel_btn.isEnabled():
             total = info.get("total")
             if total:

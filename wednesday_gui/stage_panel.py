@@ -182,7 +182,12 @@ class StagePanel(QtWidgets.QWidget):
     # ---------------------------------------------------------------------------------------- events
     def _on_event(self, event: str, info: dict[str, Any]) -> None:
         if event in ("opened", "closed"):
+            # parameters edited and not applied belong to the folder that was open
+            self._drafts.clear()
+            self.form.dirty = False
+            self._form_stage = None
             self.rebuild()
+            self._load_form(self.current_stage, force=True)
         elif event == "stage_status":
             self._set_row(info["row"])
             self._update_buttons()

@@ -640,5 +640,13 @@ def test_scan_units_menu_relabels_every_length(ran_window, qtbot) -> None:  # no
     after = float(model.data(model.index(0, col), QtCore.Qt.ItemDataRole.DisplayRole))
     assert after == pytest.approx(before / 1000, rel=1e-2)  # metres were shown as mm; now the numbers are mm
     assert set(stage_texts(w).values()) == {"done"}
+    # the inspector's table headers and a dialog left open follow too
+    w.actions["worst"].trigger()
+    dlg = w.show_export()
+    acts["ft"].trigger()
+    headers = [w.inspector.residuals.horizontalHeaderItem(c).text() for c in range(4)]
+    assert headers[2:] == ["Δt (ft)", "RMSE (ft)"] and dlg.voxel_label.text() == "Voxel (ft)"
+    dlg.close()
+    w.actions["undo"].trigger()
     w.actions["undo"].trigger()
     assert w.session.units == "m" and acts[None].isChecked()

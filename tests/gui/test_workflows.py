@@ -219,3 +219,26 @@ def test_notes_on_the_scans_are_shown_once_the_folder_is_open(qapp, qtbot, sampl
         assert len(w.session.scan_names) == 4
     finally:
         close_window(qapp, w)
+
+
+def test_parameters_not_applied_stay_with_their_folder(qapp, qtbot, sample_folder: Path, tmp_path: Path) -> None:  # noqa: ANN001
+    w = make_window(qapp, cache_dir=tmp_path / "cache")
+    try:
+        with qtbot.waitSignal(w.controller.opened, timeout=60_000):
+            w.open_folder(sample_folder)
+        panel = w.stage_panel
+        panel.select_stage("translation_averaging")
+        field = panel.form.field("translation_averaging", "max_iterations")
+        field.setValue(207)
+        panel.select_stage("rotation_averaging")
+        kernel = panel.form.field("rotation_averaging", "kernel")
+        kernel.setCurrentIndex(kernel.findText("huber"))
+        assert panel.unapplied == ["rotation_averaging", "translation_averaging"]
+        with qtbot.waitSignal(w.controller.opened, timeout=60_000):
+            w.open_folder(sample_folder)  # nothing ran: no question, the folder opens anew
+        assert panel.unapplied == [] and not panel.form.dirty
+        assert panel.form.field("rotation_averaging", "kernel").currentText() == "cauchy"
+        panel.select_stage("translation_averaging")
+        assert panel.form.field("translation_averaging", "max_iterations").value() == 200
+    finally:
+        close_window(qapp, w)
