@@ -4,17 +4,31 @@ open3d runs its loops on oneTBB, whose parallel sums (ICP's normal equations, am
 partial sums in an order that changes from run to run, so the same pair gave poses differing in the last
 bits. On one thread the order is fixed and the poses are the same in every run. The engine runs pairs in
 parallel across worker processes instead (``pairwise.workers``), which is where its parallelism pays off.
+
+``WEDNESDAY_OPEN3D_THREADS`` sets another limit (0: open3d's own default, all cores); runs are then no
+longer bit-identical. ``bench/bench_threads.py`` compares the two.
 """
 
 from __future__ import annotations
 
+import os
 from types import ModuleType
+
+ENV = "WEDNESDAY_OPEN3D_THREADS"
+
+
+def threads() -> int:
+    """The thread limit for open3d: ``$WEDNESDAY_OPEN3D_THREADS`` (0 = no limit), else 1."""
+    try:
+        return max(0, int(os.environ.get(ENV, "1")))
+    except ValueError:
+        return 1
 
 
 def open3d() -> ModuleType:
-    """The ``open3d`` module, limited to one thread (process-wide; set again on every call, which is cheap,
-    so that nothing else in the process can have raised it in between)."""
+    """The ``open3d`` module, limited to :func:`threads` (process-wide; set again on every call, which is
+    cheap, so that nothing else in the process can have changed it in between)."""
     import open3d as o3d
 
-    o3d.utility.set_max_threads(1)
+    o3d.utility.set_max_threads(threads())
     return o3d

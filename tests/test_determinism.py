@@ -23,3 +23,16 @@ def test_two_runs_from_scratch_write_identical_poses(tmp_path: Path) -> None:
     assert a["scans"] == b["scans"]  # bit for bit (JSON floats round-trip), not close
     ga, gb = (json.loads((o / "graph.json").read_text()) for o in outs)
     assert [e["target_from_source"] for e in ga["edges"]] == [e["target_from_source"] for e in gb["edges"]]
+
+
+def test_open3d_thread_limit(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from engine.o3dutil import ENV, open3d, threads
+
+    monkeypatch.delenv(ENV, raising=False)
+    assert threads() == 1 and open3d().utility.get_max_threads() == 1
+    monkeypatch.setenv(ENV, "0")
+    assert threads() == 0 and open3d().utility.get_max_threads() >= 1  # open3d's own default
+    monkeypatch.setenv(ENV, "many")
+    assert threads() == 1
+    monkeypatch.delenv(ENV)
+    assert open3d().utility.get_max_threads() == 1
