@@ -896,6 +896,7 @@ class Pipeline:
         result.seconds = result.seconds or (time.perf_counter() - t0)
         self.results[stage] = result
         if stage != "pairwise":
+            result.poses_after = self.graph.poses()
             self.ran_with[stage] = self.inputs_digest()
             if self.project is not None:
                 self.project.save_ran_with(self.ran_with)
@@ -1105,9 +1106,21 @@ class Pipeline:
         each scan's prior (identity without one). That is what a run from scratch starts from, whatever poses
         the graph holds from an earlier run: a stage run again, or run after a skipped one, gets the same
         input as in a fresh run (rotation averaging's rotations come through :attr:`gstate`)."""
-        tree = self.results.get("spanning_tree")
-        poses = tree.poses if tree is not None and self.status.get("spanning_tree") == StageStatus.DONE else {}  # type: ignore[attr-defined]
-        return {n: (poses[n] if n in poses else self._reference_pose(n)) for n in self.info}
+        return self.poses_before("rotation_averaging")
+
+    def poses_before(self, stage: str, default: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+        """The poses ``stage`` starts from: those the last done stage before it left (a skipped stage passes
+        them through; the spanning tree's are its result), else ``default``, else each scan's prior
+        (identity without one)."""
+        order = self.stages
+        for prev in reversed(order[: order.index(stage)] if stage in order else order):
+            res = self.results.get(prev)
+            if prev == "pairwise" or res is None or self.status.get(prev) != StageStatus.DONE:
+                continue
+            poses = res.poses_after or (getattr(res, "poses", None) if prev == "spanning_tree" else None)
+            if poses:
+                return {n: (poses[n] if n in poses else self._reference_pose(n)) for n in self.info}
+        return dict(default) if default is not None else {n: self._reference_pose(n) for n in self.info}
 
     def _anchors(self) -> dict[str, np.ndarray]:
         """The point of each scan's frame that the translation stages place (``graph.anchors``, set from the

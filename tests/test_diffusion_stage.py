@@ -226,3 +226,17 @@ def test_shipped_weights_load_and_match_their_extractor():
     assert ex.dim == model.feature_dim
     assert model.meta.get("data_recipe") and model.meta.get("steps", 0) > 0
     assert invert(np.eye(4)).shape == (4, 4)
+
+
+def test_run_again_it_starts_from_the_stage_before_not_from_its_own_output(dataset, tmp_path, weights):
+    """After translation averaging, the refinement's start is what translation averaging left, whatever the
+    graph holds since (an earlier refinement's accepted output, say): run again, it gives the same poses."""
+    start = _perturbed(dataset.gt_world_from_scan, 1, 0.01, 0.0025)
+    pl = _pipeline(dataset, tmp_path, weights, start)
+    pl.run(only=["spanning_tree", "rotation_averaging", "translation_reestimation", "translation_averaging"])
+    after_ta = pl.graph.poses()
+    pl.graph.set_poses(_perturbed(after_ta, 2, 0.02, 0.005))  # as a refinement would leave them
+    model = dr.load_model(str(weights))
+    inputs = dr.pipeline_inputs(pl, model.features, model.feature_dim)
+    for n in dataset.names:
+        assert np.array_equal(inputs.initial[n], after_ta[n]), n

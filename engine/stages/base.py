@@ -30,6 +30,9 @@ class StageResult:
     stage: str
     seconds: float = 0.0
     summary: dict[str, Any] = field(default_factory=dict)
+    #: the global poses as the stage left them (set by the pipeline for the stages after pairwise): what
+    #: the next stage starts from, whatever the graph holds later
+    poses_after: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass

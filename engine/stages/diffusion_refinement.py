@@ -325,7 +325,10 @@ def pipeline_inputs(pipeline: Any, extractor_features: str, feature_dim: int) ->
     feats = scan_features(extractor, [pipeline.working[n] for n in names], scale, voxel)
     edges = [(e.source, e.target, e.source_points, e.target_points) for e in graph.enabled_edges()]
     return DiffusionInputs(
-        names=names, initial={n: graph.pose(n) for n in names}, reference=pipeline._reference(), edges=edges,
+        # what the stage before left (not a previous refinement's output); with no earlier stage run, the
+        # graph's poses as they are
+        names=names, initial={n: P for n, P in pipeline.poses_before(NAME, graph.poses()).items() if n in names},
+        reference=pipeline._reference(), edges=edges,
         features=feats, scale=scale, voxel=voxel, seed=int(pipeline.config.seed),
         clouds={n: (pipeline.working[n].fine, pipeline.working[n].fine_normals) for n in names},
         fine_voxel=float(pipeline.resolution.fine_voxel),
