@@ -42,6 +42,11 @@ class InvalidScanError(WednesdayError):
         super().__init__(f"scan {scan!r}: {reason}")
 
 
+class UnitsMismatchError(InvalidScanError):
+    """A scan's size is off from the others' by a units-like factor (``units_check``): leaving it out, or
+    turning the check off, lets the others open."""
+
+
 class InvalidTransformError(WednesdayError):
     """A 4x4 transform is not a finite rigid transform (orthonormal rotation, det +1, last row 0 0 0 1)."""
 

@@ -25,10 +25,17 @@ def threads() -> int:
         return 1
 
 
+_applied: int | None = None  # the limit set in this process (worker processes start without one)
+
+
 def open3d() -> ModuleType:
-    """The ``open3d`` module, limited to :func:`threads` (process-wide; set again on every call, which is
-    cheap, so that nothing else in the process can have changed it in between)."""
+    """The ``open3d`` module, limited to :func:`threads` (process-wide; set when it differs from the limit
+    set last, so the calls on the registration's hot path cost an environment lookup)."""
     import open3d as o3d
 
-    o3d.utility.set_max_threads(threads())
+    global _applied
+    n = threads()
+    if n != _applied:
+        o3d.utility.set_max_threads(n)
+        _applied = n
     return o3d

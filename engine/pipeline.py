@@ -88,6 +88,24 @@ class ScanInfo:
 _UNIT_FACTORS = {1000.0: "mm vs m", 100.0: "cm vs m", 3.28084: "ft vs m", 39.3701: "in vs m"}
 
 
+def _scan_notices(info: dict[str, ScanInfo]) -> list[str]:
+    """Points left out for NaN or infinite coordinates, and likely copies of a scan (the same point count
+    and exact box: a copy aligns onto itself and adds nothing)."""
+    out = []
+    for n, i in info.items():
+        dropped = int(i.metadata.get("dropped_invalid_points", 0) or 0)
+        if dropped:
+            out.append(f"{n}: {dropped:,} of {dropped + i.num_points:,} points had NaN or infinite coordinates "
+                       "and were left out")
+    same: dict[tuple, list[str]] = {}
+    for n, i in info.items():
+        if i.bounds is not None:
+            same.setdefault((i.num_points, *np.asarray(i.bounds, dtype=np.float64).ravel().tolist()), []).append(n)
+    out += [f"{' and '.join(twins)} have the same number of points and the same bounds: copies of one scan? Keep "
+            "one of them" for twins in same.values() if len(twins) > 1]
+    return out
+
+
 def _far_anchors(info: dict[str, ScanInfo]) -> dict[str, np.ndarray]:
     """The centre of each scan whose box lies far from its frame's origin (georeferenced coordinates,
     :func:`engine.geometry.far_anchor` with the box's half-diagonal as radius); scans near it are absent."""
@@ -127,13 +145,13 @@ def _extent(s: Scan | ScanHandle) -> float:
 
 
 def check_units(scans: Sequence[Scan | ScanHandle], factor: float = 30.0) -> None:
-    """Raise ``InvalidScanError`` for a scan whose size is off from the others by a units-like factor.
+    """Raise ``UnitsMismatchError`` (an ``InvalidScanError``) for a scan whose size is off from the others by a units-like factor.
 
     Scans of one project share their units; a scan exported in millimetres among scans in metres is
     1000 times too big and would never register. The check compares each scan's robust extent with the
     median of the others.
     """
-    from engine.errors import InvalidScanError
+    from engine.errors import UnitsMismatchError
 
     if len(scans) < 3:
         return
@@ -149,7 +167,7 @@ def check_units(scans: Sequence[Scan | ScanHandle], factor: float = 30.0) -> Non
             r = ratio if ratio > 1 else 1.0 / ratio
             guess = min(_UNIT_FACTORS, key=lambda f: abs(np.log(r / f)))
             likely = f" (looks like {_UNIT_FACTORS[guess]})" if abs(np.log(r / guess)) < 0.5 else ""
-            err = InvalidScanError(
+            err = UnitsMismatchError(
                 s.name,
                 f"its size ({e:.4g}) is {ratio:.3g} times the median of the other scans ({med:.4g}): "
                 f"mixed units{likely}?",
@@ -217,26 +235,11 @@ class Pipeline:
                              h.units, dict(h.metadata), h.bounds, h.has_colors, h.has_intensity)
             for h in handles
         }
-        #: what a user should look at in the scans read (copies of a scan, points dropped), one line each;
-        #: logged as warnings too, and shown by the GUI once the folder is open
-        self.notices: list[str] = []
-        for n, info in self.info.items():
-            dropped = int(info.metadata.get("dropped_invalid_points", 0) or 0)
-            if dropped:
-                total = dropped + info.num_points
-                self.notices.append(f"{n}: {dropped:,} of {total:,} points had NaN or infinite coordinates and "
-                                    "were left out")
-                log.warning("%s", self.notices[-1])
-        same: dict[tuple, list[str]] = {}  # the point count and the exact box: a copied file
-        for n, info in self.info.items():
-            if info.bounds is not None:
-                key = (info.num_points, *np.asarray(info.bounds, dtype=np.float64).ravel().tolist())
-                same.setdefault(key, []).append(n)
-        for twins in same.values():
-            if len(twins) > 1:  # a copy of a scan aligns onto itself and adds nothing
-                self.notices.append(f"{' and '.join(twins)} have the same number of points and the same bounds: "
-                                    "copies of one scan? Keep one of them")
-                log.warning("scans %s", self.notices[-1])
+        #: what a user should look at in the scans read (:func:`_scan_notices`), one line each; logged as
+        #: warnings too, and shown by the GUI once the folder is open
+        self.notices = _scan_notices(self.info)
+        for line in self.notices:
+            log.warning("%s", line)
         self.work_dir = Path(work_dir) if work_dir is not None else Path(tempfile.mkdtemp(prefix="wednesday-"))
         #: files of the scan folder that could not be read, ``{"file", "reason"}`` (set by whoever read the
         #: folder; recorded in summary.json and the report, since those scans are not in the alignment)
@@ -445,6 +448,11 @@ class Pipeline:
             if hit and self.status[s] in (StageStatus.DONE, StageStatus.FAILED):
                 self._set_status(s, StageStatus.STALE)
         self.restore_unchanged()
+
+    def _forget_ran_with(self, stages: Sequence[str]) -> None:
+        """Drop the recorded inputs of ``stages`` (in the project too): nothing brings them back to done."""
+        if [s for s in stages if self.ran_with.pop(s, None) is not None] and self.project is not None:
+            self.project.save_ran_with(self.ran_with)
 
     def inputs_digest(self) -> str:
         """A digest of everything the user controls that the stages after pairwise read: the whole config,
@@ -873,8 +881,10 @@ class Pipeline:
         # 5. translation averaging
         # 6. diffusion refinement
         runner = getattr(self, f"_run_{stage}")
-        if self.ran_with.pop(stage, None) is not None and self.project is not None:
-            self.project.save_ran_with(self.ran_with)  # a run that does not finish leaves nothing to come back to
+        # this stage and the later ones can no longer come back to their last results through an edit: a run
+        # that does not finish leaves nothing to come back to, and one that does makes the later results
+        # stale for good (they were made from the run before; pairwise, say, rebuilds the graph)
+        self._forget_ran_with(self.stages[self.stages.index(stage):] if stage in self.stages else [stage])
         self._set_status(stage, StageStatus.RUNNING)
         self.errors.pop(stage, None)
         t0 = time.perf_counter()
@@ -901,11 +911,8 @@ class Pipeline:
             if self.project is not None:
                 self.project.save_ran_with(self.ran_with)
         self._set_status(stage, StageStatus.DONE)
-        # later stages that already ran are now out of date, for good: their results were made from the
-        # earlier run of this stage (pairwise, say, rebuilds the graph), so no edit can make them current again
+        # later stages that already ran are now out of date
         later = self.stages[self.stages.index(stage) + 1 :]
-        if any(self.ran_with.pop(s, None) is not None for s in later) and self.project is not None:
-            self.project.save_ran_with(self.ran_with)
         for s in later:
             if self.status[s] in (StageStatus.DONE, StageStatus.FAILED):
                 self._set_status(s, StageStatus.STALE)

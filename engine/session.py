@@ -485,6 +485,13 @@ class EdgeOverlay:
 _EXPORT_API = ("ExportRequest", "check_finished", "export_alignment", "previous_export", "write_pose_tables")
 
 
+def _write_error(exc: OSError, where: str | Path) -> WednesdayError:
+    """A file system error while writing results or an export, as the ``ExportError`` naming the file."""
+    from engine.errors import ExportError
+
+    return ExportError(getattr(exc, "filename", None) or where, exc.strerror or str(exc))
+
+
 def _export_module() -> Any:
     """``engine.export``, imported on first use; ``ExportUnavailableError`` when it (or a part of its API)
     is missing from this installation."""
@@ -769,6 +776,11 @@ class Session:
         self._emit_history()
 
     # ------------------------------------------------------------------------------------ projects
+    @property
+    def notices(self) -> list[str]:
+        """Notes on the scans of the open folder (``Pipeline.notices``: likely copies, points dropped)."""
+        return list(self.pipeline.notices) if self.pipeline is not None else []
+
     @property
     def unsaved_work(self) -> bool:
         """Whether closing the open folder would lose work: it is in no project file, and a stage has run or
@@ -1609,9 +1621,7 @@ class Session:
                 out.error = exc
                 log.error("export stopped: %s", exc)
             except OSError as exc:
-                from engine.errors import ExportError
-
-                out.error = ExportError(getattr(exc, "filename", None) or options.out_dir, str(exc))
+                out.error = _write_error(exc, options.out_dir)
                 log.error("export stopped: %s", exc)
             finally:
                 out.seconds = time.perf_counter() - t0
@@ -1652,14 +1662,13 @@ class Session:
 
     def write_results(self, out_dir: str | Path) -> dict[str, Path]:
         """poses.json, graph.json, config.yaml, summary.json and stages/ (see ``engine.outputs``)."""
-        from engine.errors import ExportError
         from engine.outputs import write_results
 
         p = self._require_idle("write results")
         try:
             return write_results(p, out_dir)
-        except OSError as exc:  # a folder that cannot be made or written: named, like every export error
-            raise ExportError(getattr(exc, "filename", None) or out_dir, exc.strerror or str(exc)) from None
+        except OSError as exc:
+            raise _write_error(exc, out_dir) from None
 
     def write_report(self, out_dir: str | Path, pdf: bool = True, title: str | None = None) -> list[Path]:
         """The registration report (``engine.report``): ``report.html`` and, with ``pdf``, ``report.pdf`` in

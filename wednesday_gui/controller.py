@@ -12,7 +12,7 @@ from typing import Any
 from PySide6 import QtCore, QtWidgets
 
 from engine.config import PipelineConfig
-from engine.errors import Cancelled, DisconnectedGraphError, InvalidScanError, StageError, WednesdayError
+from engine.errors import Cancelled, DisconnectedGraphError, StageError, UnitsMismatchError, WednesdayError
 from engine.graph import EdgeKey
 from engine.session import (
     PROJECT_SUFFIX,
@@ -167,10 +167,9 @@ class Controller(QtCore.QObject):
             n = len(self.session.scan_names)
             self.message.emit(f"Opened {folder.name}: {n} scans. Press F5 to align them.", 10000)
             self.opened.emit(folder)
-            notices = list(self.session.pipeline.notices) if self.session.pipeline is not None else []
-            bad = self.session.unreadable
+            bad, notices = self.session.unreadable, self.session.notices
             if bad or notices:
-                self._report_unreadable(bad, notices)
+                self._report_opened(bad, notices)
             if then is not None:
                 then()
             elif then_run:
@@ -185,7 +184,7 @@ class Controller(QtCore.QObject):
     def _open_fixes(self, folder: Path, error: BaseException, config: PipelineConfig | None) -> list[Fix]:
         """What the user can do about a folder that did not open: a scan in other units than the rest can
         be left out, or the check turned off for this folder."""
-        if not (isinstance(error, InvalidScanError) and "mixed units" in error.reason):
+        if not isinstance(error, UnitsMismatchError):
             return []
         base = config or PipelineConfig()
         name = error.scan
@@ -194,7 +193,7 @@ class Controller(QtCore.QObject):
                 ("Open anyway (no units check)",
                  lambda: self.open_folder(folder, config=base.model_copy(update={"units_check": False})))]
 
-    def _report_unreadable(self, errors: Sequence[WednesdayError], notices: Sequence[str] = ()) -> None:
+    def _report_opened(self, errors: Sequence[WednesdayError], notices: Sequence[str] = ()) -> None:
         """One message after a folder opened: the files that could not be read, and what is worth a look in
         the scans that were (``Pipeline.notices``)."""
         lines = [f"{Path(getattr(e, 'path', '?')).name}: {getattr(e, 'reason', e)}" for e in errors]
@@ -221,18 +220,10 @@ class Controller(QtCore.QObject):
     def choose_unsaved(self, folder_name: str) -> str:
         """Ask what to do with the open folder's unsaved work: "save", "discard" or "" (cancel). Tests
         replace this, as they do the file choosers."""
-        box = QtWidgets.QMessageBox(self.window)
-        box.setIcon(QtWidgets.QMessageBox.Icon.Warning)
-        box.setWindowTitle("Unsaved work")
-        box.setText(f"<b>The alignment of {folder_name} is not saved.</b>")
-        box.setInformativeText("Its results and edits are only in memory. Save them in a project file first?")
-        save = box.addButton("Save as Project…", QtWidgets.QMessageBox.ButtonRole.AcceptRole)
-        discard = box.addButton("Discard", QtWidgets.QMessageBox.ButtonRole.DestructiveRole)
-        box.addButton(QtWidgets.QMessageBox.StandardButton.Cancel)
-        box.setDefaultButton(save)
-        box.exec()
-        clicked = box.clickedButton()
-        return "save" if clicked is save else "discard" if clicked is discard else ""
+        return self._ask("Unsaved work", f"The alignment of {folder_name} is not saved.",
+                         "Its results and edits are only in memory. Save them in a project file first?",
+                         [("save", "Save as Project…", QtWidgets.QMessageBox.ButtonRole.AcceptRole),
+                          ("discard", "Discard", QtWidgets.QMessageBox.ButtonRole.DestructiveRole)])
 
     def confirm(self, title: str, text: str, go: str) -> bool:
         """Ask before going on with something the user should know about: True when they press ``go``.
@@ -240,15 +231,22 @@ class Controller(QtCore.QObject):
         if not self.interactive:
             log.warning("%s: %s", title, text)
             return True
+        return self._ask(title, title, text, [("go", go, QtWidgets.QMessageBox.ButtonRole.AcceptRole)]) == "go"
+
+    def _ask(self, title: str, headline: str, text: str,
+             choices: Sequence[tuple[str, str, QtWidgets.QMessageBox.ButtonRole]]) -> str:
+        """A modal question: ``choices`` are (answer, button label, role), the first the default, plus
+        Cancel; returns the answer of the button pressed, "" for Cancel."""
         box = QtWidgets.QMessageBox(self.window)
         box.setIcon(QtWidgets.QMessageBox.Icon.Warning)
         box.setWindowTitle(title)
-        box.setText(f"<b>{title}</b>")
+        box.setText(f"<b>{headline}</b>")
         box.setInformativeText(text)
-        go_button = box.addButton(go, QtWidgets.QMessageBox.ButtonRole.AcceptRole)
+        buttons = {answer: box.addButton(label, role) for answer, label, role in choices}
         box.addButton(QtWidgets.QMessageBox.StandardButton.Cancel)
+        box.setDefaultButton(buttons[choices[0][0]])
         box.exec()
-        return box.clickedButton() is go_button
+        return next((a for a, b in buttons.items() if box.clickedButton() is b), "")
 
     def keep_unsaved_work(self, then: Callable[[], Any]) -> bool:
         """Before the open folder's work goes (another folder or project opens, the window closes): True to
@@ -375,9 +373,8 @@ class Controller(QtCore.QObject):
                 self.show_error(error, "opening the project", fixes)
                 return
             finish(result, None)
-            notices = list(self.session.pipeline.notices) if self.session.pipeline is not None else []
-            if notices:
-                self._report_unreadable([], notices)
+            if self.session.notices:
+                self._report_opened([], self.session.notices)
             if then_run:
                 self.run("run_all")
 

@@ -187,11 +187,17 @@ def test_a_scan_in_other_units_can_be_left_out_or_kept(qapp, qtbot, sample_folde
         close_window(qapp, w)
 
 
-def test_the_hand_alignment_dialog_closes_with_its_scans(qapp, qtbot, sample_folder: Path, tmp_path: Path) -> None:  # noqa: ANN001
+def _window_on(qapp, qtbot, folder: Path, tmp_path: Path):  # noqa: ANN001, ANN202
+    """A window with ``folder`` open (its own work cache under ``tmp_path``)."""
     w = make_window(qapp, cache_dir=tmp_path / "cache")
+    with qtbot.waitSignal(w.controller.opened, timeout=60_000):
+        w.open_folder(folder)
+    return w
+
+
+def test_the_hand_alignment_dialog_closes_with_its_scans(qapp, qtbot, sample_folder: Path, tmp_path: Path) -> None:  # noqa: ANN001
+    w = _window_on(qapp, qtbot, sample_folder, tmp_path)
     try:
-        with qtbot.waitSignal(w.controller.opened, timeout=60_000):
-            w.open_folder(sample_folder)
         with qtbot.waitSignal(w.controller.run_finished, timeout=600_000):
             w.actions["run_all"].trigger()
         qtbot.waitUntil(lambda: not w.controller.busy, timeout=10_000)
@@ -222,10 +228,8 @@ def test_notes_on_the_scans_are_shown_once_the_folder_is_open(qapp, qtbot, sampl
 
 
 def test_parameters_not_applied_stay_with_their_folder(qapp, qtbot, sample_folder: Path, tmp_path: Path) -> None:  # noqa: ANN001
-    w = make_window(qapp, cache_dir=tmp_path / "cache")
+    w = _window_on(qapp, qtbot, sample_folder, tmp_path)
     try:
-        with qtbot.waitSignal(w.controller.opened, timeout=60_000):
-            w.open_folder(sample_folder)
         panel = w.stage_panel
         panel.select_stage("translation_averaging")
         field = panel.form.field("translation_averaging", "max_iterations")
