@@ -620,6 +620,37 @@ def _register_edit_commands() -> None:
 _register_edit_commands()
 
 
+class _PlainHelpFlag:
+    """Shows ``--help`` with no value type (typer shows its flag as ``<bool>``)."""
+
+    def get_help_option(self, ctx):  # type: ignore[no-untyped-def]
+        option = super().get_help_option(ctx)  # type: ignore[misc]
+        if option is not None:
+            option.metavar = ""
+        return option
+
+
+class _Command(_PlainHelpFlag, typer.core.TyperCommand):
+    pass
+
+
+class _Group(_PlainHelpFlag, typer.core.TyperGroup):
+    pass
+
+
+def _plain_help_flags(typer_app: typer.Typer) -> None:
+    typer_app.info.cls = _Group
+    for info in typer_app.registered_commands:
+        if info.cls in (None, typer.core.TyperCommand):
+            info.cls = _Command
+    for group in typer_app.registered_groups:
+        if group.typer_instance is not None:
+            _plain_help_flags(group.typer_instance)
+
+
+_plain_help_flags(app)
+
+
 def main() -> None:
     app()
 

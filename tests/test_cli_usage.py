@@ -187,6 +187,10 @@ def test_help_texts_show_flags_as_flags_and_name_the_commands() -> None:
     assert r.returncode == 0 and "SCAN_FOLDER" in r.stdout
     flags = [ln for ln in r.stdout.splitlines() if "--largest-component" in ln or "--per-scan" in ln]
     assert len(flags) == 2 and not any("<bool>" in ln for ln in flags), flags
+    for command in (["align"], ["edit", "disable"], []):
+        r = _cli(*command, "--help")
+        helps = [ln for ln in r.stdout.splitlines() if "--help " in ln and "Show this message" in ln]
+        assert r.returncode == 0 and len(helps) == 1 and "<bool>" not in helps[0], (command, helps)
     for model in ("odin", "diffusion"):
         r = _cli("train", model, "--help")
         assert r.returncode == 0 and r.stdout.startswith(f"usage: wednesday train {model} "), r.stdout[:200]
