@@ -18,6 +18,7 @@ from engine.session import EdgeOverlay, EdgeRow
 from wednesday_gui import fmt
 from wednesday_gui.colors import RESIDUAL_CMAP
 from wednesday_gui.controller import Controller
+from wednesday_gui.flow_layout import FlowLayout
 from wednesday_gui.view3d import BACKGROUND, BACKGROUND_TOP, camera_for
 
 log = logging.getLogger(__name__)
@@ -71,11 +72,9 @@ class EdgeInspector(QtWidgets.QWidget):
         self.pair_btn = QtWidgets.QPushButton("Only these")
         self.pair_btn.setToolTip("Show only these two scans in the main 3D view")
         self.pair_btn.clicked.connect(lambda: self.key and self.show_pair_requested.emit(list(self.key)))
-        buttons = QtWidgets.QHBoxLayout()
-        buttons.addWidget(self.toggle_btn)
-        buttons.addWidget(self.zoom_btn)
-        buttons.addWidget(self.pair_btn)
-        buttons.addStretch(1)
+        self.buttons_bar = buttons = FlowLayout(spacing=6)  # wraps onto a second row in a narrow dock; kept: Qt calls it back
+        for b in (self.toggle_btn, self.zoom_btn, self.pair_btn):
+            buttons.addWidget(b)
 
         self.plotter = QtInteractor(self, shape=(1, 2), auto_update=False, border=False)
         self.plotter.setObjectName("pairView")

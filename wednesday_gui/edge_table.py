@@ -16,6 +16,7 @@ from engine.session import EdgeRow
 from wednesday_gui import fmt
 from wednesday_gui.colors import residual_fraction
 from wednesday_gui.controller import Controller
+from wednesday_gui.flow_layout import FlowLayout
 
 SORT_ROLE = int(QtCore.Qt.ItemDataRole.UserRole) + 1
 KEY_ROLE = int(QtCore.Qt.ItemDataRole.UserRole) + 2
@@ -315,17 +316,10 @@ class EdgeTable(QtWidgets.QWidget):
         self.legend = QtWidgets.QLabel("")
         self.legend.setObjectName("edgeLegend")
         self.legend.setMinimumWidth(20)
-        self.legend.setSizePolicy(QtWidgets.QSizePolicy.Policy.Ignored, QtWidgets.QSizePolicy.Policy.Preferred)
         self.search.setMinimumWidth(60)
-        bar = QtWidgets.QHBoxLayout()
-        bar.addWidget(self.filter)
-        bar.addWidget(self.search, 1)
-        bar.addWidget(self.legend, 1)
-        for b in (self.worst_btn, self.toggle_btn):
-            b.setMinimumWidth(50)
-            b.setSizePolicy(QtWidgets.QSizePolicy.Policy.Preferred, QtWidgets.QSizePolicy.Policy.Fixed)
-        bar.addWidget(self.worst_btn)
-        bar.addWidget(self.toggle_btn)
+        self.bar = bar = FlowLayout()  # wraps onto a second row in a narrow dock; kept: Qt calls it back
+        for w in (self.filter, self.search, self.legend, self.worst_btn, self.toggle_btn):
+            bar.addWidget(w)
         lay = QtWidgets.QVBoxLayout(self)
         lay.setContentsMargins(2, 2, 2, 2)
         lay.addLayout(bar)

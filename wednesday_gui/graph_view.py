@@ -21,6 +21,7 @@ from wednesday_gui.colors import (
     scan_color,
 )
 from wednesday_gui.controller import Controller
+from wednesday_gui.flow_layout import FlowLayout
 
 SIZE = 1000.0
 NODE_R = 9.0
@@ -193,17 +194,19 @@ class PoseGraphView(QtWidgets.QWidget):
         fit = QtWidgets.QToolButton(text="Fit")
         fit.setToolTip("Fit the graph into the view")
         fit.clicked.connect(self.fit)
-        bar = QtWidgets.QHBoxLayout()
-        bar.setSpacing(3)
-        for box in (self.layout_box, self.width_box):
+        self.bar = bar = FlowLayout()  # wraps onto a second row in a narrow dock; kept: Qt calls it back
+        for label, box in (("Layout", self.layout_box), ("Width", self.width_box)):
             box.setSizeAdjustPolicy(QtWidgets.QComboBox.SizeAdjustPolicy.AdjustToMinimumContentsLengthWithIcon)
             box.setMinimumContentsLength(6)
-        bar.addWidget(QtWidgets.QLabel("Layout"))
-        bar.addWidget(self.layout_box)
-        bar.addWidget(QtWidgets.QLabel("Width"))
-        bar.addWidget(self.width_box)
+            pair = QtWidgets.QWidget()  # a label stays on the row of its box
+            pl = QtWidgets.QHBoxLayout(pair)
+            pl.setContentsMargins(0, 0, 0, 0)
+            pl.setSpacing(3)
+            pl.addWidget(QtWidgets.QLabel(label))
+            pl.addWidget(box)
+            pair.setSizePolicy(QtWidgets.QSizePolicy.Policy.Fixed, QtWidgets.QSizePolicy.Policy.Fixed)
+            bar.addWidget(pair)
         bar.addWidget(self.rejected_box)
-        bar.addStretch(1)
         bar.addWidget(fit)
         self.legend = QtWidgets.QLabel()
         self.legend.setObjectName("graphLegend")

@@ -110,7 +110,6 @@ class MainWindow(QtWidgets.QMainWindow):
         self.setCorner(QtCore.Qt.Corner.BottomRightCorner, area.RightDockWidgetArea)
         self.resizeDocks([self.docks["scans"], self.docks["stages"]], [200, 520], QtCore.Qt.Orientation.Vertical)
         self.resizeDocks([self.docks["graph"], self.docks["edge"]], [340, 480], QtCore.Qt.Orientation.Vertical)
-        self.resizeDocks([self.docks["scans"], self.docks["graph"]], [380, 470], QtCore.Qt.Orientation.Horizontal)
         self.resizeDocks([self.docks["edges"]], [250], QtCore.Qt.Orientation.Vertical)
 
         self.scan_list.visibility_changed.connect(self.scene.set_scan_visible)
@@ -133,6 +132,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self._update_numbers()
         self._update_saved()
         self.resize(1500, 950)
+        self._docks_sized = False  # the side docks get their share of the width when first shown
         if restore:
             self._restore()
 
@@ -708,13 +708,26 @@ class MainWindow(QtWidgets.QMainWindow):
             self.open_folder(folder)  # a project file opens as a project
 
     # --------------------------------------------------------------------------------- persistence
+    def showEvent(self, ev: QtGui.QShowEvent) -> None:  # noqa: N802
+        super().showEvent(ev)
+        if not self._docks_sized:
+            self._docks_sized = True
+            self.share_width()
+
+    def share_width(self) -> None:
+        """Give the side docks their default share of the window's width (27 % left, 31 % right;
+        the 3D view the rest), whatever the window's size."""
+        width = max(self.width(), 1)
+        self.resizeDocks([self.docks["scans"], self.docks["graph"]], [width * 27 // 100, width * 31 // 100],
+                         QtCore.Qt.Orientation.Horizontal)
+
     def _restore(self) -> None:
         geo = self.settings.value("geometry")
         if geo is not None:
             self.restoreGeometry(geo)
         state = self.settings.value("windowState")
         if state is not None:
-            self.restoreState(state)
+            self._docks_sized = bool(self.restoreState(state))  # the user's own layout
         mode = str(self.settings.value("colorBy", "scan"))
         if mode in COLOR_MODES:
             self.set_color_mode(mode)

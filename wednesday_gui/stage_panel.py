@@ -12,6 +12,7 @@ from engine.stages.base import StageStatus
 from wednesday_gui import fmt
 from wednesday_gui.config_form import ConfigForm
 from wednesday_gui.controller import Controller
+from wednesday_gui.flow_layout import FlowLayout
 
 STATUS_COLORS = {
     StageStatus.PENDING: "#808080",
@@ -102,11 +103,8 @@ class StagePanel(QtWidgets.QWidget):
         self.skip_btn = QtWidgets.QPushButton("Skip")
         self.skip_btn.setToolTip("Skip the selected stage (its input passes through), or bring it back")
         self.skip_btn.clicked.connect(self._toggle_skip)
-        buttons = QtWidgets.QHBoxLayout()
-        buttons.setSpacing(3)
+        self.buttons_bar = buttons = FlowLayout()  # wraps onto a second row in a narrow dock; kept: Qt calls it back
         for b in (self.run_all_btn, self.run_from_btn, self.run_one_btn, self.skip_btn):
-            b.setMinimumWidth(40)
-            b.setSizePolicy(QtWidgets.QSizePolicy.Policy.Ignored, QtWidgets.QSizePolicy.Policy.Fixed)
             buttons.addWidget(b)
 
         self.details = QtWidgets.QLabel("")

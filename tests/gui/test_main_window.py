@@ -650,3 +650,55 @@ def test_scan_units_menu_relabels_every_length(ran_window, qtbot) -> None:  # no
     w.actions["undo"].trigger()
     w.actions["undo"].trigger()
     assert w.session.units == "m" and acts[None].isChecked()
+
+
+def test_a_small_window_shows_every_button_whole(ran_window, qtbot) -> None:  # noqa: ANN001
+    """At 1024x640 the window fits (its minimum is not wider) and no button of a dock is clipped or overlaps
+    another: the button bars wrap onto further rows."""
+    from PySide6 import QtWidgets
+
+    w = ran_window
+    w.controller.select_worst_edge()  # the inspector's buttons show
+    try:
+        for size in ((1024, 640), (1280, 800)):
+            w.resize(*size)
+            w.share_width()
+            qtbot.waitUntil(lambda size=size: (w.width(), w.height()) == size, timeout=5_000)
+            qtbot.wait(50)
+            assert w.minimumSizeHint().width() <= size[0]
+            buttons = [b for d in w.docks.values() if d.isVisible()
+                       for b in d.widget().findChildren(QtWidgets.QPushButton) if b.isVisible()]
+            assert {"Run all", "From here", "Run one", "Skip", "Worst edge", "Disable", "Zoom 3D",
+                    "Only these"} <= {b.text() for b in buttons}
+            for b in buttons:
+                assert b.width() >= b.sizeHint().width(), (size, b.text(), b.width(), b.sizeHint().width())
+            for a in buttons:
+                for b in buttons:
+                    if a is not b and a.parent() is b.parent():
+                        assert not a.geometry().intersects(b.geometry()), (size, a.text(), b.text())
+    finally:
+        w.resize(1280, 860)
+        w.share_width()
+
+
+def test_flow_layout_wraps_and_shares_the_spare_width(qapp) -> None:  # noqa: ANN001
+    from PySide6 import QtWidgets
+
+    from wednesday_gui.flow_layout import FlowLayout
+
+    host = QtWidgets.QWidget()
+    bar = FlowLayout(host, spacing=4)
+    field = QtWidgets.QLineEdit()
+    field.setMinimumWidth(60)
+    buttons = [QtWidgets.QPushButton(t) for t in ("Run all", "From here", "Run one")]
+    for x in (field, *buttons):
+        bar.addWidget(x)
+    one_row = bar.sizeHint()
+    tall = bar.heightForWidth(buttons[1].sizeHint().width() + 2)
+    assert tall >= 4 * max(b.sizeHint().height() for b in buttons)  # one widget per row
+    assert bar.heightForWidth(one_row.width() + 100) == one_row.height()  # everything on one row
+    host.resize(one_row.width() + 100, one_row.height())
+    bar.setGeometry(host.rect())
+    assert [b.width() for b in buttons] == [b.sizeHint().width() for b in buttons]
+    assert field.width() == one_row.width() + 100 - sum(b.width() for b in buttons) - 3 * 4  # the spare width
+    assert bar.minimumSize().width() == max(b.sizeHint().width() for b in buttons)
