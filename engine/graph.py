@@ -172,6 +172,20 @@ class PoseGraph:
             self.nodes[name].world_from_scan = validate_transform(T, f"pose of {name!r}")
         self._emit("node_pose", names=list(poses))
 
+    def set_solved_poses(self, poses: dict[str, np.ndarray], reference: str) -> None:
+        """Set the poses a stage solved. The scans it did not solve (left out of the alignment) keep their
+        pose relative to the ``reference`` scan: when the reference, or its pose, changes, every pose stays
+        in the one frame."""
+        from engine.geometry import invert
+
+        carried: dict[str, np.ndarray] = {}
+        if reference in poses and reference in self.nodes:
+            before = self.nodes[reference].world_from_scan
+            if not np.array_equal(poses[reference], before):  # else they keep their poses as they are
+                change = np.asarray(poses[reference], dtype=np.float64) @ invert(before)
+                carried = {n: change @ node.world_from_scan for n, node in self.nodes.items() if n not in poses}
+        self.set_poses({**poses, **carried})
+
     def poses(self) -> dict[str, np.ndarray]:
         return {n: node.world_from_scan.copy() for n, node in self.nodes.items()}
 
@@ -244,7 +258,7 @@ class PoseGraph:
                 e.user_set, e.auto_disabled = True, False
                 e.disabled_reason = "" if enabled else "disabled by the user"
         try:
-            left_out = self.check_connectivity(context="after changing edges")
+            left_out = self.check_connectivity(context="after changing edges", pending=True)
         except DisconnectedGraphError:
             for e, p in zip(edges, previous, strict=True):
                 e.enabled, e.user_set, e.auto_disabled, e.disabled_reason = p
@@ -253,9 +267,10 @@ class PoseGraph:
         return left_out
 
     # ----------------------------------------------------------- connectivity
-    def components(self, edges: Iterable[Edge] | None = None) -> list[list[str]]:
+    def components(self, edges: Iterable[Edge] | None = None, pending: bool = False) -> list[list[str]]:
         """Connected components of the scans the user did not leave out, over the given edges (default:
-        enabled edges), largest first."""
+        enabled edges; with ``pending``, also the edges the automatic checks turned off, which the spanning
+        tree decides again when it runs), largest first."""
         parent = {n: n for n in self.nodes if n not in self.excluded}
 
         def find(x: str) -> str:
@@ -264,7 +279,10 @@ class PoseGraph:
                 x = parent[x]
             return x
 
-        use = [e for e in self._edges.values() if e.enabled] if edges is None else list(edges)
+        if edges is None:
+            use = [e for e in self._edges.values() if e.enabled or (pending and e.auto_disabled and not e.user_set)]
+        else:
+            use = list(edges)
         for e in use:
             if e.source not in parent or e.target not in parent:
                 continue
@@ -282,9 +300,13 @@ class PoseGraph:
     def is_connected(self) -> bool:
         return len(self.components()) <= 1
 
-    def check_connectivity(self, context: str = "") -> list[str]:
-        """Apply the disconnected-graph policy; return the names of scans left out (possibly none)."""
-        comps = self.components()
+    def check_connectivity(self, context: str = "", pending: bool = False) -> list[str]:
+        """Apply the disconnected-graph policy; return the names of scans left out (possibly none).
+
+        ``pending``: after a user's change, before the spanning tree runs again: an edge the automatic checks
+        turned off counts as on, as the spanning tree takes that decision again (an edit is refused only when
+        no decision of the spanning tree could connect the graph)."""
+        comps = self.components(pending=pending)
         for n, node in self.nodes.items():
             node.included = n not in self.excluded
         if len(comps) <= 1:
@@ -307,10 +329,10 @@ class PoseGraph:
         before = (set(self.excluded), self.disconnected)
         self.excluded, self.disconnected = set(names), disconnected or self.disconnected
         try:
-            return self.check_connectivity(context="after leaving out scans")
+            return self.check_connectivity(context="after leaving out scans", pending=True)
         except DisconnectedGraphError:
             self.excluded, self.disconnected = before
-            self.check_connectivity()
+            self.check_connectivity(pending=True)
             raise
 
     def included_names(self) -> list[str]:

@@ -29,7 +29,15 @@ import numpy as np
 
 from engine.cache import config_key, load_working_scan, save_working_scan
 from engine.config import STAGE_NAMES, PipelineConfig
-from engine.errors import Cancelled, ConfigError, EdgeError, ScanReadError, StageError, WednesdayError
+from engine.errors import (
+    Cancelled,
+    ConfigError,
+    DisconnectedGraphError,
+    EdgeError,
+    ScanReadError,
+    StageError,
+    WednesdayError,
+)
 from engine.fileio import code_digest
 from engine.geometry import far_anchor, invert, make_transform
 from engine.graph import PoseGraph
@@ -485,10 +493,32 @@ class Pipeline:
             if st == StageStatus.STALE and s in self.results and self.ran_with.get(s) is not None:
                 digest = digest or self.inputs_digest()
                 if self.ran_with[s] == digest:
+                    self._refill_residuals(s)
                     self._set_status(s, StageStatus.DONE)
                     st = StageStatus.DONE
             if st not in (StageStatus.DONE, StageStatus.SKIPPED):
                 return
+
+    def _refill_residuals(self, stage: str) -> None:
+        """Give the edges that lost their residuals of ``stage`` (an edge rebuilt by an edit, e.g. a hand
+        alignment undone) those of the poses the stage left, as the stage comes back to done (the project
+        keeps them with the stage's status)."""
+        poses = getattr(self.results.get(stage), "poses_after", None)
+        graph = self.graph
+        missing = [e for e in graph.edges if stage not in e.residuals and (e.accepted or e.enabled)
+                   and graph.nodes[e.source].included and graph.nodes[e.target].included]
+        recorded = any(stage in e.residuals for e in graph.edges)  # the stages that record residuals
+        if not poses or not missing or not recorded or set(poses) != set(graph.nodes):
+            return
+        current = graph.poses()
+        for n, T in poses.items():
+            graph.nodes[n].world_from_scan = np.asarray(T, dtype=np.float64)
+        try:
+            for e in missing:
+                e.residuals[stage] = graph.edge_consistency(e)
+        finally:
+            for n, T in current.items():
+                graph.nodes[n].world_from_scan = T
 
     def set_edge_enabled(self, source: str, target: str, enabled: bool) -> list[str]:
         """Enable/disable an edge as the user's decision (connectivity rechecked); the global stages become
@@ -545,7 +575,7 @@ class Pipeline:
 
         put(states)
         try:
-            self.left_out = self.graph.check_connectivity(context="after restoring edges")
+            self.left_out = self.graph.check_connectivity(context="after restoring edges", pending=True)
         except WednesdayError:
             put(old)
             raise
@@ -627,7 +657,7 @@ class Pipeline:
         edge.enabled, edge.user_set = bool(state["enabled"]), bool(state["user_set"])
         edge.auto_disabled, edge.disabled_reason = bool(state["auto_disabled"]), str(state["disabled_reason"])
         try:
-            self.left_out = self.graph.check_connectivity(context="after restoring an edge")
+            self.left_out = self.graph.check_connectivity(context="after restoring an edge", pending=True)
         except WednesdayError:
             edge.enabled, edge.user_set, edge.auto_disabled, edge.disabled_reason = old
             raise
@@ -710,11 +740,11 @@ class Pipeline:
                 edge.enabled = True
             self.graph.add_edge(edge, replace=True)
         try:
-            self.left_out = self.graph.check_connectivity(context="after aligning a pair by hand")
+            self.left_out = self.graph.check_connectivity(context="after aligning a pair by hand", pending=True)
         except WednesdayError:
             if old is not None:
                 self.graph.add_edge(old, replace=True)
-            self.graph.check_connectivity()
+            self.graph.check_connectivity(pending=True)
             raise
         if record is None:
             self.hand.pop(key, None)
@@ -731,13 +761,18 @@ class Pipeline:
         """Undo the last recorded edit of the project (edits survive restarts). False if none.
 
         Every kind of :data:`EDIT_KINDS` is reverted. An edit whose replay fails (its error is raised) is
-        still marked undone, as the edit does not apply any more (e.g. its edge is gone)."""
+        still marked undone, as the edit does not apply any more (e.g. its edge is gone); one refused because
+        reverting it would split the graph (``DisconnectedGraphError``: nothing changed) stays applied."""
         if self.project is None:
             return False
         rec = self.project.undo_edit()
         if rec is None:
             return False
-        self.apply_edit(rec[0], rec[1], undo=True)
+        try:
+            self.apply_edit(rec[0], rec[1], undo=True)
+        except DisconnectedGraphError:
+            self.project.redo_edit()  # only marks it applied again: the edit still stands
+            raise
         return True
 
     def redo(self) -> bool:
@@ -747,7 +782,11 @@ class Pipeline:
         rec = self.project.redo_edit()
         if rec is None:
             return False
-        self.apply_edit(rec[0], rec[1], undo=False)
+        try:
+            self.apply_edit(rec[0], rec[1], undo=False)
+        except DisconnectedGraphError:
+            self.project.undo_edit()  # only marks it undone again: nothing changed
+            raise
         return True
 
     def set_stage_skipped(self, stage: str, skipped: bool, record: bool = False, text: str = "") -> None:
@@ -1016,7 +1055,7 @@ class Pipeline:
                 e = self.graph.edge(*key)
                 e.enabled, e.auto_disabled, e.disabled_reason = False, True, why
             self._check_connected()
-        self.graph.set_poses(result.poses)
+        self.graph.set_solved_poses(result.poses, ref)
         self.graph.record_residuals("spanning_tree")
         self._emit("edges", keys=list(result.inconsistent))
         return result
@@ -1079,7 +1118,7 @@ class Pipeline:
         for e in edges:
             e.weight = result.weights[e.key]
         poses = {n: make_transform(R, base[n][:3, 3]) for n, R in result.rotations.items()}
-        self.graph.set_poses(poses)
+        self.graph.set_solved_poses(poses, ref)
         self.graph.record_residuals("rotation_averaging")
         return result
 
@@ -1192,7 +1231,7 @@ class Pipeline:
         )
         result = ta.run(inputs, self.config.translation_averaging, progress)
         poses = {n: make_transform(R[n], result.positions[n] - R[n] @ c[n]) for n in names}
-        self.graph.set_poses(poses)
+        self.graph.set_solved_poses(poses, ref)
         self.graph.record_residuals("translation_averaging")
         return result
 

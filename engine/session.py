@@ -68,6 +68,7 @@ from engine.config import PipelineConfig
 from engine.errors import (
     Cancelled,
     ConfigError,
+    DisconnectedGraphError,
     EdgeError,
     ProjectError,
     ScanReadError,
@@ -1300,7 +1301,11 @@ class Session:
             else:
                 src, dst = (self._undo, self._redo) if undo else (self._redo, self._undo)
                 src.pop()
-                p.apply_edit(rec.kind, rec.payload, undo=undo)
+                try:
+                    p.apply_edit(rec.kind, rec.payload, undo=undo)
+                except DisconnectedGraphError:
+                    src.append(rec)  # refused, nothing changed: the edit stays where it was
+                    raise
                 dst.append(rec)
         except WednesdayError:
             self._edited()  # the edit no longer applies (e.g. its edge is gone): it is dropped

@@ -169,3 +169,20 @@ def test_a_config_naming_an_unknown_scan_is_refused(chain: tuple) -> None:  # ty
     p = Pipeline(scans, PipelineConfig.from_dict({"excluded_scans": [scans[0].name]}))
     assert p.graph.excluded == {scans[0].name} and not p.graph.nodes[scans[0].name].included
     assert p.graph.included_names() == [sc.name for sc in scans[1:]]
+
+
+def test_a_scan_left_out_follows_a_change_of_reference(chain: tuple, tmp_path: Path) -> None:  # type: ignore[type-arg]
+    """A scan left out keeps its last pose relative to the reference scan: after the reference changes, its
+    pose is in the new frame like every other (it had stayed in the old one)."""
+    folder, _gt = chain
+    s = _ran(tmp_path, folder)
+    out = next(n for n in reversed(s.scan_names) if _connected_without(s, n))
+    new_ref = next(n for n in s.scan_names if n not in (out, s.reference))
+    before = s.poses()
+    s.set_scans_excluded([out], True)
+    s.set_reference(new_ref)
+    assert s.run_all().ok
+    after = s.poses()
+    assert not np.allclose(after[new_ref], before[new_ref])  # the frame did change
+    np.testing.assert_allclose(invert(after[new_ref]) @ after[out], invert(before[new_ref]) @ before[out],
+                               atol=1e-12)

@@ -15,6 +15,7 @@ from engine.errors import EdgeError
 from engine.geometry import invert, pose_errors, transform_points
 from engine.manual import fit_point_pairs
 from engine.session import Session, edit_text
+from engine.stages.base import StageStatus
 from engine.synthetic import make_dataset, save_dataset
 
 pytestmark = pytest.mark.slow
@@ -196,6 +197,22 @@ def test_a_pair_aligned_from_the_global_poses_and_given_back(chain: tuple, tmp_p
         s.revert_hand_alignment(key)
     s.undo()
     assert s.pipeline.graph.edge(*key).method == "hand-global-poses+icp"
+
+
+def test_an_undone_hand_alignment_gives_the_edge_its_residuals_back(chain: tuple, tmp_path: Path) -> None:  # type: ignore[type-arg]
+    """Undoing a hand alignment of an enabled edge brings the stages back to done: the edge, rebuilt from its
+    pairwise result, has the residuals of those stages again (it had none: the GUI showed no global RMSE and
+    left it out of the worst edges and the means)."""
+    folder, _gt, _overlap = chain
+    s = _ran(tmp_path, folder)
+    row = next(r for r in s.edge_rows() if r.enabled)
+    before = {st: dict(v) for st, v in s.pipeline.graph.edge(*row.key).residuals.items()}
+    assert set(before) >= {"spanning_tree", "rotation_averaging", "translation_averaging"}
+    s.align_pair_by_hand(row.key, start="global-poses")
+    s.undo()
+    assert all(r.status == StageStatus.DONE for r in s.stage_rows())
+    assert s.pipeline.graph.edge(*row.key).residuals == before
+    assert s.edge_row(row.key).global_rmse == row.global_rmse is not None
 
 
 def test_a_pair_that_was_no_candidate_gets_an_edge(chain: tuple, tmp_path: Path) -> None:  # type: ignore[type-arg]

@@ -131,6 +131,30 @@ def test_pairwise_cache_and_cancel(room, tmp_path: Path) -> None:
     assert any(ev[0] == "advance" and ev[1] == "pairwise" for ev in rec.events)
 
 
+def test_a_run_with_a_project_reuses_the_folder_cache_and_fills_it(room, tmp_path: Path) -> None:
+    """`align --project` on a results folder that a run without a project filled registers no pair again
+    (it did all of them), and a project's pairs land in the folder cache too."""
+    from engine.project import new_project
+
+    folder, _ = room
+    scans = read_folder(folder).scans
+    first = Pipeline(scans, _cfg(), work_dir=tmp_path / "a")
+    first.run_stage("pairwise")
+    n = len(first.results["pairwise"].results)
+    with_project = Pipeline(read_folder(folder).scans, _cfg(), work_dir=tmp_path / "a")
+    new_project(tmp_path / "p.wedproj", with_project, folder)
+    with_project.run_stage("pairwise")
+    assert with_project.results["pairwise"].from_cache == n
+    assert with_project.project is not None and with_project.project.pair_count() == n
+    with_project.project.close()
+    other = Pipeline(read_folder(folder).scans, _cfg(), work_dir=tmp_path / "b")
+    new_project(tmp_path / "q.wedproj", other, folder)
+    other.run_stage("pairwise")
+    assert len(list((tmp_path / "b" / "cache" / "pairwise").glob("*.npz"))) == n
+    assert other.project is not None
+    other.project.close()
+
+
 def test_classical_matcher_on_a_synthetic_pair(room) -> None:
     folder, ds = room
     scans = {s.name: s for s in read_folder(folder).scans}

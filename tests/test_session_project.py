@@ -480,3 +480,41 @@ def test_the_georeference_file_is_remembered_for_the_scans_and_by_the_project(sc
         r.close_project()
     with Project.open(path, read_only=True) as proj:
         assert proj.meta()["georef_file"] == str(other.resolve())
+
+
+@pytest.mark.parametrize("with_project", [True, False])
+def test_undo_is_not_refused_for_edges_the_spanning_tree_turned_off(scan_folder: Path, tmp_path: Path,
+                                                                    with_project: bool) -> None:
+    """The user enables an edge; the spanning tree then turns off the scan's other edges (here: set as it
+    would). Undoing the enable must not be refused as "disconnected": the spanning tree decides those edges
+    again when it runs. An undo that is refused (the other edges turned off by the user) changes nothing,
+    the history included."""
+    from engine.errors import DisconnectedGraphError
+
+    s = _session(tmp_path)
+    s.open_folder(scan_folder)
+    assert s.run_all().ok
+    if with_project:
+        s.new_project(tmp_path / "p.wedproj")
+    graph = s.pipeline.graph
+    ref = s.pipeline._reference()
+    scan = next(n for n in s.scan_names if n != ref)
+    mine, *others = [e for e in graph.edges if scan in e.key]
+    assert others
+    s.set_edge_enabled(mine.key, False)
+    s.set_edge_enabled(mine.key, True)
+    for e in others:  # what the spanning tree does to edges it finds inconsistent
+        e.enabled, e.auto_disabled, e.user_set, e.disabled_reason = False, True, False, "inconsistent"
+    history = s.history
+    assert s.undo() is not None  # refused before: "pose graph is disconnected"
+    assert not graph.edge(*mine.key).enabled and s.history != history
+    assert s.run_all().ok  # the spanning tree takes its decisions again: the scan stays aligned
+    assert scan in graph.included_names() and any(e.enabled for e in others)
+
+    assert s.redo() is not None and graph.edge(*mine.key).enabled
+    for e in others:  # now the user's own decisions: undoing the enable would cut the scan off
+        e.enabled, e.auto_disabled, e.user_set, e.disabled_reason = False, False, True, "disabled by the user"
+    history, redo = s.history, s.redo_text
+    with pytest.raises(DisconnectedGraphError):
+        s.undo()
+    assert graph.edge(*mine.key).enabled and s.history == history and s.redo_text == redo

@@ -350,7 +350,7 @@ def run_in_pipeline(pipeline: Any, progress: Progress | None = None) -> Diffusio
     inputs = pipeline_inputs(pipeline, model.features, model.feature_dim)
     result = run(inputs, config, model, progress)
     if result.accepted:
-        pipeline.graph.set_poses(result.poses)
+        pipeline.graph.set_solved_poses(result.poses, inputs.reference)
     pipeline.graph.record_residuals(NAME)
     result.seconds = time.perf_counter() - t0
     return result

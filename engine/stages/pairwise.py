@@ -43,7 +43,7 @@ class PairwiseInputs:
     #: the file holding each prepared scan, for worker processes (None: pass them in memory)
     scan_files: dict[str, Path] | None = None
     pair_description: str = ""
-    #: a store with ``get(key)``/``put(key, result)`` (an engine.project.Project) used instead of the
+    #: a store with ``get(key)``/``put(key, result)`` (an engine.project.Project) used before the
     #: folder cache, so results land in the project file as they are computed
     store: Any | None = None
 
@@ -289,6 +289,27 @@ def pair_key(inputs: PairwiseInputs, config: PairwiseConfig, source: str, target
     )
 
 
+class _StoreThenCache:
+    """The store's pair results (a project's), then the results folder's cache: a pair found only in the
+    cache is copied into the store, and a new result goes into both (a run with a project reuses the pairs
+    of a run without one, and the other way round)."""
+
+    def __init__(self, store: Any, cache: PairCache) -> None:
+        self.store, self.cache = store, cache
+
+    def get(self, key: str) -> PairResult | None:
+        hit = self.store.get(key)
+        if hit is None:
+            hit = self.cache.get(key)
+            if hit is not None:
+                self.store.put(key, hit)
+        return hit
+
+    def put(self, key: str, result: PairResult) -> None:
+        self.store.put(key, result)
+        self.cache.put(key, result)
+
+
 def run(inputs: PairwiseInputs, config: PairwiseConfig, progress: Progress | None = None) -> PairwiseResult:
     """Register every candidate pair (cached ones are read back)."""
     progress = progress or NullProgress()
@@ -297,7 +318,9 @@ def run(inputs: PairwiseInputs, config: PairwiseConfig, progress: Progress | Non
             import engine.matching.odin_matcher  # noqa: F401
         except ImportError as exc:
             raise ConfigError(f"matcher 'odin' is not available: {exc}") from None
-    cache: Any = inputs.store if inputs.store is not None else PairCache(inputs.cache_dir if config.cache else None)
+    cache: Any = PairCache(inputs.cache_dir if config.cache else None)
+    if inputs.store is not None:
+        cache = _StoreThenCache(inputs.store, cache)
     out: dict[tuple[str, str], PairResult] = {}
     pairs = list(inputs.pairs)
     stats = {"from_cache": 0, "accepted": 0}
