@@ -403,7 +403,7 @@ def _export_and_report(  # type: ignore[no-untyped-def]
     pipe, out: Path, code: int, formats: list[str], per_scan: bool, quiet: bool
 ) -> int:
     """After `align`: the pose tables, the requested exports (only when the alignment finished) and the
-    report (always). Returns the exit code."""
+    report (also after a failure; not after a cancel). Returns the exit code."""
     from engine.errors import Cancelled, WednesdayError
     from engine.export import ExportRequest, export_alignment, write_pose_tables
     from engine.progress import TqdmProgress
@@ -431,6 +431,10 @@ def _export_and_report(  # type: ignore[no-untyped-def]
             code = 1
         finally:
             progress.finish()
+    if code == 130:  # cancelled: out at once (the report takes seconds); it can be written later
+        typer.secho(f"report not written (cancelled): `wednesday report {out} --scans SCAN_FOLDER` writes it",
+                    fg=typer.colors.YELLOW, err=True)
+        return code
     try:
         for p in write_report(pipe, out):
             typer.echo(f"report: {p}")

@@ -929,8 +929,10 @@ class Pipeline:
         t0 = time.perf_counter()
         try:
             result = runner(progress)
-        except Cancelled:
+        except (Cancelled, KeyboardInterrupt):  # Ctrl-C in the CLI is a cancel too
             self._set_status(stage, StageStatus.STALE if stage in self.results else StageStatus.PENDING)
+            log.warning("stage %s cancelled after %.1f s; the stages that finished keep their results", stage,
+                        time.perf_counter() - t0)
             raise
         except WednesdayError as exc:
             self.errors[stage] = exc

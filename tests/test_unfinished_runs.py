@@ -114,3 +114,28 @@ def test_the_gui_session_refuses_to_export_an_unfinished_run(folders: tuple[Path
         assert out.error is None and alignment_unfinished(tmp_path / "d") == "spanning_tree failed"
     finally:
         s.close()
+
+
+def test_ctrl_c_leaves_the_stage_pending_says_so_and_writes_no_report(folders: tuple[Path, Path], tmp_path: Path,
+                                                                     caplog: pytest.LogCaptureFixture) -> None:
+    """Ctrl-C (KeyboardInterrupt) in a stage is a cancel: the stage goes back to pending (it stayed
+    "running" in summary.json), the log says so, and `align` writes the results but not the report, which
+    took seconds after the user asked to stop."""
+    from engine.cli import _export_and_report
+    from engine.progress import NullProgress
+
+    class CtrlC(NullProgress):
+        def advance(self, n: int = 1) -> None:
+            raise KeyboardInterrupt
+
+    ok, _ = folders
+    pipe = Pipeline(read_folder(ok).scans, _cfg(), work_dir=tmp_path / "work")
+    with caplog.at_level("WARNING"), pytest.raises(KeyboardInterrupt):
+        pipe.run(CtrlC())
+    assert pipe.status["pairwise"].value == "pending"
+    assert any("cancelled" in r.getMessage() for r in caplog.records)
+    out = tmp_path / "out"
+    write_results(pipe, out)
+    assert json.loads((out / "summary.json").read_text())["unfinished"] == "pairwise pending"
+    assert _export_and_report(pipe, out, 130, [], False, True) == 130
+    assert not list(out.glob("report.*"))
