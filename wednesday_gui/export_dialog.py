@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from PySide6 import QtCore, QtWidgets
+from PySide6 import QtCore, QtGui, QtWidgets
 
 from engine.session import ExportOptions, ExportOutcome, export_available
 from wednesday_gui.controller import Controller
@@ -105,6 +105,7 @@ class ExportDialog(QtWidgets.QDialog):
         lay.addWidget(self.status)
         lay.addWidget(self.buttons)
         self.resize(560, 360)
+        self._close_when_done = False
         controller.bridge.event.connect(self._on_event)
 
     def options(self) -> ExportOptions:
@@ -161,8 +162,39 @@ class ExportDialog(QtWidgets.QDialog):
                 self.progress.setValue(int(info.get("done", 0)))
             self.status.setText(f"{info.get('task', '')} {info.get('message', '')}".strip())
 
+    @property
+    def exporting(self) -> bool:
+        return self.cancel_btn.isEnabled()
+
+    def closeEvent(self, ev: QtGui.QCloseEvent) -> None:  # noqa: N802
+        """Closing the dialog (Close, Esc, the window's button) while it exports cancels the export; the
+        dialog closes once the export has stopped (it reports to the dialog until then)."""
+        if self.exporting:
+            self._close_when_done = True
+            self.status.setText("Cancelling the export …")
+            self._request_cancel()
+            ev.ignore()
+            return
+        super().closeEvent(ev)
+
+    def _request_cancel(self) -> None:
+        """Cancel the export; asked again shortly when it has not yet started to listen (just started)."""
+        if self._close_when_done and not self.controller.cancel():
+            QtCore.QTimer.singleShot(50, self._request_cancel)
+
+    def reject(self) -> None:  # Esc
+        if self.exporting:
+            self.close()
+        else:
+            super().reject()
+
     def _done(self, outcome: ExportOutcome) -> None:
         self.outcome = outcome
+        if self._close_when_done:
+            self._close_when_done = False
+            self.cancel_btn.setEnabled(False)
+            self.close()
+            return
         self.progress.setRange(0, 1)
         self.progress.setValue(1 if outcome.ok else 0)
         self.export_btn.setEnabled(True)

@@ -401,6 +401,58 @@ def test_export_dialog(ran_window, qtbot, tmp_path: Path) -> None:  # noqa: ANN0
     dlg.close()
 
 
+@pytest.mark.parametrize("how", ["close", "escape"])
+def test_closing_the_export_dialog_while_it_exports_cancels_the_export(ran_window, qtbot, tmp_path: Path, how: str,
+                                                                       monkeypatch: pytest.MonkeyPatch) -> None:  # noqa: ANN001
+    """Close (or Esc) while exporting cancels the export, and the dialog closes once it has stopped (it was
+    deleted under the running export, whose report to it then raised)."""
+    import sys
+    import time
+
+    from PySide6 import QtCore
+
+    import engine.session
+
+    real = engine.session._export_module()
+
+    class Slow:  # the clouds' export waits (checking for a cancel) so that the close comes while it runs
+        def __getattr__(self, name: str):  # noqa: ANN204
+            return getattr(real, name)
+
+        @staticmethod
+        def export_alignment(p, req, pr):  # noqa: ANN001, ANN205
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                pr.check()
+                time.sleep(0.01)
+            return real.export_alignment(p, req, pr)
+
+    monkeypatch.setattr(engine.session, "_export_module", lambda: Slow())
+    w = ran_window
+    errors: list[BaseException] = []
+    hook, sys.excepthook = sys.excepthook, lambda tp, exc, tb: errors.append(exc)
+    try:
+        dlg = w.show_export()
+        dlg.out_edit.setText(str(tmp_path / "out"))
+        for key, cb in dlg.format_boxes.items():
+            cb.setChecked(key in ("ply", "e57"))
+        dlg.per_scan.setChecked(True)
+        with qtbot.waitSignal(w.controller.export_finished, timeout=300_000) as blocker:
+            assert dlg.start() and dlg.exporting
+            if how == "close":
+                dlg.close_btn.click()
+            else:
+                qtbot.keyClick(dlg, QtCore.Qt.Key.Key_Escape)
+            assert dlg.isVisible() and "Cancelling" in dlg.status.text()  # open until the export stops
+        assert blocker.args[0].cancelled
+        qtbot.waitUntil(lambda: not w.controller.busy, timeout=10_000)
+        qtbot.wait(50)
+        assert errors == []
+        assert not list((tmp_path / "out").glob("merged.*"))
+    finally:
+        sys.excepthook = hook
+
+
 def test_georeference_dialog_then_export_in_the_site_frame(ran_window, qtbot, tmp_path: Path) -> None:  # noqa: ANN001
     import json
 
