@@ -66,6 +66,8 @@ class Controller(QtCore.QObject):
         self.config_for_open: PipelineConfig | None = None
         #: show errors as dialogs (False: log them and report them through error_reported only)
         self.interactive = True
+        #: the stages whose parameters were edited and not applied (the window's stage panel says)
+        self.unapplied_parameters: Callable[[], list[str]] = lambda: []
 
     @property
     def busy(self) -> bool:
@@ -252,6 +254,8 @@ class Controller(QtCore.QObject):
         """Before the open folder's work goes (another folder or project opens, the window closes): True to
         go on now. With unsaved work (:attr:`Session.unsaved_work`) the user chooses: save it as a project
         (``then`` runs once it is saved), discard it (go on), or cancel (nothing happens)."""
+        if not self._drop_unapplied_parameters("will be lost", "Discard them"):
+            return False
         if not self.session.unsaved_work:
             return True
         name = self.session.folder.name if self.session.folder is not None else "this folder"
@@ -265,6 +269,16 @@ class Controller(QtCore.QObject):
         if answer == "save":
             self.ask_new_project(then=then)
         return False
+
+    def _drop_unapplied_parameters(self, then: str, go: str) -> bool:
+        """With parameters edited and not applied, ask whether to go on without them: True to go on."""
+        stages = self.unapplied_parameters() if self.session.has_project else []
+        if not stages:
+            return True
+        names = ", ".join(fmt.stage_title(s) for s in stages)
+        return self.confirm("Parameters not applied",
+                            f"The parameters you edited for {names} are not applied; they {then}. Press Apply "
+                            "in the Parameters panel to use them.", go)
 
     def ask_open_folder(self) -> None:
         start = str(self.settings.value("lastDir", str(Path.home())))
@@ -453,6 +467,8 @@ class Controller(QtCore.QObject):
         """Start a run in the worker thread: ``run_all`` (everything pending or stale: after edge edits this
         re-optimises), ``run_from`` or ``run_one`` (``stage``)."""
         if self._busy_refusal():
+            return False
+        if not self._drop_unapplied_parameters("are not used by this run", "Run without them"):
             return False
         try:
             self.session.check_can_run(kind, stage)

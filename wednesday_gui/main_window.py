@@ -91,6 +91,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.setCentralWidget(self.scene)
         self.scan_list = ScanList(self.controller)
         self.stage_panel = StagePanel(self.controller)
+        self.controller.unapplied_parameters = lambda: self.stage_panel.unapplied
         self.graph_view = PoseGraphView(self.controller)
         self.inspector = EdgeInspector(self.controller)
         self.edge_table = EdgeTable(self.controller)

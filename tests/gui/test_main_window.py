@@ -275,6 +275,34 @@ def test_unapplied_parameters_survive_showing_another_stage_and_a_skip(ran_windo
     assert "not applied" not in panel.params_box.title()
 
 
+def test_a_run_or_a_close_asks_about_parameters_not_applied(ran_window, qtbot) -> None:  # noqa: ANN001
+    """F5 with parameters edited and not applied asks before running without them (it ran without a word),
+    and closing the folder asks before they are lost."""
+    w = ran_window
+    panel = w.stage_panel
+    panel.select_stage("rotation_averaging")
+    scale = panel.form.field("rotation_averaging", "kernel_scale_deg")
+    scale.setText("2.5")
+    scale.textEdited.emit("2.5")
+    asked: list[tuple[str, str]] = []
+    answer = [False]
+    w.controller.confirm = lambda title, text, go: asked.append((text, go)) is None and answer[0]
+    try:
+        w.actions["run_all"].trigger()
+        assert len(asked) == 1 and "Rotation averaging" in asked[0][0] and asked[0][1] == "Run without them"
+        assert not w.controller.busy  # cancelled: nothing runs
+        assert not w.controller.keep_unsaved_work(lambda: None)  # closing: asked, and cancelled
+        assert "will be lost" in asked[1][0]
+        answer[0] = True
+        assert w.controller.keep_unsaved_work(lambda: None)
+        panel._reset()
+        asked.clear()
+        assert w.controller.keep_unsaved_work(lambda: None) and asked == []  # nothing left to ask about
+    finally:
+        w.controller.confirm = lambda *_a: True
+        panel._reset()
+
+
 def test_parameters_form_skip_and_reference(ran_window, qtbot) -> None:  # noqa: ANN001
     w = ran_window
     s = w.session
