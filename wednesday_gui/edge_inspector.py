@@ -38,6 +38,7 @@ class EdgeInspector(QtWidgets.QWidget):
         self.max_points = max_points
         self.key: EdgeKey | None = None
         self.overlays: dict[str, EdgeOverlay] = {}
+        self._units_shown = ""  # the unit of the pair view's colour bar
 
         self.title = QtWidgets.QLabel("Select an edge in the table, the graph or the 3D view.")
         self.title.setObjectName("edgeTitle")
@@ -105,6 +106,8 @@ class EdgeInspector(QtWidgets.QWidget):
                 self.show_edge(info.get("edge"))
         elif event in ("opened", "closed"):
             self.show_edge(None)
+        elif event == "config" and self.key is not None and self._units_shown != self.session.units:
+            self.show_edge(self.key, force=True)  # the pair view's colour bar is in the new unit
         elif event == "edges" and self.key is not None:
             row = next((r for r in info["rows"] if r.key == self.key), None)
             if row is not None:
@@ -196,6 +199,7 @@ class EdgeInspector(QtWidgets.QWidget):
 
     def _show_pair(self) -> None:
         units = self.session.units
+        self._units_shown = units
         scale = 1000.0 if units == "m" else 1.0
         u = fmt.length_unit(units)
         for col, frame, label in ((0, "edge", "edge transform"), (1, "global", "global poses")):
@@ -212,7 +216,8 @@ class EdgeInspector(QtWidgets.QWidget):
                     show_scalar_bar=col == 1 and name == "source",
                     scalar_bar_args=dict(title=f"point-to-point distance ({u})", vertical=False, position_x=0.1,
                                          position_y=0.02, width=0.8, height=0.08, title_font_size=11,
-                                         label_font_size=10, n_labels=4, fmt="%.0f", color="white"),
+                                         label_font_size=10, n_labels=4, fmt=fmt.bar_format(clim[1], 4),
+                                         color="white"),
                 )
             rmse, med = ov.overlap_rmse, ov.overlap_median
             self.plotter.add_text(

@@ -30,6 +30,15 @@ def length_unit(units: str = "m") -> str:
     return "mm" if units == "m" else units
 
 
+def bar_format(top: float, labels: int) -> str:
+    """The printf format of a colour bar's labels from 0 to ``top`` in ``labels`` steps: enough decimals
+    that neighbouring labels differ (two significant digits of the step)."""
+    step = top / max(labels - 1, 1)
+    if not math.isfinite(step) or step <= 0:
+        return "%.0f"
+    return f"%.{min(max(0, 1 - math.floor(math.log10(step))), 6)}f"
+
+
 def angle(value: float | None) -> str:
     if value is None or not math.isfinite(value):
         return ""

@@ -129,6 +129,7 @@ class SceneView(QtWidgets.QWidget):
         self.plotter.renderer.AddObserver("StartEvent", self._sync_overlay)
         self.plotter.iren.add_observer("LeftButtonPressEvent", self._on_press)
         self.plotter.iren.add_observer("LeftButtonReleaseEvent", self._on_release)
+        self._units_shown = ""  # the unit the colour bar was made in
         controller.bridge.event.connect(self._on_event)
 
     # ---------------------------------------------------------------------------------------- events
@@ -147,6 +148,8 @@ class SceneView(QtWidgets.QWidget):
             self.update_graph()
         elif event in ("selection", "reference"):
             self.update_graph()
+        elif event == "config" and self._units_shown != self.session.units:  # the bar's unit and labels
+            self.rebuild()
         elif event == "run_finished" and not self.session.busy:
             self.rows = self.session.edge_rows()
             self.poses = self.session.poses()
@@ -165,6 +168,7 @@ class SceneView(QtWidgets.QWidget):
     def rebuild(self) -> None:
         """Re-create every actor (after opening a folder or changing the colour mode)."""
         cam = self.plotter.camera_position if self._camera_done else None
+        self._units_shown = self.session.units
         self.plotter.clear_actors()
         for title in list(self.plotter.scalar_bars.keys()):
             self.plotter.remove_scalar_bar(title, render=False)
@@ -207,12 +211,12 @@ class SceneView(QtWidgets.QWidget):
             if mode == "residual":
                 d = residuals.get(name) if residuals is not None else None
                 mesh["residual"] = (d if d is not None else np.full(mesh.n_points, np.nan)).astype(np.float32)
-                kw.update(scalars="residual", cmap=RESIDUAL_CMAP, clim=[0.0, cap], nan_color=NAN_COLOR,
+                shown = 1000.0 if units == "m" else 1.0  # metres are shown in mm
+                mesh["residual"] = mesh["residual"] * shown
+                kw.update(scalars="residual", cmap=RESIDUAL_CMAP, clim=[0.0, cap * shown], nan_color=NAN_COLOR,
                           show_scalar_bar=not bar_shown,
-                          scalar_bar_args=self._bar_args(f"distance to nearest other scan ({fmt.length_unit(units)})"))
-                if units == "m":
-                    mesh["residual"] = mesh["residual"] * 1000.0
-                    kw["clim"] = [0.0, cap * 1000.0]
+                          scalar_bar_args=self._bar_args(f"distance to nearest other scan ({fmt.length_unit(units)})",
+                                                         cap * shown))
                 bar_shown = True
             elif mode == "rgb" and cloud.colors is not None:
                 mesh["rgb"] = cloud.colors
@@ -220,7 +224,7 @@ class SceneView(QtWidgets.QWidget):
             elif mode == "intensity" and cloud.intensity is not None:
                 mesh["intensity"] = cloud.intensity
                 kw.update(scalars="intensity", cmap="gray", clim=inten_clim, show_scalar_bar=not bar_shown,
-                          scalar_bar_args=self._bar_args("intensity"))
+                          scalar_bar_args=self._bar_args("intensity", inten_clim[1] if inten_clim else 1.0))
                 bar_shown = True
             else:
                 kw.update(color=scan_rgb(i))
@@ -230,9 +234,9 @@ class SceneView(QtWidgets.QWidget):
             self.scan_actors[name] = actor
             self.scan_meshes[name] = mesh
 
-    def _bar_args(self, title: str) -> dict[str, Any]:
+    def _bar_args(self, title: str, top: float) -> dict[str, Any]:
         return dict(title=title, vertical=False, position_x=0.25, position_y=0.02, width=0.5, height=0.06,
-                    title_font_size=12, label_font_size=11, n_labels=5, fmt="%.0f", color="white")
+                    title_font_size=12, label_font_size=11, n_labels=5, fmt=fmt.bar_format(top, 5), color="white")
 
     def _intensity_clim(self, budget: int) -> list[float] | None:
         vals = [c.intensity for n in self.session.scan_names

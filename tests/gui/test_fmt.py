@@ -15,3 +15,10 @@ def test_lengths_side_by_side_share_their_unit() -> None:
     assert fmt.length(0.0142, like=2.871) == "0.014 m"
     assert fmt.length(2.871, like=0.5) == "2871.0 mm"
     assert fmt.length(0.0142, "mm", like=2000.0) == "0.0142 mm"  # other units are never rescaled
+
+
+def test_colour_bar_labels_have_the_decimals_their_steps_need() -> None:
+    assert fmt.bar_format(56.7, 5) == "%.0f"  # mm: 0, 14, 28, ...
+    assert fmt.bar_format(0.19, 5) == "%.3f"  # ft: 0, 0.048, 0.095, ... (all "0" before)
+    assert fmt.bar_format(1.0, 5) == "%.2f" and fmt.bar_format(0.0, 5) == "%.0f"
+    assert fmt.bar_format(float("nan"), 5) == "%.0f"

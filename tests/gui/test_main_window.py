@@ -720,13 +720,20 @@ def test_scan_units_menu_relabels_every_length(ran_window, qtbot) -> None:  # no
     after = float(model.data(model.index(0, col), QtCore.Qt.ItemDataRole.DisplayRole))
     assert after == pytest.approx(before / 1000, rel=1e-2)  # metres were shown as mm; now the numbers are mm
     assert set(stage_texts(w).values()) == {"done"}
-    # the inspector's table headers and a dialog left open follow too
+    # the inspector's table headers, the colour bars and a dialog left open follow too
     w.actions["worst"].trigger()
+    w.set_color_mode("residual")
+    qtbot.waitUntil(lambda: any("(mm)" in t for t in w.scene.plotter.scalar_bars.keys()), timeout=120_000)
     dlg = w.show_export()
     acts["ft"].trigger()
     headers = [w.inspector.residuals.horizontalHeaderItem(c).text() for c in range(4)]
     assert headers[2:] == ["Δt (ft)", "RMSE (ft)"] and dlg.voxel_label.text() == "Voxel (ft)"
+    qtbot.waitUntil(lambda: any("(ft)" in t for t in w.scene.plotter.scalar_bars.keys()), timeout=120_000)
+    for plotter in (w.scene.plotter, w.inspector.plotter):
+        (title, bar), = plotter.scalar_bars.items()
+        assert title.endswith("(ft)") and bar.GetLabelFormat() != "%.0f", (title, bar.GetLabelFormat())
     dlg.close()
+    w.set_color_mode("scan")
     w.actions["undo"].trigger()
     w.actions["undo"].trigger()
     assert w.session.units == "m" and acts[None].isChecked()
