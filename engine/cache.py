@@ -41,10 +41,21 @@ def config_key(**parts: Any) -> str:
 
 
 class PairCache:
+    """Pair results as ``<key>.npz`` files in ``folder`` (None: no cache).
+
+    The cache only saves time: a file that cannot be written (a full disk, no permission) is logged once,
+    as a WARNING naming the file and the error, and the run goes on without caching (its results are used
+    as usual, only not kept for the next run)."""
+
     def __init__(self, folder: str | Path | None):
         self.folder = Path(folder) if folder is not None else None
+        #: why caching stopped (the first write that failed), or None
+        self.failed: str | None = None
         if self.folder is not None:
-            self.folder.mkdir(parents=True, exist_ok=True)
+            try:
+                self.folder.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                self._stop(self.folder, exc)
 
     def path(self, key: str) -> Path | None:
         return None if self.folder is None else self.folder / f"{key}.npz"
@@ -60,9 +71,19 @@ class PairCache:
             return None
 
     def put(self, key: str, result: PairResult) -> None:
+        """Keep ``result`` under ``key``; never raises for a file that cannot be written (see the class)."""
         p = self.path(key)
-        if p is not None:
-            result.save(p)
+        if p is None or self.failed is not None:
+            return
+        try:
+            result.save(p)  # atomically: a failed write leaves no partial file
+        except OSError as exc:
+            self._stop(p, exc)
+
+    def _stop(self, path: Path, exc: OSError) -> None:
+        self.failed = f"{path}: {exc.strerror or exc}"
+        log.warning("cannot write the pair cache, at %s (%s): going on without caching pair results; this run's "
+                    "results are used as usual, a later run registers these pairs again", path, exc.strerror or exc)
 
 
 _SCAN_ARRAYS = ("coarse", "coarse_normals", "features", "fine", "fine_normals")

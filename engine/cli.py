@@ -240,7 +240,16 @@ def _run_and_write(pipe, out: Path, export_formats: list[str], per_scan: bool, q
             code = 1
         finally:
             progress.finish()
-        paths = write_results(pipe, out)
+        try:
+            paths = write_results(pipe, out)
+        except WednesdayError as exc:  # ExportError naming the file; the folder keeps its earlier results
+            typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+            kept = (f"the project {pipe.project.path} keeps this run's results: `wednesday resume "
+                    f"{pipe.project.path} --out FOLDER` writes them") if pipe.project is not None else (
+                    f"run the command again: the pair results cached in {out} are reused")
+            typer.secho(f"hint: free some space or choose another folder with --out; {kept}",
+                        fg=typer.colors.YELLOW, err=True)
+            raise typer.Exit(code or 1) from None
         code = _export_and_report(pipe, out, code, export_formats, per_scan, quiet)
         for s in pipe.stages:
             res = pipe.results.get(s)
@@ -325,12 +334,13 @@ def eval_cmd(
     import json
 
     from engine.errors import WednesdayError
-    from engine.evaluation import evaluate, evaluate_benchmark_pairs, load_poses, scene_size_of
+    from engine.evaluation import evaluate, evaluate_benchmark_pairs, load_poses, read_poses, scene_size_of
     from engine.fileio import atomic_write_json
     from engine.geometry import transform_points
 
     try:
-        est, units = load_poses(poses)
+        estimate = read_poses(poses)
+        est, units = estimate.poses, estimate.units
         ref, _ = load_poses(gt)
         size = scene_size
         if size is None and scans is not None:
@@ -342,21 +352,25 @@ def eval_cmd(
         if size is None:
             summary = poses.parent / "summary.json"
             if summary.is_file():
-                size = json.loads(summary.read_text()).get("scene_size")
+                try:
+                    size = json.loads(summary.read_text(encoding="utf-8")).get("scene_size")
+                except (OSError, ValueError, RecursionError, AttributeError):
+                    size = None  # an unreadable summary: no scene size (relative thresholds are then refused)
+                if not isinstance(size, int | float) or isinstance(size, bool):
+                    size = None
                 if size:
                     log.info("scene size %.4g from %s (the estimate); pass --scans for the GT one", size, summary)
-        report = evaluate(est, ref, rot or [5.0], trans, size, units)
+        report = evaluate(est, ref, rot or [5.0], trans, size, units, unfinished=estimate.unfinished)
         bench = [evaluate_benchmark_pairs(est, p) for p in benchmark_log or []]
     except WednesdayError as exc:
         _fail(exc)
         return
+    if estimate.unfinished is not None:
+        typer.secho(f"warning: {poses} is from a run that did not finish ({estimate.unfinished}): its poses are not "
+                    "an alignment, so these numbers do not score one", fg=typer.colors.YELLOW, err=True)
     for line in report.lines() + [ln for b in bench for ln in b.lines()]:
         typer.echo(line)
-    try:
-        outside = [str(d["name"]) for d in json.loads(poses.read_text()).get("scans", [])
-                   if isinstance(d, dict) and d.get("included") is False and d.get("name") in ref]
-    except (OSError, ValueError, AttributeError):
-        outside = []
+    outside = [n for n in estimate.left_out if n in ref]
     if outside:
         typer.secho(f"note: {len(outside)} scan(s) were not in the alignment ({', '.join(outside)}); they count "
                     "with their last poses", fg=typer.colors.YELLOW, err=True)

@@ -27,20 +27,18 @@ def alignment_poses(source: Path) -> tuple[dict[str, np.ndarray], dict[str, bool
 
     if source.is_dir():
         path = source / "poses.json"
-        try:
-            doc = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise UsageError(f"cannot read poses.json: {exc}", source) from None
-        from engine.evaluation import parse_poses
+        from engine.evaluation import parse_poses, read_poses_document
 
-        poses, units = parse_poses(doc, path)
+        doc = read_poses_document(path)  # a UsageError naming it: unreadable, not UTF-8, not JSON, too deep
+        poses, units = parse_poses(doc, path)  # the layout and every entry checked
         if "site_from_world" in doc:
             raise UsageError("these poses are already georeferenced (an export's poses.json); use the results "
                               "folder of `wednesday align` or the project", path)
-        included = {str(e["name"]): bool(e.get("included", True)) for e in doc.get("scans", [])}
+        scans = doc.get("scans")
+        included = {str(e["name"]): bool(e.get("included", True)) for e in scans} if isinstance(scans, list) else {}
         try:
             final = json.loads((source / "summary.json").read_text(encoding="utf-8")).get("final_stage", "?")
-        except (OSError, ValueError, AttributeError):
+        except (OSError, ValueError, AttributeError, RecursionError):
             final = "?"  # a folder without its summary (written by hand): its poses are taken as they are
         from engine.outputs import alignment_unfinished
 

@@ -284,11 +284,18 @@ class PipelineConfig(_Section):
     def load(cls, path: str | Path) -> PipelineConfig:
         path = Path(path)
         try:
-            data = yaml.safe_load(path.read_text()) or {}
+            text = path.read_text(encoding="utf-8-sig")  # UTF-8, a byte-order mark allowed
         except OSError as exc:
-            raise ConfigError(f"cannot read: {exc}", path) from None
+            raise ConfigError(f"cannot read: {exc.strerror or exc}", path) from None
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"not a YAML text file: byte 0x{exc.object[exc.start]:02x} at offset {exc.start} is "
+                              "not UTF-8", path) from None
+        try:
+            data = yaml.safe_load(text) or {}
         except yaml.YAMLError as exc:
             raise ConfigError(f"not valid YAML: {exc}", path) from None
+        except RecursionError:
+            raise ConfigError("not valid YAML for a configuration: nested too deeply", path) from None
         if not isinstance(data, dict):
             raise ConfigError("top level must be a mapping", path)
         return cls.from_dict(data, path)

@@ -43,6 +43,11 @@ class EvalReport:
     recall: dict[str, float] = field(default_factory=dict)
     units: str = "m"
     errors: list[PairError] = field(default_factory=list)
+    #: scans of the estimate that the ground truth does not have (not scored); ``missing``: ground-truth
+    #: scans the estimate does not have
+    not_in_gt: list[str] = field(default_factory=list)
+    #: why the run that wrote the estimate did not finish (its poses.json says ``"complete": false``), or None
+    unfinished: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -51,8 +56,20 @@ class EvalReport:
 
     def lines(self) -> list[str]:
         u = self.units
-        out = [
-            f"scans: {self.scans} (pairs: {self.pairs})" + (f", missing from estimate: {self.missing}" if self.missing else ""),
+        out = []
+        if self.unfinished is not None:
+            out.append(f"warning: the estimate is from a run that did not finish ({self.unfinished}): its poses are "
+                       "not an alignment")
+        out.append(f"scans: {self.scans} (pairs: {self.pairs})")
+        if self.missing:
+            n = len(self.missing)
+            out.append(f"warning: {n} of the {self.scans + n} ground-truth scans {'is' if n == 1 else 'are'} missing "
+                       f"from the estimate, not scored: {_names(self.missing)}")
+        if self.not_in_gt:
+            n = len(self.not_in_gt)
+            out.append(f"note: {n} of the {self.scans + n} estimated scans {'is' if n == 1 else 'are'} not in the "
+                       f"ground truth, not scored: {_names(self.not_in_gt)}")
+        out += [
             f"rotation error    mean {self.rotation_mean_deg:8.3f} deg   median {self.rotation_median_deg:8.3f} deg"
             f"   max {self.rotation_max_deg:8.3f} deg",
             f"translation error mean {self.translation_mean:8.4f} {u}     median {self.translation_median:8.4f} {u}"
@@ -65,34 +82,130 @@ class EvalReport:
         return out
 
 
+def _names(names: list[str], most: int = 20) -> str:
+    """Names for a message: the first ``most``, then how many more."""
+    shown = ", ".join(names[:most])
+    return shown + (f" and {len(names) - most} more" if len(names) > most else "")
+
+
+@dataclass
+class PosesFile:
+    """A poses file as read by :func:`read_poses`: the poses, their units, and what the file says about the
+    run that wrote it."""
+
+    path: Path
+    poses: dict[str, np.ndarray]
+    units: str = "m"
+    #: why the run that wrote the file did not finish (its ``"complete": false``, written by a cancelled or
+    #: failed run: the poses are not an alignment), or None (finished, or a file that does not say)
+    unfinished: str | None = None
+    #: scans the file marks ``"included": false`` (left out of the alignment; their poses are the last
+    #: they had)
+    left_out: list[str] = field(default_factory=list)
+
+    @property
+    def complete(self) -> bool:
+        return self.unfinished is None
+
+
+def read_poses_document(path: str | Path) -> Any:
+    """The parsed JSON of a poses or ground-truth file; a ``UsageError`` naming the file when it cannot be
+    read (missing, not UTF-8 text, not JSON, nested too deeply)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")  # UTF-8, a byte-order mark allowed
+    except OSError as exc:
+        raise UsageError(f"cannot read poses: {exc.strerror or exc}", path) from None
+    except UnicodeDecodeError as exc:
+        raise UsageError(f"not a poses file: byte 0x{exc.object[exc.start]:02x} at offset {exc.start} is not UTF-8 "
+                         "text", path) from None
+    try:
+        return json.loads(text)
+    except RecursionError:
+        raise UsageError("not a poses file: its JSON is nested too deeply", path) from None
+    except ValueError as exc:  # json.JSONDecodeError, or an integer of more digits than Python converts
+        raise UsageError(f"cannot read poses: not valid JSON ({exc})", path) from None
+
+
+def read_poses(path: str | Path) -> PosesFile:
+    """Read a ``poses.json`` or a ground-truth file (see :func:`load_poses`) with what it says about the run
+    that wrote it: ``unfinished`` (``"complete": false``) and the scans it marks not included."""
+    path = Path(path)
+    return _parse(read_poses_document(path), path)
+
+
 def load_poses(path: str | Path) -> tuple[dict[str, np.ndarray], str]:
     """Read ``poses.json`` (``{"scans": [{"name", "world_from_scan"}]}``, or ``site_from_scan`` as a
     georeferenced export writes it) or a GT file
-    (``{"world_from_scan": {name: 4x4}}``). Returns the poses and the units."""
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise UsageError(f"cannot read poses: {exc}", path) from None
-    return parse_poses(data, path)
+    (``{"world_from_scan": {name: 4x4}}``). Returns the poses and the units. Every problem of the file is a
+    ``UsageError`` or an ``InvalidTransformError`` naming the file (and the entry)."""
+    pf = read_poses(path)
+    return pf.poses, pf.units
 
 
 def parse_poses(data: Any, path: Path) -> tuple[dict[str, np.ndarray], str]:
     """The poses and units of an already parsed poses document (see :func:`load_poses`); ``path`` names it
     in errors."""
-    units = str(data.get("units", "m")) if isinstance(data, dict) else "m"
+    pf = _parse(data, Path(path))
+    return pf.poses, pf.units
+
+
+_LAYOUT = "expected {\"scans\": [{\"name\": ..., \"world_from_scan\": 4x4}, ...]} or {\"world_from_scan\": {name: 4x4}}"
+
+
+def _kind(v: Any) -> str:
+    return {dict: "an object", list: "a list", str: "a string", bool: "true/false", type(None): "null"}.get(
+        type(v), "a number" if isinstance(v, int | float) else type(v).__name__)
+
+
+def _parse(data: Any, path: Path) -> PosesFile:
+    if not isinstance(data, dict):
+        raise UsageError(f"{_LAYOUT}, got {_kind(data)}", path)
+    units = data.get("units")
+    if units is None:
+        units = "m"
+    elif not isinstance(units, str):
+        raise UsageError(f"\"units\" must be a string such as \"m\", got {_kind(units)}", path)
+    unfinished = None
+    if data.get("complete") is False:
+        why = data.get("unfinished")
+        unfinished = why if isinstance(why, str) and why else "the run did not finish"
     poses: dict[str, np.ndarray] = {}
-    if isinstance(data, dict) and isinstance(data.get("scans"), list):
-        for entry in data["scans"]:
+    left_out: list[str] = []
+    scans = data.get("scans")
+    if isinstance(scans, list):
+        for i, entry in enumerate(scans):
+            where = f"scans[{i}]"
+            if not isinstance(entry, dict):
+                raise UsageError(f"{where}: expected an object with \"name\" and \"world_from_scan\", got {_kind(entry)}",
+                                 path)
+            name = entry.get("name")
+            if isinstance(name, bool) or not isinstance(name, str | int) or name == "":
+                raise UsageError(f"{where}: no scan \"name\"" + ("" if name is None else f" (got {_kind(name)})"),
+                                 path)
+            name = str(name)
+            where = f"{where} ({name!r})"
             # a georeferenced export's poses.json holds site_from_scan (relative poses are the same)
-            T = entry["world_from_scan"] if "world_from_scan" in entry else entry.get("site_from_scan")
-            poses[str(entry["name"])] = validate_transform(T, f"{path.name}: {entry['name']}")
-    elif isinstance(data, dict) and isinstance(data.get("world_from_scan"), dict):
+            key = "world_from_scan" if "world_from_scan" in entry else "site_from_scan"
+            if key not in entry:
+                raise UsageError(f"{where}: no \"world_from_scan\" matrix", path)
+            if name in poses:
+                raise UsageError(f"{where}: the scan name appears twice", path)
+            poses[name] = validate_transform(entry[key], f"{path}: {where} {key}")
+            if entry.get("included") is False:
+                left_out.append(name)
+    elif isinstance(data.get("world_from_scan"), dict):
         for name, T in data["world_from_scan"].items():
-            poses[str(name)] = validate_transform(T, f"{path.name}: {name}", tol=1e-3)
+            poses[str(name)] = validate_transform(T, f"{path}: world_from_scan[{name!r}]", tol=1e-3)
+    elif "scans" in data:
+        raise UsageError(f"\"scans\" must be a list of {{\"name\", \"world_from_scan\"}} entries, got {_kind(scans)}",
+                         path)
+    elif "world_from_scan" in data:
+        raise UsageError(f"\"world_from_scan\" must be an object {{name: 4x4}}, got {_kind(data['world_from_scan'])}",
+                         path)
     else:
-        raise UsageError("expected {'scans': [...]} or {'world_from_scan': {...}}", path)
-    return poses, units
+        raise UsageError(_LAYOUT, path)
+    return PosesFile(path, poses, units, unfinished, left_out)
 
 
 def parse_threshold(text: str) -> tuple[float, bool]:
@@ -115,8 +228,11 @@ def evaluate(
     translation_thresholds: list[str] | None = None,
     scene_size: float | None = None,
     units: str = "m",
+    unfinished: str | None = None,
 ) -> EvalReport:
-    """Compare all pairwise relative poses; recall for every (rotation, translation) threshold pair."""
+    """Compare all pairwise relative poses; recall for every (rotation, translation) threshold pair. Scans of
+    only one side are not scored and the report names them (``missing``, ``not_in_gt``); ``unfinished``
+    (:attr:`PosesFile.unfinished` of the estimate) is carried into the report, which warns about it."""
     rotation_thresholds = rotation_thresholds or [5.0]
     translation_thresholds = translation_thresholds or (["2%"] if scene_size else ["0.1"])
     bad = [r for r in rotation_thresholds if not (math.isfinite(r) and r > 0)]
@@ -124,6 +240,7 @@ def evaluate(
         raise UsageError(f"rotation threshold {bad[0]:g} must be a positive number of degrees")
     names = [n for n in gt if n in estimate]
     missing = [n for n in gt if n not in estimate]
+    not_in_gt = [n for n in estimate if n not in gt]
     if len(names) < 2:
         raise UsageError(
             f"the estimate and the ground truth share {len(names)} scan name(s) ({', '.join(names) or 'none'}), so "
@@ -150,7 +267,7 @@ def evaluate(
         pairs=len(errs), scans=len(names), missing=missing,
         rotation_mean_deg=float(R.mean()), rotation_median_deg=float(np.median(R)), rotation_max_deg=float(R.max()),
         translation_mean=float(Tr.mean()), translation_median=float(np.median(Tr)), translation_max=float(Tr.max()),
-        scene_size=scene_size, recall=recall, units=units, errors=errs,
+        scene_size=scene_size, recall=recall, units=units, errors=errs, not_in_gt=not_in_gt, unfinished=unfinished,
     )
 
 

@@ -19,12 +19,21 @@ from engine.errors import InvalidTransformError
 
 _ORTHO_TOL = 1e-4
 
+#: the largest translation a transform may have, in scan units. float64 holds about 16 significant digits,
+#: so at 1e15 its spacing is 0.125: a pose that far out cannot place a point to within a unit (in any of
+#: the supported units, mm included) and is no registration result. The largest real coordinates are far
+#: below it (Earth-centred coordinates in millimetres: about 6.4e9), and sums of squares of such values
+#: (norms, means of squared residuals over millions of points: about 1e36) stay far from float64's 1.8e308
+#: limit, where a 1e300 translation overflows at the first norm.
+MAX_TRANSLATION = 1e15
+
 
 def validate_transform(T: object, name: str = "transform", *, tol: float = _ORTHO_TOL) -> np.ndarray:
     """Check that ``T`` is a finite 4x4 rigid transform and return it as float64.
 
     Rotations orthonormal to within ``tol`` (as stored by most tools: 3DMatch files are orthonormal to
-    about 1e-5) are accepted and re-orthonormalised exactly.
+    about 1e-5) are accepted and re-orthonormalised exactly. Translations must be below
+    :data:`MAX_TRANSLATION` (1e15 scan units) in every coordinate.
 
     Raises
     ------
@@ -35,10 +44,19 @@ def validate_transform(T: object, name: str = "transform", *, tol: float = _ORTH
         A = np.asarray(T, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise InvalidTransformError(name, f"not numeric ({exc})") from None
+    except OverflowError:  # a Python integer beyond float64 (10**400)
+        raise InvalidTransformError(name, "a number is too large for a transform") from None
+    except RecursionError:
+        raise InvalidTransformError(name, "not a 4x4 matrix (nested too deeply)") from None
     if A.shape != (4, 4):
         raise InvalidTransformError(name, f"shape {A.shape}, expected (4, 4)")
     if not np.all(np.isfinite(A)):
         raise InvalidTransformError(name, "contains NaN or inf")
+    big = float(np.abs(A[:3, 3]).max())
+    if big >= MAX_TRANSLATION:
+        raise InvalidTransformError(
+            name, f"translation component {big:.3g} is not below {MAX_TRANSLATION:.0e} scan units (float64 cannot "
+            "place a point to within a unit that far out)")
     if not np.allclose(A[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
         raise InvalidTransformError(name, f"last row is {A[3].tolist()}, expected [0, 0, 0, 1]")
     R = A[:3, :3]

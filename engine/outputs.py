@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
 from pathlib import Path
@@ -18,7 +19,6 @@ from typing import Any
 import numpy as np
 
 from engine import __version__
-from engine.fileio import atomic_write_json
 from engine.graph import Edge, PoseGraph
 
 log = logging.getLogger(__name__)
@@ -74,7 +74,7 @@ def alignment_unfinished(results_dir: str | Path) -> str | None:
 
     try:
         doc = json.loads((Path(results_dir) / "poses.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return None  # the readers name an unreadable file
     if isinstance(doc, dict) and doc.get("complete") is False:
         return str(doc.get("unfinished") or "the run did not finish")
@@ -145,11 +145,90 @@ def graph_document(graph: PoseGraph) -> dict[str, Any]:
     }
 
 
+class _Staged:
+    """Files written under temporary names beside their final ones, then renamed into place together
+    (:meth:`commit`), so that a write that fails (a full disk, a name taken by a folder) leaves the final
+    names as they were; :meth:`discard` removes the temporary files."""
+
+    def __init__(self) -> None:
+        self.files: list[tuple[Path, Path]] = []  # (temporary, final)
+
+    def add(self, path: Path, text: str, folder: Path) -> None:
+        """Write ``text`` for ``path`` into a temporary file in ``folder`` (on the same file system)."""
+        import os
+        import tempfile
+
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+        except OSError as exc:  # named as the file being written, not the temporary one
+            raise OSError(exc.errno, exc.strerror, str(path)) from None
+        self.files.append((Path(tmp), path))
+        umask = os.umask(0)
+        os.umask(umask)
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as fh:
+                os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files; results get the usual permissions
+                fh.write(text)
+                fh.flush()
+                os.fsync(fh.fileno())
+        except OSError as exc:
+            raise OSError(exc.errno, exc.strerror, str(path)) from None
+
+    def commit(self) -> None:
+        import os
+
+        for _tmp, final in self.files:  # a final name held by a folder would fail the renames half-way
+            if final.is_dir() and not final.is_symlink():
+                raise IsADirectoryError(errno.EISDIR, "a folder has that name", str(final))
+        for tmp, final in self.files:
+            try:
+                os.replace(tmp, final)
+            except OSError as exc:
+                raise OSError(exc.errno, exc.strerror, str(final)) from None
+
+    def discard(self) -> None:
+        import contextlib
+
+        for tmp, _final in self.files:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+
+
 def write_results(pipeline: Any, out_dir: str | Path) -> dict[str, Path]:
-    """Write every result file of a pipeline into ``out_dir``; returns their paths by kind."""
-    from engine.stages.base import StageStatus
+    """Write every result file of a pipeline into ``out_dir``; returns their paths by kind.
+
+    All of them are written under temporary names first and renamed into place once all are written (the
+    stage files, then ``summary.json``, ``config.yaml``, ``graph.json`` and, last, ``poses.json``): a write
+    that fails leaves the folder's earlier results as they were, never a mix of this run's files and an
+    earlier one's.
+
+    Raises
+    ------
+    ExportError
+        When a file cannot be written (a full disk, no permission, a name taken by a file or a folder),
+        naming it.
+    """
+    from engine.errors import ExportError
 
     out = Path(out_dir)
+    staged = _Staged()
+    try:
+        paths = _write_results(pipeline, out, staged)
+    except OSError as exc:
+        staged.discard()
+        raise ExportError(getattr(exc, "filename", None) or out,
+                          f"cannot write the results: {exc.strerror or exc}") from None
+    except BaseException:
+        staged.discard()
+        raise
+    return paths
+
+
+def _write_results(pipeline: Any, out: Path, staged: _Staged) -> dict[str, Path]:
+    from engine.stages.base import StageStatus
+
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(errno.ENOTDIR, "it is a file, not a folder", str(out))
     out.mkdir(parents=True, exist_ok=True)
     units = pipeline.units
     paths = {
@@ -159,18 +238,8 @@ def write_results(pipeline: Any, out_dir: str | Path) -> dict[str, Path]:
         "summary": out / "summary.json",
     }
     unfinished = pipeline.unfinished()
-    if unfinished is not None:
-        prev = _keep_previous(out)
-        if prev is not None:
-            paths["previous"] = prev
-            log.warning(
-                "this run did not finish (%s): the finished alignment that %s held is kept in %s", unfinished, out,
-                prev)
-    atomic_write_json(paths["poses"], poses_document(pipeline.graph, units, unfinished=unfinished))
-    atomic_write_json(paths["graph"], graph_document(pipeline.graph))
-    pipeline.config.save(paths["config"])
     stage_rows = []
-    (out / "stages").mkdir(exist_ok=True)
+    stage_files: list[tuple[Path, dict[str, Any]]] = []
     for s in pipeline.stages:
         res = pipeline.results.get(s)
         row = {
@@ -182,7 +251,7 @@ def write_results(pipeline: Any, out_dir: str | Path) -> dict[str, Path]:
         }
         stage_rows.append(row)
         if res is not None or s in pipeline.errors or pipeline.status[s] == StageStatus.SKIPPED:
-            atomic_write_json(out / "stages" / f"{s}.json", _clean(row))
+            stage_files.append((out / "stages" / f"{s}.json", _clean(row)))
     summary = {
         "engine_version": __version__,
         "scans": len(pipeline.info),
@@ -204,8 +273,34 @@ def write_results(pipeline: Any, out_dir: str | Path) -> dict[str, Path]:
         },
         "stages": stage_rows,
     }
-    atomic_write_json(paths["summary"], _clean(summary))
+    # every document is made before anything is written, then written under temporary names
+    texts = [(f, _json_text(d)) for f, d in stage_files] + [
+        (paths["summary"], _json_text(_clean(summary))),
+        (paths["config"], pipeline.config.to_yaml()),
+        (paths["graph"], _json_text(graph_document(pipeline.graph))),
+        (paths["poses"], _json_text(poses_document(pipeline.graph, units, unfinished=unfinished))),
+    ]
+    stages = out / "stages"
+    if (stages.exists() or stages.is_symlink()) and not stages.is_dir():
+        raise FileExistsError(errno.EEXIST, "a file has the name of the stages folder", str(stages))
+    for f, text in texts:  # all in ``out`` itself: moving a finished run into previous/ leaves them be
+        staged.add(f, text, out)
+    if unfinished is not None:
+        prev = _keep_previous(out)
+        if prev is not None:
+            paths["previous"] = prev
+            log.warning(
+                "this run did not finish (%s): the finished alignment that %s held is kept in %s", unfinished, out,
+                prev)
+    stages.mkdir(exist_ok=True)
+    staged.commit()
     return paths
+
+
+def _json_text(data: Any) -> str:
+    import json
+
+    return json.dumps(data, indent=1) + "\n"  # as fileio.atomic_write_json writes it
 
 
 def scene_size(pipeline: Any) -> float | None:

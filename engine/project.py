@@ -87,6 +87,28 @@ def _migrate_2_to_3(conn: sqlite3.Connection) -> None:
 _MIGRATIONS = {1: _migrate_1_to_2, 2: _migrate_2_to_3}
 
 
+#: the first bytes of every SQLite database file
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+
+
+def _schema_version(conn: sqlite3.Connection, path: Path) -> int:
+    """The schema version a project database records; ``ProjectError`` when it is not a Wednesday project
+    or from a newer version."""
+    try:
+        row = conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+    except sqlite3.DatabaseError as exc:
+        raise ProjectError(path, f"not a Wednesday project ({exc})") from None
+    if row is None:
+        raise ProjectError(path, "not a Wednesday project (no schema version)")
+    try:
+        version = int(row[0])
+    except (TypeError, ValueError):
+        raise ProjectError(path, f"not a Wednesday project (schema version {row[0]!r})") from None
+    if version > SCHEMA_VERSION:
+        raise ProjectError(path, f"written by a newer version (schema {version} > {SCHEMA_VERSION})")
+    return version
+
+
 # ----------------------------------------------------------------------------------------- the lock
 try:
     import fcntl
@@ -353,16 +375,64 @@ class Project:
         path = Path(path)
         if not path.is_file():
             raise ProjectError(path, "no such project file")
+        # what the file is, before anything could write to it: a file that is refused stays as it was
+        cls._check_header(path)
         if read_only:
             return cls._finish_open(path, cls._snapshot(path), None, read_only=True)
         key = _acquire(path)
         try:
-            conn = cls._connect(path)
+            checked = cls._check_read_only(path)
+            conn = cls._connect(path, wal=False)  # WAL (which writes the file) once it is known to be a project
         except BaseException:
             if key is not None:
                 _release(key)
             raise
-        return cls._finish_open(path, conn, key)
+        return cls._finish_open(path, conn, key, checked=checked)
+
+    @staticmethod
+    def _check_header(path: Path) -> None:
+        """``ProjectError`` unless ``path`` starts like an SQLite database (reads 16 bytes, writes nothing)."""
+        try:
+            with open(path, "rb") as fh:
+                head = fh.read(len(_SQLITE_MAGIC))
+        except OSError as exc:
+            raise ProjectError(path, f"cannot read it: {exc.strerror or exc}") from None
+        if not head:
+            raise ProjectError(path, "not a Wednesday project (an empty file)")
+        if head != _SQLITE_MAGIC:
+            raise ProjectError(path, "not a Wednesday project (not an SQLite database)")
+
+    @staticmethod
+    def _check_read_only(path: Path) -> bool:
+        """Check the file through a read-only connection, which never writes it (not even a checkpoint when it
+        closes): SQLite's integrity check, then the schema version. ``ProjectError`` when it is damaged, not
+        a Wednesday project, or from a newer version. False when it cannot be checked so (a rollback journal
+        left by a crash must be rolled back first: SQLite's own recovery, on the connection that opens it)."""
+        journal = Path(f"{path}-journal").exists()
+        # no journal beside it: the file is read as it is, and SQLite makes no -wal/-shm files beside it
+        idle = not journal and not Path(f"{path}-wal").exists()
+        try:
+            conn = sqlite3.connect(path.resolve().as_uri() + ("?immutable=1" if idle else "?mode=ro"), uri=True,
+                                   timeout=30.0)
+        except sqlite3.Error as exc:
+            raise ProjectError(path, f"not a project file or damaged ({exc})") from None
+        try:
+            try:
+                ok = conn.execute("PRAGMA integrity_check").fetchone()[0]
+            except sqlite3.OperationalError as exc:
+                if journal:
+                    log.info("project %s: a rollback journal is left beside it (%s); it is checked once SQLite has "
+                             "rolled it back", path, exc)
+                    return False
+                raise ProjectError(path, f"not a project file or damaged ({exc})") from None
+            except sqlite3.DatabaseError as exc:
+                raise ProjectError(path, f"not a project file or damaged ({exc})") from None
+            if ok != "ok":
+                raise ProjectError(path, f"damaged database: {ok}")
+            _schema_version(conn, path)
+        finally:
+            conn.close()
+        return True
 
     @classmethod
     def _snapshot(cls, path: Path) -> sqlite3.Connection:
@@ -403,24 +473,24 @@ class Project:
             return None
 
     @classmethod
-    def _finish_open(cls, path: Path, conn: sqlite3.Connection, key: Path | None, read_only: bool = False) -> Project:
-        """Check and migrate an opened database; on any error the connection and the lock are let go."""
+    def _finish_open(cls, path: Path, conn: sqlite3.Connection, key: Path | None, read_only: bool = False,
+                     checked: bool = False) -> Project:
+        """Check and migrate an opened database, and (for writing) put it in WAL mode; on any error the
+        connection and the lock are let go. ``checked``: its integrity was checked (:meth:`_check_read_only`)."""
         try:
-            try:
-                ok = conn.execute("PRAGMA integrity_check").fetchone()[0]
-            except sqlite3.DatabaseError as exc:
-                raise ProjectError(path, f"not a project file or damaged ({exc})") from None
-            if ok != "ok":
-                raise ProjectError(path, f"damaged database: {ok}")
-            try:
-                row = conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
-            except sqlite3.DatabaseError as exc:
-                raise ProjectError(path, f"not a Wednesday project ({exc})") from None
-            if row is None:
-                raise ProjectError(path, "not a Wednesday project (no schema version)")
-            version = int(row[0])
-            if version > SCHEMA_VERSION:
-                raise ProjectError(path, f"written by a newer version (schema {version} > {SCHEMA_VERSION})")
+            if not checked:
+                try:
+                    ok = conn.execute("PRAGMA integrity_check").fetchone()[0]
+                except sqlite3.DatabaseError as exc:
+                    raise ProjectError(path, f"not a project file or damaged ({exc})") from None
+                if ok != "ok":
+                    raise ProjectError(path, f"damaged database: {ok}")
+            version = _schema_version(conn, path)
+            if not read_only:
+                try:
+                    conn.execute("PRAGMA journal_mode=WAL")
+                except sqlite3.DatabaseError as exc:
+                    raise ProjectError(path, f"cannot open it for writing ({exc})") from None
             while version < SCHEMA_VERSION:
                 log.info("migrating project %s from schema %d to %d%s", path, version, version + 1,
                          " (in the read-only snapshot)" if read_only else "")
@@ -436,10 +506,13 @@ class Project:
         return cls(path, conn, key, read_only=read_only)
 
     @staticmethod
-    def _connect(path: Path) -> sqlite3.Connection:
+    def _connect(path: Path, wal: bool = True) -> sqlite3.Connection:
+        """A connection for writing; ``wal``: put the database in WAL mode now (which writes the file: an
+        opened file is put in WAL mode by :meth:`_finish_open`, once it is known to be a project)."""
         try:
             conn = sqlite3.connect(str(path), timeout=30.0, isolation_level=None, check_same_thread=False)
-            conn.execute("PRAGMA journal_mode=WAL")
+            if wal:
+                conn.execute("PRAGMA journal_mode=WAL")
             conn.execute("PRAGMA synchronous=FULL")
             conn.execute("PRAGMA foreign_keys=ON")
         except sqlite3.DatabaseError as exc:

@@ -194,3 +194,25 @@ def test_help_texts_show_flags_as_flags_and_name_the_commands() -> None:
     for model in ("odin", "diffusion"):
         r = _cli("train", model, "--help")
         assert r.returncode == 0 and r.stdout.startswith(f"usage: wednesday train {model} "), r.stdout[:200]
+
+
+def test_align_into_a_folder_it_cannot_write_says_so_and_changes_nothing(scans: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "stages").write_text("mine")
+    r = _cli("align", str(scans), "-o", str(out), "-q", "--workers", "1")
+    assert r.returncode == 1 and "Traceback" not in r.stderr and str(out / "stages") in r.stderr, r.stderr
+    assert "hint:" in r.stderr
+    assert (out / "stages").read_text() == "mine" and not (out / "poses.json").exists()
+
+
+def test_eval_warns_about_a_run_that_did_not_finish(scans: Path, tmp_path: Path) -> None:
+    names = sorted(p.name for p in scans.iterdir() if p.suffix == ".ply")
+    gt = _poses(tmp_path / "gt.json", names)
+    doc = json.loads(gt.read_text())
+    doc.update({"complete": False, "unfinished": "pairwise pending"})
+    est = tmp_path / "est" / "poses.json"
+    est.parent.mkdir()
+    est.write_text(json.dumps(doc))
+    r = _cli("eval", str(est), "--gt", str(gt))
+    assert r.returncode == 0 and "did not finish" in r.stderr and "pairwise pending" in r.stderr, r.stderr

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine.errors import ConfigError
-from engine.evaluation import evaluate, evaluate_benchmark_pairs
+from engine.errors import ConfigError, InvalidTransformError, UsageError, WednesdayError
+from engine.evaluation import evaluate, evaluate_benchmark_pairs, load_poses, read_poses
 from engine.geometry import invert, make_transform, so3_exp
 
 
@@ -105,3 +105,83 @@ def test_eval_command_reports_the_benchmark_pairs(tmp_path: Path) -> None:
     assert "2 non-consecutive pairs, 2 registered" in out.stdout
     rep = json.loads((tmp_path / "eval.json").read_text())
     assert rep["benchmark_pairs"][0]["recall"] == 1.0
+
+
+# ------------------------------------------------------------------ malformed poses / GT files
+_EYE = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+_HUGE_INT = "[[1, 0, 0, " + str(10**400) + "], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]"
+
+
+@pytest.mark.parametrize(
+    ("content", "said"),
+    [
+        (b'{"scans": [\xff\xfe]}', "byte 0xff at offset 11 is not UTF-8"),
+        (b"\x00\xff\xfe\n", "byte 0xff at offset 1 is not UTF-8"),
+        (json.dumps({"scans": [{"name": "a", "world_from_scan": _EYE}, {"world_from_scan": _EYE}]}).encode(),
+         'scans[1]: no scan "name"'),
+        (json.dumps({"scans": ["a", "b"]}).encode(), "scans[0]: expected an object"),
+        (json.dumps({"scans": {"a": _EYE}}).encode(), '"scans" must be a list'),
+        (json.dumps({"scans": [{"name": "a"}]}).encode(), "scans[0] ('a'): no \"world_from_scan\""),
+        (json.dumps({"scans": [{"name": "a", "world_from_scan": _EYE}] * 2}).encode(), "appears twice"),
+        (('{"scans": [{"name": "a", "world_from_scan": ' + _HUGE_INT + "}]}").encode(),
+         "scans[0] ('a') world_from_scan: not a valid rigid transform: a number is too large"),
+        (('{"world_from_scan": {"s1": ' + _HUGE_INT + "}}").encode(),
+         "world_from_scan['s1']: not a valid rigid transform"),
+        (b"[" * 100_000 + b"]" * 100_000, "nested too deeply"),
+        (('{"scans": [{"name": "a", "world_from_scan": [[' + "9" * 5000 + "]]}]}").encode(), "not valid JSON"),
+        (json.dumps({"world_from_scan": [_EYE]}).encode(), '"world_from_scan" must be an object'),
+        (json.dumps({"world_from_scan": {"s1": _EYE}, "units": ["m"]}).encode(), '"units" must be a string'),
+        (json.dumps([1, 2]).encode(), "got a list"),
+    ],
+)
+def test_malformed_poses_files_are_typed_errors_naming_the_file_and_entry(
+        tmp_path: Path, content: bytes, said: str) -> None:
+    """Each of these gave a raw traceback (UnicodeDecodeError, KeyError, AttributeError, OverflowError,
+    RecursionError) in eval, export and edges."""
+    path = tmp_path / "poses.json"
+    path.write_bytes(content)
+    with pytest.raises(WednesdayError) as info:
+        load_poses(path)
+    assert isinstance(info.value, UsageError | InvalidTransformError)
+    assert str(path) in str(info.value) and said in str(info.value), str(info.value)
+
+
+def test_eval_command_names_a_malformed_file_without_a_traceback(tmp_path: Path) -> None:
+    good = tmp_path / "gt.json"
+    good.write_text(json.dumps({"world_from_scan": {"a": _EYE, "b": _EYE}}))
+    bad = tmp_path / "poses.json"
+    bad.write_text(json.dumps({"scans": [{"world_from_scan": _EYE}]}))
+    r = subprocess.run([sys.executable, "-m", "engine.cli", "eval", str(bad), "--gt", str(good)],
+                       capture_output=True, text=True)
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    assert f"{bad}: scans[0]: no scan \"name\"" in r.stderr
+
+
+def test_an_unfinished_estimate_and_one_sided_scans_are_reported(tmp_path: Path) -> None:
+    gt = _poses(5, 2)
+    est = {k: v for k, v in gt.items() if k != "cloud_bin_4.ply"}
+    est["extra.ply"] = np.eye(4)
+    path = tmp_path / "poses.json"
+    path.write_text(json.dumps({
+        "units": "m", "complete": False, "unfinished": "pairwise cancelled",
+        "scans": [{"name": k, "world_from_scan": v.tolist(), "included": k != "cloud_bin_1.ply"}
+                  for k, v in est.items()]}))
+    pf = read_poses(path)
+    assert not pf.complete and pf.unfinished == "pairwise cancelled" and pf.left_out == ["cloud_bin_1.ply"]
+    assert load_poses(path)[0].keys() == pf.poses.keys()
+    rep = evaluate(pf.poses, gt, unfinished=pf.unfinished)
+    assert (rep.scans, rep.pairs) == (4, 6)
+    assert rep.missing == ["cloud_bin_4.ply"] and rep.not_in_gt == ["extra.ply"]
+    text = "\n".join(rep.lines())
+    assert "did not finish (pairwise cancelled)" in text
+    assert "1 of the 5 ground-truth scans is missing from the estimate, not scored: cloud_bin_4.ply" in text
+    assert "1 of the 5 estimated scans is not in the ground truth, not scored: extra.ply" in text
+    d = rep.to_dict()
+    assert d["unfinished"] == "pairwise cancelled" and d["not_in_gt"] == ["extra.ply"]
+    # a finished file says nothing of the kind
+    path.write_text(json.dumps({"complete": True, "scans": [{"name": k, "world_from_scan": v.tolist()}
+                                                            for k, v in gt.items()]}))
+    pf = read_poses(path)
+    assert pf.complete and pf.unfinished is None and pf.left_out == []
+    text = "\n".join(evaluate(pf.poses, gt).lines())
+    assert "did not finish" not in text and "not scored" not in text

@@ -143,6 +143,85 @@ def test_newer_and_damaged_files_are_refused(tmp_path: Path) -> None:
         Project.create(p)
 
 
+def _foreign(path: Path, wal: bool) -> Path:
+    """An SQLite file of another program (rollback journal, or WAL with its log not yet checkpointed)."""
+    conn = sqlite3.connect(path)
+    if wal:
+        conn.execute("PRAGMA journal_mode=WAL")
+    conn.execute("CREATE TABLE notes (body TEXT)")
+    conn.execute("INSERT INTO notes VALUES ('keep me')")
+    conn.commit()
+    conn.close()
+    return path
+
+
+@pytest.mark.parametrize("kind", ["empty", "foreign", "foreign-wal", "text", "newer", "newer-crashed"])
+@pytest.mark.parametrize("read_only", [False, True])
+def test_a_refused_file_is_left_as_it_was(tmp_path: Path, kind: str, read_only: bool) -> None:
+    """Opening used to put the file in WAL mode before looking at it: a 0-byte file became a 4096-byte
+    SQLite file, a foreign SQLite file was converted, and both were then refused."""
+    path = tmp_path / "site.wedproj"
+    if kind == "empty":
+        path.write_bytes(b"")
+    elif kind == "text":
+        path.write_text("not a project\n")
+    elif kind == "newer":
+        Project.create(path).close()
+        conn = sqlite3.connect(path)
+        conn.execute("UPDATE meta SET value = '999' WHERE key = 'schema_version'")
+        conn.commit()
+        conn.close()
+    elif kind == "newer-crashed":  # its last changes still in its -wal (a crash): closing would checkpoint them
+        import shutil
+
+        src = tmp_path / "src" / "site.wedproj"
+        src.parent.mkdir()
+        Project.create(src).close()
+        conn = sqlite3.connect(src)
+        conn.execute("UPDATE meta SET value = '999' WHERE key = 'schema_version'")
+        conn.commit()
+        for suffix in ("", "-wal", "-shm"):
+            shutil.copy(f"{src}{suffix}", f"{path}{suffix}")
+        conn.close()
+        shutil.rmtree(src.parent)
+        assert Path(f"{path}-wal").stat().st_size > 0
+    else:
+        _foreign(path, wal=kind == "foreign-wal")
+    # the file and its -wal log (SQLite's shared-memory index, -shm, is no content)
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir() if not p.name.endswith("-shm")}
+    said = {"empty": "an empty file", "text": "not an SQLite database", "newer": "newer version",
+            "newer-crashed": "newer version"}.get(
+        kind, "not a Wednesday project")
+    with pytest.raises(ProjectError) as info:
+        Project.open(path, read_only=read_only)
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir() if not p.name.endswith("-shm")} == before
+    assert said in str(info.value) and str(path) in str(info.value)
+
+
+def test_a_project_with_a_rollback_journal_left_by_a_crash_opens(tmp_path: Path) -> None:
+    """A read-only check cannot read a file with a hot rollback journal: SQLite's own recovery rolls it back
+    on the connection that opens it, then the project is checked and migrated as usual."""
+    import shutil
+
+    src = tmp_path / "src.wedproj"
+    conn = sqlite3.connect(src, isolation_level=None)
+    conn.executescript(_SCHEMA_V1)
+    conn.execute("INSERT INTO meta VALUES ('schema_version', '1')")
+    conn.execute("CREATE TABLE filler (x BLOB)")
+    conn.execute("INSERT INTO filler VALUES (zeroblob(100000))")
+    conn.execute("PRAGMA cache_size=1")  # the transaction spills into the file: the journal is hot
+    conn.execute("BEGIN")
+    conn.execute("INSERT INTO filler SELECT zeroblob(100000) FROM filler")
+    conn.execute("INSERT INTO filler SELECT zeroblob(100000) FROM filler")
+    crashed = tmp_path / "crashed.wedproj"
+    shutil.copy(src, crashed)
+    shutil.copy(f"{src}-journal", f"{crashed}-journal")
+    conn.execute("ROLLBACK")
+    conn.close()
+    with Project.open(crashed) as proj:
+        assert proj.meta()["schema_version"] == str(SCHEMA_VERSION)
+
+
 _CHILD = textwrap.dedent(
     """
     import sys

@@ -24,10 +24,16 @@ log = logging.getLogger(__name__)
 
 
 def _read_json(path: Path) -> Any:
+    """A results file's JSON object; ``ConfigError`` naming the file when it cannot be read or is no object."""
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:  # ValueError: not JSON, or not UTF-8 (UnicodeDecodeError)
         raise ConfigError(f"cannot read: {exc}", path) from None
+    except RecursionError:
+        raise ConfigError("cannot read: its JSON is nested too deeply", path) from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"expected a JSON object, got {type(data).__name__}", path)
+    return data
 
 
 def load_results_graph(results_dir: str | Path) -> Any:
