@@ -37,7 +37,9 @@ class Resolution:
 
 def voxel_downsample(points: np.ndarray, voxel: float, *extra: np.ndarray) -> tuple[np.ndarray, ...]:
     """Average the points (and extra per-point float arrays) falling in each voxel. Deterministic:
-    output voxels are ordered by their integer key."""
+    output voxels are ordered by their integer key. ``ValueError`` for a voxel that is not a positive number."""
+    if not (np.isfinite(voxel) and voxel > 0):
+        raise ValueError(f"voxel size {voxel!r}: must be a positive number")
     if len(points) == 0:
         return (points, *extra)
     keys = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
@@ -175,6 +177,9 @@ class ResolutionSurvey:
             if median_cloud is None:
                 raise ValueError("choose needs the points of the median-sized cloud")
             v = max(ext * config.extent_fraction, config.min_spacing_factor * spacing)
+            if not v > 0:
+                raise ValueError("no working voxel: the median scan extent and point spacing are both 0 (scans "
+                                 "whose points nearly all coincide)")
             sample = median_cloud
             if len(sample) > 400_000:
                 rng = copy.deepcopy(self._rng)

@@ -14,6 +14,13 @@ from engine.geometry import validate_transform
 
 log = logging.getLogger(__name__)
 
+#: The fewest points a scan needs to be registered: the pairwise matchers need 10 points in a scan's
+#: downsampled copy (which never has more points than the scan) to match it with another scan.
+MIN_POINTS = 10
+#: Points lie on a line when their spread across their main direction is below this fraction of their spread
+#: along it: what float rounding leaves of points on a line, far below the thickness of any scanned surface.
+LINE_TOLERANCE = 1e-6
+
 
 @dataclass
 class Scan:
@@ -90,6 +97,22 @@ class Scan:
         if not np.all(np.isfinite(self.points)):
             bad = int((~np.isfinite(self.points).all(axis=1)).sum())
             raise InvalidScanError(self.name, f"{bad} points have NaN or infinite coordinates")
+
+    def check_geometry(self) -> None:
+        """Raise ``InvalidScanError`` for a scan that no registration can place, whatever the other scans:
+        fewer than :data:`MIN_POINTS` points, all points at one place (zero extent), or all on one line
+        (a rotation about the line changes nothing; judged on some 100,000 of them, evenly strided). Points on
+        a plane (a wall) pass."""
+        n = self.num_points
+        if n < MIN_POINTS:
+            raise InvalidScanError(self.name, f"{n} point{'' if n == 1 else 's'}; at least {MIN_POINTS} are needed")
+        if (self.points == self.points[0]).all():
+            raise InvalidScanError(self.name, "all points coincide (zero extent)")
+        d = self.points[:: max(1, n // 100_000)]  # some 100,000 points spread through the scan tell a line
+        d = d - d.mean(axis=0)
+        spread = np.sqrt(np.maximum(np.linalg.eigvalsh(d.T @ d), 0.0))  # ascending
+        if spread[1] <= LINE_TOLERANCE * spread[2]:
+            raise InvalidScanError(self.name, "points lie on a line")
 
     def select(self, mask_or_index: np.ndarray) -> Scan:
         """A new scan with only the selected points (all attributes kept in step)."""

@@ -664,7 +664,7 @@ def test_xyz_headers_and_layouts(
         ("", "empty"),
         ("\n \n", "empty"),
         ("1 2\n3 4\n", "3"),
-        ("1 2 3\n4 5\n", "inconsistent"),
+        ("1 2 3\n4 5\n", "point data: line 2 has 2 values, expected 3"),
         ("1 2 3\n4 5 six\n", "non-numeric"),
         ("hello world 1\n1 2 3\n", "non-numeric"),
         ("10\n1 2 3\n4 5 6\n", "truncated: header declares 10 points, file holds 2"),

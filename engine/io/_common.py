@@ -8,15 +8,18 @@
   colours to ``uint8`` and sanitises normals and intensity;
 * :func:`atomic_write` is the temp-file-and-rename pattern the writers use so that no partial file is
   ever left behind;
-* small parsing helpers (byte budgets, quaternion poses, numeric text).
+* small parsing helpers (byte budgets, quaternion poses, rows of numeric text checked line by line);
+* :func:`warn_coarse_float`: the warning for float32 coordinates too large for their detail.
 """
 
 from __future__ import annotations
 
 import contextlib
 import functools
+import io
 import logging
 import os
+import re
 import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -286,48 +289,108 @@ def read_bytes(path: Path, limit: int | None = None, offset: int = 0) -> bytes:
         raise ScanReadError(path, f"cannot read file: {exc.strerror or exc}") from None
 
 
-def parse_numbers(path: Path, text: bytes | memoryview, what: str) -> np.ndarray:
-    """Parse whitespace-separated numbers (``nan``/``inf`` allowed) into a float64 array.
+#: Matches a byte that is not whitespace (``NON_BLANK.search(data, pos)``: is there more than blank text?).
+NON_BLANK = re.compile(rb"\S")
+
+
+def parse_rows(path: Path, data: bytes, start: int, end: int | None, ncols: int, what: str) -> np.ndarray:
+    """Parse the text ``data[start:end]``, ``ncols`` whitespace-separated numbers (``nan``/``inf`` allowed) on
+    every non-blank line, into an ``(N, ncols)`` float64 array.
+
+    The text is parsed in C by ``np.loadtxt``, which checks each line's count as it goes: a file whose lines
+    are well formed costs no Python work per line. Only when the parse fails are the lines walked in Python,
+    to name the first bad one by its line number in the file.
 
     Parameters
     ----------
     path:
         File, for the error message.
-    text:
-        ASCII bytes; any whitespace (including CR/LF) separates numbers.
+    data:
+        The file's bytes (or a transformation of them that keeps the line breaks where they are).
+    start, end:
+        The byte range holding the rows (``end=None``: to the end of ``data``).
+    ncols:
+        Numbers each line must hold.
     what:
         What is being parsed, for the error message.
 
     Returns
     -------
     numpy.ndarray
-        1-D float64 array (empty for blank text).
+        ``(N, ncols)`` float64 array, ``N`` the number of non-blank lines (0 for blank text).
 
     Raises
     ------
     ScanReadError
-        If a token is not a number.
+        Naming the line: one with a non-numeric value, or with another number of values than ``ncols``.
     """
-    b = bytes(text)
-    if not b.strip():
-        return np.empty(0, dtype=np.float64)  # np.fromstring returns [-1.] for blank text
-    if b"\x00" in b:
+    stop = len(data) if end is None else end
+    if not NON_BLANK.search(data, start, stop):
+        return np.empty((0, ncols), dtype=np.float64)
+    if data.find(b"\x00", start, stop) >= 0:
         raise ScanReadError(path, f"{what}: NUL byte in text data")
+    text = io.BytesIO(memoryview(data)[start:stop])
     try:
-        return np.fromstring(b, dtype=np.float64, sep=" ")  # raises ValueError at a bad token (numpy >= 2.3)
-    except ValueError:
-        pass
-    # Find the first bad token for a helpful message (only on the error path).
-    for lineno, line in enumerate(b.splitlines(), start=1):
-        for tok in line.split():
+        table = np.loadtxt(text, dtype=np.float64, comments=None, encoding="latin-1", ndmin=2)
+    except ValueError as exc:
+        problem = str(exc)
+    else:
+        if table.shape[1] == ncols:
+            return table
+        problem = f"{table.shape[1]} values per line"
+    # Name the first bad line (only on the error path).
+    lineno = data.count(b"\n", 0, start) + 1
+    for line in data[start:stop].split(b"\n"):
+        tokens = line.split()
+        for tok in tokens:
             try:
                 float(tok)
             except ValueError:
-                shown = tok[:40].decode("ascii", "replace")
-                raise ScanReadError(
-                    path, f"{what}: non-numeric value {shown!r} on data line {lineno}"
-                ) from None
-    raise ScanReadError(path, f"{what}: cannot parse numeric text")
+                shown = tok[:40].decode("latin-1")
+                raise ScanReadError(path, f"{what}: non-numeric value {shown!r} on line {lineno}") from None
+        if tokens and len(tokens) != ncols:
+            raise ScanReadError(path, f"{what}: line {lineno} has {len(tokens)} values, expected {ncols}")
+        lineno += 1
+    raise ScanReadError(path, f"{what}: cannot parse the numbers ({problem})")
+
+
+def warn_coarse_float(path: Path, points: np.ndarray, dtype: np.dtype | str) -> None:
+    """Warn when the file stores the coordinates as a float type too short for their magnitude.
+
+    A float of ``p`` mantissa bits resolves a value ``v`` only to ``np.spacing(v)``, about ``v * 2**-p``: float32
+    coordinates far from the origin (a UTM northing of 5e6 as a PLY ``float``) are rounded to 0.5, and the
+    detail of the scan is lost in the file. The rule: warn when that step, at the largest coordinate, is
+    coarser than a tenth of the scan's point spacing, where the rounding starts to show in the normals, the
+    features and the fine alignment (all of which work at the scale of the point spacing). The spacing is
+    taken as ``extent / sqrt(N)``, the spacing of the ``N`` points spread evenly over a square the size of
+    the scan (measured on some 10,000 of its points, evenly strided): a read needs no neighbour search over
+    millions of points, and real surfaces are sampled at about that spacing (a factor of a few either way,
+    which the tenth leaves room for).
+
+    Parameters
+    ----------
+    path:
+        File, named in the warning.
+    points:
+        ``(N, 3)`` finite coordinates as read (any float type).
+    dtype:
+        The type the file stores them in; nothing is checked for types of 8 bytes or more, or integers.
+    """
+    dt = np.dtype(dtype)
+    n = len(points)
+    if dt.kind != "f" or dt.itemsize >= 8 or n < 2:
+        return
+    max_abs = max(float(points.max()), -float(points.min()))
+    sample = points[:: max(1, n // 10_000)]  # (the extent of some 10,000 points spread through the scan)
+    extent = float(np.max(sample.max(axis=0) - sample.min(axis=0)))
+    step = float(np.spacing(dt.type(max_abs)))
+    spacing = extent / np.sqrt(n)
+    if spacing > 0 and step > 0.1 * spacing:  # (no extent: nothing to resolve; such scans are rejected later)
+        log.warning(
+            "%s: %s coordinates as large as %.6g resolve only to about %.3g, coarser than a tenth of the points' "
+            "spacing (about %.3g): detail is lost in the file; export double coordinates, or coordinates "
+            "near the origin", path, dt.name, max_abs, step, spacing,
+        )
 
 
 def check_fits(path: Path, needed: int, available: int, what: str) -> None:

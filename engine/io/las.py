@@ -21,6 +21,7 @@ from engine.errors import ExportError, ScanReadError
 from engine.io._common import as_attribute, as_points, atomic_write, build_scan, file_size, scan_reader
 from engine.io.registry import register_reader
 from engine.scan import Scan
+from engine.units import units_from_las_vlrs
 
 log = logging.getLogger(__name__)
 
@@ -301,6 +302,9 @@ def _decode(
             "header_mins": [float(v) for v in header.mins],
             "header_maxs": [float(v) for v in header.maxs],
         }
+        units = units_from_las_vlrs(header.vlrs)  # the linear unit of the file's coordinate reference system
+        if units is not None:
+            metadata["units"] = units
     return xs, intens, rgbs, metadata
 
 

@@ -2,7 +2,8 @@
 
 Supports the three ``DATA`` encodings of PCD v0.7 (and the v0.6 header without ``COUNT``):
 
-* ``ascii``: one point per line, parsed in C with ``np.fromstring``;
+* ``ascii``: one point per line, parsed in C with ``np.loadtxt`` (a line with another number of values
+  than the fields declare is an error naming it);
 * ``binary``: array-of-structures, decoded with one structured dtype and ``np.fromfile``;
 * ``binary_compressed``: ``uint32 compressed_size, uint32 uncompressed_size`` followed by an LZF stream
   whose decompressed content is structure-of-arrays (all values of the first field, then of the next).
@@ -10,7 +11,8 @@ Supports the three ``DATA`` encodings of PCD v0.7 (and the v0.6 header without `
 
 Fields used: ``x y z`` (required), ``normal_x normal_y normal_z``, ``rgb`` / ``rgba`` (packed 0xAARRGGBB,
 stored as float or uint32), ``intensity``. Organised clouds (``HEIGHT > 1``) are flattened; NaN points
-(invalid pixels) are dropped and counted. A non-identity ``VIEWPOINT`` becomes the scan's pose prior.
+(invalid pixels) are dropped and counted. A non-identity ``VIEWPOINT`` becomes the scan's pose prior. Binary
+float32 coordinates too large for their detail are warned about (:func:`engine.io._common.warn_coarse_float`).
 """
 
 from __future__ import annotations
@@ -33,10 +35,11 @@ from engine.io._common import (
     file_size,
     is_identity,
     matrix_to_quaternion_wxyz,
-    parse_numbers,
+    parse_rows,
     pose_from_quaternion,
     read_bytes,
     scan_reader,
+    warn_coarse_float,
 )
 from engine.io.registry import register_reader
 from engine.scan import Scan
@@ -389,18 +392,12 @@ def _decode_fields(path: Path, header: PcdHeader) -> dict[str, np.ndarray]:
             out[nm] = np.frombuffer(raw, dtype=d, count=n * c, offset=pos).reshape(n, c)
             pos += nbytes
     else:
-        text = read_bytes(path, None, header.data_offset)
-        per_point = sum(header.counts)
-        values = parse_numbers(path, text, "ascii data")
-        if values.size < n * per_point:
-            raise ScanReadError(
-                path, f"truncated: header declares {n} points, file holds {values.size // per_point}"
-            )
-        if values.size > n * per_point:
-            log.warning(
-                "%s: %d values after the %d declared points ignored", path, values.size - n * per_point, n
-            )
-        table = values[: n * per_point].reshape(n, per_point)
+        table = parse_rows(path, read_bytes(path), header.data_offset, None, sum(header.counts), "ascii data")
+        if table.shape[0] < n:
+            raise ScanReadError(path, f"truncated: header declares {n} points, file holds {table.shape[0]}")
+        if table.shape[0] > n:
+            log.warning("%s: %d rows after the %d declared points ignored", path, table.shape[0] - n, n)
+        table = table[:n]
         col = 0
         for nm, c, f_ in zip(names, header.counts, header.fields, strict=True):
             v = table[:, col : col + c]
@@ -513,6 +510,8 @@ def read_pcd(path: Path, name: str) -> list[Scan]:
         world_from_scan_prior=prior,
         metadata=metadata,
     )
+    if header.data != "ascii":  # (decimal text is read at float64 whatever SIZE says)
+        warn_coarse_float(path, scan.points, min((cols[by_lower[c]].dtype for c in "xyz"), key=lambda d: d.itemsize))
     log.debug("read %s: %d of %d points (%s)", path, scan.num_points, n, metadata["format"])
     return [scan]
 

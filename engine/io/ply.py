@@ -8,7 +8,12 @@ need not come first) and decodes it
   rows), by a vectorised check when their list properties have a constant length (triangle meshes), or
   by a row scan otherwise;
 * in ASCII files by slicing exactly the vertex lines out of the text and parsing them in C
-  (``np.fromstring``); everything after them (faces, the ``range_grid`` of the Stanford scans) is ignored.
+  (``np.loadtxt``, which checks that every line holds one value per property); everything after them
+  (faces, the ``range_grid`` of the Stanford scans) is ignored.
+
+Data after the declared vertices, when no other element follows them, means a header that understates the
+vertex count: it is ignored with a warning. Binary float32 coordinates too large for their detail are
+warned about (:func:`engine.io._common.warn_coarse_float`).
 
 Recognised vertex properties: ``x y z`` (required), normals ``nx ny nz`` (or ``normal_x ..``), colours
 ``red green blue`` / ``r g b`` / ``diffuse_red ..`` and intensity ``intensity`` / ``scalar_intensity`` /
@@ -30,17 +35,20 @@ import numpy as np
 from engine.errors import ExportError, ScanReadError
 from engine.io._common import (
     MAX_HEADER_BYTES,
+    NON_BLANK,
     as_attribute,
     as_points,
     atomic_write,
     build_scan,
     file_size,
-    parse_numbers,
+    parse_rows,
     read_bytes,
     scan_reader,
+    warn_coarse_float,
 )
 from engine.io.registry import register_reader
 from engine.scan import Scan
+from engine.units import units_from_ply_comments
 
 log = logging.getLogger(__name__)
 
@@ -388,8 +396,16 @@ def _position_after_lines(data: bytes, start: int, k: int) -> tuple[int, int]:
     return n, min(found, k)
 
 
+def _warn_data_after_vertices(path: Path, vertex: PlyElement, what: str) -> None:
+    log.warning(
+        "%s: %s after the %d vertices the header declares ignored (is its vertex count wrong?)",
+        path, what, vertex.count,
+    )
+
+
 def _ascii_vertex_values(path: Path, header: PlyHeader, vidx: int) -> np.ndarray:
-    """The vertex rows of an ASCII PLY as an ``(N, P)`` float64 array (scalar properties only)."""
+    """The vertex rows of an ASCII PLY as an ``(N, P)`` float64 array (scalar properties only). Lines after
+    them when no element follows the vertices are ignored with a warning."""
     vertex = header.elements[vidx]
     data = read_bytes(path)
     skip = sum(e.count for e in header.elements[:vidx])
@@ -401,16 +417,17 @@ def _ascii_vertex_values(path: Path, header: PlyHeader, vidx: int) -> np.ndarray
     end, lines = _position_after_lines(data, start, vertex.count)
     if lines < vertex.count:
         raise ScanReadError(path, f"truncated: header declares {vertex.count} vertices, file holds {lines}")
-    nprop = len(vertex.properties)
+    if vidx == len(header.elements) - 1 and NON_BLANK.search(data, end):
+        extra_lines = _position_after_lines(data, end, len(data))[1]  # (every line to the end)
+        _warn_data_after_vertices(path, vertex, f"{extra_lines} lines")
     if vertex.has_lists:
         return _ascii_rows_with_lists(path, data[start:end], vertex)
-    values = parse_numbers(path, memoryview(data)[start:end], "vertex data")
-    if values.size != vertex.count * nprop:
+    values = parse_rows(path, data, start, end, len(vertex.properties), "vertex data")
+    if values.shape[0] != vertex.count:
         raise ScanReadError(
-            path,
-            f"vertex data: {values.size} values in {vertex.count} lines, expected {nprop} per line",
+            path, f"vertex data: {vertex.count - values.shape[0]} of the {vertex.count} vertex lines are blank"
         )
-    return values.reshape(vertex.count, nprop)
+    return values
 
 
 def _ascii_rows_with_lists(path: Path, text: bytes, vertex: PlyElement) -> np.ndarray:
@@ -500,6 +517,10 @@ def read_ply(path: Path, name: str) -> list[Scan]:
             columns.setdefault(pname, i)
     xyz = _pick(columns, ("x", "y", "z"))
     if xyz is None:
+        lists = [c for c in "xyz" if c not in columns and c in lower]
+        if lists:
+            which = f"property {lists[0]} is a list" if len(lists) == 1 else f"properties {', '.join(lists)} are lists"
+            raise ScanReadError(path, f"vertex {which}; x, y and z must be scalar properties")
         raise ScanReadError(
             path, f"vertex element has no x/y/z properties (has: {', '.join(lower) or 'none'})"
         )
@@ -542,6 +563,9 @@ def read_ply(path: Path, name: str) -> list[Scan]:
             raise ScanReadError(
                 path, f"truncated: header declares {vertex.count} vertices, file holds {rows.shape[0]}"
             )
+        extra = available - vertex.count * dt.itemsize
+        if vidx == len(header.elements) - 1 and extra >= dt.itemsize:  # (less: padding, a final newline)
+            _warn_data_after_vertices(path, vertex, f"{extra} bytes ({extra // dt.itemsize} vertices)")
         field_names = _unique_names(p.name for p in vertex.properties)
         declared = [p.dtype for p in vertex.properties]
 
@@ -580,11 +604,16 @@ def read_ply(path: Path, name: str) -> list[Scan]:
     }
     if header.comments:
         metadata["comments"] = header.comments
+        units = units_from_ply_comments(header.comments)  # `comment units: ft`, as Wednesday's exports write
+        if units is not None:
+            metadata["units"] = units
     if header.obj_info:
         metadata["obj_info"] = header.obj_info
     scan = build_scan(
         path, name, points, normals=normals, colors=colors, intensity=intensity, metadata=metadata
     )
+    if header.format != "ascii":  # (decimal text is read at float64 whatever the declared type)
+        warn_coarse_float(path, scan.points, min((np.dtype(declared[i]) for i in xyz), key=lambda d: d.itemsize))
     log.debug("read %s: %d points (%s)", path, scan.num_points, metadata["format"])
     return [scan]
 

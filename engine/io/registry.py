@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Iterator, Sequence
+import os
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from engine.errors import ScanReadError, UnsupportedFormatError
+from engine.errors import InvalidScanError, ScanReadError, UnsupportedFormatError
 from engine.scan import Scan
 
 if TYPE_CHECKING:
@@ -59,6 +60,19 @@ def _as_read_error(path: Path) -> Iterator[None]:
         raise ScanReadError(path, f"{type(exc).__name__}: {exc}") from exc
 
 
+def _is_broken_link(path: Path) -> bool:
+    return path.is_symlink() and not path.exists()
+
+
+def _check_is_file(path: Path) -> None:
+    """``ScanReadError`` unless ``path`` is a file (a link whose target is gone: "broken link")."""
+    if path.is_file():
+        return
+    if _is_broken_link(path):
+        raise ScanReadError(path, f"broken link (its target {os.readlink(path)} does not exist)")
+    raise ScanReadError(path, "file does not exist")
+
+
 def read_scan_file(path: str | Path, name: str | None = None) -> list[Scan]:
     """Read every scan in one file.
 
@@ -72,8 +86,7 @@ def read_scan_file(path: str | Path, name: str | None = None) -> list[Scan]:
     reader = _READERS.get(ext)
     if reader is None:
         raise UnsupportedFormatError(path, f"no reader for extension {ext!r}")
-    if not path.is_file():
-        raise ScanReadError(path, "file does not exist")
+    _check_is_file(path)
     with _as_read_error(path):
         scans = reader(path, name if name is not None else path.name)
     if not scans:
@@ -111,8 +124,7 @@ def iter_scan_file(path: str | Path, name: str | None = None, index: int | None 
             if index is None or s.index_in_file == index:
                 yield s
         return
-    if not path.is_file():
-        raise ScanReadError(path, "file does not exist")
+    _check_is_file(path)
     from engine.io.e57 import iter_e57
 
     scans = iter_e57(path, name if name is not None else path.name, index)
@@ -135,6 +147,30 @@ def _checked(scans: Iterator[Scan], progress: Progress | None) -> Iterator[Scan]
             progress.check()
 
 
+def _list_error(result: FolderReadResult, err: ScanReadError) -> None:
+    log.error("%s -- continuing without it", err)
+    result.errors.append(err)
+
+
+def _registrable(scans: Iterable[Scan], path: Path, rel: str, result: FolderReadResult,
+                 strict: bool) -> Iterator[Scan]:
+    """The scans of the file ``path`` (read as ``rel``) that :meth:`Scan.check_geometry` passes. Each other
+    one is left out and listed in ``result.errors`` under its file (its ``InvalidScanError`` raised when
+    ``strict``)."""
+    for s in scans:
+        try:
+            s.check_geometry()
+        except InvalidScanError as exc:
+            if strict:
+                raise
+            err = ScanReadError(path, exc.reason if s.name == rel else f"scan {s.name!r}: {exc.reason}")
+            err.hint = exc.hint
+            err.__cause__ = exc
+            _list_error(result, err)
+            continue
+        yield s
+
+
 def _is_ignorable(path: Path) -> bool:
     name = path.name.lower()
     return (
@@ -149,49 +185,23 @@ def _is_ignorable(path: Path) -> bool:
 _TEXT_EXTENSIONS = {".txt", ".csv"}
 
 
-def looks_like_point_text(path: Path, probe_bytes: int = 65536) -> bool:
-    """Whether a text file's first lines (after an optional header) are rows of the same count, at least
-    three, of numbers: a point list.
-
-    Lets a scan folder hold READMEs, licences, pose tables and logs next to ``.txt``/``.csv`` scans
-    without reporting them as unreadable scans.
-    """
-    try:
-        with open(path, "rb") as fh:
-            head = fh.read(probe_bytes)
-    except OSError:
-        return True  # let the reader report the real error
-    if b"\x00" in head[:4096]:
-        return True  # binary content under a text extension: the reader will say what is wrong
-    lines = [ln.strip() for ln in head.decode("utf-8", "replace").splitlines()[:60]]
-    lines = [ln for ln in lines if ln and not ln.startswith(("#", "//", "%"))]
-    if len(lines) > 1 and len(head) == probe_bytes:
-        lines = lines[:-1]  # the last line may be cut by the probe
-    rows = []
-    for ln in lines[:40]:
-        toks = ln.replace(",", " ").replace(";", " ").split()
-        try:
-            rows.append(len([float(t) for t in toks]))
-        except ValueError:
-            rows.append(-1)
-    if rows and rows[0] == -1:
-        rows = rows[1:]  # a header line with column names
-    numeric = [n for n in rows if n >= 3]
-    # a few bad lines make a corrupt scan (the reader reports them); many make a different kind of file
-    return bool(numeric) and len(set(numeric)) == 1 and len(numeric) >= 0.9 * len(rows)
-
-
 def list_scan_files(folder: str | Path, recursive: bool = False,
                     exclude: Sequence[str | Path] = ()) -> tuple[list[Path], list[Path]]:
     """Files in ``folder`` with a registered reader, and the other (unsupported) files, both sorted. Files
-    inside a folder of ``exclude`` (a results folder written into the scan folder) are not listed."""
+    inside a folder of ``exclude`` (a results folder written into the scan folder) are not listed.
+
+    A ``.txt``/``.csv`` file is taken as a scan when :func:`engine.io.xyz.looks_like_point_text` says it is
+    meant as one (the reader then reads it or says what is wrong with it); other text files are unsupported.
+    A broken link is listed like the file it names would be (reading it says "broken link")."""
     _ensure_builtin_readers()
+    from engine.io.xyz import looks_like_point_text
+
     folder = Path(folder)
     it = folder.rglob("*") if recursive else folder.iterdir()
     skip = [Path(x).resolve() for x in exclude]
     supported, unsupported = [], []
     for p in sorted(it):
-        if not p.is_file() or _is_ignorable(p):
+        if not (p.is_file() or _is_broken_link(p)) or _is_ignorable(p):
             continue
         if skip and any(p.resolve().is_relative_to(x) for x in skip):
             continue
@@ -210,7 +220,10 @@ def read_folder(folder: str | Path, recursive: bool = False, strict: bool = Fals
 
     Unsupported files are listed in ``skipped`` (with a warning). Unreadable files are collected in
     ``errors`` and the other scans still load, unless ``strict`` is set, in which case the first
-    error is raised. Scan names are paths relative to ``folder``.
+    error is raised. So are scans that no registration can place (:meth:`engine.scan.Scan.check_geometry`:
+    too few points, all at one place or on one line): each is listed under its file in ``errors`` (with
+    ``strict``, its ``InvalidScanError`` is raised) and the file's other scans load. Scan names are paths
+    relative to ``folder``.
 
     ``into``: the scans go into this :class:`engine.scan_source.ScanSet` one file at a time (checked,
     described, and held or released within its memory budget) instead of into ``scans``. ``progress``:
@@ -238,14 +251,13 @@ def read_folder(folder: str | Path, recursive: bool = False, strict: bool = Fals
         rel = p.relative_to(folder).as_posix()
         try:
             if into is None:
-                result.scans.extend(read_scan_file(p, rel))
+                result.scans.extend(_registrable(read_scan_file(p, rel), p, rel, result, strict))
             else:  # one scan at a time (an E57 file's scans too), a cancel checked between them
-                into.add_file(_checked(iter_scan_file(p, rel), progress), rel)
+                into.add_file(_checked(_registrable(iter_scan_file(p, rel), p, rel, result, strict), progress), rel)
         except ScanReadError as exc:
             if strict:
                 raise
-            log.error("%s -- continuing without it", exc)
-            result.errors.append(exc)
+            _list_error(result, exc)
         if progress is not None:
             progress.advance()
     if progress is not None:

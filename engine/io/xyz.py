@@ -17,7 +17,8 @@ cols  meaning
 
 A first line holding a single integer is a point count (PTS); fewer points than it declares is an
 error. PTS intensities (often -2048..2047) are kept as they are. The whole file is parsed in C
-(``np.fromstring``): no per-line Python work, so millions of lines take seconds.
+(``np.loadtxt``, which checks that every line has the first data line's number of columns): no per-line
+Python work, so millions of lines take seconds.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from engine.io._common import (
     as_points,
     atomic_write,
     build_scan,
-    parse_numbers,
+    parse_rows,
     read_bytes,
     scan_reader,
 )
@@ -205,6 +206,57 @@ def _preamble(path: Path, data: bytes) -> tuple[int, list[str] | None, int | Non
     raise ScanReadError(path, "no numeric point data found" + (" in the first lines" if pos < n else ""))
 
 
+def _leading_numbers(line: bytes) -> int:
+    """How many numbers a line starts with, its columns split as the reader splits them."""
+    k = 0
+    for tok in (t for t in _split(line, _sep_of(line)) if t):
+        if not is_number(tok):
+            break
+        k += 1
+    return k
+
+
+def _names_xyz(line: bytes) -> bool:
+    """Whether a (possibly commented) line is a header naming x, y and z columns."""
+    body = line.lstrip(b"#/%! \t")
+    names = _header_names(_split(body, _sep_of(body)))
+    return names is not None and {"x", "y", "z"} <= {_canonical(n) for n in names}
+
+
+def looks_like_point_text(path: Path, probe_bytes: int = 65536) -> bool:
+    """Whether a text file (``.txt``, ``.csv``) is meant as a point list, judged on its first 40 lines.
+
+    It is when a header line names x, y and z columns, or when nearly all of its lines (90 %) start with at
+    least two numbers and at least half of them with three (x y z); a first line of column names or a point
+    count is left out of the count, and columns are split as :func:`read_xyz` splits them (with semicolons,
+    commas are decimal marks). Such a file goes to the reader, which reads it or says what is wrong with it
+    (a row that lacks a value, a label column), so a broken scan is reported, not skipped. Other text files
+    (READMEs, notes, logs, two-column tables, pose tables that put scan names between the matrix rows) are
+    not scans: a scan folder may hold them.
+    """
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(probe_bytes)
+    except OSError:
+        return True  # let the reader report the real error
+    if b"\x00" in head[:4096]:
+        return True  # binary content under a text extension: the reader will say what is wrong
+    lines = [ln.strip() for ln in head.removeprefix(b"\xef\xbb\xbf").splitlines()[:60]]
+    if len(lines) > 1 and len(head) == probe_bytes:
+        lines = lines[:-1]  # the last line may be cut by the probe
+    lines = [ln for ln in lines if ln][:40]
+    if any(_names_xyz(ln) for ln in lines):
+        return True
+    rows = [ln for ln in lines if not ln.startswith(_COMMENT_PREFIXES)]
+    if rows:
+        names = _header_names(_split(rows[0], _sep_of(rows[0])))
+        if re.fullmatch(rb"[+]?\d+", rows[0]) or (names is not None and len(names) > 1):
+            rows = rows[1:]  # a point count (PTS) or a line of column names
+    lead = [_leading_numbers(ln) for ln in rows]
+    n = len(lead)
+    return n > 0 and sum(k >= 2 for k in lead) >= 0.9 * n and sum(k >= 3 for k in lead) >= 0.5 * n
+
+
 @register_reader(".xyz", ".txt", ".csv", ".pts")
 @scan_reader
 def read_xyz(path: Path, name: str) -> list[Scan]:
@@ -240,18 +292,12 @@ def read_xyz(path: Path, name: str) -> list[Scan]:
     ncol = len(_split(first, sep))
     if ncol < 3:
         raise ScanReadError(path, f"the first data line has {ncol} column(s); x y z need 3")
-    body = data[start:]
+    text = data  # separators made blanks, byte for byte (the line numbers of errors stay the file's)
     if sep == b";":
-        body = body.replace(b",", b".").replace(b";", b" ")
+        text = data.replace(b",", b".").replace(b";", b" ")
     elif sep == b",":
-        body = body.replace(b",", b" ")
-    values = parse_numbers(path, body, "point data")
-    if values.size % ncol:
-        raise ScanReadError(
-            path,
-            f"inconsistent columns: {values.size} values is not a multiple of the {ncol} of the first row",
-        )
-    table = values.reshape(-1, ncol)
+        text = data.replace(b",", b" ")
+    table = parse_rows(path, text, start, None, ncol, "point data")
     rows = table.shape[0]
     if count is not None:
         if rows < count:
