@@ -27,6 +27,7 @@ from engine.export.sources import ExportItem, ScanLoader, _split_name, items_fro
 from engine.export.writers import Chunk, E57Writer, LasWriter, PlyWriter, ScanStart, Staging, Writer
 from engine.progress import NullProgress, Progress
 from engine.scan import Scan
+from engine.units import LengthUnit, length_unit
 
 log = logging.getLogger(__name__)
 
@@ -95,18 +96,21 @@ def _make_writer(
     colors: bool,
     intensity: bool,
     scan_name: str | None = None,
+    units: LengthUnit | None = None,
 ) -> Writer:
     """A writer for ``final``; ``scan_name`` marks a per-scan file (its E57 holds that scan's single
-    ``data3D``: scan-local + pose, or world coordinates when only merged ``data3D`` were requested)."""
+    ``data3D``: scan-local + pose, or world coordinates when only merged ``data3D`` were requested).
+    ``units``: the scans' unit (PLY and LAS record it; E57 converts to metres)."""
     tmp = staging.temp_for(final)
     if fmt == "ply":
-        return PlyWriter(tmp, final, request.ply_dtype, offset, colors, intensity)
+        return PlyWriter(tmp, final, request.ply_dtype, offset, colors, intensity, units=units)
     if fmt in ("las", "laz"):
-        return LasWriter(tmp, final, request.las_scale, offset, request.las_version, colors, compress=fmt == "laz")
+        return LasWriter(tmp, final, request.las_scale, offset, request.las_version, colors, compress=fmt == "laz",
+                         units=units)
     if fmt == "e57" and scan_name is not None:
         return E57Writer(
             tmp, final, request.e57_scan_data3d, not request.e57_scan_data3d, colors, intensity, None,
-            merged_name=scan_name,
+            merged_name=scan_name, units=units,
         )
     if fmt == "e57":
         spool = None
@@ -114,7 +118,7 @@ def _make_writer(
             spool = staging.temp_for(final.with_name(final.name + ".spool"), scratch=True)
         return E57Writer(
             tmp, final, request.e57_scan_data3d, request.e57_merged_data3d, colors, intensity, spool,
-            merged_name=request.stem,
+            merged_name=request.stem, units=units,
         )
     raise ExportError(final, f"unknown format {fmt!r}")
 
@@ -183,7 +187,7 @@ def export_results(
     items = items_from_results(results_dir, scan_folder, request.scans)
     units = "m"
     try:
-        units = str(json.loads((Path(results_dir) / "poses.json").read_text()).get("units", "m"))
+        units = str(json.loads((Path(results_dir) / "poses.json").read_text()).get("units") or "m")
     except (OSError, ValueError, AttributeError):
         pass
     return run_export(items, ScanLoader({}, verify=request.verify_sources), request, progress, units=units)
@@ -196,11 +200,18 @@ def run_export(
     progress: Progress | None = None,
     units: str = "m",
 ) -> list[Path]:
-    """Export ``items`` as described by ``request`` (the engine behind :func:`export_alignment`)."""
+    """Export ``items`` as described by ``request`` (the engine behind :func:`export_alignment`).
+
+    ``units`` is the scans' length unit: PLY and LAS/LAZ keep the coordinates in it and record it, E57
+    files hold metres (ASTM E2807), converted from it. An unknown unit is an ``ExportError``."""
     progress = progress or NullProgress()
     if not items:
         raise ExportError(request.out_dir, "no scans to export")
     out = Path(request.out_dir)
+    try:
+        unit = length_unit(units)
+    except ValueError as exc:
+        raise ExportError(out, str(exc)) from None
     formats = request.ordered_formats()
     ext = {"ply": "ply", "las": "las", "laz": "laz", "e57": "e57"}
     merged_paths = {f: out / f"{request.stem}.{ext[f]}" for f in formats} if request.merged else {}
@@ -215,6 +226,9 @@ def run_export(
     done_writers: list[Writer] = []
     scan_rows: list[dict[str, Any]] = []
     total = sum(it.num_points or 0 for it in items) if all(it.num_points for it in items) else None
+    if "e57" in formats and unit.metres != 1.0:
+        log.info("E57 coordinates and pose translations are written in metres, as ASTM E2807 defines them: "
+                 "converted from %s (1 %s = %r m)", unit.label, unit.label, unit.metres)
     progress.start("exporting", total)
     try:
         first = loader.load(items[0], dest0)
@@ -228,7 +242,8 @@ def run_export(
             intensity = (any(s.intensity is not None for s in [first, *mem])
                          or any(it.has_intensity for it in items))
         merged = [
-            _make_writer(f, p, request, staging, offset, colors, intensity) for f, p in merged_paths.items()
+            _make_writer(f, p, request, staging, offset, colors, intensity, units=unit)
+            for f, p in merged_paths.items()
         ]
         open_writers += merged
         merged_dec = make_decimator(request.decimation, request.voxel, offset) if merged else None
@@ -245,7 +260,7 @@ def run_export(
                 for f in formats:
                     own.append(
                         _make_writer(f, out / PER_SCAN_DIR / f"{stem}.{ext[f]}", request, staging, offset, colors,
-                                     intensity, scan_name=item.name)
+                                     intensity, scan_name=item.name, units=unit)
                     )
                 open_writers += own
             own_dec = make_decimator(request.decimation, request.voxel, offset) if own else None
@@ -300,7 +315,7 @@ def run_export(
             open_writers.remove(w)
             done_writers.append(w)
         manifest = out / f"{request.stem}.export.json"
-        doc = _manifest(request, units, offset, scan_rows, merged, done_writers, out, time.perf_counter() - t0)
+        doc = _manifest(request, unit, offset, scan_rows, merged, done_writers, out, time.perf_counter() - t0)
         if site is not None:
             doc["convention"] = "site = site_from_world @ world_from_scan @ [x, y, z, 1]^T (4x4 row-major)"
             doc["site_from_world"] = site.tolist()
@@ -386,9 +401,28 @@ def _subset(chunk: Chunk, idx: np.ndarray | None) -> Chunk:
     )
 
 
+def _units_note(unit: LengthUnit, formats: Sequence[str]) -> str:
+    """What the manifest says about the unit of each file."""
+    u = unit.label
+    parts = [f"the scans' unit is {u}; the poses, the offset and the pose tables are in {u}"]
+    if "ply" in formats:
+        parts.append(f"PLY coordinates are in {u} (header comment 'units: {u}')")
+    las = [f.upper() for f in formats if f in ("las", "laz")]
+    if las:
+        parts.append(f"{'/'.join(las)} coordinates are in {u} (the linear unit of the coordinate reference "
+                     "system records)")
+    if "e57" in formats:
+        if unit.metres != 1.0:
+            parts.append(f"E57 coordinates and pose translations are in metres, as ASTM E2807 defines them: "
+                         f"converted from {u} (1 {u} = {unit.metres!r} m)")
+        else:
+            parts.append("E57 coordinates and pose translations are in metres (ASTM E2807)")
+    return "; ".join(parts)
+
+
 def _manifest(
     request: ExportRequest,
-    units: str,
+    unit: LengthUnit,
     offset: np.ndarray,
     scan_rows: list[dict[str, Any]],
     merged: list[Writer],
@@ -410,7 +444,8 @@ def _manifest(
     return {
         "software": f"Wednesday {__version__}",
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "units": units,
+        "units": unit.label,
+        "units_note": _units_note(unit, request.ordered_formats()),
         "convention": "world = world_from_scan @ [x, y, z, 1]^T (4x4 row-major)",
         "offset": offset.tolist(),
         "offset_note": "float32 PLY coordinates and LAS integers are relative to this offset",
