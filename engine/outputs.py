@@ -104,9 +104,12 @@ def _keep_previous(out: Path) -> Path | None:
     return prev
 
 
-def edge_document(e: Edge) -> dict[str, Any]:
+def edge_document(e: Edge, graph: PoseGraph | None = None) -> dict[str, Any]:
+    """An edge of ``graph.json``; with its ``graph``, whether the global stages use it (``used``: enabled,
+    and both scans in the alignment; an enabled edge of a scan left out is ``unused``)."""
+    used = e.enabled and (graph is None or (graph.nodes[e.source].included and graph.nodes[e.target].included))
     if e.enabled:
-        state = "enabled"
+        state = "enabled" if used else "unused"
     elif not e.accepted:
         state = "rejected"
     elif e.auto_disabled:
@@ -119,6 +122,7 @@ def edge_document(e: Edge) -> dict[str, Any]:
             "target": e.target,
             "target_from_source": e.target_from_source.tolist(),
             "enabled": e.enabled,
+            "used": used,
             "accepted": e.accepted,
             "state": state,
             "reason": e.reason,
@@ -141,7 +145,7 @@ def graph_document(graph: PoseGraph) -> dict[str, Any]:
              **({"fingerprint": node.fingerprint} if node.fingerprint else {})}
             for n, node in graph.nodes.items()
         ],
-        "edges": [edge_document(e) for e in graph.edges],
+        "edges": [edge_document(e, graph) for e in graph.edges],
     }
 
 
@@ -270,6 +274,9 @@ def _write_results(pipeline: Any, out: Path, staged: _Staged) -> dict[str, Path]
             "candidates": len(pipeline.graph.edges),
             "accepted": sum(e.accepted for e in pipeline.graph.edges),
             "enabled": sum(e.enabled for e in pipeline.graph.edges),
+            # used by the global stages: enabled, and both scans in the alignment
+            "used": sum(e.enabled and pipeline.graph.nodes[e.source].included and pipeline.graph.nodes[e.target].included
+                        for e in pipeline.graph.edges),
         },
         "stages": stage_rows,
     }

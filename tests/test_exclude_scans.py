@@ -88,6 +88,12 @@ def test_a_scan_left_out_and_brought_back(chain: tuple, tmp_path: Path) -> None:
     write_results(s.pipeline, res)
     scans = {d["name"]: d for d in json.loads((res / "poses.json").read_text())["scans"]}
     assert scans[out]["included"] is False and all(scans[n]["included"] for n in rest)
+    # graph.json and summary.json count the edges as `edges` does: an edge of a scan left out is unused
+    edges = json.loads((res / "graph.json").read_text())["edges"]
+    unused = [e for e in edges if out in (e["source"], e["target"]) and e["enabled"]]
+    assert unused and all(e["state"] == "unused" and not e["used"] for e in unused)
+    counts = json.loads((res / "summary.json").read_text())["edges"]
+    assert counts["used"] == sum(r.used for r in s.edge_rows()) == counts["enabled"] - len(unused)
     assert json.loads((res / "summary.json").read_text())["excluded_scans"] == [out]
     from engine.report import write_report
 
