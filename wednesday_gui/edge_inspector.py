@@ -60,7 +60,11 @@ class EdgeInspector(QtWidgets.QWidget):
         self.residuals.horizontalHeader().setSectionResizeMode(QtWidgets.QHeaderView.ResizeMode.Stretch)
         self.residuals.horizontalHeader().setSectionResizeMode(0, QtWidgets.QHeaderView.ResizeMode.ResizeToContents)
         self.residuals.setEditTriggers(QtWidgets.QAbstractItemView.EditTrigger.NoEditTriggers)
-        self.residuals.setMaximumHeight(88)
+        # every row shows (the last stage's is the one that matters): no scroll bars, the height fits the rows
+        self.residuals.setHorizontalScrollBarPolicy(QtCore.Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
+        self.residuals.setVerticalScrollBarPolicy(QtCore.Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
+        self.residuals.horizontalHeader().setMinimumSectionSize(30)
+        self._fit_residual_rows(3)
         self.residuals.setToolTip("How well the edge agrees with the global poses after each stage: rotation and "
                                   "translation difference, and the RMSE of its correspondences under the poses")
         self.toggle_btn = QtWidgets.QPushButton("Disable edge")
@@ -92,9 +96,17 @@ class EdgeInspector(QtWidgets.QWidget):
         tl.addWidget(self.metrics)
         tl.addWidget(self.residuals)
         tl.addLayout(buttons)
+        scroll = _FittingScrollArea()  # a short dock scrolls the numbers instead of clipping them
+        scroll.setWidget(top)
+        scroll.setWidgetResizable(True)
+        scroll.setFrameShape(QtWidgets.QFrame.Shape.NoFrame)
+        scroll.setHorizontalScrollBarPolicy(QtCore.Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
+        self.numbers_area = scroll
         lay = QtWidgets.QVBoxLayout(self)
         lay.setContentsMargins(0, 0, 0, 0)
-        lay.addWidget(top)
+        # the numbers take their height where the dock has it; the pair view takes the rest (at least 120 px)
+        self.plotter.setSizePolicy(QtWidgets.QSizePolicy.Policy.Preferred, QtWidgets.QSizePolicy.Policy.Ignored)
+        lay.addWidget(scroll)
         lay.addWidget(self.plotter, 1)
         controller.bridge.event.connect(self._on_event)
         self.show_edge(None, force=True)  # hides the buttons and tables of a selected edge
@@ -131,6 +143,7 @@ class EdgeInspector(QtWidgets.QWidget):
         has = key is not None and self.session.has_project
         for w in (self.toggle_btn, self.zoom_btn, self.pair_btn, self.residuals, self.metrics):
             w.setVisible(has)
+        self.numbers_area.updateGeometry()
         if not has:
             self.title.setText("Select an edge in the table, the graph or the 3D view to see its evidence.")
             self.metrics.setText("")
@@ -194,8 +207,16 @@ class EdgeInspector(QtWidgets.QWidget):
                 if j:
                     it.setTextAlignment(QtCore.Qt.AlignmentFlag.AlignRight | QtCore.Qt.AlignmentFlag.AlignVCenter)
                 self.residuals.setItem(i, j, it)
+        self._fit_residual_rows(len(r.residuals))
+        self.numbers_area.updateGeometry()
         self.toggle_btn.setText("Disable edge" if r.enabled else "Enable edge")
         self.toggle_btn.setEnabled(not self.session.busy)
+
+    def _fit_residual_rows(self, rows: int) -> None:
+        t = self.residuals
+        t.resizeRowsToContents()
+        row = max([t.rowHeight(i) for i in range(t.rowCount())] or [t.verticalHeader().defaultSectionSize()])
+        t.setFixedHeight(t.horizontalHeader().sizeHint().height() + max(rows, 1) * row + 2 * t.frameWidth())
 
     def _show_pair(self) -> None:
         units = self.session.units
@@ -240,3 +261,18 @@ class EdgeInspector(QtWidgets.QWidget):
 
     def close_view(self) -> None:
         self.plotter.close()
+
+
+class _FittingScrollArea(QtWidgets.QScrollArea):
+    """A scroll area that asks for the height of what it holds now (Qt's keeps the size of the first
+    contents), so that the numbers take their height where there is room and scroll where there is not."""
+
+    def sizeHint(self) -> QtCore.QSize:  # noqa: N802
+        inner = self.widget()
+        if inner is None:
+            return super().sizeHint()
+        f = 2 * self.frameWidth()
+        return QtCore.QSize(inner.sizeHint().width() + f, inner.sizeHint().height() + f)
+
+    def minimumSizeHint(self) -> QtCore.QSize:  # noqa: N802
+        return QtCore.QSize(super().minimumSizeHint().width(), 40)

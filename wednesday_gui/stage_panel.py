@@ -234,14 +234,21 @@ class StagePanel(QtWidgets.QWidget):
         font.setItalic(row.status == StageStatus.SKIPPED)
         it.setFont(1, font)
         it.setToolTip(1, STATUS_TIPS.get(row.status, ""))
-        it.setText(2, fmt.seconds(row.seconds))
-        summary = row.error or short_summary(row.name, row.summary, self.session.units)
+        skipped = row.status == StageStatus.SKIPPED  # what it shows is an earlier run's, if any
+        it.setText(2, "" if skipped else fmt.seconds(row.seconds))
+        summary = row.error or ("its input passes through" if skipped else
+                                short_summary(row.name, row.summary, self.session.units))
         it.setText(3, summary)
         it.setToolTip(3, self._details_text(row))
 
     def _details_text(self, row: StageRow) -> str:
+        skipped = row.status == StageStatus.SKIPPED
         lines = [f"{fmt.stage_title(row.name)}: {row.status.value}"
-                 + (f" in {fmt.seconds(row.seconds)}" if row.seconds is not None else "")]
+                 + (": its input passes through" if skipped else
+                    f" in {fmt.seconds(row.seconds)}" if row.seconds is not None else "")]
+        if skipped and (row.summary or row.seconds is not None):
+            lines.append("Its last run" + (f" ({fmt.seconds(row.seconds)})" if row.seconds is not None else "")
+                         + ", before it was skipped:")
         if row.error:
             lines.append(f"Error: {row.error}")
             if row.hint:

@@ -329,6 +329,10 @@ def test_parameters_form_skip_and_reference(ran_window, qtbot) -> None:  # noqa:
     panel.select_stage("translation_reestimation")
     qtbot.mouseClick(panel.skip_btn, QtCore.Qt.MouseButton.LeftButton)
     assert stage_texts(w)["translation_reestimation"] == "skipped" and panel.skip_btn.text() == "Unskip"
+    item = next(panel.table.topLevelItem(i) for i in range(panel.table.topLevelItemCount())
+                if panel.table.topLevelItem(i).data(0, QtCore.Qt.ItemDataRole.UserRole) == "translation_reestimation")
+    assert item.text(2) == "" and item.text(3) == "its input passes through"  # not the last run's as if it ran
+    assert "skipped: its input passes through\nIts last run (" in panel.details.text()
     w.actions["undo"].trigger()
     assert stage_texts(w)["translation_reestimation"] != "skipped"
 
@@ -437,8 +441,6 @@ def test_closing_the_export_dialog_while_it_exports_cancels_the_export(ran_windo
     import sys
     import time
 
-    from PySide6 import QtCore
-
     import engine.session
 
     real = engine.session._export_module()
@@ -469,8 +471,8 @@ def test_closing_the_export_dialog_while_it_exports_cancels_the_export(ran_windo
             assert dlg.start() and dlg.exporting
             if how == "close":
                 dlg.close_btn.click()
-            else:
-                qtbot.keyClick(dlg, QtCore.Qt.Key.Key_Escape)
+            else:  # what Esc does in a dialog (a key click depends on the window having the focus)
+                dlg.reject()
             assert dlg.isVisible() and "Cancelling" in dlg.status.text()  # open until the export stops
         assert blocker.args[0].cancelled
         qtbot.waitUntil(lambda: not w.controller.busy, timeout=10_000)
@@ -759,6 +761,10 @@ def test_a_small_window_shows_every_button_whole(ran_window, qtbot) -> None:  # 
                     "Only these"} <= {b.text() for b in buttons}
             for b in buttons:
                 assert b.width() >= b.sizeHint().width(), (size, b.text(), b.width(), b.sizeHint().width())
+            table = w.inspector.residuals  # every stage's row shows, the last one included
+            assert table.rowCount() >= 3
+            last = table.visualItemRect(table.item(table.rowCount() - 1, 0))
+            assert table.viewport().rect().contains(last), (size, last, table.viewport().rect())
             for a in buttons:
                 for b in buttons:
                     if a is not b and a.parent() is b.parent():
