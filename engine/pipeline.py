@@ -157,13 +157,27 @@ def check_units(scans: Sequence[Scan | ScanHandle], factor: float = 30.0) -> Non
 
     Scans of one project share their units; a scan exported in millimetres among scans in metres is
     1000 times too big and would never register. The check compares each scan's robust extent with the
-    median of the others.
+    median of the others; of two scans, their ratio, when it is close to a unit conversion.
     """
     from engine.errors import UnitsMismatchError
 
-    if len(scans) < 3:
+    if len(scans) < 2:
         return
     ext = np.array([_extent(s) for s in scans])
+    if len(scans) == 2:  # no majority: only a ratio close to a unit conversion tells (the larger one named)
+        big, small = (0, 1) if ext[0] >= ext[1] else (1, 0)
+        if np.isfinite(ext).all() and ext[small] > 0 and ext[big] / ext[small] > factor:
+            r = float(ext[big] / ext[small])
+            guess = min(_UNIT_FACTORS, key=lambda f: abs(np.log(r / f)))
+            if abs(np.log(r / guess)) < 0.5:
+                err = UnitsMismatchError(
+                    scans[big].name,
+                    f"its size ({ext[big]:.4g}) is {r:.3g} times that of {scans[small].name} ({ext[small]:.4g}): "
+                    f"mixed units (looks like {_UNIT_FACTORS[guess]})?")
+                err.hint = ("Re-export one of the two scans in the other's units, or set `units_check: false` "
+                            "to align anyway.")
+                raise err
+        return
     med = float(np.nanmedian(ext))
     if not med > 0:
         return

@@ -362,6 +362,10 @@ def test_mixed_units_are_refused_with_the_scan_named(room) -> None:
     with pytest.raises(InvalidScanError, match="in_mm.ply.*mm vs m"):
         Pipeline([*scans, mm], _cfg())
     Pipeline([*scans, mm], _cfg(units_check=False))  # the user can override
+    # two scans: no majority, but a ratio like a unit conversion still tells (it was not checked)
+    with pytest.raises(InvalidScanError, match="in_mm.ply.*times that of.*mm vs m"):
+        Pipeline([scans[1], mm], _cfg())
+    Pipeline(scans[:2], _cfg())  # two scans in one unit pass
 
 
 def test_bad_scans_in_a_folder(tmp_path: Path, room) -> None:
