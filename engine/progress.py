@@ -115,6 +115,13 @@ class CallbackProgress(_Base):
         self._cb(self.task, self.done, self.total, "done")
 
 
+#: what a task's steps count, for the rates tqdm shows ("1.2 pairs/s")
+_UNITS = {"pairwise": " pairs", "reading scans": " scans", "preparing scans": " scans", "loading previews": " scans",
+          "exporting": " points", "relocating scans": " scans", "translation_reestimation": " edges",
+          "spanning_tree": " scans",
+          "rotation_averaging": " iterations", "diffusion_refinement": " steps"}
+
+
 class TqdmProgress(_Base):
     """A tqdm bar per task, on stderr (the CLI's default)."""
 
@@ -128,7 +135,9 @@ class TqdmProgress(_Base):
 
         self.finish()
         super().start(task, total)
-        self._bar = tqdm(total=total, desc=task, unit="", leave=False, disable=self._disable, dynamic_ncols=True)
+        # disable=None: no bar when stderr is not a terminal (a log file gets the log lines, not \r frames)
+        self._bar = tqdm(total=total, desc=task, unit=_UNITS.get(task, " steps"), leave=False,
+                         disable=True if self._disable else None, dynamic_ncols=True)
 
     def advance(self, n: int = 1) -> None:
         super().advance(n)

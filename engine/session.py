@@ -223,6 +223,14 @@ class EditRecord:
         return []
 
 
+def stage_title(stage: str) -> str:
+    """A stage as people read it: ``translation_reestimation`` -> "translation re-estimation"."""
+    return STAGE_TITLES.get(stage, stage.replace("_", " "))
+
+
+STAGE_TITLES = {"pairwise": "pairwise registration", "translation_reestimation": "translation re-estimation"}
+
+
 def edit_text(kind: str, payload: dict[str, Any]) -> str:
     """How an edit is named in the Undo/Redo menu."""
     if payload.get("text"):
@@ -235,7 +243,7 @@ def edit_text(kind: str, payload: dict[str, Any]) -> str:
     if kind == "reference":
         return f"Reference scan {payload.get('after', {}).get('reference_scan') or '(first scan)'}"
     if kind == "stage_skipped":
-        return f"{'Skip' if payload.get('skipped') else 'Unskip'} {payload.get('stage')}"
+        return f"{'Skip' if payload.get('skipped') else 'Unskip'} {stage_title(str(payload.get('stage')))}"
     if kind == "edge_by_hand":
         pair = f"{payload['source']} – {payload['target']}"
         return f"Align {pair} by hand" if payload.get("after") else f"Give {pair} its pairwise result back"
@@ -1479,7 +1487,7 @@ class Session:
             return
         if stage == "pairwise" and skipped:
             raise ConfigError("pairwise registration cannot be skipped: every later stage needs its edges")
-        p.set_stage_skipped(stage, skipped, record=True, text=f"{'Skip' if skipped else 'Unskip'} {stage}")
+        p.set_stage_skipped(stage, skipped, record=True, text=f"{'Skip' if skipped else 'Unskip'} {stage_title(stage)}")
         self._emit("config", config=p.config)
         self._edited()
 
@@ -1646,7 +1654,7 @@ class Session:
         stale = p.stale_stages()
         if stale and (options.formats or options.pose_tables):
             out.append(f"The alignment is out of date: edits since the last run are not in its poses (stale: "
-                       f"{', '.join(stale)}). Re-optimise first to export them.")
+                       f"{', '.join(stage_title(s) for s in stale)}). Re-optimise first to export them.")
         if options.formats:
             earlier = _export_module().previous_export(options.out_dir)
             if earlier:

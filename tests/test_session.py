@@ -460,7 +460,7 @@ def test_export_warnings_name_an_out_of_date_alignment_and_an_earlier_export(ran
     s.set_edge_enabled(row.key, False)
     try:
         warnings = s.export_warnings(ExportOptions(out_dir=tmp_path / "y", formats=("ply",)))
-        assert len(warnings) == 1 and "out of date" in warnings[0] and "spanning_tree" in warnings[0]
+        assert len(warnings) == 1 and "out of date" in warnings[0] and "(stale: spanning tree, rotation averaging" in warnings[0]
         # the analysis files alone describe the graph as it is: nothing to warn about
         assert s.export_warnings(ExportOptions(out_dir=tmp_path / "y", formats=(), pose_tables=False)) == []
     finally:

@@ -153,7 +153,7 @@ def test_every_edit_kind_is_saved_at_once_and_undone_after_a_reopen(scan_folder:
         # undo each kind, in reverse order, after the restart
         assert r.undo() == "Disable 2 edges"
         assert all(r.edge_row(k).enabled for k in third)
-        assert r.undo() == "Skip translation_reestimation"
+        assert r.undo() == "Skip translation re-estimation"
         assert r.stage_row("translation_reestimation").status != StageStatus.SKIPPED
         assert r.config.skip == []
         assert "parameters" in r.undo()
@@ -203,15 +203,15 @@ def test_memory_history_goes_into_the_new_project(scan_folder: Path, tmp_path: P
     s.set_skipped("translation_reestimation", True)
     s.undo()  # the skip can be redone
     assert s.history == [f"Disable edge {key[0]} – {key[1]}", f"Reference scan {s.scan_names[1]}"]
-    assert s.redo_text == "Skip translation_reestimation"
+    assert s.redo_text == "Skip translation re-estimation"
     path = tmp_path / "carried.wedproj"
     s.new_project(path)
     assert s.history == [f"Disable edge {key[0]} – {key[1]}", f"Reference scan {s.scan_names[1]}"]
-    assert s.redo_text == "Skip translation_reestimation"
+    assert s.redo_text == "Skip translation re-estimation"
     s.close_project()
     r = _reopen(path, tmp_path, "r")
     try:
-        assert r.redo() == "Skip translation_reestimation"
+        assert r.redo() == "Skip translation re-estimation"
         assert r.stage_row("translation_reestimation").status == StageStatus.SKIPPED
         r.undo()
         r.undo()

@@ -43,6 +43,7 @@ class Controller(QtCore.QObject):
     open_failed = QtCore.Signal(object)  # exception
     run_finished = QtCore.Signal(object)  # RunOutcome
     export_finished = QtCore.Signal(object)  # ExportOutcome
+    hand_aligned = QtCore.Signal(object)  # the pair's EdgeRow, or None after an error
     busy_changed = QtCore.Signal(bool)
     #: a project was created, opened (also after relocating its scans) or saved under another name (Path)
     project_opened = QtCore.Signal(object)
@@ -581,31 +582,40 @@ class Controller(QtCore.QObject):
         self.message.emit(f"Edge {a} – {b} {verb}{extra}. Global stages are stale: press F5 to re-optimise.", 0)
         return True
 
-    def align_pair_by_hand(self, key: EdgeKey, **options: Any) -> Any:
-        """Align a pair by hand (``Session.align_pair_by_hand``) and say what came out; None on an error
-        (shown). The ICP of one pair takes a fraction of a second, so it runs here."""
+    def align_pair_by_hand(self, key: EdgeKey, done: Callable[[Any], None] | None = None, **options: Any) -> bool:
+        """Align a pair by hand (``Session.preview_hand_alignment`` in the worker thread: its ICP takes seconds
+        on large scans, then ``set_hand_alignment``) and say what came out. ``done(row)`` gets the pair's new
+        edge row, or None after an error (shown). False when it could not start (busy)."""
+        if self._busy_refusal():
+            return False
         a, b = key
         was_enabled = self.session.edge_row(key).enabled if self.session.has_project else True
-        QtWidgets.QApplication.setOverrideCursor(QtCore.Qt.CursorShape.WaitCursor)
-        try:
-            row = self.session.align_pair_by_hand(key, **options)
-        except WednesdayError as exc:
+
+        def finished(result: Any, error: BaseException | None) -> None:
             row = None
-            error = exc
-        finally:
-            QtWidgets.QApplication.restoreOverrideCursor()
-        if row is None:
-            self.show_error(error, f"aligning {a} – {b} by hand")
-            return None
-        verdict = str(row.metrics.get("verification", ""))
-        verdict = "verification accepts it" if verdict == "accepted" else verdict.replace(
-            "rejected:", "verification would reject it:")
-        self.message.emit(
-            f"{a} – {b} aligned by hand: overlap {fmt.fraction(row.overlap)}, RMSE "
-            f"{fmt.length(row.fit_rmse, self.session.units)}; {verdict}"
-            + ("; the edge, disabled before, is enabled again" if row.enabled and not was_enabled else "")
-            + ". Global stages are stale: press F5 to re-optimise.", 0)
-        return row
+            if error is None:
+                try:
+                    row = self.session.set_hand_alignment(result)
+                except WednesdayError as exc:
+                    error = exc
+            if error is not None:
+                self.show_error(error, f"aligning {a} – {b} by hand")
+            else:
+                verdict = str(row.metrics.get("verification", ""))
+                verdict = "verification accepts it" if verdict == "accepted" else verdict.replace(
+                    "rejected:", "verification would reject it:")
+                self.message.emit(
+                    f"{a} – {b} aligned by hand: overlap {fmt.fraction(row.overlap)}, RMSE "
+                    f"{fmt.length(row.fit_rmse, self.session.units)}; {verdict}"
+                    + ("; the edge, disabled before, is enabled again" if row.enabled and not was_enabled else "")
+                    + ". Global stages are stale: press F5 to re-optimise.", 0)
+            self.hand_aligned.emit(row)
+            if done is not None:
+                done(row)
+
+        self.message.emit(f"Aligning {a} – {b} by hand …", 0)
+        return self.runner.start("aligning a pair by hand",
+                                 lambda: self.session.preview_hand_alignment(key, **options), finished)
 
     def revert_hand_alignment(self, key: EdgeKey) -> bool:
         ok = self._guard(lambda: self.session.revert_hand_alignment(key), f"giving {key[0]} – {key[1]} its pairwise "

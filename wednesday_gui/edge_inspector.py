@@ -183,7 +183,7 @@ class EdgeInspector(QtWidgets.QWidget):
 
         cells = [
             ("overlap", fmt.fraction(r.overlap) or "–"),
-            ("inliers", f"{r.inliers:,}" if r.inliers is not None else "–"),
+            ("correspondences", f"{r.inliers:,}" if r.inliers is not None else "–"),
             ("fit RMSE", fmt.length(r.fit_rmse, units)),
             ("global RMSE", fmt.length(r.global_rmse, units)),
             ("score", num("score", lambda v: f"{v:.3f}")),

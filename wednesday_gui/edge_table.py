@@ -79,7 +79,8 @@ class EdgeTableModel(QtCore.QAbstractTableModel):
                    lambda r: r.fit_rmse, lambda r: fmt.length_value(r.fit_rmse, L)),
             Column("overlap", "Overlap", "Fraction of the smaller scan within the inlier distance of the other",
                    lambda r: r.overlap, lambda r: fmt.fraction(r.overlap)),
-            Column("inliers", "Inliers", "Correspondences within the inlier distance under the edge's transform",
+            Column("inliers", "Corresp.", "Correspondences the edge keeps: point pairs within the inlier distance "
+                   "under its transform, a sample of at most pairwise.max_correspondences",
                    lambda r: r.inliers, lambda r: "" if r.inliers is None else f"{r.inliers:,}"),
             Column("weight", "Weight", "Trust weight from robust rotation averaging (0..1)",
                    lambda r: r.weight if r.used else None, lambda r: f"{r.weight:.2f}" if r.used else ""),
@@ -215,7 +216,7 @@ class EdgeTableModel(QtCore.QAbstractTableModel):
         lines = [f"<b>{r.source} → {r.target}</b>", f"{r.state}" + (f" ({r.why})" if r.why else "")]
         m = r.metrics
         for k, label in (("overlap", "overlap"), ("score", "score"), ("free_space_violation", "free-space violation"),
-                         ("feature_support", "feature support"), ("inlier_count", "inliers")):
+                         ("feature_support", "feature support"), ("inlier_count", "correspondences kept")):
             if k in m and isinstance(m[k], int | float):
                 v = m[k]
                 lines.append(f"{label}: {fmt.fraction(v) if k in ('overlap', 'free_space_violation') else fmt.summary_value(v)}")

@@ -16,14 +16,25 @@ def length(value: float | None, units: str = "m", digits: int = 1, like: float |
         if abs(scale) < 1.0:
             return f"{value * 1000:.{digits}f} mm"
         return f"{value:.3f} m"
-    return f"{value:.4g} {units}"
+    return f"{fixed(value)} {units}"
 
 
 def length_value(value: float | None, units: str = "m") -> str:
     """The number of :func:`length` without its unit, in :func:`length_unit`."""
     if value is None or not math.isfinite(value):
         return ""
-    return f"{value * 1000:.1f}" if units == "m" else f"{value:.4g}"
+    return f"{value * 1000:.1f}" if units == "m" else fixed(value)
+
+
+def fixed(value: float, digits: int = 4, max_decimals: int = 4) -> str:
+    """``value`` with about ``digits`` significant digits in plain notation (never 1.961e-16 or 1.235e+04),
+    at most ``max_decimals`` decimals, without trailing zeros (as ``.4g`` writes them)."""
+    if value == 0 or not math.isfinite(value):
+        return "0" if value == 0 else str(value)
+    decimals = min(max(digits - 1 - math.floor(math.log10(abs(value))), 0), max_decimals)
+    text = f"{value:.{decimals}f}"
+    text = text.rstrip("0").rstrip(".") if "." in text else text
+    return "0" if text in ("-0", "") else text
 
 
 def length_unit(units: str = "m") -> str:
@@ -82,7 +93,8 @@ def short_name(name: str, limit: int = 22) -> str:
 
 
 def stage_title(stage: str) -> str:
-    return stage.replace("_", " ").capitalize()
+    """"Translation re-estimation" (the stages' names are identifiers)."""
+    return stage.replace("_", " ").replace("reestimation", "re-estimation").capitalize()
 
 
 STAGE_ABBREV = {

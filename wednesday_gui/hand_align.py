@@ -209,17 +209,33 @@ class HandAlignDialog(QtWidgets.QDialog):
 
     # ------------------------------------------------------------------------------------------ apply
     def apply(self, start: str) -> bool:
-        """Align the pair from the picks or the global poses and make it the pair's edge; the dialog closes
-        when that worked and stays open (picks kept) when it did not."""
+        """Align the pair from the picks or the global poses and make it the pair's edge (in the worker
+        thread: True when it started); the dialog closes when that worked and stays open (picks kept) when
+        it did not."""
         options: dict[str, Any] = {"start": start, "refine": self.refine.isChecked()}
         if start == START_PICKS:
             options["source_picks"], options["target_picks"] = self.pairs()
-        row = self.controller.align_pair_by_hand(self.key, **options)
-        if row is None:
+        self._applying(True)
+        if not self.controller.align_pair_by_hand(self.key, done=self._applied, **options):
+            self._applying(False)
             return False
+        return True
+
+    def _applying(self, on: bool) -> None:
+        """While the alignment runs (in the worker thread) the buttons wait and the dialog says so."""
+        self.from_poses.setEnabled(not on)
+        if on:
+            self.apply_picks.setEnabled(False)
+            self.fit_label.setText("Aligning …")
+        else:
+            self._refresh()
+
+    def _applied(self, row: Any) -> None:
+        self._applying(False)
+        if row is None:  # the error is shown; the picks stay
+            return
         self.applied = row
         self.accept()
-        return True
 
     def done(self, result: int) -> None:  # noqa: D102
         for view in self.views.values():

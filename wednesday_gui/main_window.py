@@ -183,9 +183,9 @@ class MainWindow(QtWidgets.QMainWindow):
                      "Close the project (nothing to save: every change was saved when it was made)")
         self._action("relocate", "Re&locate Scans…", c.ask_relocate, None,
                      "The project's scans moved: choose the folder that now holds them (found by their content)")
-        self._action("report", "Write Re&port…", c.ask_write_report, "Ctrl+R",
+        self._action("report", "Write Repor&t…", c.ask_write_report, "Ctrl+R",
                      "Write the registration report (HTML and PDF): pose graph, edge table, residuals, timings")
-        self._action("sample", "Open the &sample", self.open_sample, None,
+        self._action("sample", "Open the sa&mple", self.open_sample, None,
                      "Open the bundled sample scans (five Kinect captures)")
         self._action("export", "&Export…", self.show_export, "Ctrl+E",
                      "Export the aligned clouds (PLY, E57, LAZ), the poses and the analysis files")
@@ -194,7 +194,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self._action("save", "&Save", self.save, K.Save,
                      "Keep the work in a project file (New Project…); with a project open, every change is "
                      "saved already")
-        self._action("save_results", "Save &results…", self.save_results, "Ctrl+Alt+S",
+        self._action("save_results", "Save res&ults…", self.save_results, "Ctrl+Alt+S",
                      "Write poses.json, graph.json, summary.json and config.yaml into a folder")
         self._action("quit", "&Quit", self.close, K.Quit)
         self._action("undo", "&Undo", c.undo, K.Undo, "Undo the last edit")
@@ -216,9 +216,9 @@ class MainWindow(QtWidgets.QMainWindow):
         self._action("hand_align", "Align selected pair by &hand…", lambda: self.show_hand_align(), "Ctrl+H",
                      "Pick the same points on the two scans of the selected edge (or start from the global "
                      "poses); ICP refines, and the result becomes the pair's edge")
-        self._action("hand_revert", "Give the selected pair its pairwise result back", self._revert_hand, None,
+        self._action("hand_revert", "Give the selected pair its &pairwise result back", self._revert_hand, None,
                      "Undo the hand alignment of the selected edge (the pairwise result comes back)")
-        self._action("reference", "Selected scan as &reference", self._reference_from_selection, None,
+        self._action("reference", "Selected scan as r&eference", self._reference_from_selection, None,
                      "Fix the frame to the selected scan (or the selected edge's target)")
         self._action("exclude_scan", "&Leave selected scan out / bring it back", self._toggle_excluded, "Ctrl+L",
                      "Leave the selected scan out of the alignment (its pairs stay, its edges go unused), or bring "
@@ -272,7 +272,7 @@ class MainWindow(QtWidgets.QMainWindow):
         for k in ("worst", "disable_edge", "enable_edge", "hand_align", "hand_revert", "reference", "exclude_scan"):
             e.addAction(a[k])
         e.addSeparator()
-        units = e.addMenu("Scan &units")
+        units = e.addMenu("&Scan units")
         units.setToolTip("The length unit of the scans' coordinates: what every length is shown and written in")
         units.setObjectName("unitsMenu")
         self.units_group = QtGui.QActionGroup(self)
@@ -427,10 +427,10 @@ class MainWindow(QtWidgets.QMainWindow):
         s = self.session
         if s.project_file is not None:
             at = time.strftime("%H:%M:%S", time.localtime(s.saved_at or time.time()))
-            self.saved.setText(f"<span style='color:#1e8c3a'>✔ saved</span> {at}")
+            self.saved.setText(f"· <span style='color:#1e8c3a'>✔ saved</span> {at}")
             self.saved.setToolTip(f"Every change is saved at once to {s.project_file} (last write {at})")
         elif s.has_project:
-            self.saved.setText("<span style='color:#d9822b'>not saved</span>")
+            self.saved.setText("· <span style='color:#d9822b'>not saved</span>")
             self.saved.setToolTip("This folder's work is only in memory: File > New Project… keeps it (and every "
                                   "later change) in a project file")
         else:
@@ -449,7 +449,7 @@ class MainWindow(QtWidgets.QMainWindow):
         units = g.units
         if g.mean_rmse is not None:
             src = " (pairwise fit)" if g.rmse_stage == "pairwise" else ""
-            rmse = f"mean edge RMSE <b>{fmt.length(g.mean_rmse, units)}</b> (max {fmt.length(g.max_rmse, units)}){src}"
+            rmse = f"mean edge RMSE <b>{fmt.length(g.mean_rmse, units)}</b> (max {fmt.length(g.max_rmse, units, like=g.mean_rmse)}){src}"
         else:
             rmse = "mean edge RMSE –"
         edges = f"<b>{g.enabled_edges}</b>/{g.accepted_edges} edges enabled"

@@ -22,3 +22,11 @@ def test_colour_bar_labels_have_the_decimals_their_steps_need() -> None:
     assert fmt.bar_format(0.19, 5) == "%.3f"  # ft: 0, 0.048, 0.095, ... (all "0" before)
     assert fmt.bar_format(1.0, 5) == "%.2f" and fmt.bar_format(0.0, 5) == "%.0f"
     assert fmt.bar_format(float("nan"), 5) == "%.0f"
+
+
+def test_lengths_in_other_units_are_plain_numbers() -> None:
+    """No exponent notation in a table cell (a tree edge's 1.961e-16 ft, 1.235e+04 mm)."""
+    assert fmt.length_value(1.961e-16, "ft") == "0" and fmt.length_value(-1e-9, "ft") == "0"
+    assert fmt.length_value(12345.0, "mm") == "12345" and fmt.length_value(123456.7, "mm") == "123457"
+    assert fmt.length_value(0.04831, "ft") == "0.0483" and fmt.length_value(22.8, "cm") == "22.8"
+    assert fmt.length(-0.25, "in") == "-0.25 in" and fmt.length(0.0, "ft") == "0 ft"

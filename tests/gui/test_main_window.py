@@ -672,8 +672,9 @@ def test_align_a_pair_by_hand_from_picks(ran_window, qtbot, tmp_path: Path) -> N
     w.controller.last_box.close()
     assert len(dlg.picks["source"]) == 4 and dlg.apply_picks.isEnabled()
     dlg.grab().save(str(tmp_path / "hand_dialog.png"))
-    with qtbot.waitSignal(dlg.finished, timeout=10_000):
+    with qtbot.waitSignal(dlg.finished, timeout=60_000):
         dlg.apply_picks.click()
+        assert w.controller.busy and not dlg.apply_picks.isEnabled()  # in the worker thread, not the GUI's
     row = s.edge_row(key)
     assert row.by_hand and row.enabled and row.method == "hand-point-pairs+icp"
     assert pose_errors(s.pipeline.graph.edge(*key).target_from_source, edge_T)[0] < 0.5
@@ -690,7 +691,9 @@ def test_align_a_pair_by_hand_from_picks(ran_window, qtbot, tmp_path: Path) -> N
     for p in chosen[:2]:
         dlg.add_pick("source", p)
         dlg.add_pick("target", p)
-    assert not dlg.apply(start="point-pairs")
+    with qtbot.waitSignal(w.controller.hand_aligned, timeout=60_000) as blocker:
+        assert dlg.apply(start="point-pairs")  # runs in the worker thread: the window stays live
+    assert blocker.args[0] is None
     assert dlg.isVisible() and len(dlg.picks["source"]) == 2
     assert "2 point pairs picked; at least 3" in w.controller.last_box.informativeText()
     w.controller.last_box.close()
@@ -795,3 +798,16 @@ def test_flow_layout_wraps_and_shares_the_spare_width(qapp) -> None:  # noqa: AN
     assert [b.width() for b in buttons] == [b.sizeHint().width() for b in buttons]
     assert field.width() == one_row.width() + 100 - sum(b.width() for b in buttons) - 3 * 4  # the spare width
     assert bar.minimumSize().width() == max(b.sizeHint().width() for b in buttons)
+
+
+def test_every_menu_has_distinct_access_keys(ran_window) -> None:  # noqa: ANN001
+    """Alt+letter picks one item per menu: no two items of a menu share their underlined letter."""
+    import re
+
+    for menu_action in ran_window.menuBar().actions():
+        menu = menu_action.menu()
+        if menu is None:
+            continue
+        menu.aboutToShow.emit()  # the menus filled when shown
+        keys = [m.group(1).lower() for a in menu.actions() if (m := re.search(r"&(\w)", a.text()))]
+        assert len(keys) == len(set(keys)), (menu.title(), sorted(keys))
