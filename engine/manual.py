@@ -145,7 +145,7 @@ def align_pair(
     how = {START_PICKS: "picked point pairs", START_POSES: "the global poses", START_MATRIX: "a given matrix"}[start]
     reason = f"aligned by hand from {how}" + (" + ICP" if refine else "")
     if not verdict.accepted:
-        log.warning("hand alignment %s -> %s: verification would reject it (%s); kept as the user's edge",
+        log.warning("hand alignment %s -> %s: verification would reject it (%s); once applied, it is the user's edge all the same",
                     source, target, verdict.reason)
     return PairResult(
         source=source, target=target, method=f"hand-{start}" + ("+icp" if refine else ""),

@@ -839,8 +839,7 @@ class Pipeline:
         if self.project is not None:
             self.project.save_survey(survey.state())  # with the resolution chosen: a reopen needs no points
         progress.start("preparing scans", len(handles))
-        scan_dir = self.work_dir / "scans"
-        scan_dir.mkdir(parents=True, exist_ok=True)
+        scan_dir = self.work_dir / "scans"  # made when a copy is not cached (see _prepared)
         prepared = self.work_dir / "cache" / "prepared"
         prepared.mkdir(parents=True, exist_ok=True)
         for h in handles:
@@ -893,6 +892,7 @@ class Pipeline:
                 log.warning("prepared scan %s: cannot cache it in %s (%s)", h.name, path, exc)
         file = scan_dir / path.name
         try:
+            scan_dir.mkdir(parents=True, exist_ok=True)
             save_working_scan(ws, file)
         except OSError as exc:
             log.warning("prepared scan %s: cannot write it to %s (%s); the workers get it in memory", h.name,

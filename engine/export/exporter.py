@@ -337,11 +337,11 @@ def run_export(
         raise
     finally:
         progress.finish()
-    total_out = sum(w.points for w in merged)
+    total_out = max((w.points for w in merged), default=0)  # each merged file (one per format) holds them all
     log.info(
         "exported %d scans to %s (%s) in %.1f s%s",
         len(items), out, ", ".join(formats), time.perf_counter() - t0,
-        f", {total_out} points merged" if merged else "",
+        f", {total_out} points in each merged file" if merged else "",
     )
     return paths
 

@@ -164,7 +164,7 @@ def load_results_pipeline(results_dir: str | Path, scan_folder: str | Path) -> A
         working[name] = ws
         del scan
     if missing:
-        raise ExportError(scan_folder, f"scans of {poses_path} not found: {', '.join(missing)}")
+        raise ExportError(scan_folder, f"scans of {poses_path} not found: {', '.join(dict.fromkeys(missing))}")
     restored = load_results_graph(results_dir)
     changed = [h.name for h in handles if h.name in restored.nodes and restored.nodes[h.name].fingerprint
                and restored.nodes[h.name].fingerprint != h.fingerprint]

@@ -321,5 +321,5 @@ def items_from_results(
             )
         )
     if missing:
-        raise ExportError(scan_folder, f"scan files not found: {', '.join(missing)}")
+        raise ExportError(scan_folder, f"scan files not found: {', '.join(dict.fromkeys(missing))}")
     return items
