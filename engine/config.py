@@ -282,14 +282,10 @@ class PipelineConfig(_Section):
 
     @classmethod
     def load(cls, path: str | Path) -> PipelineConfig:
+        from engine.fileio import read_input_text
+
         path = Path(path)
-        try:
-            text = path.read_text(encoding="utf-8-sig")  # UTF-8, a byte-order mark allowed
-        except OSError as exc:
-            raise ConfigError(f"cannot read: {exc.strerror or exc}", path) from None
-        except UnicodeDecodeError as exc:
-            raise ConfigError(f"not a YAML text file: byte 0x{exc.object[exc.start]:02x} at offset {exc.start} is "
-                              "not UTF-8", path) from None
+        text = read_input_text(path, lambda reason: ConfigError(reason, path))
         try:
             data = yaml.safe_load(text) or {}
         except yaml.YAMLError as exc:

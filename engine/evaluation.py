@@ -111,14 +111,10 @@ class PosesFile:
 def read_poses_document(path: str | Path) -> Any:
     """The parsed JSON of a poses or ground-truth file; a ``UsageError`` naming the file when it cannot be
     read (missing, not UTF-8 text, not JSON, nested too deeply)."""
+    from engine.fileio import read_input_text
+
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")  # UTF-8, a byte-order mark allowed
-    except OSError as exc:
-        raise UsageError(f"cannot read poses: {exc.strerror or exc}", path) from None
-    except UnicodeDecodeError as exc:
-        raise UsageError(f"not a poses file: byte 0x{exc.object[exc.start]:02x} at offset {exc.start} is not UTF-8 "
-                         "text", path) from None
+    text = read_input_text(path, lambda reason: UsageError(reason, path))
     try:
         return json.loads(text)
     except RecursionError:

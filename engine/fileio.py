@@ -9,7 +9,7 @@ import hashlib
 import json
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
@@ -74,15 +74,18 @@ def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
-def read_input_text(path: str | Path) -> str:
-    """The text of a file the user handed in (UTF-8, a byte-order mark allowed); ``InputFileError`` names
-    the file when it cannot be read."""
+def read_input_text(path: str | Path, error: Callable[[str], Exception] | None = None) -> str:
+    """The text of a file the user handed in (UTF-8, a byte-order mark allowed). When it cannot be read
+    (missing, unreadable, not UTF-8) raises ``error(reason)``, by default ``InputFileError`` naming it."""
     from engine.errors import InputFileError
 
     try:
         return Path(path).read_text(encoding="utf-8-sig")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputFileError(path, f"cannot read it ({getattr(exc, 'strerror', None) or exc})") from None
+    except OSError as exc:
+        reason = f"cannot read it ({exc.strerror or exc})"
+    except UnicodeDecodeError as exc:
+        reason = f"not a text file: byte 0x{exc.object[exc.start]:02x} at offset {exc.start} is not UTF-8"
+    raise (error(reason) if error is not None else InputFileError(path, reason)) from None
 
 
 def is_number(text: str | bytes) -> bool:

@@ -46,7 +46,7 @@ def test_the_commands_name_a_config_that_is_not_utf8(tmp_path: Path, command: li
     r = subprocess.run([sys.executable, "-m", "engine.cli", *args, "--config", str(bad)], capture_output=True,
                        text=True, timeout=300)
     assert r.returncode != 0 and "Traceback" not in r.stderr, r.stderr
-    assert f"invalid configuration in {bad}: not a YAML text file" in r.stderr
+    assert f"invalid configuration in {bad}: not a text file" in r.stderr
 
 
 def _pose(t: object) -> list[list[object]]:
