@@ -26,6 +26,31 @@ def code_digest(*modules: str) -> str:
     return h.hexdigest()[:16]
 
 
+def file_mode() -> int:
+    """The permissions a new file gets under the process umask (0666 minus it), read without changing the
+    umask (setting it to read it races with other threads creating files)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return 0o666 & ~int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    return 0o644
+
+
+def new_temporary(path: Path, folder: Path | None = None) -> tuple[int, str]:
+    """A new temporary file beside ``path`` (in ``folder``, default its folder) with the permissions of a
+    plain file (mkstemp makes 0600 ones): ``(fd, name)``. An ``OSError`` names ``path``, not the temporary."""
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder or path.parent)
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror, str(path)) from None
+    with contextlib.suppress(OSError):
+        os.chmod(tmp, file_mode())
+    return fd, tmp
+
+
 @contextlib.contextmanager
 def atomic_open(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
     """Open a temporary file next to ``path``; on success it replaces ``path``, on error it is removed.
@@ -34,14 +59,7 @@ def atomic_open(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as exc:  # name the file being written, not the temporary one
-        raise OSError(exc.errno, exc.strerror, str(path)) from None
-    # mkstemp creates 0600 files; give the result the usual permissions (0666 minus the umask)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
+    fd, tmp = new_temporary(path)
     try:
         with os.fdopen(fd, mode) as fh:
             yield fh

@@ -160,18 +160,13 @@ class _Staged:
     def add(self, path: Path, text: str, folder: Path) -> None:
         """Write ``text`` for ``path`` into a temporary file in ``folder`` (on the same file system)."""
         import os
-        import tempfile
 
-        try:
-            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-        except OSError as exc:  # named as the file being written, not the temporary one
-            raise OSError(exc.errno, exc.strerror, str(path)) from None
+        from engine.fileio import new_temporary
+
+        fd, tmp = new_temporary(path, folder)
         self.files.append((Path(tmp), path))
-        umask = os.umask(0)
-        os.umask(umask)
         try:
             with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files; results get the usual permissions
                 fh.write(text)
                 fh.flush()
                 os.fsync(fh.fileno())
@@ -203,8 +198,10 @@ def write_results(pipeline: Any, out_dir: str | Path) -> dict[str, Path]:
 
     All of them are written under temporary names first and renamed into place once all are written (the
     stage files, then ``summary.json``, ``config.yaml``, ``graph.json`` and, last, ``poses.json``): a write
-    that fails leaves the folder's earlier results as they were, never a mix of this run's files and an
-    earlier one's.
+    that fails (a full disk, a name taken by a folder) leaves the folder's earlier results as they were.
+    Only a rename failing part way (rare: the names are checked first) can leave some files renamed; and
+    for an unfinished run the finished alignment the folder held is moved to ``previous/`` before the
+    renames, so it is kept there whatever happens after.
 
     Raises
     ------

@@ -96,10 +96,19 @@ class ScanInfo:
 _UNIT_FACTORS = {1000.0: "mm vs m", 100.0: "cm vs m", 3.28084: "ft vs m", 39.3701: "in vs m"}
 
 
-def _scan_notices(info: dict[str, ScanInfo]) -> list[str]:
-    """Points left out for NaN or infinite coordinates, and likely copies of a scan (the same point count
-    and exact box: a copy aligns onto itself and adds nothing)."""
+def _scan_notices(info: dict[str, ScanInfo], units_set: bool = False) -> list[str]:
+    """Points left out for NaN or infinite coordinates, likely copies of a scan (the same point count
+    and exact box: a copy aligns onto itself and adds nothing), and files that say different units (unless
+    the config sets them, ``units_set``: lengths are labelled in the first scan's)."""
     out = []
+    said: dict[str, list[str]] = {}
+    for n, i in info.items():
+        said.setdefault(i.units, []).append(n)
+    if len(said) > 1 and not units_set:
+        first = next(iter(info.values())).units
+        parts = "; ".join(f"{', '.join(names[:3])}{' …' if len(names) > 3 else ''}: {u}" for u, names in said.items())
+        out.append(f"the files say different units ({parts}); lengths are labelled in {first}, the first scan's. "
+                   "If the scans share one unit, set it (align --units, Edit > Scan units)")
     for n, i in info.items():
         dropped = int(i.metadata.get("dropped_invalid_points", 0) or 0)
         if dropped:
@@ -259,7 +268,7 @@ class Pipeline:
         }
         #: what a user should look at in the scans read (:func:`_scan_notices`), one line each; logged as
         #: warnings too, and shown by the GUI once the folder is open
-        self.notices = _scan_notices(self.info)
+        self.notices = _scan_notices(self.info, units_set=self.config.units is not None)
         for line in self.notices:
             log.warning("%s", line)
         self.work_dir = Path(work_dir) if work_dir is not None else Path(tempfile.mkdtemp(prefix="wednesday-"))

@@ -216,3 +216,24 @@ def test_eval_warns_about_a_run_that_did_not_finish(scans: Path, tmp_path: Path)
     est.write_text(json.dumps(doc))
     r = _cli("eval", str(est), "--gt", str(gt))
     assert r.returncode == 0 and "did not finish" in r.stderr and "pairwise pending" in r.stderr, r.stderr
+
+def test_files_that_say_different_units_are_noticed(scans: Path, tmp_path: Path) -> None:
+    """A folder mixing a PLY exported in ft (its header says so) with files that say nothing gets a notice;
+    with the units set in the config, none."""
+    from engine.io import read_folder, read_scan_file
+    from engine.pipeline import Pipeline
+
+    folder = tmp_path / "mixed"
+    folder.mkdir()
+    for p in sorted(scans.glob("*.ply")):
+        (folder / p.name).write_bytes(p.read_bytes())
+    first = sorted(folder.glob("*.ply"))[0]
+    text = first.read_bytes().replace(b"end_header", b"comment units: ft\nend_header", 1)
+    first.write_bytes(text)
+    assert read_scan_file(first)[0].metadata["units"] == "ft"
+    pipe = Pipeline(read_folder(folder).scans, work_dir=tmp_path / "w")
+    assert any("different units" in n and "ft" in n for n in pipe.notices), pipe.notices
+    from engine.config import PipelineConfig
+
+    pipe = Pipeline(read_folder(folder).scans, PipelineConfig(units="ft"), work_dir=tmp_path / "w2")
+    assert not any("different units" in n for n in pipe.notices)

@@ -356,3 +356,20 @@ def test_exported_files_read_back_with_their_units(tmp_path, fmt):
     export_alignment(pipe, ExportRequest(formats=[fmt], out_dir=out))
     scan = read_scan_file(out / f"merged.{fmt}")[0]
     assert scan.metadata.get("units") == "ft"
+
+
+def test_an_e57_export_reads_back_in_metres(tmp_path):
+    """The project's own reader gives an E57 export of a ft alignment in metres, as the file says (the
+    standard's unit): the world coordinates are the PLY export's times 0.3048."""
+    from engine.io.registry import read_scan_file
+
+    pipe, _ = _pipeline(tmp_path, "ft", _scans(n_scans=2, n=100))
+    out = tmp_path / "out"
+    export_alignment(pipe, ExportRequest(formats=["ply", "e57"], out_dir=out, e57_merged_data3d=True,
+                                         e57_scan_data3d=False))
+    ply = read_scan_file(out / "merged.ply")[0]
+    e57 = read_scan_file(out / "merged.e57")[0]
+    assert ply.metadata.get("units") == "ft" and e57.metadata.get("units", "m") == "m"
+    P = e57.world_from_scan_prior
+    world = e57.points if P is None else e57.points @ P[:3, :3].T + P[:3, 3]
+    np.testing.assert_allclose(world, ply.points * 0.3048, rtol=1e-9, atol=1e-6)

@@ -289,3 +289,16 @@ def test_broken_link_is_listed_unreadable(tmp_path: Path) -> None:
         ("gone.pcd", "broken link"), ("gone.txt", "broken link")
     ]
     assert str(tmp_path / "missing" / "x.pcd") in next(e.reason for e in res.errors if e.path.name == "gone.pcd")
+
+
+@pytest.mark.parametrize("row", ["{:.3f},{:.3f},{:.3f},", "{:.3f};{:.3f};{:.3f};"])
+def test_rows_ending_in_a_separator_are_read(tmp_path: Path, row: str) -> None:
+    """Spreadsheet exports end every row with the separator: no fourth, empty column (refused before)."""
+    from engine.io.registry import read_scan_file
+
+    pts = np.random.default_rng(0).uniform(0, 5, size=(200, 3))
+    text = "\n".join(row.format(*p) for p in pts) + "\n"
+    f = tmp_path / "points.csv"
+    f.write_text(text if row.startswith("{:.3f},") else text.replace(".", ","))
+    scan = read_scan_file(f)[0]
+    np.testing.assert_allclose(scan.points, np.round(pts, 3), atol=1e-9)

@@ -71,7 +71,8 @@ class FlowLayout(QtWidgets.QLayout):
         widget = item.widget()
         hint = item.sizeHint().width()
         if widget is not None and _has(widget, QtWidgets.QSizePolicy.PolicyFlag.ShrinkFlag):
-            return max(item.minimumSize().width(), min(hint, widget.minimumSizeHint().width() or hint))
+            least = widget.minimumSizeHint().width()  # -1: the widget has none
+            return max(item.minimumSize().width(), min(hint, least if least > 0 else hint))
         return hint
 
     @staticmethod

@@ -71,6 +71,7 @@ class HandAlignDialog(QtWidgets.QDialog):
         self.table.horizontalHeader().setSectionResizeMode(QtWidgets.QHeaderView.ResizeMode.Stretch)
         self.table.setEditTriggers(QtWidgets.QAbstractItemView.EditTrigger.NoEditTriggers)
         self.table.setMaximumHeight(150)
+        self.aligning = False  # a hand alignment of this dialog is running (in the worker thread)
         self.fit_label = QtWidgets.QLabel("")
         self.fit_label.setObjectName("handFit")
         self.refine = QtWidgets.QCheckBox("Refine with ICP")
@@ -223,6 +224,7 @@ class HandAlignDialog(QtWidgets.QDialog):
 
     def _applying(self, on: bool) -> None:
         """While the alignment runs (in the worker thread) the buttons wait and the dialog says so."""
+        self.aligning = on
         self.from_poses.setEnabled(not on)
         if on:
             self.apply_picks.setEnabled(False)
@@ -238,6 +240,11 @@ class HandAlignDialog(QtWidgets.QDialog):
         self.accept()
 
     def done(self, result: int) -> None:  # noqa: D102
+        if self.aligning and result != QtWidgets.QDialog.DialogCode.Accepted:
+            # Close or Esc while the pair is being aligned: the result still comes and becomes the edge, so
+            # the dialog waits for it (and closes then, when it worked)
+            self.fit_label.setText("Aligning … the dialog closes when it is done")
+            return
         for view in self.views.values():
             view.close()
         super().done(result)

@@ -32,23 +32,12 @@ import numpy as np
 
 from engine import __version__
 from engine.errors import ExportError
+from engine.fileio import file_mode
 from engine.units import LengthUnit, las_crs_vlrs, local_cs_wkt, ply_units_comment
 
 log = logging.getLogger(__name__)
 
 SOFTWARE = f"Wednesday {__version__}"
-
-
-def _file_mode() -> int:
-    """Permissions of a new file under the process umask (temporary files are created 0600)."""
-    try:
-        with open("/proc/self/status", encoding="ascii") as fh:
-            for line in fh:
-                if line.startswith("Umask:"):
-                    return 0o666 & ~int(line.split()[1], 8)
-    except (OSError, ValueError):
-        pass
-    return 0o644
 
 
 @dataclass
@@ -114,7 +103,7 @@ class Staging:
         """Rename every temporary file onto its final name (each rename is atomic)."""
         done = []
         try:
-            mode = _file_mode()
+            mode = file_mode()
             for tmp, final in self._pending:
                 try:
                     os.chmod(tmp, mode)

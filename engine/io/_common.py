@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from engine.errors import ExportError, InvalidTransformError, ScanReadError
+from engine.fileio import file_mode
 from engine.geometry import quaternion_to_rotation, rotation_to_quaternion, validate_transform
 from engine.scan import Scan, drop_invalid_points
 
@@ -430,11 +431,8 @@ def atomic_write(path: str | Path, suffix: str | None = None) -> Iterator[Path]:
         ) from None
     os.close(fd)
     tmp = Path(tmp_name)
-    # mkstemp creates 0600 files; give the result the usual permissions (0666 minus the umask)
-    umask = os.umask(0)
-    os.umask(umask)
-    with contextlib.suppress(OSError):
-        os.chmod(tmp, 0o666 & ~umask)
+    with contextlib.suppress(OSError):  # mkstemp creates 0600 files: the usual permissions instead
+        os.chmod(tmp, file_mode())
     try:
         yield tmp
         os.replace(tmp, final)

@@ -93,7 +93,10 @@ def _split(line: bytes, sep: bytes | None) -> list[bytes]:
         return line.split()
     if sep == b";":  # commas are decimal marks
         line = line.replace(b",", b".")
-    return [t.strip() for t in line.split(sep)]
+    tokens = [t.strip() for t in line.split(sep)]
+    if len(tokens) > 1 and not tokens[-1]:  # a separator ending the row (spreadsheet exports) adds no column
+        tokens.pop()
+    return tokens
 
 
 def _sep_of(line: bytes) -> bytes | None:

@@ -675,6 +675,8 @@ def test_align_a_pair_by_hand_from_picks(ran_window, qtbot, tmp_path: Path) -> N
     with qtbot.waitSignal(dlg.finished, timeout=60_000):
         dlg.apply_picks.click()
         assert w.controller.busy and not dlg.apply_picks.isEnabled()  # in the worker thread, not the GUI's
+        dlg.reject()  # Close / Esc meanwhile: the dialog waits for the result (it was deleted under it)
+        assert dlg.isVisible() and "closes when it is done" in dlg.fit_label.text()
     row = s.edge_row(key)
     assert row.by_hand and row.enabled and row.method == "hand-point-pairs+icp"
     assert pose_errors(s.pipeline.graph.edge(*key).target_from_source, edge_T)[0] < 0.5
