@@ -3,6 +3,7 @@ that is not UTF-8 text or nested too deeply, and transforms with absurd translat
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -80,3 +81,18 @@ def test_whether_a_run_finished_is_asked_of_any_poses_file_without_a_traceback(t
     for content in (b"[" * 100_000 + b"]" * 100_000, b"\xff\xfe", b"[1, 2]", b'{"complete": false}'):
         (tmp_path / "poses.json").write_bytes(content)
         assert alignment_unfinished(tmp_path) == ("the run did not finish" if b"complete" in content else None)
+
+
+def test_a_damaged_graph_json_is_named_as_a_results_file(tmp_path: Path) -> None:
+    """Not "invalid configuration in …/graph.json": it is a results file."""
+    from engine.errors import UsageError
+    from engine.export.results import load_results_graph
+
+    eye = [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]
+    (tmp_path / "poses.json").write_text(json.dumps({"world_from_scan": {"a": eye, "b": eye}}))
+    (tmp_path / "graph.json").write_bytes(b"{\"edges\": [")
+    with pytest.raises(UsageError, match="graph.json: not a readable results file: not JSON") as info:
+        load_results_graph(tmp_path)
+    assert "invalid configuration" not in str(info.value)
+    with pytest.raises(UsageError, match="no poses.json: not a results folder"):
+        load_results_graph(tmp_path / "nowhere")

@@ -18,21 +18,25 @@ from typing import Any
 
 import numpy as np
 
-from engine.errors import ConfigError, ExportError, ScanReadError, WednesdayError
+from engine.errors import ExportError, ScanReadError, UsageError, WednesdayError
 
 log = logging.getLogger(__name__)
 
 
 def _read_json(path: Path) -> Any:
-    """A results file's JSON object; ``ConfigError`` naming the file when it cannot be read or is no object."""
+    """A results file's JSON object; a ``UsageError`` (a ``ConfigError``) naming the file when it cannot be
+    read or is no object (not "invalid configuration": it is a results file)."""
+    from engine.fileio import read_input_text
+
+    text = read_input_text(path, lambda reason: UsageError(f"not a readable results file: {reason}", path))
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:  # ValueError: not JSON, or not UTF-8 (UnicodeDecodeError)
-        raise ConfigError(f"cannot read: {exc}", path) from None
+        data = json.loads(text)
+    except ValueError as exc:
+        raise UsageError(f"not a readable results file: not JSON ({exc})", path) from None
     except RecursionError:
-        raise ConfigError("cannot read: its JSON is nested too deeply", path) from None
+        raise UsageError("not a readable results file: its JSON is nested too deeply", path) from None
     if not isinstance(data, dict):
-        raise ConfigError(f"expected a JSON object, got {type(data).__name__}", path)
+        raise UsageError(f"not a readable results file: expected a JSON object, got {type(data).__name__}", path)
     return data
 
 
@@ -42,7 +46,7 @@ def load_results_graph(results_dir: str | Path) -> Any:
 
     Raises
     ------
-    ConfigError
+    UsageError
         For a missing or unreadable ``poses.json``.
     """
     from engine.evaluation import load_poses
@@ -51,7 +55,7 @@ def load_results_graph(results_dir: str | Path) -> Any:
     results_dir = Path(results_dir)
     poses_path = results_dir / "poses.json"
     if not poses_path.is_file():
-        raise ConfigError("no poses.json: not a results folder", results_dir)
+        raise UsageError("no poses.json: not a results folder", results_dir)
     poses, _units = load_poses(poses_path)
     graph = PoseGraph(poses)
     graph.set_poses(poses)
@@ -101,7 +105,7 @@ def load_results_pipeline(results_dir: str | Path, scan_folder: str | Path) -> A
 
     Raises
     ------
-    ConfigError
+    UsageError
         For a missing or unreadable results file.
     ExportError
         For a scan of ``poses.json`` that the scan folder no longer holds.
@@ -119,7 +123,7 @@ def load_results_pipeline(results_dir: str | Path, scan_folder: str | Path) -> A
     results_dir, scan_folder = Path(results_dir), Path(scan_folder)
     poses_path = results_dir / "poses.json"
     if not poses_path.is_file():
-        raise ConfigError("no poses.json: not a results folder", results_dir)
+        raise UsageError("no poses.json: not a results folder", results_dir)
     poses, _units = load_poses(poses_path)
     cfg_path = results_dir / "config.yaml"
     config = PipelineConfig.load(cfg_path) if cfg_path.is_file() else PipelineConfig.model_validate({})
