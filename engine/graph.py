@@ -335,6 +335,10 @@ class PoseGraph:
             self.check_connectivity(pending=True)
             raise
 
+    def is_used(self, e: Edge) -> bool:
+        """Whether the global stages use the edge: enabled, and both of its scans in the alignment."""
+        return e.enabled and self.nodes[e.source].included and self.nodes[e.target].included
+
     def included_names(self) -> list[str]:
         return [n for n, node in self.nodes.items() if node.included]
 

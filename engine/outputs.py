@@ -107,7 +107,7 @@ def _keep_previous(out: Path) -> Path | None:
 def edge_document(e: Edge, graph: PoseGraph | None = None) -> dict[str, Any]:
     """An edge of ``graph.json``; with its ``graph``, whether the global stages use it (``used``: enabled,
     and both scans in the alignment; an enabled edge of a scan left out is ``unused``)."""
-    used = e.enabled and (graph is None or (graph.nodes[e.source].included and graph.nodes[e.target].included))
+    used = e.enabled if graph is None else graph.is_used(e)
     if e.enabled:
         state = "enabled" if used else "unused"
     elif not e.accepted:
@@ -272,8 +272,7 @@ def _write_results(pipeline: Any, out: Path, staged: _Staged) -> dict[str, Path]
             "accepted": sum(e.accepted for e in pipeline.graph.edges),
             "enabled": sum(e.enabled for e in pipeline.graph.edges),
             # used by the global stages: enabled, and both scans in the alignment
-            "used": sum(e.enabled and pipeline.graph.nodes[e.source].included and pipeline.graph.nodes[e.target].included
-                        for e in pipeline.graph.edges),
+            "used": sum(pipeline.graph.is_used(e) for e in pipeline.graph.edges),
         },
         "stages": stage_rows,
     }

@@ -177,12 +177,12 @@ def check_units(scans: Sequence[Scan | ScanHandle], factor: float = 30.0) -> Non
         big, small = (0, 1) if ext[0] >= ext[1] else (1, 0)
         if np.isfinite(ext).all() and ext[small] > 0 and ext[big] / ext[small] > factor:
             r = float(ext[big] / ext[small])
-            guess = min(_UNIT_FACTORS, key=lambda f: abs(np.log(r / f)))
-            if abs(np.log(r / guess)) < 0.5:
+            mix = _unit_mix(r)
+            if mix is not None:
                 err = UnitsMismatchError(
                     scans[big].name,
                     f"its size ({ext[big]:.4g}) is {r:.3g} times that of {scans[small].name} ({ext[small]:.4g}): "
-                    f"mixed units (looks like {_UNIT_FACTORS[guess]})?")
+                    f"mixed units (looks like {mix})?")
                 err.hint = ("Re-export one of the two scans in the other's units, or set `units_check: false` "
                             "to align anyway.")
                 raise err
@@ -195,9 +195,8 @@ def check_units(scans: Sequence[Scan | ScanHandle], factor: float = 30.0) -> Non
             continue
         ratio = e / med
         if ratio > factor or ratio < 1.0 / factor:
-            r = ratio if ratio > 1 else 1.0 / ratio
-            guess = min(_UNIT_FACTORS, key=lambda f: abs(np.log(r / f)))
-            likely = f" (looks like {_UNIT_FACTORS[guess]})" if abs(np.log(r / guess)) < 0.5 else ""
+            mix = _unit_mix(ratio if ratio > 1 else 1.0 / ratio)
+            likely = f" (looks like {mix})" if mix is not None else ""
             err = UnitsMismatchError(
                 s.name,
                 f"its size ({e:.4g}) is {ratio:.3g} times the median of the other scans ({med:.4g}): "
@@ -206,6 +205,12 @@ def check_units(scans: Sequence[Scan | ScanHandle], factor: float = 30.0) -> Non
             err.hint = "Re-export the scan in the project's units, or set `units_check: false` to align anyway."
             raise err
 
+
+
+def _unit_mix(ratio: float) -> str | None:
+    """The units mix-up a size ratio (> 1) looks like ("mm vs m"), or None when it is close to none."""
+    guess = min(_UNIT_FACTORS, key=lambda f: abs(np.log(ratio / f)))
+    return _UNIT_FACTORS[guess] if abs(np.log(ratio / guess)) < 0.5 else None
 
 
 def _check_excluded(config: PipelineConfig, names: list[str]) -> None:
