@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from engine.pipeline import Pipeline
+from engine.app.pipeline import Pipeline
 
 
 def open3d_multiway(pipeline: Pipeline, initial: dict[str, np.ndarray], reference: str) -> tuple[dict[str, np.ndarray], float]:
@@ -169,10 +169,10 @@ def ground_truth_started_edges(pipeline: Pipeline, gt: dict[str, np.ndarray], se
     Pairs that do not overlap stay rejected: their ground-truth pose is never an edge (it would hand the
     global stages the answer). Running the global stages on the result shows what they reach when only
     the local refinement, the verification and the data limit the edges."""
-    from engine.geometry import invert
+    from engine.core.geometry import invert
     from engine.matching.classical import edge_correspondences, feature_matches, polish, refine_fine
     from engine.matching.decision import Candidate, decide
-    from engine.verification import verify
+    from engine.matching.verification import verify
 
     cfg = pipeline.config.pairwise.classical
     vcfg = pipeline.config.pairwise.verification
@@ -221,7 +221,7 @@ def dense_multiview_icp(
     from scipy.spatial import cKDTree
     from scipy.spatial.transform import Rotation
 
-    from engine.geometry import invert, transform_points
+    from engine.core.geometry import invert, transform_points
 
     names = list(clouds)
     k_ref = names.index(reference)

@@ -14,7 +14,7 @@ cache under bench/results/<dataset>/cache), then, side by side on the same edges
   the current poses each round, the truncated RMSE minimised by L-BFGS).
 
 Metrics: mean / median rotation and translation errors over all pairs of scans (relative poses from the
-absolute poses, engine.evaluation.evaluate), recall at 5 deg / 2 % of the scene size, the edge loss ``L``
+absolute poses, engine.app.evaluation.evaluate), recall at 5 deg / 2 % of the scene size, the edge loss ``L``
 of the result, wall time of the global stages and of the refinement; for D whether it was accepted.
 
     python bench/bench_diffusion.py [--only NAME] [--weights PATH] [--out bench/results/diffusion.md]
@@ -49,13 +49,13 @@ from bench.common import (  # noqa: E402
     table,
     write_results,
 )
-from engine.config import PipelineConfig  # noqa: E402
+from engine.app.evaluation import evaluate, load_poses, scene_size_of  # noqa: E402
+from engine.app.pipeline import Pipeline  # noqa: E402
+from engine.core.config import PipelineConfig  # noqa: E402
+from engine.core.errors import WednesdayError  # noqa: E402
+from engine.core.geometry import invert, transform_points  # noqa: E402
 from engine.diffusion.guidance import EdgeLoss, so3_exp  # noqa: E402
-from engine.errors import WednesdayError  # noqa: E402
-from engine.evaluation import evaluate, load_poses, scene_size_of  # noqa: E402
-from engine.geometry import invert, transform_points  # noqa: E402
 from engine.io import read_folder  # noqa: E402
-from engine.pipeline import Pipeline  # noqa: E402
 
 DEFAULT = ["pairwise", "spanning_tree", "rotation_averaging", "translation_reestimation", "translation_averaging"]
 WITH_D = DEFAULT + ["diffusion_refinement"]

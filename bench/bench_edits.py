@@ -30,7 +30,7 @@ from bench.common import results_path, setup_logging, table, write_results  # no
 
 
 def make_graph(n_scans: int, n_edges: int, seed: int = 0):  # type: ignore[no-untyped-def]  # noqa: ANN201
-    from engine.graph import Edge, PoseGraph
+    from engine.core.graph import Edge, PoseGraph
 
     rng = np.random.default_rng(seed)
     names = [f"scan_{i:05d}" for i in range(n_scans)]
@@ -58,7 +58,7 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
     setup_logging()
-    from engine.project import Project
+    from engine.app.project import Project
 
     g = make_graph(args.scans, args.edges)
     edited = list(g.edges)[: args.edited]

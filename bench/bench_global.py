@@ -54,12 +54,12 @@ from bench.common import (  # noqa: E402
     table,
     write_results,
 )
-from engine.config import PipelineConfig  # noqa: E402
-from engine.errors import WednesdayError  # noqa: E402
-from engine.evaluation import evaluate, load_poses, scene_size_of  # noqa: E402
-from engine.geometry import invert, pose_errors, transform_points  # noqa: E402
+from engine.app.evaluation import evaluate, load_poses, scene_size_of  # noqa: E402
+from engine.app.pipeline import Pipeline  # noqa: E402
+from engine.core.config import PipelineConfig  # noqa: E402
+from engine.core.errors import WednesdayError  # noqa: E402
+from engine.core.geometry import invert, pose_errors, transform_points  # noqa: E402
 from engine.io import read_folder  # noqa: E402
-from engine.pipeline import Pipeline  # noqa: E402
 from engine.stages.translation_reestimation import (  # noqa: E402
     exhaustive_ransac,
     implied_displacements,

@@ -84,7 +84,7 @@ def main() -> int:
     folder = site_folder(args)
     files = sorted(folder.glob("*.ply"))
     total_mb = sum(f.stat().st_size for f in files) / 1e6
-    from engine.evaluation import load_poses
+    from engine.app.evaluation import load_poses
 
     rows = []
     poses = {}

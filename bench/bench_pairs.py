@@ -22,12 +22,12 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import RESULTS, real_datasets, setup_logging, table, write_results  # noqa: E402
-from engine.config import CandidatePairsConfig, PipelineConfig  # noqa: E402
-from engine.evaluation import evaluate, load_poses, scene_size_of  # noqa: E402
-from engine.geometry import transform_points  # noqa: E402
+from engine.app.evaluation import evaluate, load_poses, scene_size_of  # noqa: E402
+from engine.app.pipeline import Pipeline  # noqa: E402
+from engine.core.config import CandidatePairsConfig, PipelineConfig  # noqa: E402
+from engine.core.geometry import transform_points  # noqa: E402
 from engine.io import read_folder  # noqa: E402
-from engine.pairs import select_pairs  # noqa: E402
-from engine.pipeline import Pipeline  # noqa: E402
+from engine.matching.pairs import select_pairs  # noqa: E402
 
 
 def true_overlaps(pipe: Pipeline, gt: dict, thr_factor: float = 1.0) -> set[tuple[str, str]]:

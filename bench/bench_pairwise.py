@@ -6,7 +6,7 @@ A ``gt.log`` record is a header ``i j N`` and a 4x4 ``T`` with ``p_i = T p_j``: 
 source fragment ``j``, ``T = target_from_source``.
 
 Every fragment is prepared as the pipeline does it (one working resolution for the whole scene from
-:func:`engine.resolution.choose_resolution`, then :func:`engine.preprocess.prepare_scan`); each pair is
+:func:`engine.matching.resolution.choose_resolution`, then :func:`engine.matching.preprocess.prepare_scan`); each pair is
 registered by every method in the same run:
 
 * classical: :func:`engine.matching.classical.register_pair` (FPFH, SC2 hypotheses, ICP, verification,
@@ -40,11 +40,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import RESULTS, log, setup_logging, shared_data, table, write_results  # noqa: E402
-from engine.config import ClassicalMatcherConfig, ResolutionConfig, VerificationConfig  # noqa: E402
-from engine.geometry import pose_errors, transform_points  # noqa: E402
+from engine.core.config import ClassicalMatcherConfig, ResolutionConfig, VerificationConfig  # noqa: E402
+from engine.core.geometry import pose_errors, transform_points  # noqa: E402
 from engine.io import read_scan_file  # noqa: E402
-from engine.preprocess import prepare_scan  # noqa: E402
-from engine.resolution import choose_resolution  # noqa: E402
+from engine.matching.preprocess import prepare_scan  # noqa: E402
+from engine.matching.resolution import choose_resolution  # noqa: E402
 
 SCENE = "3dmatch_sun3d-hotel_umd-maryland_hotel3"
 BENCHMARKS = {"3DMatch": "benchmark_3DMatch/gt.log", "3DLoMatch": "benchmark_3DLoMatch/gt.log"}

@@ -37,7 +37,7 @@ _VIEWER = """
 import hashlib, sys, time
 import numpy as np
 from pathlib import Path
-from engine.session import Session
+from engine.app.session import Session
 work = Path(sys.argv[2])
 t0 = time.perf_counter()
 s = Session(cache_dir=lambda _f: work)

@@ -20,11 +20,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import RESULTS, setup_logging, table, write_results  # noqa: E402
-from engine.config import PipelineConfig  # noqa: E402
-from engine.evaluation import evaluate  # noqa: E402
-from engine.pipeline import Pipeline  # noqa: E402
-from engine.resolution import Resolution  # noqa: E402
-from engine.scan import Scan  # noqa: E402
+from engine.app.evaluation import evaluate  # noqa: E402
+from engine.app.pipeline import Pipeline  # noqa: E402
+from engine.core.config import PipelineConfig  # noqa: E402
+from engine.core.scan import Scan  # noqa: E402
+from engine.matching.resolution import Resolution  # noqa: E402
 from engine.synthetic import make_pose_graph_problem  # noqa: E402
 
 STAGES = ["spanning_tree", "rotation_averaging", "translation_reestimation", "translation_averaging"]

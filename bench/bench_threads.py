@@ -23,10 +23,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import log, real_datasets, results_path, setup_logging, table, write_results  # noqa: E402
-from engine.config import PipelineConfig  # noqa: E402
+from engine.app.pipeline import Pipeline  # noqa: E402
+from engine.core.config import PipelineConfig  # noqa: E402
+from engine.core.o3dutil import ENV  # noqa: E402
 from engine.io import read_folder  # noqa: E402
-from engine.o3dutil import ENV  # noqa: E402
-from engine.pipeline import Pipeline  # noqa: E402
 
 SAMPLE = Path(__file__).resolve().parents[1] / "assets" / "sample"
 

@@ -20,12 +20,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import engine.matching.classical as classical  # noqa: E402
 from bench.common import real_datasets, setup_logging, table  # noqa: E402
-from engine.config import PipelineConfig  # noqa: E402
-from engine.evaluation import load_poses  # noqa: E402
-from engine.geometry import invert, pose_errors  # noqa: E402
+from engine.app.evaluation import load_poses  # noqa: E402
+from engine.app.pipeline import Pipeline  # noqa: E402
+from engine.core.config import PipelineConfig  # noqa: E402
+from engine.core.geometry import invert, pose_errors  # noqa: E402
 from engine.io import read_folder  # noqa: E402
-from engine.pipeline import Pipeline  # noqa: E402
-from engine.verification import verify  # noqa: E402
+from engine.matching.verification import verify  # noqa: E402
 
 _STATE: dict[str, Any] = {}
 

@@ -126,7 +126,7 @@ def setup_logging(verbose: bool = False) -> None:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
-    for noisy in ("engine.stages", "engine.pipeline", "engine.io", "engine.resolution", "matplotlib", "PIL"):
+    for noisy in ("engine.stages", "engine.app.pipeline", "engine.io", "engine.matching.resolution", "matplotlib", "PIL"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
 
 
@@ -140,8 +140,8 @@ BENCHMARK_LOGS = {"3dm": ("benchmark_3DMatch", "3DMatch"), "3dlo": ("benchmark_3
 
 def protocol_metrics(folder: Path, poses: dict[str, np.ndarray]) -> dict[str, float]:
     """The 3DMatch multiview protocol for every benchmark pair list the dataset folder carries
-    (:func:`engine.evaluation.evaluate_benchmark_pairs`), as ``{tag}_re/_te/_rr/_n`` keys."""
-    from engine.evaluation import evaluate_benchmark_pairs
+    (:func:`engine.app.evaluation.evaluate_benchmark_pairs`), as ``{tag}_re/_te/_rr/_n`` keys."""
+    from engine.app.evaluation import evaluate_benchmark_pairs
 
     out: dict[str, float] = {}
     for tag, (sub, _) in BENCHMARK_LOGS.items():

@@ -20,7 +20,7 @@ Virtual sensors ray cast the mesh with ``open3d.t.geometry.RaycastingScene``:
 
 Points are returned in the sensor's frame (or, with ``random_frame=True``, in an arbitrary rigid
 transform of it) together with the ground-truth pose ``world_from_scan`` (``p_world = world_from_scan
-@ p_scan``, the project convention of :mod:`engine.geometry`).
+@ p_scan``, the project convention of :mod:`engine.core.geometry`).
 
 :func:`make_dataset` places sensors so that the overlap graph is connected, with partial overlaps
 between each scan and the scan it was placed from, and returns a :class:`SyntheticDataset`;
@@ -47,9 +47,16 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
 from scipy.spatial import cKDTree
 
-from engine.geometry import invert, make_transform, quaternion_to_rotation, so3_exp, so3_log, transform_points
-from engine.o3dutil import open3d
-from engine.scan import Scan
+from engine.core.geometry import (
+    invert,
+    make_transform,
+    quaternion_to_rotation,
+    so3_exp,
+    so3_log,
+    transform_points,
+)
+from engine.core.o3dutil import open3d
+from engine.core.scan import Scan
 
 log = logging.getLogger(__name__)
 o3d = open3d()
@@ -1167,7 +1174,7 @@ class SensorScan:
         )
 
     def to_scan(self, name: str, source_path: str | Path | None = None) -> Scan:
-        """A :class:`engine.scan.Scan` (no pose prior; the GT pose is kept by the dataset)."""
+        """A :class:`engine.core.scan.Scan` (no pose prior; the GT pose is kept by the dataset)."""
         return Scan(
             name=name,
             source_path=Path(source_path if source_path is not None else name),
@@ -2306,8 +2313,8 @@ class PoseGraphProblem:
         return iter((self.gt_world_from_scan, self.edges))
 
     def to_pose_graph(self) -> Any:
-        """An :class:`engine.graph.PoseGraph` with identity poses and the edges (``method="synthetic"``)."""
-        from engine.graph import Edge, PoseGraph
+        """An :class:`engine.core.graph.PoseGraph` with identity poses and the edges (``method="synthetic"``)."""
+        from engine.core.graph import Edge, PoseGraph
 
         g = PoseGraph(self.names)
         for e in self.edges:

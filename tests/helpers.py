@@ -17,9 +17,9 @@ GLOBAL = ["spanning_tree", "rotation_averaging", "translation_reestimation", "tr
 
 
 def removable_edge(session: Any) -> Any:
-    """The worst enabled edge of ``session`` (an :class:`engine.session.Session` that has run) that can be
+    """The worst enabled edge of ``session`` (an :class:`engine.app.session.Session` that has run) that can be
     disabled without splitting the graph, as its row. The probe leaves no undo, redo or history behind."""
-    from engine.errors import DisconnectedGraphError
+    from engine.core.errors import DisconnectedGraphError
 
     for row in session.worst_edges(100):
         try:
@@ -35,7 +35,7 @@ def removable_edge(session: Any) -> Any:
 
 _HOLD = """
 import sys
-from engine.project import Project
+from engine.app.project import Project
 p = Project.open(sys.argv[1])
 print("ready", flush=True)
 sys.stdin.read()

@@ -8,7 +8,7 @@ import open3d as o3d
 import pytest
 
 from bench.baselines import dense_multiview_icp
-from engine.geometry import invert, pose_errors
+from engine.core.geometry import invert, pose_errors
 from engine.synthetic import make_dataset
 
 

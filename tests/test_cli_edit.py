@@ -1,5 +1,5 @@
-"""Correcting a project from the command line (`wednesday edges`, `wednesday edit ...`, engine.cli_edit), and the
-files it reads: picked point pairs and 4x4 transforms (engine.manual)."""
+"""Correcting a project from the command line (`wednesday edges`, `wednesday edit ...`, engine.cli.edit), and the
+files it reads: picked point pairs and 4x4 transforms (engine.matching.manual)."""
 
 from __future__ import annotations
 
@@ -13,12 +13,12 @@ import pytest
 from helpers import close_elsewhere, logging_kept, project_held_elsewhere
 from typer.testing import CliRunner
 
-from engine.cli import app
-from engine.errors import InputFileError, InvalidTransformError
-from engine.geometry import invert, pose_errors, transform_points
-from engine.manual import read_point_pairs, read_transform, write_point_pairs
-from engine.project import Project
-from engine.session import Session
+from engine.app.project import Project
+from engine.app.session import Session
+from engine.cli.main import app
+from engine.core.errors import InputFileError, InvalidTransformError
+from engine.core.geometry import invert, pose_errors, transform_points
+from engine.matching.manual import read_point_pairs, read_transform, write_point_pairs
 from engine.synthetic import make_dataset, save_dataset
 
 
@@ -380,8 +380,8 @@ def test_align_with_a_scan_left_out(cli, aligned: tuple, tmp_path: Path) -> None
 
 
 def test_georef_of_a_project_reads_only_its_poses(cli, aligned: tuple, tmp_path: Path) -> None:  # type: ignore[no-untyped-def,type-arg]
-    from engine.geometry import make_transform, so3_exp, transform_points
-    from engine.georef import read_site_from_world
+    from engine.app.georef import read_site_from_world
+    from engine.core.geometry import make_transform, so3_exp, transform_points
 
     project = _copy(aligned[0], tmp_path)
     with Project.open(project, read_only=True) as p:

@@ -138,7 +138,7 @@ def test_report_of_a_project_and_align_refusing_an_existing_project_first(scans:
 def test_copies_of_a_scan_are_pointed_out(scans: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     import shutil
 
-    from engine.pipeline import Pipeline
+    from engine.app.pipeline import Pipeline
 
     folder = tmp_path / "scans"
     shutil.copytree(scans, folder)
@@ -154,10 +154,10 @@ def test_copies_of_a_scan_are_pointed_out(scans: Path, tmp_path: Path, caplog: p
 
 
 def test_points_with_nan_coordinates_are_pointed_out(scans: Path, tmp_path: Path) -> None:
+    from engine.app.outputs import write_results
+    from engine.app.pipeline import Pipeline
     from engine.io import read_scan_file
     from engine.io.ply import write_ply
-    from engine.outputs import write_results
-    from engine.pipeline import Pipeline
 
     folder = tmp_path / "scans"
     folder.mkdir()
@@ -220,8 +220,8 @@ def test_eval_warns_about_a_run_that_did_not_finish(scans: Path, tmp_path: Path)
 def test_files_that_say_different_units_are_noticed(scans: Path, tmp_path: Path) -> None:
     """A folder mixing a PLY exported in ft (its header says so) with files that say nothing gets a notice;
     with the units set in the config, none."""
+    from engine.app.pipeline import Pipeline
     from engine.io import read_folder, read_scan_file
-    from engine.pipeline import Pipeline
 
     folder = tmp_path / "mixed"
     folder.mkdir()
@@ -233,7 +233,7 @@ def test_files_that_say_different_units_are_noticed(scans: Path, tmp_path: Path)
     assert read_scan_file(first)[0].metadata["units"] == "ft"
     pipe = Pipeline(read_folder(folder).scans, work_dir=tmp_path / "w")
     assert any("different units" in n and "ft" in n for n in pipe.notices), pipe.notices
-    from engine.config import PipelineConfig
+    from engine.core.config import PipelineConfig
 
     pipe = Pipeline(read_folder(folder).scans, PipelineConfig(units="ft"), work_dir=tmp_path / "w2")
     assert not any("different units" in n for n in pipe.notices)

@@ -26,7 +26,7 @@ def test_two_runs_from_scratch_write_identical_poses(tmp_path: Path) -> None:
 
 
 def test_open3d_thread_limit(monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    from engine.o3dutil import ENV, open3d, threads
+    from engine.core.o3dutil import ENV, open3d, threads
 
     monkeypatch.delenv(ENV, raising=False)
     assert threads() == 1 and open3d().utility.get_max_threads() == 1

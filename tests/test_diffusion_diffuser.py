@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
+from engine.core.errors import ConfigError
 from engine.diffusion.diffuser import NoiseSchedule, ScheduleConfig, refine
-from engine.errors import ConfigError
 
 
 def test_schedule_is_log_linear_and_variance_preserving():

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from engine.core.geometry import make_transform, random_rotation
 from engine.diffusion import encoding as enc
-from engine.geometry import make_transform, random_rotation
 
 
 def _poses(n: int, seed: int = 0, spread: float = 5.0) -> np.ndarray:

@@ -7,12 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine.config import ClassicalMatcherConfig, ResolutionConfig
+from engine.core.config import ClassicalMatcherConfig, ResolutionConfig
+from engine.core.errors import StageError
+from engine.core.geometry import make_transform, random_rotation, transform_points
 from engine.diffusion import features as ft
-from engine.errors import StageError
-from engine.geometry import make_transform, random_rotation, transform_points
-from engine.preprocess import prepare_scan
-from engine.resolution import choose_resolution
+from engine.matching.preprocess import prepare_scan
+from engine.matching.resolution import choose_resolution
 from engine.synthetic import make_dataset
 
 

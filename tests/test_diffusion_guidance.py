@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
+from engine.core.geometry import invert, make_transform, random_rotation
+from engine.core.geometry import so3_exp as so3_exp_np
 from engine.diffusion.encoding import decode_np, encode_np, relative_to_reference
 from engine.diffusion.guidance import EdgeGuidance, EdgeLoss, so3_exp
-from engine.geometry import invert, make_transform, random_rotation
-from engine.geometry import so3_exp as so3_exp_np
 from engine.synthetic import make_pose_graph_problem
 
 

@@ -15,17 +15,17 @@ import numpy as np
 import pytest
 import torch
 
-from engine import serialize
-from engine.config import PipelineConfig
+from engine.app import serialize
+from engine.app.pipeline import Pipeline
+from engine.core.config import PipelineConfig
+from engine.core.errors import StageError
+from engine.core.geometry import invert, make_transform, so3_exp
+from engine.core.graph import Edge, PoseGraph
 from engine.diffusion.denoiser import DenoiserConfig, PoseDenoiser
 from engine.diffusion.diffuser import ScheduleConfig
 from engine.diffusion.features import DescriptorFeatures
 from engine.diffusion.weights import DEFAULT_WEIGHTS, DiffusionWeightsError, load_model, save_weights
-from engine.errors import StageError
-from engine.geometry import invert, make_transform, so3_exp
-from engine.graph import Edge, PoseGraph
 from engine.matching.classical import edge_correspondences
-from engine.pipeline import Pipeline
 from engine.stages import diffusion_refinement as dr
 from engine.stages.base import StageStatus
 from engine.synthetic import make_dataset
@@ -113,7 +113,7 @@ def test_rejected_refinement_keeps_the_previous_poses(dataset, tmp_path, weights
         np.testing.assert_allclose(res.poses[n], start[n], atol=1e-12)
     assert all("diffusion_refinement" in e.residuals for e in pl.graph.enabled_edges())
     # the registration report says so in the stage table
-    from engine.report import stage_rows
+    from engine.export.report import stage_rows
 
     row = next(r for r in stage_rows({"stages": [{"stage": "diffusion_refinement", "status": "done", "seconds": 1.0,
                                                  "summary": res.summary, "error": None}]}))

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
+from engine.core.errors import ConfigError
 from engine.diffusion import data as dd
 from engine.diffusion import train as tr
 from engine.diffusion.diffuser import NoiseSchedule
 from engine.diffusion.features import DescriptorFeatures
 from engine.diffusion.weights import load_model
-from engine.errors import ConfigError
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 KINECT = SHARED / "pcl_pairwise_kinect_captures_noGT"

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine.errors import ConfigError, InvalidTransformError, UsageError, WednesdayError
-from engine.evaluation import evaluate, evaluate_benchmark_pairs, load_poses, read_poses
-from engine.geometry import invert, make_transform, so3_exp
+from engine.app.evaluation import evaluate, evaluate_benchmark_pairs, load_poses, read_poses
+from engine.core.errors import ConfigError, InvalidTransformError, UsageError, WednesdayError
+from engine.core.geometry import invert, make_transform, so3_exp
 
 
 def _poses(n: int, seed: int) -> dict[str, np.ndarray]:

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from helpers import GLOBAL
 
-from engine.config import PipelineConfig
-from engine.errors import ConfigError, DisconnectedGraphError
-from engine.geometry import invert, pose_errors
-from engine.outputs import write_results
-from engine.session import Session
+from engine.app.outputs import write_results
+from engine.app.session import Session
+from engine.core.config import PipelineConfig
+from engine.core.errors import ConfigError, DisconnectedGraphError
+from engine.core.geometry import invert, pose_errors
 from engine.synthetic import make_dataset, save_dataset
 
 pytestmark = pytest.mark.slow
@@ -95,7 +95,7 @@ def test_a_scan_left_out_and_brought_back(chain: tuple, tmp_path: Path) -> None:
     counts = json.loads((res / "summary.json").read_text())["edges"]
     assert counts["used"] == sum(r.used for r in s.edge_rows()) == counts["enabled"] - len(unused)
     assert json.loads((res / "summary.json").read_text())["excluded_scans"] == [out]
-    from engine.report import write_report
+    from engine.export.report import write_report
 
     html = next(p for p in write_report(s.pipeline, res, pdf=False) if p.suffix == ".html").read_text()
     assert f"{out}\n (by the user: {out})" in html
@@ -165,8 +165,8 @@ def test_the_project_keeps_a_scan_left_out(chain: tuple, tmp_path: Path) -> None
 
 
 def test_a_config_naming_an_unknown_scan_is_refused(chain: tuple) -> None:  # type: ignore[type-arg]
+    from engine.app.pipeline import Pipeline
     from engine.io import read_folder
-    from engine.pipeline import Pipeline
 
     folder, _gt = chain
     scans = read_folder(folder).scans

@@ -17,7 +17,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine.errors import Cancelled, ExportError
+from engine.app.outputs import graph_document
+from engine.app.pipeline import Pipeline
+from engine.core.errors import Cancelled, ExportError
+from engine.core.geometry import make_transform, so3_exp, transform_points
+from engine.core.progress import RecordingProgress
+from engine.core.scan import Scan
 from engine.export import (
     ExportRequest,
     SpacingDecimator,
@@ -29,12 +34,7 @@ from engine.export import (
     write_pose_tables,
 )
 from engine.export.decimate import voxel_keys
-from engine.geometry import make_transform, so3_exp, transform_points
 from engine.io.ply import write_ply
-from engine.outputs import graph_document
-from engine.pipeline import Pipeline
-from engine.progress import RecordingProgress
-from engine.scan import Scan
 
 UTM = np.array([512345.0, 5123456.0, 250.0])
 
@@ -237,7 +237,7 @@ def _xml_data3d(xml: str) -> list[dict]:
 def test_e57_one_data3d_per_scan_with_pose_read_back_by_the_e57_package(tmp_path, merged_data3d):
     e57 = pytest.importorskip("e57")  # the independent reader (requirements/test.txt)
 
-    from engine.geometry import quaternion_to_rotation
+    from engine.core.geometry import quaternion_to_rotation
 
     scans = _scans()
     pipe = _pipeline(scans, tmp_path, origin=UTM)
@@ -437,8 +437,8 @@ def test_voxel_decimator_far_from_the_origin_uses_hashed_keys():
 
 # ------------------------------------------------------------------------------------- pose tables
 def test_pose_tables_round_trip(tmp_path):
-    from engine.evaluation import load_poses
-    from engine.graph import Edge
+    from engine.app.evaluation import load_poses
+    from engine.core.graph import Edge
 
     scans = _scans(n=200)
     pipe = _pipeline(scans, tmp_path)
@@ -463,7 +463,7 @@ def test_pose_tables_round_trip(tmp_path):
 
 
 def test_pose_tables_unwritable_folder_raises_export_error(tmp_path):
-    from engine.graph import PoseGraph
+    from engine.core.graph import PoseGraph
 
     blocker = tmp_path / "file"
     blocker.write_text("x")
@@ -559,7 +559,7 @@ def test_failing_write_mid_export_raises_export_error_and_cleans_up(tmp_path, mo
 
 
 def test_bad_requests_are_config_errors(tmp_path):
-    from engine.errors import ConfigError
+    from engine.core.errors import ConfigError
 
     with pytest.raises(ConfigError, match="formats"):
         ExportRequest.create(formats="ply,xyz", out_dir=tmp_path)
@@ -649,7 +649,7 @@ def test_streaming_export_needs_a_fraction_of_the_points_memory(tmp_path):
 
     import laspy
 
-    from engine.graph import PoseGraph
+    from engine.core.graph import PoseGraph
     from engine.io.ply import read_ply_header
 
     n_scans, n = int(os.environ.get("WEDNESDAY_STREAMING_SCANS", "10")), 2_500_000
@@ -737,7 +737,7 @@ def room(tmp_path_factory):
 
 def _gt_results(room, tmp_path: Path) -> tuple[Path, dict[str, np.ndarray]]:
     """A results folder holding the ground-truth poses (no registration needed)."""
-    from engine.graph import PoseGraph
+    from engine.core.graph import PoseGraph
 
     _, ds = room
     poses = {n: np.asarray(T, dtype=np.float64) for n, T in ds.gt_world_from_scan.items()}

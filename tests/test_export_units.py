@@ -11,13 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine.config import PipelineConfig
-from engine.errors import ExportError
-from engine.export import ExportRequest, export_alignment, export_results, write_pose_tables
-from engine.geometry import make_transform, so3_exp, transform_points
-from engine.pipeline import Pipeline
-from engine.scan import Scan
-from engine.units import (
+from engine.app.pipeline import Pipeline
+from engine.core.config import PipelineConfig
+from engine.core.errors import ExportError
+from engine.core.geometry import make_transform, so3_exp, transform_points
+from engine.core.scan import Scan
+from engine.core.units import (
     UNITS,
     length_unit,
     local_cs_wkt,
@@ -25,6 +24,7 @@ from engine.units import (
     units_from_ply_comments,
     units_from_wkt,
 )
+from engine.export import ExportRequest, export_alignment, export_results, write_pose_tables
 
 #: metres per unit (ASTM E2807 coordinates are metres)
 FACTOR = {"m": 1.0, "cm": 0.01, "mm": 0.001, "ft": 0.3048, "us-ft": 1200.0 / 3937.0, "in": 0.0254}
@@ -294,7 +294,7 @@ def test_export_from_a_results_folder_takes_the_units_of_its_poses(tmp_path):
     import laspy
     import pye57
 
-    from engine.graph import PoseGraph
+    from engine.core.graph import PoseGraph
     from engine.synthetic import make_dataset, save_dataset
 
     ds = make_dataset(kind="room", n_scans=2, seed=1, points_per_scan=1000)
@@ -348,7 +348,7 @@ def test_length_units():
 @pytest.mark.parametrize("fmt", ["ply", "las", "laz"])
 def test_exported_files_read_back_with_their_units(tmp_path, fmt):
     """An exported file read by the project's own reader says the export's unit, once the readers record
-    one (``Scan.metadata['units']``, by :mod:`engine.units`' parsers)."""
+    one (``Scan.metadata['units']``, by :mod:`engine.core.units`' parsers)."""
     from engine.io.registry import read_scan_file
 
     pipe, _ = _pipeline(tmp_path, "ft", _scans(n_scans=2, n=100))

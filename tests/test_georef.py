@@ -1,4 +1,4 @@
-"""Georeferencing from control points (engine.georef, `wednesday georef`, `wednesday export --georef`)."""
+"""Georeferencing from control points (engine.app.georef, `wednesday georef`, `wednesday export --georef`)."""
 
 from __future__ import annotations
 
@@ -12,17 +12,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine.errors import ConfigError, GeorefError, InputFileError
-from engine.export import ExportRequest, write_pose_tables
-from engine.geometry import invert, make_transform, pose_errors, so3_exp, transform_points
-from engine.georef import (
+from engine.app.georef import (
     TargetObservation,
     fit_georeference,
     read_control,
     read_site_from_world,
     read_targets,
 )
-from engine.graph import PoseGraph
+from engine.core.errors import ConfigError, GeorefError, InputFileError
+from engine.core.geometry import invert, make_transform, pose_errors, so3_exp, transform_points
+from engine.core.graph import PoseGraph
+from engine.export import ExportRequest, write_pose_tables
 
 #: a survey grid far from the origin (UTM-like eastings / northings)
 SITE_ORIGIN = np.array([512_345.678, 4_987_654.321, 231.5])
@@ -259,7 +259,7 @@ def test_cli_georef_then_export_in_the_site_frame(tmp_path: Path) -> None:
     # the registration report adds the control-point table
     r = _cli("report", str(results), "--scans", str(folder), "--georef", str(georef))
     assert r.returncode == 0, r.stderr
-    from engine.report import html_text
+    from engine.export.report import html_text
 
     html = (results / "report.html").read_text()
     assert "<h2>Georeference</h2>" in html and "4 control points fitted (rigid)" in html
@@ -322,7 +322,7 @@ def test_cli_georef_then_export_in_the_site_frame(tmp_path: Path) -> None:
 
 
 def test_control_point_table_cells() -> None:
-    from engine.georef import TABLE_COLUMNS, ControlPointFit, residual_cells
+    from engine.app.georef import TABLE_COLUMNS, ControlPointFit, residual_cells
 
     p = ControlPointFit("P1", np.zeros(3), np.zeros(3), ["a", "b"], spread=0.002, used=True,
                         residual=np.array([0.001, -0.002, 0.0]), loo_residual=np.array([0.0, 0.0, 0.004]))

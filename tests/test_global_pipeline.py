@@ -23,13 +23,13 @@ import numpy as np
 import pytest
 from helpers import GLOBAL
 
-from engine.config import PipelineConfig
-from engine.errors import DisconnectedGraphError
-from engine.geometry import make_transform, rotation_angle
-from engine.graph import PoseGraph
-from engine.pipeline import Pipeline
-from engine.resolution import Resolution
-from engine.scan import Scan
+from engine.app.pipeline import Pipeline
+from engine.core.config import PipelineConfig
+from engine.core.errors import DisconnectedGraphError
+from engine.core.geometry import make_transform, rotation_angle
+from engine.core.graph import PoseGraph
+from engine.core.scan import Scan
+from engine.matching.resolution import Resolution
 from engine.stages import rotation_averaging as ra
 from engine.stages import spanning_tree as st
 from engine.stages import translation_averaging as ta

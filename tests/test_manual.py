@@ -1,4 +1,4 @@
-"""Aligning a pair by hand (engine.manual): the point-pair fit, its errors, and the hand edge in the pipeline and
+"""Aligning a pair by hand (engine.matching.manual): the point-pair fit, its errors, and the hand edge in the pipeline and
 session: enabled as the user's decision, undone and redone, kept across a pairwise re-run and a project reopen,
 given its pairwise result back, and added for a pair that was no candidate."""
 
@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from helpers import GLOBAL
 
-from engine.config import PipelineConfig
-from engine.errors import EdgeError
-from engine.geometry import invert, pose_errors, transform_points
-from engine.manual import fit_point_pairs
-from engine.session import Session, edit_text
+from engine.app.session import Session, edit_text
+from engine.core.config import PipelineConfig
+from engine.core.errors import EdgeError
+from engine.core.geometry import invert, pose_errors, transform_points
+from engine.matching.manual import fit_point_pairs
 from engine.stages.base import StageStatus
 from engine.synthetic import make_dataset, save_dataset
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import torch
 
-from engine.geometry import random_rotation
+from engine.core.geometry import random_rotation
 from engine.odin.attention import (
     MultiHeadAttention,
     OdinAttention,

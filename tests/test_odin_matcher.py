@@ -8,12 +8,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from engine.config import ClassicalMatcherConfig, PairwiseConfig, ResolutionConfig, VerificationConfig
-from engine.geometry import pose_errors
+from engine.core.config import ClassicalMatcherConfig, PairwiseConfig, ResolutionConfig, VerificationConfig
+from engine.core.geometry import pose_errors
 from engine.matching import odin_matcher
+from engine.matching.preprocess import prepare_scan
+from engine.matching.resolution import choose_resolution
 from engine.matching.result import PairResult
-from engine.preprocess import prepare_scan
-from engine.resolution import choose_resolution
 from engine.synthetic import make_dataset
 
 
@@ -84,7 +84,7 @@ def test_odin_score_floor_rejects_weak_edges():
     """ODIN edges need ``odin.min_score`` on top of the shared verification (its support counts are not on
     the classical scale, so a low-overlap wrong pose can pass the shared thresholds)."""
     from engine.matching.decision import Candidate, decide
-    from engine.verification import Verdict
+    from engine.matching.verification import Verdict
 
     vd = Verdict(overlap_source=0.3, overlap_target=0.3, overlap=0.3, inlier_rmse=0.01, violation=0.01,
                  visible_support=500, score=0.15, accepted=True, reason="")

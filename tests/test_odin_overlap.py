@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from engine.geometry import invert, transform_points
+from engine.core.geometry import invert, transform_points
 from engine.odin.overlap import estimate_overlap, patch_scores
 from tests.test_odin_util import random_pose
 

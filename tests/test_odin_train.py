@@ -10,7 +10,7 @@ import pytest
 import torch
 import yaml
 
-from engine.errors import ConfigError
+from engine.core.errors import ConfigError
 from engine.odin import train as odin_train
 from engine.odin.config import LossConfig, ModelConfig
 from engine.odin.data import DataRecipe, TrainingPairs, build_data, check_allowed

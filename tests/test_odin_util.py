@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from engine.geometry import make_transform, random_rotation
-from engine.resolution import voxel_downsample
+from engine.core.geometry import make_transform, random_rotation
+from engine.matching.resolution import voxel_downsample
 
 
 def box_surface(rng: np.random.Generator, n: int = 4000, size: tuple[float, float, float] = (2.0, 1.5, 1.0)) -> np.ndarray:

@@ -1,7 +1,7 @@
 """Packaging and layout contracts: the engine stays headless, the CLI entry points work, the sample ships.
 
 * no engine module imports (or even tries to import) Qt, VTK, pyvista or ``wednesday_gui``;
-* no ``print(`` in engine library code (only ``engine/cli.py`` talks to the terminal);
+* no ``print(`` in engine library code (only ``engine/cli/main.py`` talks to the terminal);
 * ``wednesday --version`` reports open3d / torch / gtsam and exits 0;
 * ``wednesday dump-config`` output loads back into an equal ``PipelineConfig``;
 * ``assets/sample`` holds the demo scans with their licence.
@@ -61,7 +61,7 @@ def run(args: list[str], timeout: float = 300) -> subprocess.CompletedProcess[st
 
 def test_engine_modules_are_found():
     mods = engine_modules()
-    for expected in ("engine.pipeline", "engine.cli", "engine.io", "engine.io.pcd", "engine.config"):
+    for expected in ("engine.app.pipeline", "engine.cli.main", "engine.io", "engine.io.pcd", "engine.core.config"):
         assert expected in mods
 
 
@@ -130,7 +130,7 @@ def test_version_reports_native_libraries():
 
 
 def test_dump_config_round_trips():
-    from engine.config import PipelineConfig
+    from engine.core.config import PipelineConfig
 
     proc = run([*wednesday_cmd(), "dump-config"], timeout=120)
     assert proc.returncode == 0, proc.stderr
@@ -142,7 +142,7 @@ def test_dump_config_round_trips():
 
 
 def test_dump_config_of_a_saved_config(tmp_path):
-    from engine.config import PipelineConfig
+    from engine.core.config import PipelineConfig
 
     path = tmp_path / "c.yaml"
     path.write_text("seed: 7\nskip: [translation_reestimation]\n")

@@ -9,18 +9,18 @@ import numpy as np
 import pytest
 import yaml
 
-from engine.config import PipelineConfig
-from engine.errors import Cancelled, ConfigError, DisconnectedGraphError, InvalidScanError, ScanReadError
-from engine.evaluation import evaluate
-from engine.geometry import invert, make_transform, random_rotation
+from engine.app.evaluation import evaluate
+from engine.app.outputs import write_results
+from engine.app.pipeline import Pipeline
+from engine.core.config import PipelineConfig
+from engine.core.errors import Cancelled, ConfigError, DisconnectedGraphError, InvalidScanError, ScanReadError
+from engine.core.geometry import invert, make_transform, random_rotation
+from engine.core.progress import RecordingProgress
+from engine.core.scan import Scan
 from engine.io import read_folder
 from engine.matching.classical import register_pair
-from engine.outputs import write_results
-from engine.pipeline import Pipeline
-from engine.preprocess import prepare_scan
-from engine.progress import RecordingProgress
-from engine.resolution import choose_resolution
-from engine.scan import Scan
+from engine.matching.preprocess import prepare_scan
+from engine.matching.resolution import choose_resolution
 from engine.stages.base import StageStatus
 from engine.synthetic import make_dataset, save_dataset
 
@@ -134,7 +134,7 @@ def test_pairwise_cache_and_cancel(room, tmp_path: Path) -> None:
 def test_a_run_with_a_project_reuses_the_folder_cache_and_fills_it(room, tmp_path: Path) -> None:
     """`align --project` on a results folder that a run without a project filled registers no pair again
     (it did all of them), and a project's pairs land in the folder cache too."""
-    from engine.project import new_project
+    from engine.app.project import new_project
 
     folder, _ = room
     scans = read_folder(folder).scans
@@ -180,7 +180,7 @@ def test_classical_matcher_on_a_synthetic_pair(room) -> None:
 def test_gicp_polish_converges_to_the_truth_and_can_be_turned_off(room) -> None:
     """The matcher's last step, generalized ICP on the fine clouds: from a start off by about 1 deg and half a
     voxel on a pair with exact ground truth it lands close to the truth; ``polish: none`` keeps the pose."""
-    from engine.geometry import pose_errors
+    from engine.core.geometry import pose_errors
     from engine.matching.classical import polish
 
     folder, ds = room
@@ -216,7 +216,7 @@ def test_gicp_polish_converges_to_the_truth_and_can_be_turned_off(room) -> None:
     assert r.metrics["polish_rotation_deg"] == pytest.approx(moved[0], abs=1e-9)
     assert r.metrics["polish_translation"] == pytest.approx(moved[1], abs=1e-12)
     assert "polish_rotation_deg" not in raw.metrics
-    from engine.geometry import transform_points
+    from engine.core.geometry import transform_points
 
     d = np.linalg.norm(transform_points(r.target_from_source, r.source_points) - r.target_points, axis=1)
     assert d.max() <= r.metrics["inlier_threshold"] + 1e-12
@@ -228,7 +228,7 @@ def test_scans_in_georeferenced_coordinates_register(room, tmp_path: Path) -> No
     to the same accuracy. ICP turns about the frame's origin, so the matcher moves such clouds next to it."""
     import dataclasses
 
-    from engine.geometry import pose_errors, transform_points
+    from engine.core.geometry import pose_errors, transform_points
     from engine.matching.classical import origin_shift
 
     folder, ds = room
@@ -270,7 +270,7 @@ def _georeferenced(ds, scans: list[Scan], offset: np.ndarray, seed: int = 3) -> 
     (a rough georeference), and their true poses in that frame."""
     import dataclasses
 
-    from engine.geometry import transform_points
+    from engine.core.geometry import transform_points
 
     G = ds.gt_world_from_scan
     rng = np.random.default_rng(seed)
@@ -290,7 +290,7 @@ def test_a_georeferenced_survey_aligns_as_next_to_its_origin(room, tmp_path: Pat
     coordinates: both reach the truth alike. The translation stages and the tree's tolerances measure at each
     scan's centre there, not at an origin kilometres away. (The two runs differ a little: the voxel grid
     falls differently on the points, so a pair near the matcher's thresholds can go either way.)"""
-    from engine.geometry import pose_errors, transform_points
+    from engine.core.geometry import pose_errors, transform_points
 
     folder, ds = room
     scans = read_folder(folder).scans
@@ -416,8 +416,8 @@ def test_prior_poses_fix_the_frame(room, tmp_path: Path) -> None:
 def test_config_refuses_nan_and_inf() -> None:
     """A NaN or infinite parameter is an error naming it (from a file, the GUI form or the CLI alike), not a
     run that fails later for another reason."""
-    from engine.config import PipelineConfig
-    from engine.errors import ConfigError
+    from engine.core.config import PipelineConfig
+    from engine.core.errors import ConfigError
 
     for section, key in [("resolution", "voxel_size"), ("pairwise", "verification.min_score"),
                          ("rotation_averaging", "kernel_scale_deg")]:

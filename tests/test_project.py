@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine.config import PipelineConfig
-from engine.errors import ProjectError
+from engine.app.pipeline import Pipeline
+from engine.app.project import _SCHEMA_V1, SCHEMA_VERSION, Project, load_pipeline, new_project
+from engine.core.config import PipelineConfig
+from engine.core.errors import ProjectError
 from engine.io import read_folder
-from engine.pipeline import Pipeline
-from engine.project import _SCHEMA_V1, SCHEMA_VERSION, Project, load_pipeline, new_project
 from engine.stages.base import StageStatus
 
 
@@ -226,10 +226,10 @@ _CHILD = textwrap.dedent(
     """
     import sys
     from pathlib import Path
-    from engine.config import PipelineConfig
+    from engine.core.config import PipelineConfig
     from engine.io import read_folder
-    from engine.pipeline import Pipeline
-    from engine.project import Project, load_pipeline, new_project
+    from engine.app.pipeline import Pipeline
+    from engine.app.project import Project, load_pipeline, new_project
 
     folder, path, work = Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[3])
     cfg = PipelineConfig()

@@ -15,9 +15,9 @@ from pathlib import Path
 import pytest
 from helpers import SAMPLE, close_elsewhere, project_held_elsewhere
 
-from engine.errors import ProjectError, ProjectLockedError
-from engine.project import Project, lock_path_of
-from engine.session import Session
+from engine.app.project import Project, lock_path_of
+from engine.app.session import Session
+from engine.core.errors import ProjectError, ProjectLockedError
 
 
 @pytest.fixture
@@ -68,7 +68,7 @@ def test_a_lock_left_by_a_killed_process_is_taken_over(project: Path, held: subp
     os.kill(held.pid, signal.SIGKILL)
     held.wait(timeout=30)
     assert json.loads(lock_path_of(project).read_text())["pid"] == held.pid  # it could not clean up
-    with caplog.at_level(logging.INFO, logger="engine.project"), Project.open(project) as p:
+    with caplog.at_level(logging.INFO, logger="engine.app.project"), Project.open(project) as p:
         assert p.locked  # the kernel dropped the dead process's lock: the file alone does not count
         assert json.loads(lock_path_of(project).read_text())["pid"] == os.getpid()
     assert f"lock file of pid {held.pid}" in caplog.text and "taken over" in caplog.text
@@ -155,7 +155,7 @@ def test_a_folder_that_takes_no_lock_file_opens_without_one(project: Path, caplo
         return real_open(path, flags, *args)
 
     monkeypatch.setattr(os, "open", refusing)
-    with caplog.at_level(logging.WARNING, logger="engine.project"), Project.open(project) as p:
+    with caplog.at_level(logging.WARNING, logger="engine.app.project"), Project.open(project) as p:
         assert not p.locked
     assert "no lock file can be made beside it" in caplog.text
 
@@ -181,7 +181,7 @@ def test_a_lock_file_of_another_user_is_locked_through_reading(project: Path, mo
 def _other_process_opens(project: Path) -> str:
     """Another process opens ``project`` for writing: its error message ('' when it opened)."""
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    r = subprocess.run([sys.executable, "-c", "import sys\nfrom engine.project import Project\n"
+    r = subprocess.run([sys.executable, "-c", "import sys\nfrom engine.app.project import Project\n"
                         "Project.open(sys.argv[1]).close()", str(project)], capture_output=True, text=True, env=env,
                        timeout=120)
     return r.stderr.strip().splitlines()[-1] if r.returncode != 0 else ""
@@ -191,13 +191,13 @@ def test_a_file_system_without_locks_opens_without_one(project: Path, caplog: py
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     import errno
 
-    import engine.project as module
+    import engine.app.project as module
 
     def no_locks(fd, op):  # type: ignore[no-untyped-def]
         raise OSError(errno.ENOLCK, "No locks available")
 
     monkeypatch.setattr(module.fcntl, "flock", no_locks)
-    with caplog.at_level(logging.WARNING, logger="engine.project"), Project.open(project) as p:
+    with caplog.at_level(logging.WARNING, logger="engine.app.project"), Project.open(project) as p:
         assert not p.locked
     assert "takes no locks (No locks available)" in caplog.text
 

@@ -13,16 +13,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine.config import ResolutionConfig
-from engine.errors import InvalidScanError, ScanReadError
+from engine.core.config import ResolutionConfig
+from engine.core.errors import InvalidScanError, ScanReadError
+from engine.core.scan import Scan
 from engine.io import read_folder, read_scan_file
 from engine.io.e57 import write_e57
 from engine.io.pcd import write_pcd
 from engine.io.ply import write_ply
+from engine.io.scan_source import ScanSet
 from engine.io.xyz import write_xyz
-from engine.resolution import choose_resolution
-from engine.scan import Scan
-from engine.scan_source import ScanSet
+from engine.matching.resolution import choose_resolution
 
 XYZ3 = ["property float x", "property float y", "property float z"]
 

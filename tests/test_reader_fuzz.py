@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine.errors import ScanReadError
+from engine.core.errors import ScanReadError
+from engine.core.scan import Scan
 from engine.io import read_scan_file
 from engine.io.e57 import write_e57
 from engine.io.las import write_las
@@ -29,7 +30,6 @@ from engine.io.pcd import write_pcd
 from engine.io.ply import write_ply
 from engine.io.registry import _READERS, _ensure_builtin_readers
 from engine.io.xyz import write_xyz
-from engine.scan import Scan
 
 SEED = 20240613
 #: Mutated files per seed file (14 seeds -> 3500 cases).

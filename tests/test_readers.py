@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine.errors import ExportError, ScanReadError
-from engine.geometry import make_transform, quaternion_to_rotation, random_rotation
+from engine.core.errors import ExportError, ScanReadError
+from engine.core.geometry import make_transform, quaternion_to_rotation, random_rotation
 from engine.io import read_folder, read_scan_file, registered_extensions
 from engine.io.e57 import write_e57
 from engine.io.las import write_las

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 import engine.io as io_mod
-from engine.config import PipelineConfig
-from engine.errors import ScanReadError
-from engine.project import Project
-from engine.session import ExportOptions, Session
+from engine.app.project import Project
+from engine.app.session import ExportOptions, Session
+from engine.core.config import PipelineConfig
+from engine.core.errors import ScanReadError
 
 
 def _config() -> PipelineConfig:
@@ -296,7 +296,7 @@ def test_a_scan_changed_behind_the_project_is_still_caught(
 def test_what_is_shown_does_not_depend_on_the_scans_held(tmp_path: Path, reads: list[str]) -> None:
     """Scans larger than a preview: the display is drawn from the preview whether the scan is held in full,
     released, or reopened from a project (before, a held scan was subsampled from its full points)."""
-    from engine.scan_source import PREVIEW_POINTS
+    from engine.io.scan_source import PREVIEW_POINTS
     from engine.synthetic import write_ply
 
     folder = tmp_path / "big"
@@ -394,8 +394,8 @@ def test_an_export_after_a_reopen_is_the_export_of_the_scans_read(
 def test_previews_are_named_by_their_attributes_and_odd_files_are_not_used(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    from engine.scan import Scan
-    from engine.scan_source import PreviewStore, ScanHandle
+    from engine.core.scan import Scan
+    from engine.io.scan_source import PreviewStore, ScanHandle
 
     rng = np.random.default_rng(0)
     pts = rng.normal(size=(500, 3))
@@ -465,7 +465,7 @@ def test_a_scan_whose_file_is_gone_shows_nothing_and_is_not_read_again(
     monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture,
 ) -> None:
 
-    from engine.scan_source import ScanHandle
+    from engine.io.scan_source import ScanHandle
 
     tries: list[str] = []
     real_load = ScanHandle.load
@@ -505,9 +505,9 @@ def test_pipelines_sharing_a_work_folder_never_load_each_others_working_copies(
 ) -> None:
     """Without the prepared-scan cache, a working copy's file for the workers is named by its content key
     (before, by its position: a second project in the same work folder overwrote the first one's)."""
-    from engine.cache import load_working_scan
+    from engine.app.pipeline import Pipeline
     from engine.io import read_folder
-    from engine.pipeline import Pipeline
+    from engine.matching.cache import load_working_scan
     from engine.synthetic import make_dataset, save_dataset
 
     other = tmp_path / "other"
@@ -539,8 +539,8 @@ def test_the_command_line_uses_the_project_work_folder(
     from helpers import logging_kept
     from typer.testing import CliRunner
 
-    import engine.pipeline as pipeline_mod
-    from engine.cli import app
+    import engine.app.pipeline as pipeline_mod
+    from engine.cli.main import app
 
     project, work, _poses = made
     prepared: list[str] = []
@@ -596,8 +596,8 @@ def test_an_edit_of_edges_writes_those_edges_and_the_scans_it_leaves_out(
 def test_a_missing_scan_file_does_not_lock_the_project(scan_folder: Path, tmp_path: Path) -> None:
     """One scan file gone (not the whole folder moved): the project still lists, edits and exports the
     other scans; what needs the missing scan's points says which scan. A changed file still stops writing."""
-    from engine.errors import ProjectError, WednesdayError
-    from engine.session import ExportOptions
+    from engine.app.session import ExportOptions
+    from engine.core.errors import ProjectError, WednesdayError
 
     folder = tmp_path / "scans"
     shutil.copytree(scan_folder, folder)

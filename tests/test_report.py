@@ -11,11 +11,11 @@ from html.parser import HTMLParser
 import numpy as np
 import pytest
 
-from engine.errors import ExportError
-from engine.geometry import invert, make_transform, so3_exp, transform_points
-from engine.graph import Edge
-from engine.pipeline import Pipeline
-from engine.report import (
+from engine.app.pipeline import Pipeline
+from engine.core.errors import ExportError
+from engine.core.geometry import invert, make_transform, so3_exp, transform_points
+from engine.core.graph import Edge
+from engine.export.report import (
     OVERLAP_FACTOR,
     collect_report,
     fmt,

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine.config import PipelineConfig
-from engine.errors import ConfigError, InvalidTransformError
-from engine.geometry import MAX_TRANSLATION, validate_transform
+from engine.core.config import PipelineConfig
+from engine.core.errors import ConfigError, InvalidTransformError
+from engine.core.geometry import MAX_TRANSLATION, validate_transform
 
 
 @pytest.mark.parametrize(
@@ -76,7 +76,7 @@ def test_large_real_coordinates_are_accepted() -> None:
 def test_whether_a_run_finished_is_asked_of_any_poses_file_without_a_traceback(tmp_path: Path) -> None:
     """`wednesday export` asks first; a poses.json nested too deeply gave a RecursionError there (the reader
     of the poses names the file)."""
-    from engine.outputs import alignment_unfinished
+    from engine.app.outputs import alignment_unfinished
 
     for content in (b"[" * 100_000 + b"]" * 100_000, b"\xff\xfe", b"[1, 2]", b'{"complete": false}'):
         (tmp_path / "poses.json").write_bytes(content)
@@ -85,7 +85,7 @@ def test_whether_a_run_finished_is_asked_of_any_poses_file_without_a_traceback(t
 
 def test_a_damaged_graph_json_is_named_as_a_results_file(tmp_path: Path) -> None:
     """Not "invalid configuration in …/graph.json": it is a results file."""
-    from engine.errors import UsageError
+    from engine.core.errors import UsageError
     from engine.export.results import load_results_graph
 
     eye = [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]

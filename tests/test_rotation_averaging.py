@@ -15,10 +15,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from engine.config import RotationAveragingConfig, SpanningTreeConfig
-from engine.errors import DisconnectedGraphError
-from engine.geometry import make_transform, project_to_so3, random_rotation, rotation_angle, so3_exp
-from engine.graph import Edge, PoseGraph
+from engine.core.config import RotationAveragingConfig, SpanningTreeConfig
+from engine.core.errors import DisconnectedGraphError
+from engine.core.geometry import make_transform, project_to_so3, random_rotation, rotation_angle, so3_exp
+from engine.core.graph import Edge, PoseGraph
 from engine.stages import rotation_averaging as ra
 from engine.stages import spanning_tree as st
 from engine.synthetic import PoseGraphProblem, make_pose_graph_problem

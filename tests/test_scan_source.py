@@ -1,4 +1,4 @@
-"""Scans read, measured and released one at a time (engine.scan_source): the same results as with every scan
+"""Scans read, measured and released one at a time (engine.io.scan_source): the same results as with every scan
 in memory, previews for display, exports and projects that read released scans again, and a typed error
 when a file changed after it was read."""
 
@@ -11,13 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine.config import PipelineConfig, ResolutionConfig
-from engine.errors import ConfigError, ScanReadError
+from engine.app.pipeline import Pipeline
+from engine.app.session import Session
+from engine.core.config import PipelineConfig, ResolutionConfig
+from engine.core.errors import ConfigError, ScanReadError
 from engine.io import read_folder
-from engine.pipeline import Pipeline
-from engine.resolution import ResolutionSurvey, choose_resolution
-from engine.scan_source import PREVIEW_POINTS, ScanSet, parse_bytes, preview_of
-from engine.session import Session
+from engine.io.scan_source import PREVIEW_POINTS, ScanSet, parse_bytes, preview_of
+from engine.matching.resolution import ResolutionSurvey, choose_resolution
 
 
 def _config() -> PipelineConfig:
@@ -94,7 +94,7 @@ def test_released_scans_give_the_same_alignment_and_keep_a_preview(scan_folder: 
 
 
 def test_previews_are_fixed_subsets_with_their_attributes() -> None:
-    from engine.scan import Scan
+    from engine.core.scan import Scan
 
     n = 3 * PREVIEW_POINTS // 1000
     rng = np.random.default_rng(0)
@@ -110,9 +110,9 @@ def test_previews_are_fixed_subsets_with_their_attributes() -> None:
 
 
 def test_a_session_with_no_scan_memory_displays_exports_and_reopens(scan_folder: Path, tmp_path: Path) -> None:
+    from engine.app.session import ExportOptions
     from engine.io import read_scan_file
     from engine.io.ply import read_ply
-    from engine.session import ExportOptions
 
     s = Session(_config(), cache_dir=tmp_path / "cache", scan_memory=0)
     s.open_folder(scan_folder)
@@ -247,7 +247,7 @@ def test_the_exporter_reads_an_e57_file_scan_by_scan_in_any_order(tmp_path: Path
 
 
 def test_reading_a_folder_shows_progress_and_can_be_cancelled(scan_folder: Path, tmp_path: Path) -> None:
-    from engine.errors import Cancelled
+    from engine.core.errors import Cancelled
 
     s = Session(_config(), cache_dir=tmp_path / "cache")
     seen: list[tuple[str, int, int | None]] = []
@@ -271,7 +271,7 @@ def test_reading_a_folder_shows_progress_and_can_be_cancelled(scan_folder: Path,
 def test_prepared_scans_are_cached_by_content_and_settings(scan_folder: Path, tmp_path: Path,
                                                            monkeypatch: pytest.MonkeyPatch,
                                                            caplog: pytest.LogCaptureFixture) -> None:
-    import engine.pipeline as pipeline_mod
+    import engine.app.pipeline as pipeline_mod
 
     cfg = _config()
     first = Pipeline(read_folder(scan_folder).scans, cfg, work_dir=tmp_path / "w")

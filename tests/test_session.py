@@ -15,8 +15,7 @@ import numpy as np
 import pytest
 from helpers import GLOBAL, REPO, SAMPLE, removable_edge
 
-from engine.errors import ConfigError, DisconnectedGraphError, ScanReadError
-from engine.session import (
+from engine.app.session import (
     ExportOptions,
     ExportUnavailableError,
     NoProjectError,
@@ -26,6 +25,7 @@ from engine.session import (
     StageOrderError,
     export_available,
 )
+from engine.core.errors import ConfigError, DisconnectedGraphError, ScanReadError
 from engine.stages.base import StageStatus
 
 pytestmark = pytest.mark.slow
@@ -411,7 +411,7 @@ def test_export_writes_results_and_clouds(ran: tuple[Session, Recorder], tmp_pat
 
 def test_engine_session_does_not_import_qt() -> None:
     code = (
-        "import sys, engine.session, engine.pipeline; "
+        "import sys, engine.app.session, engine.app.pipeline; "
         "bad = [m for m in sys.modules if m.split('.')[0] in ('PySide6', 'pyvista', 'pyvistaqt', 'vtk', "
         "'wednesday_gui')]; "
         "assert not bad, bad"
@@ -420,7 +420,7 @@ def test_engine_session_does_not_import_qt() -> None:
 
 
 def test_georeference_needs_global_poses(folder: Path, cache_dir: Path, tmp_path: Path) -> None:
-    from engine.errors import GeorefError
+    from engine.core.errors import GeorefError
 
     s = Session(cache_dir=cache_dir)
     s.open_folder(folder)

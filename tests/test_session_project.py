@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from helpers import removable_edge
 
-from engine.config import PipelineConfig
-from engine.errors import ProjectError
-from engine.project import Project
-from engine.session import NoProjectFileError, ScansMovedError, Session, edit_text, looks_like_project
+from engine.app.project import Project
+from engine.app.session import NoProjectFileError, ScansMovedError, Session, edit_text, looks_like_project
+from engine.core.config import PipelineConfig
+from engine.core.errors import ProjectError
 from engine.stages.base import StageStatus
 
 pytestmark = pytest.mark.slow
@@ -361,9 +361,9 @@ def test_edit_texts() -> None:
 # ------------------------------------------------------------------------- the engine side of the new kinds
 def test_pipeline_undo_redo_of_every_kind_after_a_restart(scan_folder: Path, tmp_path: Path) -> None:
     """``Pipeline.undo``/``redo`` replay each recorded kind (engine level, without the session)."""
+    from engine.app.pipeline import EDIT_KINDS, Pipeline
+    from engine.app.project import load_pipeline, new_project
     from engine.io import read_folder
-    from engine.pipeline import EDIT_KINDS, Pipeline
-    from engine.project import load_pipeline, new_project
 
     pipe = Pipeline(read_folder(scan_folder).scans, _config(), work_dir=tmp_path / "w1")
     seen: list[str] = []
@@ -489,7 +489,7 @@ def test_undo_is_not_refused_for_edges_the_spanning_tree_turned_off(scan_folder:
     would). Undoing the enable must not be refused as "disconnected": the spanning tree decides those edges
     again when it runs. An undo that is refused (the other edges turned off by the user) changes nothing,
     the history included."""
-    from engine.errors import DisconnectedGraphError
+    from engine.core.errors import DisconnectedGraphError
 
     s = _session(tmp_path)
     s.open_folder(scan_folder)

@@ -12,8 +12,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from engine import synthetic as sy
-from engine.geometry import invert, pose_errors, relative_pose, rotation_angle, transform_points
-from engine.scan import Scan
+from engine.core.geometry import invert, pose_errors, relative_pose, rotation_angle, transform_points
+from engine.core.scan import Scan
 
 
 def _connected(n: int, pairs: list[tuple[int, int]]) -> bool:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from engine.config import TranslationAveragingConfig
+from engine.core.config import TranslationAveragingConfig
 from engine.stages import translation_averaging as ta
 from engine.synthetic import PoseGraphProblem, make_pose_graph_problem
 

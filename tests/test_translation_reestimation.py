@@ -23,8 +23,8 @@ import itertools
 import numpy as np
 import pytest
 
-from engine.config import TranslationReestimationConfig
-from engine.geometry import make_transform, random_rotation, transform_points
+from engine.core.config import TranslationReestimationConfig
+from engine.core.geometry import make_transform, random_rotation, transform_points
 from engine.stages import translation_reestimation as tr
 from engine.synthetic import make_pose_graph_problem
 

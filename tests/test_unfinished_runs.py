@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine.config import PipelineConfig
-from engine.errors import DisconnectedGraphError, ExportError
+from engine.app.outputs import alignment_unfinished, write_results
+from engine.app.pipeline import Pipeline
+from engine.core.config import PipelineConfig
+from engine.core.errors import DisconnectedGraphError, ExportError
 from engine.export import ExportRequest, check_finished, export_results
 from engine.io import read_folder
-from engine.outputs import alignment_unfinished, write_results
-from engine.pipeline import Pipeline
 from engine.synthetic import make_dataset, save_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -99,7 +99,7 @@ def test_a_failed_rerun_keeps_the_finished_alignment(folders: tuple[Path, Path],
 
 
 def test_the_gui_session_refuses_to_export_an_unfinished_run(folders: tuple[Path, Path], tmp_path: Path) -> None:
-    from engine.session import ExportOptions, Session
+    from engine.app.session import ExportOptions, Session
 
     _, grown = folders
     s = Session(_cfg(), cache_dir=lambda _f: tmp_path / "work")
@@ -121,8 +121,8 @@ def test_ctrl_c_leaves_the_stage_pending_says_so_and_writes_no_report(folders: t
     """Ctrl-C (KeyboardInterrupt) in a stage is a cancel: the stage goes back to pending (it stayed
     "running" in summary.json), the log says so, and `align` writes the results but not the report, which
     took seconds after the user asked to stop."""
-    from engine.cli import _export_and_report
-    from engine.progress import NullProgress
+    from engine.cli.main import _export_and_report
+    from engine.core.progress import NullProgress
 
     class CtrlC(NullProgress):
         def advance(self, n: int = 1) -> None:

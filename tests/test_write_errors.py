@@ -16,15 +16,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine.cache import PairCache
-from engine.config import PipelineConfig
-from engine.errors import ExportError, ProjectError
-from engine.fileio import atomic_open
+from engine.app.outputs import write_results
+from engine.app.pipeline import Pipeline
+from engine.app.project import Project
+from engine.core.config import PipelineConfig
+from engine.core.errors import ExportError, ProjectError
+from engine.core.fileio import atomic_open
 from engine.io import read_folder
+from engine.matching.cache import PairCache
 from engine.matching.result import PairResult
-from engine.outputs import write_results
-from engine.pipeline import Pipeline
-from engine.project import Project
 from engine.stages.base import StageStatus
 
 
@@ -140,10 +140,10 @@ def test_a_pair_cache_that_cannot_be_written_is_warned_about_once(tmp_path: Path
     _refuse_files(monkeypatch)
     cache = PairCache(tmp_path / "cache")
     res = PairResult("a", "b", "classical", np.eye(4), True, "")
-    with caplog.at_level(logging.WARNING, logger="engine.cache"):
+    with caplog.at_level(logging.WARNING, logger="engine.matching.cache"):
         for k in ("k1", "k2", "k3"):
             cache.put(k, res)
-    warned = [r for r in caplog.records if r.name == "engine.cache"]
+    warned = [r for r in caplog.records if r.name == "engine.matching.cache"]
     assert len(warned) == 1 and warned[0].levelno == logging.WARNING
     assert str(tmp_path / "cache" / "k1.npz") in warned[0].getMessage()
     assert "No space left on device" in warned[0].getMessage()
@@ -159,6 +159,6 @@ def test_a_full_disk_during_pairwise_keeps_the_results(scan_folder: Path, tmp_pa
         pipe.run()
     assert all(pipe.status[s] == StageStatus.DONE for s in pipe.stages), pipe.status
     assert pipe.unfinished() is None and any(e.enabled for e in pipe.graph.edges)
-    warned = [r for r in caplog.records if r.name == "engine.cache"]
+    warned = [r for r in caplog.records if r.name == "engine.matching.cache"]
     assert len(warned) == 1 and "No space left on device" in warned[0].getMessage()
     assert not [r for r in caplog.records if r.levelno >= logging.ERROR]

@@ -1,6 +1,6 @@
 """Wednesday desktop application (PySide6 + pyvistaqt).
 
-The GUI only shows and edits engine state: it drives an :class:`engine.session.Session` (scans, pose
+The GUI only shows and edits engine state: it drives an :class:`engine.app.session.Session` (scans, pose
 graph, stage states, selection, undo history) and redraws when the session announces a change. All
 computation runs in the engine, off the GUI thread. Start it with ``wednesday-gui [FOLDER]``.
 """

@@ -153,9 +153,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.warning("QT_QPA_PLATFORM=offscreen: the 3D views will stay empty (use Xvfb with the xcb platform)")
     from PySide6 import QtCore, QtWidgets
 
-    from engine.config import PipelineConfig
-    from engine.errors import WednesdayError
-    from engine.session import Session
+    from engine.app.session import Session
+    from engine.core.config import PipelineConfig
+    from engine.core.errors import WednesdayError
     from wednesday_gui.settings import SETTINGS_ENV
 
     config = None

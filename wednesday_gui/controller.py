@@ -11,10 +11,7 @@ from typing import Any
 
 from PySide6 import QtCore, QtWidgets
 
-from engine.config import PipelineConfig
-from engine.errors import Cancelled, DisconnectedGraphError, StageError, UnitsMismatchError, WednesdayError
-from engine.graph import EdgeKey
-from engine.session import (
+from engine.app.session import (
     PROJECT_SUFFIX,
     ExportOptions,
     ExportOutcome,
@@ -24,6 +21,15 @@ from engine.session import (
     StageOrderError,
     looks_like_project,
 )
+from engine.core.config import PipelineConfig
+from engine.core.errors import (
+    Cancelled,
+    DisconnectedGraphError,
+    StageError,
+    UnitsMismatchError,
+    WednesdayError,
+)
+from engine.core.graph import EdgeKey
 from wednesday_gui import fmt
 from wednesday_gui.errors import Report, describe
 from wednesday_gui.settings import add_recent_folder, add_recent_project

@@ -12,9 +12,9 @@ import pyvista as pv
 from PySide6 import QtCore, QtWidgets
 from pyvistaqt import QtInteractor
 
-from engine.errors import WednesdayError
-from engine.graph import EdgeKey
-from engine.session import EdgeOverlay, EdgeRow
+from engine.app.session import EdgeOverlay, EdgeRow
+from engine.core.errors import WednesdayError
+from engine.core.graph import EdgeKey
 from wednesday_gui import fmt
 from wednesday_gui.colors import RESIDUAL_CMAP
 from wednesday_gui.controller import Controller

@@ -11,8 +11,8 @@ from typing import Any
 
 from PySide6 import QtCore, QtGui, QtWidgets
 
-from engine.graph import EdgeKey
-from engine.session import EdgeRow
+from engine.app.session import EdgeRow
+from engine.core.graph import EdgeKey
 from wednesday_gui import fmt
 from wednesday_gui.colors import residual_fraction
 from wednesday_gui.controller import Controller
@@ -48,7 +48,7 @@ def _num(v: Any) -> float | None:
 
 
 class EdgeTableModel(QtCore.QAbstractTableModel):
-    """Rows are :class:`engine.session.EdgeRow` snapshots; toggling the checkbox asks ``on_toggle``."""
+    """Rows are :class:`engine.app.session.EdgeRow` snapshots; toggling the checkbox asks ``on_toggle``."""
 
     def __init__(self, units: str = "m", parent: QtCore.QObject | None = None):
         super().__init__(parent)

@@ -7,7 +7,16 @@ import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
-from engine.errors import (
+from engine.app.session import (
+    ExportUnavailableError,
+    NoProjectError,
+    NoProjectFileError,
+    NotEnoughScansError,
+    ScansMovedError,
+    SessionBusyError,
+    StageOrderError,
+)
+from engine.core.errors import (
     Cancelled,
     ConfigError,
     DisconnectedGraphError,
@@ -18,15 +27,6 @@ from engine.errors import (
     ScanReadError,
     StageError,
     WednesdayError,
-)
-from engine.session import (
-    ExportUnavailableError,
-    NoProjectError,
-    NoProjectFileError,
-    NotEnoughScansError,
-    ScansMovedError,
-    SessionBusyError,
-    StageOrderError,
 )
 
 

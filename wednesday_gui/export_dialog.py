@@ -8,7 +8,7 @@ from typing import Any
 
 from PySide6 import QtCore, QtGui, QtWidgets
 
-from engine.session import ExportOptions, ExportOutcome, export_available
+from engine.app.session import ExportOptions, ExportOutcome, export_available
 from wednesday_gui.controller import Controller
 
 FORMATS = (("ply", "PLY"), ("e57", "E57"), ("laz", "LAZ"), ("las", "LAS"))

@@ -1,4 +1,4 @@
-"""Georeference: fit the site frame to surveyed control points (``engine.georef``), see every point's residual
+"""Georeference: fit the site frame to surveyed control points (``engine.app.georef``), see every point's residual
 (and its leave-one-out residual, where a wrong control point stands out), leave points out of the fit, and
 save the georeference file that the export applies."""
 
@@ -9,8 +9,8 @@ from typing import Any
 
 from PySide6 import QtCore, QtWidgets
 
-from engine.errors import WednesdayError
-from engine.georef import TABLE_COLUMNS
+from engine.app.georef import TABLE_COLUMNS
+from engine.core.errors import WednesdayError
 from wednesday_gui import fmt
 from wednesday_gui.controller import Controller
 
@@ -108,7 +108,7 @@ class GeorefDialog(QtWidgets.QDialog):
     def pick_targets(self, modal: bool = True) -> Any:
         """The picking dialog, with the control file's names and the targets file's picks when they read; a
         saved targets file becomes this dialog's and is fitted. ``modal=False`` returns the open dialog."""
-        from engine.georef import read_control, read_targets
+        from engine.app.georef import read_control, read_targets
         from wednesday_gui.target_picks import TargetPickDialog
 
         names: list[str] = []

@@ -10,8 +10,8 @@ from typing import Any
 import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
 
-from engine.graph import EdgeKey
-from engine.session import EdgeRow
+from engine.app.session import EdgeRow
+from engine.core.graph import EdgeKey
 from wednesday_gui import fmt
 from wednesday_gui.colors import (
     RESIDUAL_GOOD,

@@ -12,9 +12,15 @@ import numpy as np
 from PySide6 import QtCore, QtWidgets
 from pyvistaqt import QtInteractor
 
-from engine.errors import WednesdayError
-from engine.graph import EdgeKey
-from engine.manual import START_PICKS, START_POSES, fit_point_pairs, read_point_pairs, write_point_pairs
+from engine.core.errors import WednesdayError
+from engine.core.graph import EdgeKey
+from engine.matching.manual import (
+    START_PICKS,
+    START_POSES,
+    fit_point_pairs,
+    read_point_pairs,
+    write_point_pairs,
+)
 from wednesday_gui import fmt
 from wednesday_gui.controller import Controller
 from wednesday_gui.view3d import BACKGROUND, BACKGROUND_TOP
@@ -139,7 +145,7 @@ class HandAlignDialog(QtWidgets.QDialog):
         self._refresh()
 
     def save_picks(self, path: str | Path) -> Path:
-        """Write the complete pairs to ``path`` (the layout ``engine.manual.read_point_pairs`` reads)."""
+        """Write the complete pairs to ``path`` (the layout ``engine.matching.manual.read_point_pairs`` reads)."""
         S, T = self.pairs()
         return write_point_pairs(path, S, T, source=self.key[0], target=self.key[1])
 

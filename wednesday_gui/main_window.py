@@ -1,6 +1,6 @@
 """The main window: the 3D view in the middle, scans and stages on the left, the pose graph and the selected
 edge's evidence on the right, the edge table (and the log) at the bottom; menus, toolbar, shortcuts, a
-status bar with the global numbers, a progress bar with Cancel. Built from a :class:`engine.session.Session`
+status bar with the global numbers, a progress bar with Cancel. Built from a :class:`engine.app.session.Session`
 it only shows and edits; the session does the work."""
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ from typing import Any
 
 from PySide6 import QtCore, QtGui, QtWidgets
 
-from engine.errors import WednesdayError
-from engine.graph import EdgeKey
-from engine.session import PROJECT_SUFFIX, Session, looks_like_project
+from engine.app.session import PROJECT_SUFFIX, Session, looks_like_project
+from engine.core.errors import WednesdayError
+from engine.core.graph import EdgeKey
 from engine.stages.base import StageStatus
 from wednesday_gui import fmt
 from wednesday_gui.controller import Controller

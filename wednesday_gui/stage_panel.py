@@ -7,7 +7,7 @@ from typing import Any
 
 from PySide6 import QtCore, QtGui, QtWidgets
 
-from engine.session import StageRow
+from engine.app.session import StageRow
 from engine.stages.base import StageStatus
 from wednesday_gui import fmt
 from wednesday_gui.config_form import ConfigForm

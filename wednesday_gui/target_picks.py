@@ -16,7 +16,7 @@ import numpy as np
 from PySide6 import QtWidgets
 from pyvistaqt import QtInteractor
 
-from engine.fileio import atomic_write_text
+from engine.core.fileio import atomic_write_text
 from wednesday_gui.controller import Controller
 from wednesday_gui.view3d import BACKGROUND, BACKGROUND_TOP
 
@@ -155,7 +155,7 @@ class TargetPickDialog(QtWidgets.QDialog):
         try:
             atomic_write_text(Path(path), self.text())
         except OSError as exc:
-            from engine.errors import ExportError
+            from engine.core.errors import ExportError
 
             self.controller.show_error(ExportError(path, exc.strerror or str(exc)))
             return None

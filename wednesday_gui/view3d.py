@@ -16,9 +16,9 @@ import pyvista as pv
 from PySide6 import QtCore, QtWidgets
 from pyvistaqt import QtInteractor
 
-from engine.geometry import transform_points
-from engine.graph import EdgeKey
-from engine.session import EdgeRow
+from engine.app.session import EdgeRow
+from engine.core.geometry import transform_points
+from engine.core.graph import EdgeKey
 from wednesday_gui import fmt
 from wednesday_gui.colors import RESIDUAL_CMAP, residual_rgb, scan_rgb
 from wednesday_gui.controller import Controller

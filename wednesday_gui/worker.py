@@ -12,7 +12,7 @@ from typing import Any
 
 from PySide6 import QtCore
 
-from engine.session import Session
+from engine.app.session import Session
 
 log = logging.getLogger(__name__)
 

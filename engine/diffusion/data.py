@@ -10,8 +10,8 @@ Two sources (:class:`DataRecipe`), never the evaluation scans:
   pose of every crop is known by construction. A folder with a ``gt_world_from_scan.json`` (an evaluation
   dataset) is refused.
 
-Every scan is prepared exactly as the pipeline prepares it (:func:`engine.resolution.choose_resolution`
-over the set, :func:`engine.preprocess.prepare_scan`), and the features of the chosen extractor are
+Every scan is prepared exactly as the pipeline prepares it (:func:`engine.matching.resolution.choose_resolution`
+over the set, :func:`engine.matching.preprocess.prepare_scan`), and the features of the chosen extractor are
 computed once and stored (:func:`build_data` writes ``sets.npz``); the poses are the ground truth. The data
 is a deterministic function of the recipe.
 """
@@ -27,13 +27,13 @@ from typing import Any, cast
 
 import numpy as np
 
-from engine.config import ClassicalMatcherConfig, ResolutionConfig, dataclass_from_dict
+from engine.core.config import ClassicalMatcherConfig, ResolutionConfig, dataclass_from_dict
+from engine.core.errors import ConfigError
+from engine.core.geometry import make_transform, random_rotation, transform_points
+from engine.core.scan import Scan
 from engine.diffusion.features import FeatureExtractor, scan_features
-from engine.errors import ConfigError
-from engine.geometry import make_transform, random_rotation, transform_points
-from engine.preprocess import prepare_scan
-from engine.resolution import choose_resolution
-from engine.scan import Scan
+from engine.matching.preprocess import prepare_scan
+from engine.matching.resolution import choose_resolution
 
 log = logging.getLogger(__name__)
 

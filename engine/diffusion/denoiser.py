@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from engine.config import dataclass_from_dict
+from engine.core.config import dataclass_from_dict
 from engine.diffusion.encoding import POSE_DIM
 
 

@@ -33,8 +33,8 @@ from typing import Any
 
 import torch
 
-from engine.config import dataclass_from_dict
-from engine.errors import ConfigError
+from engine.core.config import dataclass_from_dict
+from engine.core.errors import ConfigError
 
 log = logging.getLogger(__name__)
 

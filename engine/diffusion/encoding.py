@@ -2,7 +2,7 @@
 
 A pose ``T = [R | t]`` becomes ``x = [r1, r2, t / scale]`` where ``r1, r2`` are the first two columns of
 ``R`` (the continuous 6D representation of Zhou et al., CVPR 2019) and ``scale`` is the scene scale (the
-median scan extent of :mod:`engine.resolution`), so one network serves a 15 cm object and a 100 m site.
+median scan extent of :mod:`engine.matching.resolution`), so one network serves a 15 cm object and a 100 m site.
 Decoding orthonormalises the two columns by Gram-Schmidt and takes their cross product as the third, so
 any 9-vector decodes to a valid rigid transform, differentiably (torch).
 

@@ -1,7 +1,7 @@
 """Per-scan feature embeddings ``psi(P_i)`` that condition the denoiser.
 
 Two extractors share one interface (:class:`FeatureExtractor`: a ``name``, a width ``dim`` and a call on a
-:class:`engine.preprocess.WorkingScan`):
+:class:`engine.matching.preprocess.WorkingScan`):
 
 * ``"descriptor"`` (:class:`DescriptorFeatures`, the default, needs nothing else): a fixed, deterministic
   global descriptor of the working scan -- the mean FPFH histogram (square-rooted, so the three 11-bin
@@ -25,8 +25,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from engine.errors import StageError
-from engine.preprocess import WorkingScan
+from engine.core.errors import StageError
+from engine.matching.preprocess import WorkingScan
 
 log = logging.getLogger(__name__)
 

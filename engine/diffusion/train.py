@@ -31,13 +31,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from engine.core.errors import ConfigError, WednesdayError
 from engine.diffusion.data import DataRecipe, PoseSet, build_data
 from engine.diffusion.denoiser import DenoiserConfig, PoseDenoiser, count_parameters
 from engine.diffusion.diffuser import NoiseSchedule, ScheduleConfig
 from engine.diffusion.encoding import encode, relative_to_reference
 from engine.diffusion.features import make_extractor
 from engine.diffusion.weights import save_weights
-from engine.errors import ConfigError, WednesdayError
 
 log = logging.getLogger("engine.diffusion.train")
 

@@ -20,9 +20,9 @@ from typing import Any
 
 import torch
 
+from engine.core.errors import StageError
 from engine.diffusion.denoiser import DenoiserConfig, PoseDenoiser
 from engine.diffusion.diffuser import NoiseSchedule, ScheduleConfig
-from engine.errors import StageError
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +95,7 @@ def load_model(path: str | Path | None = None) -> DiffusionModel:
     Raises
     ------
     DiffusionWeightsError
-        (a :class:`engine.errors.StageError`) if the file is missing, unreadable or does not fit.
+        (a :class:`engine.core.errors.StageError`) if the file is missing, unreadable or does not fit.
     """
     path = Path(path) if path is not None else DEFAULT_WEIGHTS
     if not path.is_file():

@@ -20,14 +20,14 @@ from typing import Any
 import numpy as np
 
 from engine import __version__
-from engine.errors import ExportError
+from engine.core.errors import ExportError
+from engine.core.progress import NullProgress, Progress
+from engine.core.scan import Scan
+from engine.core.units import LengthUnit, length_unit
 from engine.export.decimate import make_decimator
 from engine.export.request import ExportRequest
 from engine.export.sources import ExportItem, ScanLoader, _split_name, items_from_pipeline, items_from_results
 from engine.export.writers import Chunk, E57Writer, LasWriter, PlyWriter, ScanStart, Staging, Writer
-from engine.progress import NullProgress, Progress
-from engine.scan import Scan
-from engine.units import LengthUnit, length_unit
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +62,7 @@ def per_scan_filename(name: str, used: set[str]) -> str:
 
 
 def transform_chunk(T: np.ndarray, local: np.ndarray) -> np.ndarray:
-    """``local @ R.T + t`` (as :func:`engine.geometry.transform_points`) computed column by column: a
+    """``local @ R.T + t`` (as :func:`engine.core.geometry.transform_points`) computed column by column: a
     BLAS matrix product with an inner dimension of 3 is several times slower than these nine multiply-adds.
     The rotated coordinates are formed first and the translation added last, so the result is the exact
     value rounded once at survey magnitudes, like ``transform_points`` (the two agree to an ulp)."""
@@ -132,11 +132,11 @@ def export_alignment(pipeline: Any, request: ExportRequest, progress: Progress |
     Parameters
     ----------
     pipeline:
-        An :class:`engine.pipeline.Pipeline` (poses from ``pipeline.graph``).
+        An :class:`engine.app.pipeline.Pipeline` (poses from ``pipeline.graph``).
     request:
         What to write.
     progress:
-        Progress and cancellation (``progress.check()`` raising :class:`~engine.errors.Cancelled` stops the
+        Progress and cancellation (``progress.check()`` raising :class:`~engine.core.errors.Cancelled` stops the
         export and removes every temporary file).
 
     Returns
@@ -178,7 +178,7 @@ def export_results(
 
     Scans are read one at a time from ``scan_folder``; see :func:`export_alignment` for the rest.
     """
-    from engine.outputs import alignment_unfinished
+    from engine.app.outputs import alignment_unfinished
 
     unfinished = alignment_unfinished(results_dir)
     if unfinished is not None:

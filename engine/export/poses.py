@@ -10,11 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
-from engine.errors import ExportError
-from engine.fileio import atomic_write_json, atomic_write_text
-from engine.geometry import quaternion_to_rotation, rotation_to_quaternion
-from engine.graph import PoseGraph
-from engine.outputs import graph_document, poses_document
+from engine.app.outputs import graph_document, poses_document
+from engine.core.errors import ExportError
+from engine.core.fileio import atomic_write_json, atomic_write_text
+from engine.core.geometry import quaternion_to_rotation, rotation_to_quaternion
+from engine.core.graph import PoseGraph
 
 log = logging.getLogger(__name__)
 

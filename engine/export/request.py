@@ -8,7 +8,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from engine.errors import ConfigError
+from engine.core.errors import ConfigError
 
 ExportFormat = Literal["ply", "las", "laz", "e57"]
 #: every format :func:`engine.export.export_alignment` writes, in the order files are listed
@@ -91,7 +91,7 @@ class ExportRequest(BaseModel):
     verify_sources:
         When a scan is re-read from its file, check that its content still matches the aligned scan.
     site_from_world:
-        A georeference (:mod:`engine.georef`): every pose becomes ``site_from_world @ world_from_scan``, so
+        A georeference (:mod:`engine.app.georef`): every pose becomes ``site_from_world @ world_from_scan``, so
         the files are in the site's coordinate system. ``None``: the alignment's world frame.
     """
 
@@ -135,8 +135,8 @@ class ExportRequest(BaseModel):
     def _rigid(cls, v: Any) -> Any:
         if v is None:
             return v
-        from engine.errors import InvalidTransformError
-        from engine.geometry import validate_transform
+        from engine.core.errors import InvalidTransformError
+        from engine.core.geometry import validate_transform
 
         try:
             return validate_transform(v, name="site_from_world").tolist()
@@ -152,7 +152,7 @@ class ExportRequest(BaseModel):
         return self
 
     def __init__(self, **values: Any) -> None:
-        """Validate the values; a bad one raises :class:`~engine.errors.ConfigError` (not pydantic's error),
+        """Validate the values; a bad one raises :class:`~engine.core.errors.ConfigError` (not pydantic's error),
         so callers handle it like every other engine error."""
         try:
             super().__init__(**values)

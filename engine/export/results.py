@@ -1,4 +1,4 @@
-"""Rebuild a :class:`~engine.pipeline.Pipeline` from a finished results folder and its scan folder, for
+"""Rebuild a :class:`~engine.app.pipeline.Pipeline` from a finished results folder and its scan folder, for
 reports and exports of a past alignment (``wednesday report`` / ``wednesday export``).
 
 The folder's ``poses.json``, ``graph.json`` (edges, states, metrics, residuals), ``config.yaml``,
@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from engine.errors import ExportError, ScanReadError, UsageError, WednesdayError
+from engine.core.errors import ExportError, ScanReadError, UsageError, WednesdayError
 
 log = logging.getLogger(__name__)
 
@@ -26,7 +26,7 @@ log = logging.getLogger(__name__)
 def _read_json(path: Path) -> Any:
     """A results file's JSON object; a ``UsageError`` (a ``ConfigError``) naming the file when it cannot be
     read or is no object (not "invalid configuration": it is a results file)."""
-    from engine.fileio import read_input_text
+    from engine.core.fileio import read_input_text
 
     text = read_input_text(path, lambda reason: UsageError(f"not a readable results file: {reason}", path))
     try:
@@ -49,8 +49,8 @@ def load_results_graph(results_dir: str | Path) -> Any:
     UsageError
         For a missing or unreadable ``poses.json``.
     """
-    from engine.evaluation import load_poses
-    from engine.graph import Edge, PoseGraph
+    from engine.app.evaluation import load_poses
+    from engine.core.graph import Edge, PoseGraph
 
     results_dir = Path(results_dir)
     poses_path = results_dir / "poses.json"
@@ -100,7 +100,7 @@ def load_results_pipeline(results_dir: str | Path, scan_folder: str | Path) -> A
 
     Returns
     -------
-    engine.pipeline.Pipeline
+    engine.app.pipeline.Pipeline
         Poses, edges, stage results, config and resolution restored; ``pipeline.scans`` empty.
 
     Raises
@@ -110,14 +110,14 @@ def load_results_pipeline(results_dir: str | Path, scan_folder: str | Path) -> A
     ExportError
         For a scan of ``poses.json`` that the scan folder no longer holds.
     """
-    from engine.config import PipelineConfig
-    from engine.evaluation import load_poses
+    from engine.app.evaluation import load_poses
+    from engine.app.pipeline import Pipeline
+    from engine.core.config import PipelineConfig
+    from engine.core.scan import Scan
     from engine.io import read_scan_file
-    from engine.pipeline import Pipeline
-    from engine.preprocess import prepare_scan
-    from engine.resolution import Resolution, choose_resolution
-    from engine.scan import Scan
-    from engine.scan_source import ScanHandle
+    from engine.io.scan_source import ScanHandle
+    from engine.matching.preprocess import prepare_scan
+    from engine.matching.resolution import Resolution, choose_resolution
     from engine.stages.base import StageResult, StageStatus
 
     results_dir, scan_folder = Path(results_dir), Path(scan_folder)

@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from engine.errors import ExportError, ScanReadError, WednesdayError
-from engine.geometry import transform_points, validate_transform
-from engine.scan import Scan
+from engine.core.errors import ExportError, ScanReadError, WednesdayError
+from engine.core.geometry import transform_points, validate_transform
+from engine.core.scan import Scan
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +44,7 @@ class ExportItem:
     num_points:
         Expected full-resolution point count, when known (checked after a re-read).
     fingerprint:
-        Content fingerprint (:func:`engine.cache.scan_fingerprint`), when known (checked after a re-read).
+        Content fingerprint (:func:`engine.matching.cache.scan_fingerprint`), when known (checked after a re-read).
     local_bounds:
         ``(min, max)`` of the scan-local coordinates, exact or approximate, when known without reading.
     """
@@ -156,7 +156,7 @@ class ScanLoader:
 
     @staticmethod
     def _check(item: ExportItem, scan: Scan, dest: Path) -> None:
-        from engine.cache import scan_fingerprint
+        from engine.matching.cache import scan_fingerprint
 
         if item.num_points is not None and scan.num_points != item.num_points:
             raise ExportError(
@@ -181,7 +181,7 @@ def items_from_pipeline(
     Parameters
     ----------
     pipeline:
-        An :class:`engine.pipeline.Pipeline`.
+        An :class:`engine.app.pipeline.Pipeline`.
     names:
         Scans to export (``None``: the included ones, in project order).
     dest:
@@ -267,7 +267,7 @@ def items_from_results(
     ExportError
         For a missing/invalid ``poses.json``, unknown names or missing scan files.
     """
-    from engine.evaluation import load_poses
+    from engine.app.evaluation import load_poses
 
     results_dir, scan_folder = Path(results_dir), Path(scan_folder)
     poses_path = results_dir / "poses.json"

@@ -14,7 +14,7 @@
   writer per file). Coordinates and pose translations are in metres (ASTM E2807), converted from the
   scans' unit.
 
-See :mod:`engine.units` for how each format records the unit.
+See :mod:`engine.core.units` for how each format records the unit.
 """
 
 from __future__ import annotations
@@ -31,9 +31,9 @@ from typing import Any
 import numpy as np
 
 from engine import __version__
-from engine.errors import ExportError
-from engine.fileio import file_mode
-from engine.units import LengthUnit, las_crs_vlrs, local_cs_wkt, ply_units_comment
+from engine.core.errors import ExportError
+from engine.core.fileio import file_mode
+from engine.core.units import LengthUnit, las_crs_vlrs, local_cs_wkt, ply_units_comment
 
 log = logging.getLogger(__name__)
 
@@ -454,7 +454,7 @@ _SPOOL = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("r", "u1"), ("g", 
 
 
 def _quaternion_wxyz(T: np.ndarray) -> np.ndarray:
-    from engine.geometry import rotation_to_quaternion
+    from engine.core.geometry import rotation_to_quaternion
 
     qx, qy, qz, qw = rotation_to_quaternion(T[:3, :3])
     return np.array([qw, qx, qy, qz])

@@ -1,9 +1,9 @@
 """Helpers shared by the scan readers and writers.
 
 * :func:`scan_reader` wraps a reader so that anything it raises reaches the caller as a
-  :class:`~engine.errors.ScanReadError` (third-party parsers fail on corrupt input with all kinds of
+  :class:`~engine.core.errors.ScanReadError` (third-party parsers fail on corrupt input with all kinds of
   exceptions, some of them, like the Rust panics of ``lazrs``, not even derived from ``Exception``);
-* :func:`build_scan` turns the arrays a reader decoded into a :class:`~engine.scan.Scan`: it drops the
+* :func:`build_scan` turns the arrays a reader decoded into a :class:`~engine.core.scan.Scan`: it drops the
   points with NaN/inf coordinates (counting them in ``metadata['dropped_invalid_points']``), converts
   colours to ``uint8`` and sanitises normals and intensity;
 * :func:`atomic_write` is the temp-file-and-rename pattern the writers use so that no partial file is
@@ -27,10 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from engine.errors import ExportError, InvalidTransformError, ScanReadError
-from engine.fileio import file_mode
-from engine.geometry import quaternion_to_rotation, rotation_to_quaternion, validate_transform
-from engine.scan import Scan, drop_invalid_points
+from engine.core.errors import ExportError, InvalidTransformError, ScanReadError
+from engine.core.fileio import file_mode
+from engine.core.geometry import quaternion_to_rotation, rotation_to_quaternion, validate_transform
+from engine.core.scan import Scan, drop_invalid_points
 
 log = logging.getLogger(__name__)
 
@@ -405,7 +405,7 @@ def atomic_write(path: str | Path, suffix: str | None = None) -> Iterator[Path]:
     """Context manager yielding a temporary path next to ``path``; renamed onto it on success.
 
     On any exception the temporary file is removed and the error is raised (an ``OSError`` as
-    :class:`~engine.errors.ExportError`), so a partial file never replaces ``path``.
+    :class:`~engine.core.errors.ExportError`), so a partial file never replaces ``path``.
 
     Parameters
     ----------

@@ -18,7 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from engine.errors import ExportError, ScanReadError
+from engine.core.errors import ExportError, ScanReadError
+from engine.core.scan import Scan
 from engine.io._common import (
     as_attribute,
     as_points,
@@ -30,7 +31,6 @@ from engine.io._common import (
     scan_reader,
 )
 from engine.io.registry import register_reader
-from engine.scan import Scan
 
 log = logging.getLogger(__name__)
 

@@ -17,11 +17,11 @@ from typing import Any
 
 import numpy as np
 
-from engine.errors import ExportError, ScanReadError
+from engine.core.errors import ExportError, ScanReadError
+from engine.core.scan import Scan
+from engine.core.units import units_from_las_vlrs
 from engine.io._common import as_attribute, as_points, atomic_write, build_scan, file_size, scan_reader
 from engine.io.registry import register_reader
-from engine.scan import Scan
-from engine.units import units_from_las_vlrs
 
 log = logging.getLogger(__name__)
 

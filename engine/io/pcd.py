@@ -25,7 +25,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from engine.errors import ExportError, ScanReadError
+from engine.core.errors import ExportError, ScanReadError
+from engine.core.scan import Scan
 from engine.io._common import (
     MAX_HEADER_BYTES,
     as_attribute,
@@ -42,7 +43,6 @@ from engine.io._common import (
     warn_coarse_float,
 )
 from engine.io.registry import register_reader
-from engine.scan import Scan
 
 log = logging.getLogger(__name__)
 

@@ -32,7 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from engine.errors import ExportError, ScanReadError
+from engine.core.errors import ExportError, ScanReadError
+from engine.core.scan import Scan
+from engine.core.units import units_from_ply_comments
 from engine.io._common import (
     MAX_HEADER_BYTES,
     NON_BLANK,
@@ -47,8 +49,6 @@ from engine.io._common import (
     warn_coarse_float,
 )
 from engine.io.registry import register_reader
-from engine.scan import Scan
-from engine.units import units_from_ply_comments
 
 log = logging.getLogger(__name__)
 

@@ -10,12 +10,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from engine.errors import InvalidScanError, ScanReadError, UnsupportedFormatError
-from engine.scan import Scan
+from engine.core.errors import InvalidScanError, ScanReadError, UnsupportedFormatError
+from engine.core.scan import Scan
 
 if TYPE_CHECKING:
-    from engine.progress import Progress
-    from engine.scan_source import ScanSet
+    from engine.core.progress import Progress
+    from engine.io.scan_source import ScanSet
 
 log = logging.getLogger(__name__)
 
@@ -220,12 +220,12 @@ def read_folder(folder: str | Path, recursive: bool = False, strict: bool = Fals
 
     Unsupported files are listed in ``skipped`` (with a warning). Unreadable files are collected in
     ``errors`` and the other scans still load, unless ``strict`` is set, in which case the first
-    error is raised. So are scans that no registration can place (:meth:`engine.scan.Scan.check_geometry`:
+    error is raised. So are scans that no registration can place (:meth:`engine.core.scan.Scan.check_geometry`:
     too few points, all at one place or on one line): each is listed under its file in ``errors`` (with
     ``strict``, its ``InvalidScanError`` is raised) and the file's other scans load. Scan names are paths
     relative to ``folder``.
 
-    ``into``: the scans go into this :class:`engine.scan_source.ScanSet` one file at a time (checked,
+    ``into``: the scans go into this :class:`engine.io.scan_source.ScanSet` one file at a time (checked,
     described, and held or released within its memory budget) instead of into ``scans``. ``progress``:
     one step per file, checked for cancellation before each (``Cancelled``: nothing is returned).
     ``exclude``: folders whose files are not scans (see :func:`list_scan_files`).

@@ -8,7 +8,7 @@ neighbours (weighted Kabsch). It is deterministic, which RANSAC is not.
 
 Indoors, the hypothesis with the most feature inliers is often a confident mistake (a wall on a wall).
 So the best few *distinct* hypotheses are each refined by point-to-plane ICP and scored by
-:mod:`engine.verification` (overlap and free-space consistency), and the best-scoring one is kept; the
+:mod:`engine.matching.verification` (overlap and free-space consistency), and the best-scoring one is kept; the
 others are reported as alternatives.
 """
 
@@ -22,13 +22,13 @@ from typing import Any
 import numpy as np
 from scipy.spatial.distance import cdist
 
-from engine.config import ClassicalMatcherConfig, VerificationConfig
-from engine.geometry import far_anchor, invert, pose_errors, transform_points
+from engine.core.config import ClassicalMatcherConfig, VerificationConfig
+from engine.core.geometry import far_anchor, invert, pose_errors, transform_points
 from engine.matching.decision import Candidate, judge
+from engine.matching.preprocess import WorkingScan
+from engine.matching.resolution import Resolution
 from engine.matching.result import PairResult
-from engine.preprocess import WorkingScan
-from engine.resolution import Resolution
-from engine.verification import verify
+from engine.matching.verification import verify
 
 log = logging.getLogger(__name__)
 
@@ -138,7 +138,7 @@ def _distinct(Hs: np.ndarray, counts: np.ndarray, limit: int, rot_deg: float, tr
 
 def origin_shift(points: np.ndarray) -> np.ndarray:
     """The translation ICP subtracts from a cloud: its centroid when the cloud lies far from its frame's origin
-    (:func:`engine.geometry.far_anchor`, radius the RMS distance from the centroid), else zero. ICP's rotation
+    (:func:`engine.core.geometry.far_anchor`, radius the RMS distance from the centroid), else zero. ICP's rotation
     steps turn about the origin: far from it they are ill-conditioned (a step of a few degrees moves the
     points by metres beyond the linear model) and the registration fails."""
     if len(points) == 0:
@@ -162,7 +162,7 @@ def point_to_plane_icp(source_pts: np.ndarray, target_pts: np.ndarray, target_no
                        max_dist: float, iterations: int, robust: bool = False) -> np.ndarray:
     """Point-to-plane ICP (open3d); ``robust`` adds a Tukey kernel at half the distance threshold. Clouds far
     from their origin are registered next to it (:func:`origin_shift`)."""
-    from engine.o3dutil import open3d
+    from engine.core.o3dutil import open3d
 
     o3d = open3d()
 
@@ -213,7 +213,7 @@ def polish(source: WorkingScan, target: WorkingScan, T: np.ndarray, voxel: float
     0.016 at the point-to-plane pose, and no pose that failed passes after the polish."""
     if config.polish == "none":
         return np.asarray(T, dtype=np.float64)
-    from engine.o3dutil import open3d
+    from engine.core.o3dutil import open3d
 
     o3d = open3d()
 

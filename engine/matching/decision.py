@@ -1,6 +1,6 @@
 """Choosing and judging a pair's pose among verified candidates, shared by every matcher.
 
-Each matcher refines a few candidate poses and verifies each (:func:`engine.verification.verify`). The
+Each matcher refines a few candidate poses and verifies each (:func:`engine.matching.verification.verify`). The
 *primary* pose is the best by the verification score with the free-space check; the *fallback* is the best
 by overlap alone (what the edge would be if free space were not trusted). The primary pose is accepted or
 rejected by :func:`decide`; the others are kept as the result's ``alternatives`` for the GUI and the report.
@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from engine.config import VerificationConfig
-from engine.verification import Verdict
+from engine.core.config import VerificationConfig
+from engine.matching.verification import Verdict
 
 
 @dataclass

@@ -7,7 +7,7 @@ For a pair of prepared scans:
    iteration (local-to-global registration on its dense correspondences), the dense correspondences
    with their Sinkhorn confidences and the estimated overlap;
 2. the best few distinct hypotheses are refined by point-to-plane ICP on the dense clouds (optional) and
-   scored by :func:`engine.verification.verify` (overlap and free-space consistency), like the classical
+   scored by :func:`engine.matching.verification.verify` (overlap and free-space consistency), like the classical
    matcher; the "feature support" of a hypothesis is the number of the network's correspondences it
    explains;
 3. the best hypothesis with the free-space check is the result; the best by overlap alone, if different,
@@ -36,14 +36,14 @@ from typing import Any
 
 import numpy as np
 
-from engine.config import VerificationConfig
-from engine.geometry import pose_errors, transform_points
+from engine.core.config import VerificationConfig
+from engine.core.geometry import pose_errors, transform_points
 from engine.matching.classical import edge_correspondences, point_to_plane_icp
 from engine.matching.decision import Candidate, judge
+from engine.matching.preprocess import WorkingScan
+from engine.matching.resolution import Resolution
 from engine.matching.result import PairResult
-from engine.preprocess import WorkingScan
-from engine.resolution import Resolution
-from engine.verification import verify
+from engine.matching.verification import verify
 
 log = logging.getLogger(__name__)
 
@@ -87,11 +87,11 @@ def _fpfh(ws: WorkingScan, voxel: float) -> np.ndarray:
     f = ws.features
     if f is not None and len(f) == len(ws.coarse) and np.any(f):
         return f
-    from engine.o3dutil import open3d
+    from engine.core.o3dutil import open3d
 
     o3d = open3d()
 
-    from engine.config import ClassicalMatcherConfig
+    from engine.core.config import ClassicalMatcherConfig
 
     c = ClassicalMatcherConfig()
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ws.coarse))
@@ -125,11 +125,11 @@ def register_pair(
     Parameters
     ----------
     source, target:
-        Prepared scans (:func:`engine.preprocess.prepare_scan`).
+        Prepared scans (:func:`engine.matching.preprocess.prepare_scan`).
     resolution:
         The working resolution (the network works in units of ``resolution.voxel``).
     pairwise_config:
-        :class:`engine.config.PairwiseConfig` (its ``verification`` section and, if present, ``odin``).
+        :class:`engine.core.config.PairwiseConfig` (its ``verification`` section and, if present, ``odin``).
     seed:
         Seed of the diffusion noise: the result is a deterministic function of the inputs and the seed.
 

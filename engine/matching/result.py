@@ -10,8 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from engine.fileio import atomic_open
-from engine.graph import Edge
+from engine.core.fileio import atomic_open
+from engine.core.graph import Edge
 
 
 @dataclass

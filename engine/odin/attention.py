@@ -27,7 +27,7 @@ import math
 import torch
 from torch import nn
 
-from engine.errors import ConfigError
+from engine.core.errors import ConfigError
 from engine.odin.config import ModelConfig
 
 

@@ -1,6 +1,6 @@
 """Configuration of the ODIN network (stored with the weights) and of its inference.
 
-All lengths are in units of the working voxel ``v`` of :mod:`engine.resolution` (the registration voxel),
+All lengths are in units of the working voxel ``v`` of :mod:`engine.matching.resolution` (the registration voxel),
 so one set of weights serves scans of any scale: the network sees coordinates divided by ``v``.
 """
 
@@ -9,8 +9,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
-from engine.config import dataclass_from_dict
-from engine.errors import ConfigError
+from engine.core.config import dataclass_from_dict
+from engine.core.errors import ConfigError
 
 
 @dataclass(frozen=True)

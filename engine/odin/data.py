@@ -12,8 +12,8 @@ Two sources (:class:`DataRecipe`):
     band of the capture), each independently subsampled and noised; the relative pose is the identity
     before the random rigid motions applied at training time, so it is known exactly.
 
-Each scan is prepared like the pipeline does it (:func:`engine.resolution.choose_resolution` per scene,
-:func:`engine.preprocess.prepare_scan`: fine and dense clouds, FPFH with sensor-oriented normals) and
+Each scan is prepared like the pipeline does it (:func:`engine.matching.resolution.choose_resolution` per scene,
+:func:`engine.matching.preprocess.prepare_scan`: fine and dense clouds, FPFH with sensor-oriented normals) and
 stored once under ``<data>/scans/``; pairs and their poses are listed in ``<data>/pairs.json``.
 
 The evaluation scans (the 3DMatch scene and the Stanford bunny) are never read: :func:`check_allowed`
@@ -38,9 +38,9 @@ from typing import TYPE_CHECKING, Any, cast
 import numpy as np
 from scipy.spatial import cKDTree
 
-from engine.config import ClassicalMatcherConfig, ResolutionConfig, dataclass_from_dict
-from engine.errors import ConfigError
-from engine.geometry import invert, make_transform, so3_exp, transform_points
+from engine.core.config import ClassicalMatcherConfig, ResolutionConfig, dataclass_from_dict
+from engine.core.errors import ConfigError
+from engine.core.geometry import invert, make_transform, so3_exp, transform_points
 from engine.odin.config import LossConfig, ModelConfig
 from engine.odin.losses import patch_overlap_matrix
 from engine.odin.model import PreparedPair, network_transform, prepare_pair
@@ -121,8 +121,8 @@ def pair_overlap(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, radius: float)
 def _synthetic(
     folder: Path, kind: str, n_scans: int, seed: int, recipe: DataRecipe, split: str, tag: str
 ) -> list[dict[str, Any]]:
-    from engine.preprocess import prepare_scan
-    from engine.resolution import choose_resolution
+    from engine.matching.preprocess import prepare_scan
+    from engine.matching.resolution import choose_resolution
     from engine.synthetic import make_dataset
 
     ds = make_dataset(
@@ -148,10 +148,10 @@ def _synthetic(
 
 
 def _kinect(folder: Path, path: Path, n_pairs: int, seed: int, recipe: DataRecipe, tag: str) -> list[dict[str, Any]]:
+    from engine.core.scan import Scan
     from engine.io import read_scan_file
-    from engine.preprocess import prepare_scan
-    from engine.resolution import choose_resolution
-    from engine.scan import Scan
+    from engine.matching.preprocess import prepare_scan
+    from engine.matching.resolution import choose_resolution
 
     check_allowed(path)
     scan = read_scan_file(path)[0]

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from engine.geometry import transform_points
+from engine.core.geometry import transform_points
 from engine.odin.config import LossConfig
 
 

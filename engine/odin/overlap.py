@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from engine.geometry import invert, transform_points
+from engine.core.geometry import invert, transform_points
 
 
 @dataclass

@@ -26,8 +26,8 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from engine.matching.resolution import voxel_downsample
 from engine.odin.config import ModelConfig
-from engine.resolution import voxel_downsample
 
 
 def morton_order(points: np.ndarray, cell: float) -> np.ndarray:
@@ -154,7 +154,7 @@ def build_pyramid(
     fine:
         ``(n0, 3)`` fine working cloud (voxel ``0.5 v``) in the scan frame.
     dense:
-        ``(n1, 3)`` dense points (voxel ``v``, e.g. :attr:`engine.preprocess.WorkingScan.coarse`).
+        ``(n1, 3)`` dense points (voxel ``v``, e.g. :attr:`engine.matching.preprocess.WorkingScan.coarse`).
     features:
         ``(n1, 33)`` FPFH of the dense points (Open3D layout) or None.
     unit:

@@ -31,9 +31,9 @@ import numpy as np
 import torch
 import yaml
 
-from engine.config import dataclass_from_dict
-from engine.errors import ConfigError, WednesdayError
-from engine.geometry import pose_errors
+from engine.core.config import dataclass_from_dict
+from engine.core.errors import ConfigError, WednesdayError
+from engine.core.geometry import pose_errors
 from engine.odin.config import InferenceConfig, LossConfig, ModelConfig
 from engine.odin.data import DataRecipe, Sample, TrainingPairs, build_data
 from engine.odin.model import OdinNet, count_parameters, metric_transform
@@ -286,7 +286,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m engine.odin.train
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
-    for noisy in ("engine.synthetic", "engine.resolution", "engine.preprocess", "engine.io"):
+    for noisy in ("engine.synthetic", "engine.matching.resolution", "engine.matching.preprocess", "engine.io"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     try:
         cfg = TrainConfig.load(args.config)

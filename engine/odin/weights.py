@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 
-from engine.errors import WednesdayError
+from engine.core.errors import WednesdayError
 from engine.odin.config import ModelConfig
 from engine.odin.model import OdinNet
 

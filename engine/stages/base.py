@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from engine.graph import EdgeKey, PoseGraph
+from engine.core.graph import EdgeKey, PoseGraph
 
 
 class StageStatus(enum.StrEnum):
@@ -65,7 +65,7 @@ def reference_name(graph: PoseGraph, requested: str | None) -> str:
         raise ValueError("graph has no scans")
     if requested is not None:
         if requested not in graph.nodes:
-            from engine.errors import ConfigError
+            from engine.core.errors import ConfigError
 
             raise ConfigError(f"reference_scan {requested!r} is not a scan of this project")
         if requested in names:

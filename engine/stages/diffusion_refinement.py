@@ -36,15 +36,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from engine.config import DiffusionRefinementConfig
+from engine.core.config import DiffusionRefinementConfig
+from engine.core.errors import StageError, WednesdayError
+from engine.core.graph import EdgeKey
+from engine.core.progress import NullProgress, Progress
 from engine.diffusion.diffuser import refine
 from engine.diffusion.encoding import decode_np, encode, relative_to_reference, to_world
 from engine.diffusion.features import make_extractor, scan_features
 from engine.diffusion.guidance import EdgeGuidance, EdgeLoss
 from engine.diffusion.weights import DiffusionModel, load_model
-from engine.errors import StageError, WednesdayError
-from engine.graph import EdgeKey
-from engine.progress import NullProgress, Progress
 from engine.stages.base import StageResult, timed
 
 log = logging.getLogger(__name__)
@@ -269,7 +269,7 @@ class DenseFit:
         self.trees = {t: cKDTree(clouds[t][0]) for _, t in pairs}
 
     def __call__(self, world_from_scan: dict[str, np.ndarray]) -> float:
-        from engine.geometry import invert, transform_points
+        from engine.core.geometry import invert, transform_points
 
         values = []
         for s, t in self.pairs:
@@ -306,7 +306,7 @@ def _movement(P0: np.ndarray, P1: np.ndarray) -> tuple[float, float]:
 
 
 def pipeline_inputs(pipeline: Any, extractor_features: str, feature_dim: int) -> DiffusionInputs:
-    """Collect the stage's inputs from a :class:`engine.pipeline.Pipeline` (after its earlier stages)."""
+    """Collect the stage's inputs from a :class:`engine.app.pipeline.Pipeline` (after its earlier stages)."""
     pipeline._check_connected()
     try:
         pipeline.prepare()
@@ -339,7 +339,7 @@ def run_in_pipeline(pipeline: Any, progress: Progress | None = None) -> Diffusio
     """The pipeline's entry point (``Pipeline.run_stage("diffusion_refinement")``).
 
     Loads the weights (``config.diffusion_refinement.weights``, default the shipped ones; a missing file is a
-    :class:`engine.diffusion.weights.DiffusionWeightsError`, a :class:`engine.errors.StageError`), computes
+    :class:`engine.diffusion.weights.DiffusionWeightsError`, a :class:`engine.core.errors.StageError`), computes
     the features the weights were trained with, refines, sets the poses if accepted and records the edges'
     residuals.
     """

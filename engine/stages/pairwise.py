@@ -17,14 +17,14 @@ from typing import Any
 
 import numpy as np
 
-from engine.cache import PairCache, config_key, load_working_scan
-from engine.config import PairwiseConfig, SpanningTreeConfig
-from engine.errors import ConfigError
-from engine.executor import make_executor
+from engine.app.executor import make_executor
+from engine.core.config import PairwiseConfig, SpanningTreeConfig
+from engine.core.errors import ConfigError
+from engine.core.progress import NullProgress, Progress
+from engine.matching.cache import PairCache, config_key, load_working_scan
+from engine.matching.preprocess import WorkingScan
+from engine.matching.resolution import Resolution
 from engine.matching.result import PairResult
-from engine.preprocess import WorkingScan
-from engine.progress import NullProgress, Progress
-from engine.resolution import Resolution
 from engine.stages.base import StageResult, timed
 
 log = logging.getLogger(__name__)
@@ -43,7 +43,7 @@ class PairwiseInputs:
     #: the file holding each prepared scan, for worker processes (None: pass them in memory)
     scan_files: dict[str, Path] | None = None
     pair_description: str = ""
-    #: a store with ``get(key)``/``put(key, result)`` (an engine.project.Project) used before the
+    #: a store with ``get(key)``/``put(key, result)`` (an engine.app.project.Project) used before the
     #: folder cache, so results land in the project file as they are computed
     store: Any | None = None
 
@@ -65,7 +65,7 @@ def _init_worker(
     config: PairwiseConfig,
     seed: int,
 ) -> None:
-    from engine.o3dutil import open3d
+    from engine.core.o3dutil import open3d
 
     o3d = open3d()
 
@@ -218,7 +218,7 @@ def spatial_candidates(
 ) -> list[tuple[str, str]]:
     """Untried pairs whose scans the provisional poses (a spanning tree over the accepted edges) put so
     close that their working copies' bounding spheres overlap."""
-    from engine.errors import DisconnectedGraphError
+    from engine.core.errors import DisconnectedGraphError
     from engine.stages.spanning_tree import TreeEdge, TreeInputs
     from engine.stages.spanning_tree import run as tree_run
 

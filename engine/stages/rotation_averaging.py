@@ -26,10 +26,10 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from engine.config import RotationAveragingConfig
-from engine.geometry import so3_exp, so3_log
-from engine.graph import EdgeKey
-from engine.progress import NullProgress, Progress
+from engine.core.config import RotationAveragingConfig
+from engine.core.geometry import so3_exp, so3_log
+from engine.core.graph import EdgeKey
+from engine.core.progress import NullProgress, Progress
 from engine.stages.base import StageResult, timed
 
 log = logging.getLogger(__name__)
@@ -152,7 +152,7 @@ def _shonan(inputs: RotationInputs) -> np.ndarray:
         try:
             result, _ = sa.run(sa.initializeRandomly(), 3, 20)
         except RuntimeError as exc:
-            from engine.errors import StageError
+            from engine.core.errors import StageError
 
             raise StageError(
                 NAME, f"Shonan averaging did not converge ({exc}); it is not robust to outlier edges, "

@@ -29,11 +29,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from engine.config import SpanningTreeConfig
-from engine.errors import DisconnectedGraphError
-from engine.geometry import invert, pose_errors, project_to_so3
-from engine.graph import EdgeKey
-from engine.progress import NullProgress, Progress
+from engine.core.config import SpanningTreeConfig
+from engine.core.errors import DisconnectedGraphError
+from engine.core.geometry import invert, pose_errors, project_to_so3
+from engine.core.graph import EdgeKey
+from engine.core.progress import NullProgress, Progress
 from engine.stages.base import StageResult, timed
 
 log = logging.getLogger(__name__)

@@ -28,9 +28,9 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from engine.config import TranslationAveragingConfig
-from engine.graph import EdgeKey
-from engine.progress import NullProgress, Progress
+from engine.core.config import TranslationAveragingConfig
+from engine.core.graph import EdgeKey
+from engine.core.progress import NullProgress, Progress
 from engine.stages.base import StageResult, timed
 
 log = logging.getLogger(__name__)

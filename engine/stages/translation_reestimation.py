@@ -37,9 +37,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from engine.config import TranslationReestimationConfig
-from engine.graph import EdgeKey
-from engine.progress import NullProgress, Progress
+from engine.core.config import TranslationReestimationConfig
+from engine.core.graph import EdgeKey
+from engine.core.progress import NullProgress, Progress
 from engine.stages.base import StageResult, timed
 
 log = logging.getLogger(__name__)

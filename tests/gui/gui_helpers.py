@@ -17,7 +17,7 @@ def stage_texts(w) -> dict[str, str]:  # noqa: ANN001
 
 
 def make_window(qapp, budget: int = 400_000, cache_dir: Path | None = None, restore: bool = False):  # noqa: ANN001, ANN201
-    from engine.session import Session
+    from engine.app.session import Session
     from wednesday_gui.main_window import MainWindow
 
     w = MainWindow(Session(cache_dir=cache_dir), point_budget=budget, restore=restore)

@@ -404,7 +404,7 @@ def test_view_options(ran_window, qtbot) -> None:  # noqa: ANN001
 
 
 def test_export_dialog(ran_window, qtbot, tmp_path: Path) -> None:  # noqa: ANN001
-    from engine.session import export_available
+    from engine.app.session import export_available
 
     w = ran_window
     dlg = w.show_export()
@@ -441,9 +441,9 @@ def test_closing_the_export_dialog_while_it_exports_cancels_the_export(ran_windo
     import sys
     import time
 
-    import engine.session
+    import engine.app.session
 
-    real = engine.session._export_module()
+    real = engine.app.session._export_module()
 
     class Slow:  # the clouds' export waits (checking for a cancel) so that the close comes while it runs
         def __getattr__(self, name: str):  # noqa: ANN204
@@ -457,7 +457,7 @@ def test_closing_the_export_dialog_while_it_exports_cancels_the_export(ran_windo
                 time.sleep(0.01)
             return real.export_alignment(p, req, pr)
 
-    monkeypatch.setattr(engine.session, "_export_module", lambda: Slow())
+    monkeypatch.setattr(engine.app.session, "_export_module", lambda: Slow())
     w = ran_window
     errors: list[BaseException] = []
     hook, sys.excepthook = sys.excepthook, lambda tp, exc, tb: errors.append(exc)
@@ -486,7 +486,7 @@ def test_closing_the_export_dialog_while_it_exports_cancels_the_export(ran_windo
 def test_georeference_dialog_then_export_in_the_site_frame(ran_window, qtbot, tmp_path: Path) -> None:  # noqa: ANN001
     import json
 
-    from engine.geometry import make_transform, so3_exp, transform_points
+    from engine.core.geometry import make_transform, so3_exp, transform_points
 
     w = ran_window
     names = w.session.scan_names
@@ -549,7 +549,7 @@ def test_georeference_dialog_then_export_in_the_site_frame(ran_window, qtbot, tm
 
 
 def test_picking_targets_in_the_scans_feeds_the_georeference(ran_window, qtbot, tmp_path: Path) -> None:  # noqa: ANN001
-    from engine.geometry import make_transform, so3_exp, transform_points
+    from engine.core.geometry import make_transform, so3_exp, transform_points
 
     w = ran_window
     names = w.session.scan_names
@@ -628,7 +628,7 @@ def test_stage_summary_says_whether_the_refinement_was_accepted() -> None:
 def test_align_a_pair_by_hand_from_picks(ran_window, qtbot, tmp_path: Path) -> None:  # noqa: ANN001
     """The hand alignment dialog: picks on both views with their live fit, Apply makes the pair's edge (drawn,
     undoable, revertible); a failed apply keeps the dialog and its picks."""
-    from engine.geometry import pose_errors, transform_points
+    from engine.core.geometry import pose_errors, transform_points
 
     w = ran_window
     s = w.session

@@ -20,7 +20,7 @@ from gui_helpers import REPO, close_window, make_window, stage_texts  # noqa: E4
 from helpers import GLOBAL, close_elsewhere, project_held_elsewhere  # noqa: E402
 from PySide6 import QtGui  # noqa: E402
 
-from engine.session import ScansMovedError, Session  # noqa: E402
+from engine.app.session import ScansMovedError, Session  # noqa: E402
 from engine.stages.base import StageStatus  # noqa: E402
 
 
@@ -191,7 +191,7 @@ def test_moved_scans_are_offered_for_relocation(qapp, qtbot, sample_folder: Path
 
 def test_a_project_open_in_another_program_is_refused_by_name(qapp, qtbot, sample_folder: Path,  # noqa: ANN001
                                                                tmp_path: Path) -> None:
-    from engine.errors import ProjectLockedError
+    from engine.core.errors import ProjectLockedError
 
     path = tmp_path / "shared.wedproj"
     s = Session(cache_dir=tmp_path / "cache")

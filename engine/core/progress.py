@@ -2,7 +2,7 @@
 through :class:`CallbackProgress`) and tests.
 
 Stages call ``progress.start(task, total)``, ``progress.advance(n)``, and ``progress.check()``
-(which raises :class:`engine.errors.Cancelled` once cancellation was requested).
+(which raises :class:`engine.core.errors.Cancelled` once cancellation was requested).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import time
 from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
-from engine.errors import Cancelled
+from engine.core.errors import Cancelled
 
 log = logging.getLogger(__name__)
 

@@ -16,7 +16,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Protocol, TypeVar
 
-from engine.progress import NullProgress, Progress
+from engine.core.progress import NullProgress, Progress
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +101,7 @@ class ProcessExecutor:
                     try:
                         res = f.result()
                     except BrokenProcessPool as exc:
-                        from engine.errors import WednesdayError
+                        from engine.core.errors import WednesdayError
 
                         err = WednesdayError(f"a worker process died ({exc})")
                         err.hint = (

@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from engine.errors import UsageError
-from engine.geometry import invert, pose_errors, validate_transform
+from engine.core.errors import UsageError
+from engine.core.geometry import invert, pose_errors, validate_transform
 
 
 @dataclass
@@ -111,7 +111,7 @@ class PosesFile:
 def read_poses_document(path: str | Path) -> Any:
     """The parsed JSON of a poses or ground-truth file; a ``UsageError`` naming the file when it cannot be
     read (missing, not UTF-8 text, not JSON, nested too deeply)."""
-    from engine.fileio import read_input_text
+    from engine.core.fileio import read_input_text
 
     path = Path(path)
     text = read_input_text(path, lambda reason: UsageError(reason, path))

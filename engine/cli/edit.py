@@ -1,6 +1,6 @@
 """Inspecting and correcting a project from the command line: ``wednesday edges`` and ``wednesday edit ...``.
 
-The same edits as the desktop application, through the same :class:`engine.session.Session` calls, so they
+The same edits as the desktop application, through the same :class:`engine.app.session.Session` calls, so they
 land in the project's edit history: undoable here and in the GUI, and kept across restarts. An edit only
 changes the pose graph; the global stages it touches become stale and ``wednesday resume PROJECT``
 re-optimises (pairwise results are reused).
@@ -54,7 +54,7 @@ STATES = ("enabled", "unused", "override", "by-hand", "disabled", "auto-disabled
 
 def _setup_logging(verbose: bool) -> None:
     """Warnings and errors on stderr (details with ``--verbose``): stdout is the command's result."""
-    from engine.cli import _setup_logging as setup
+    from engine.cli.main import _setup_logging as setup
 
     setup(verbose, level=logging.WARNING, stderr=True)
 
@@ -64,7 +64,7 @@ def _command(verbose: bool) -> Iterator[None]:
     """A command's frame: its logging, and a ``WednesdayError`` raised inside shown as the CLI shows errors
     (exit code 1)."""
     _setup_logging(verbose)
-    from engine.errors import WednesdayError
+    from engine.core.errors import WednesdayError
 
     try:
         yield
@@ -73,14 +73,14 @@ def _command(verbose: bool) -> Iterator[None]:
 
 
 def _fail(exc: Exception) -> None:
-    from engine.cli import _fail as fail
+    from engine.cli.main import _fail as fail
 
     fail(exc)
 
 
 def _progress_callback(quiet: bool) -> tuple[Callable[[str, int, int | None, str], None], Callable[[], None]]:
     """A session progress callback drawing one tqdm bar per task (none when ``quiet``), and its finish."""
-    from engine.progress import TqdmProgress
+    from engine.core.progress import TqdmProgress
 
     bar = TqdmProgress(disable=quiet)
     state: dict[str, Any] = {"task": None, "done": 0}
@@ -105,7 +105,7 @@ def open_session(project: Path, quiet: bool | None = None, read_only: bool = Fal
     changed (exit code 130)."""
     import sys
 
-    from engine.session import Session
+    from engine.app.session import Session
 
     if quiet is None:
         quiet = not sys.stderr.isatty()
@@ -139,7 +139,7 @@ def _pairs(scans: list[str]) -> list[tuple[str, str]]:
 
 def _check_scans(session: Any, a: str, b: str) -> None:
     """``EdgeError`` naming the pair when ``a`` or ``b`` is not a scan of the project."""
-    from engine.errors import EdgeError
+    from engine.core.errors import EdgeError
 
     for n in (a, b):
         if n not in session.scan_names:
@@ -207,10 +207,10 @@ def _results_rows(folder: Path) -> tuple[list[Any], str, list[str]]:
     """The edge rows of a results folder of `wednesday align` (its graph.json; no scans are read)."""
     import json
 
-    from engine.config import STAGE_NAMES
-    from engine.errors import UsageError
+    from engine.app.session import edge_row_of
+    from engine.core.config import STAGE_NAMES
+    from engine.core.errors import UsageError
     from engine.export.results import load_results_graph
-    from engine.session import edge_row_of
 
     graph = load_results_graph(folder)
     try:
@@ -282,8 +282,8 @@ def edges_cmd(
     if limit is not None and len(rows) > limit:
         typer.echo(f"... {len(rows) - limit} more (--limit)")
     if csv_path is not None:
-        from engine.errors import ExportError
-        from engine.fileio import atomic_open
+        from engine.core.errors import ExportError
+        from engine.core.fileio import atomic_open
 
         try:
             with atomic_open(csv_path, "w") as fh:
@@ -396,8 +396,14 @@ def align_cmd(
     """Align one pair by hand; the result becomes the pair's edge, enabled as your decision (undoable)."""
     import numpy as np
 
-    from engine.geometry import pose_errors
-    from engine.manual import START_MATRIX, START_PICKS, START_POSES, read_point_pairs, read_transform
+    from engine.core.geometry import pose_errors
+    from engine.matching.manual import (
+        START_MATRIX,
+        START_PICKS,
+        START_POSES,
+        read_point_pairs,
+        read_transform,
+    )
 
     with _command(verbose):
         starts = [s for s, given in ((START_PICKS, picks), (START_POSES, from_poses), (START_MATRIX, matrix)) if given]
@@ -511,9 +517,9 @@ def redo_cmd(
 def history_cmd(project: ProjectArg, verbose: Verbose = False) -> None:
     """The project's edits, oldest first, and the undone ones that redo would bring back."""
     _setup_logging(verbose)
-    from engine.errors import ProjectError, WednesdayError
-    from engine.project import Project
-    from engine.session import EditRecord
+    from engine.app.project import Project
+    from engine.app.session import EditRecord
+    from engine.core.errors import ProjectError, WednesdayError
 
     try:  # the history needs no scans: read it from the file alone
         with Project.open(project, read_only=True) as proj:

@@ -1,7 +1,7 @@
 """`wednesday georef`: place a finished alignment in the site's coordinate system from control points.
 
 Reads the poses of a results folder of `wednesday align` (its poses.json) or of a project (a read-only
-snapshot; no scan is read), fits ``site_from_world`` with :func:`engine.georef.fit_georeference`, prints
+snapshot; no scan is read), fits ``site_from_world`` with :func:`engine.app.georef.fit_georeference`, prints
 every control point's residual and writes the georeference file that `wednesday export --georef` applies.
 """
 
@@ -23,11 +23,11 @@ EXIT_TOLERANCE = 3
 
 def alignment_poses(source: Path) -> tuple[dict[str, np.ndarray], dict[str, bool], str, Path]:
     """Poses, inclusion flags, units and the default output path of a results folder or a project."""
-    from engine.errors import GeorefError, UsageError
+    from engine.core.errors import GeorefError, UsageError
 
     if source.is_dir():
         path = source / "poses.json"
-        from engine.evaluation import parse_poses, read_poses_document
+        from engine.app.evaluation import parse_poses, read_poses_document
 
         doc = read_poses_document(path)  # a UsageError naming it: unreadable, not UTF-8, not JSON, too deep
         poses, units = parse_poses(doc, path)  # the layout and every entry checked
@@ -40,7 +40,7 @@ def alignment_poses(source: Path) -> tuple[dict[str, np.ndarray], dict[str, bool
             final = json.loads((source / "summary.json").read_text(encoding="utf-8")).get("final_stage", "?")
         except (OSError, ValueError, AttributeError, RecursionError):
             final = "?"  # a folder without its summary (written by hand): its poses are taken as they are
-        from engine.outputs import alignment_unfinished
+        from engine.app.outputs import alignment_unfinished
 
         unfinished = alignment_unfinished(source)
         if unfinished is not None:
@@ -50,7 +50,7 @@ def alignment_poses(source: Path) -> tuple[dict[str, np.ndarray], dict[str, bool
             raise GeorefError("the alignment in this folder has no global poses (no stage after pairwise finished)",
                               source, "Align the scans first (`wednesday align`).")
         return poses, included, units, source / "georef.json"
-    from engine.project import Project
+    from engine.app.project import Project
 
     with Project.open(source, read_only=True) as proj:
         nodes, _ = proj.graph_state()
@@ -95,10 +95,10 @@ def georef_cmd(
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).", metavar="")] = False,
 ) -> None:
     """Georeference an alignment: fit site_from_world to surveyed control points and report their residuals."""
-    from engine.cli_edit import _command
+    from engine.cli.edit import _command
 
     with _command(verbose):
-        from engine.georef import TABLE_COLUMNS, fit_georeference, read_control, read_targets
+        from engine.app.georef import TABLE_COLUMNS, fit_georeference, read_control, read_targets
 
         poses, included, units, default_out = alignment_poses(source)
         geo = fit_georeference(

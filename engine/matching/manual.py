@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from engine.errors import EdgeError, InputFileError
-from engine.fileio import is_number, read_input_text
-from engine.geometry import invert, pose_errors, transform_points
+from engine.core.errors import EdgeError, InputFileError
+from engine.core.fileio import is_number, read_input_text
+from engine.core.geometry import invert, pose_errors, transform_points
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +101,7 @@ def align_pair(
     """
     from engine.matching.classical import polish, refine_fine
     from engine.matching.result import PairResult
-    from engine.verification import verify
+    from engine.matching.verification import verify
 
     t0 = time.perf_counter()
     for n in (source, target):
@@ -128,7 +128,7 @@ def align_pair(
         g = pipeline.graph
         T0 = invert(g.pose(target)) @ g.pose(source)
     else:
-        from engine.geometry import validate_transform
+        from engine.core.geometry import validate_transform
 
         if matrix is None:
             raise EdgeError(source, target, "matrix start: no matrix given")
@@ -225,7 +225,7 @@ def read_point_pairs(path: str | Path) -> PointPairs:
 
 def write_point_pairs(path: str | Path, source_points: Any, target_points: Any, source: str, target: str) -> Path:
     """Write picked point pairs in the layout :func:`read_point_pairs` reads (atomically)."""
-    from engine.fileio import atomic_write_text
+    from engine.core.fileio import atomic_write_text
 
     S = np.asarray(source_points, dtype=np.float64).reshape(-1, 3)
     T = np.asarray(target_points, dtype=np.float64).reshape(-1, 3)
@@ -242,7 +242,7 @@ def read_transform(path: str | Path) -> np.ndarray:
     """A 4x4 ``target_from_source`` from a file: JSON (a 4x4 list, or an object with a
     ``target_from_source`` entry) or text with 16 numbers (12 for the top three rows). ``InputFileError``
     names the file when it holds no such matrix; ``InvalidTransformError`` when it is not rigid."""
-    from engine.geometry import validate_transform
+    from engine.core.geometry import validate_transform
 
     path = Path(path)
     text = read_input_text(path)
@@ -281,7 +281,7 @@ def record_of(result: Any) -> dict[str, Any]:
 def result_of(pipeline: Any, record: dict[str, Any]) -> Any:
     """The PairResult of a stored hand alignment record; its correspondences come again from the same
     deterministic nearest-neighbour rule (so a reopened project gives the same edge)."""
-    from engine.geometry import validate_transform
+    from engine.core.geometry import validate_transform
     from engine.matching.result import PairResult
 
     source, target = str(record["source"]), str(record["target"])

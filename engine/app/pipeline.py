@@ -27,9 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from engine.cache import config_key, load_working_scan, save_working_scan
-from engine.config import STAGE_NAMES, PipelineConfig
-from engine.errors import (
+from engine.core.config import STAGE_NAMES, PipelineConfig
+from engine.core.errors import (
     Cancelled,
     ConfigError,
     DisconnectedGraphError,
@@ -38,15 +37,16 @@ from engine.errors import (
     StageError,
     WednesdayError,
 )
-from engine.fileio import code_digest
-from engine.geometry import far_anchor, invert, make_transform
-from engine.graph import PoseGraph
-from engine.pairs import select_pairs
-from engine.preprocess import WorkingScan, prepare_scan
-from engine.progress import NullProgress, Progress
-from engine.resolution import Resolution
-from engine.scan import Scan
-from engine.scan_source import PreviewStore, ScanHandle, ScanSet, preview_of
+from engine.core.fileio import code_digest
+from engine.core.geometry import far_anchor, invert, make_transform
+from engine.core.graph import PoseGraph
+from engine.core.progress import NullProgress, Progress
+from engine.core.scan import Scan
+from engine.io.scan_source import PreviewStore, ScanHandle, ScanSet, preview_of
+from engine.matching.cache import config_key, load_working_scan, save_working_scan
+from engine.matching.pairs import select_pairs
+from engine.matching.preprocess import WorkingScan, prepare_scan
+from engine.matching.resolution import Resolution
 from engine.stages.base import GlobalState, StageResult, StageStatus, reference_name
 
 log = logging.getLogger(__name__)
@@ -125,7 +125,7 @@ def _scan_notices(info: dict[str, ScanInfo], units_set: bool = False) -> list[st
 
 def _far_anchors(info: dict[str, ScanInfo]) -> dict[str, np.ndarray]:
     """The centre of each scan whose box lies far from its frame's origin (georeferenced coordinates,
-    :func:`engine.geometry.far_anchor` with the box's half-diagonal as radius); scans near it are absent."""
+    :func:`engine.core.geometry.far_anchor` with the box's half-diagonal as radius); scans near it are absent."""
     out = {}
     for n, i in info.items():
         if i.bounds is not None:
@@ -140,7 +140,7 @@ def _flipped(result: Any) -> Any:
     """A PairResult the other way round (target into source)."""
     import dataclasses
 
-    from engine.geometry import invert
+    from engine.core.geometry import invert
 
     return dataclasses.replace(result, source=result.target, target=result.source,
                                target_from_source=invert(result.target_from_source),
@@ -148,15 +148,15 @@ def _flipped(result: Any) -> Any:
 
 
 def _prepare_code_version() -> str:
-    """A digest of the code that makes working copies: a changed ``engine/preprocess.py`` (or the
-    downsampling in ``engine/resolution.py``) never loads working copies the old code made."""
-    return code_digest("engine.preprocess", "engine.resolution")
+    """A digest of the code that makes working copies: a changed ``engine/matching/preprocess.py`` (or the
+    downsampling in ``engine/matching/resolution.py``) never loads working copies the old code made."""
+    return code_digest("engine.matching.preprocess", "engine.matching.resolution")
 
 
 def _extent(s: Scan | ScanHandle) -> float:
     if isinstance(s, ScanHandle):
         return np.nan if s.extent is None else s.extent
-    from engine.resolution import robust_extent
+    from engine.matching.resolution import robust_extent
 
     return robust_extent(s.points) if s.num_points > 10 else np.nan
 
@@ -168,7 +168,7 @@ def check_units(scans: Sequence[Scan | ScanHandle], factor: float = 30.0) -> Non
     1000 times too big and would never register. The check compares each scan's robust extent with the
     median of the others; of two scans, their ratio, when it is close to a unit conversion.
     """
-    from engine.errors import UnitsMismatchError
+    from engine.core.errors import UnitsMismatchError
 
     if len(scans) < 2:
         return
@@ -238,7 +238,7 @@ class Pipeline:
         keep_scans: bool = True,
         project: Any | None = None,
     ):
-        """``scans``: the scans in memory, or handles of scans read one at a time (``engine.scan_source``:
+        """``scans``: the scans in memory, or handles of scans read one at a time (``engine.io.scan_source``:
         a :class:`ScanSet` brings its resolution survey, so the scans it released are read once more, to
         prepare them). ``keep_scans``: keep the full scans held in memory after preparation (display,
         export); else they are released and an export reads them again."""
@@ -296,13 +296,13 @@ class Pipeline:
         self.results: dict[str, StageResult] = {}
         self.errors: dict[str, WednesdayError] = {}
         self.left_out: list[str] = []
-        #: pairs aligned by hand: the alignment record per edge key (engine.manual.record_of)
+        #: pairs aligned by hand: the alignment record per edge key (engine.matching.manual.record_of)
         self.hand: dict[tuple[str, str], dict[str, Any]] = {}
         #: per stage after pairwise: the digest of what the user controls (config, edges, hand alignments)
         #: when it last finished (see :meth:`inputs_digest`); an edit that brings them back undoes staleness
         self.ran_with: dict[str, str] = {}
         self._listeners: list[Listener] = []
-        #: an open engine.project.Project that records every result and change (None: not persisted)
+        #: an open engine.app.project.Project that records every result and change (None: not persisted)
         self.project: Any | None = None
         self._apply_skips()
         if project is not None:
@@ -671,7 +671,7 @@ class Pipeline:
             else:
                 self.put_hand_record(key, p["after"], p["after_state"])
         else:
-            from engine.errors import ProjectError
+            from engine.core.errors import ProjectError
 
             where = self.project.path if self.project is not None else "(in memory)"
             err = ProjectError(where, f"cannot replay an edit of kind {kind!r} (written by a newer version?)")
@@ -704,11 +704,11 @@ class Pipeline:
         return None
 
     def set_edge_by_hand(self, result: Any) -> list[str]:
-        """Make a hand alignment (``engine.manual.align_pair``) the edge of its pair, enabled as the user's
+        """Make a hand alignment (``engine.matching.manual.align_pair``) the edge of its pair, enabled as the user's
         decision, whatever the verification says (an undoable ``edge_by_hand`` edit). A pair without a
         candidate edge gets one. The global stages become stale. Raises ``DisconnectedGraphError`` (nothing
         changes) only in the odd case that replacing the edge splits the graph."""
-        from engine.manual import record_of
+        from engine.matching.manual import record_of
 
         if self.graph.has_edge(result.target, result.source) and not self.graph.has_edge(result.source, result.target):
             result = _flipped(result)
@@ -742,9 +742,9 @@ class Pipeline:
         """Make the pair ``key`` (in the graph's orientation) the hand alignment ``record`` (None: its
         pairwise result, or, without one, a rejected and disabled edge) with the edge ``state`` (None: the
         user's enabled state for a record, the automatic decision otherwise). Connectivity is rechecked; on
-        failure nothing changes. The edge is always rebuilt from the record (``engine.manual.result_of``), so
+        failure nothing changes. The edge is always rebuilt from the record (``engine.matching.manual.result_of``), so
         setting it, redoing it and reopening its project give the same edge to the last bit."""
-        from engine.manual import result_of
+        from engine.matching.manual import result_of
 
         key = (str(key[0]), str(key[1]))
         old = self.graph.get(key)
@@ -838,7 +838,7 @@ class Pipeline:
         handles = self._handles
         survey = self._survey
         if survey is None or survey.seed != self.config.seed:
-            from engine.resolution import ResolutionSurvey
+            from engine.matching.resolution import ResolutionSurvey
 
             survey = ResolutionSurvey(self.config.seed)
             for h in handles:
@@ -1018,7 +1018,7 @@ class Pipeline:
         result = pairwise.run(inputs, self.config.pairwise, progress)
         # keep the user's edge decisions across re-runs (disabled edges, and rejected pairs enabled by hand)
         user = {e.key: (e.enabled, e.disabled_reason) for e in self.graph.edges if e.user_set}
-        from engine.manual import result_of
+        from engine.matching.manual import result_of
         graph = PoseGraph(self.info, disconnected=self.config.disconnected, excluded=self.config.excluded_scans)
         for n, node in self.graph.nodes.items():
             graph.nodes[n].world_from_scan = node.world_from_scan
@@ -1093,7 +1093,7 @@ class Pipeline:
     def _pair_evidence(self) -> Callable[[str, str, np.ndarray], float] | None:
         """Evidence for an implied alignment of two scans (used to choose between group merges):
         +overlap when it verifies, -overlap when the free-space check contradicts it, 0 without overlap."""
-        from engine.verification import verify
+        from engine.matching.verification import verify
 
         if self.resolution is None or not self.working:
             return None

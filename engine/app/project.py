@@ -41,8 +41,8 @@ from typing import Any
 import numpy as np
 
 from engine import __version__
-from engine.errors import ProjectError, ProjectLockedError
-from engine.fileio import file_sha256
+from engine.core.errors import ProjectError, ProjectLockedError
+from engine.core.fileio import file_sha256
 from engine.matching.result import PairResult
 
 log = logging.getLogger(__name__)
@@ -79,7 +79,7 @@ def _migrate_1_to_2(conn: sqlite3.Connection) -> None:
 
 
 def _migrate_2_to_3(conn: sqlite3.Connection) -> None:
-    # pairs the user aligned by hand: the alignment record (engine.manual.record_of) per pair
+    # pairs the user aligned by hand: the alignment record (engine.matching.manual.record_of) per pair
     conn.execute("CREATE TABLE hand_edges (source TEXT NOT NULL, target TEXT NOT NULL, record TEXT NOT NULL, "
                  "PRIMARY KEY (source, target))")
 
@@ -610,7 +610,7 @@ class Project:
             return None
 
     def set_scan_descriptions(self, descriptions: dict[str, dict[str, Any]]) -> None:
-        """What is known of each scan beyond its file (``engine.scan_source.ScanHandle.describe``): with it,
+        """What is known of each scan beyond its file (``engine.io.scan_source.ScanHandle.describe``): with it,
         and the resolution survey, a reopen knows the scans without reading them."""
         self.set_meta("scan_descriptions", json.dumps(descriptions))
         self._keep("scan_descriptions", descriptions)
@@ -628,7 +628,7 @@ class Project:
         return {str(k): str(v) for k, v in found.items()} if isinstance(found, dict) else {}
 
     def save_survey(self, state: dict[str, Any]) -> None:
-        """The resolution survey's state (``engine.resolution.ResolutionSurvey.state``)."""
+        """The resolution survey's state (``engine.matching.resolution.ResolutionSurvey.state``)."""
         self.set_meta("resolution_survey", json.dumps(state))
         self._keep("resolution_survey", state)
 
@@ -651,7 +651,7 @@ class Project:
         """A snapshot's write of ``key`` also goes to :attr:`kept_path` (best effort)."""
         if not self.read_only or self.kept_path is None:
             return
-        from engine.fileio import atomic_write_json
+        from engine.core.fileio import atomic_write_json
 
         doc = self.kept() or {"project": str(self.path.resolve())}
         doc[key] = value
@@ -685,7 +685,7 @@ class Project:
 
     # ------------------------------------------------------------------ scans
     def set_scans(self, folder: str | Path, infos: list[Any]) -> None:
-        """Record the scans (``engine.pipeline.ScanInfo``) with the size, time and hash of their files."""
+        """Record the scans (``engine.app.pipeline.ScanInfo``) with the size, time and hash of their files."""
         folder = Path(folder).resolve()
         rows = []
         hashes: dict[Path, tuple[int, float, str]] = {}
@@ -767,7 +767,7 @@ class Project:
             c.execute("INSERT OR REPLACE INTO config VALUES (1, ?, ?)", (config.to_yaml(), time.time()))
 
     def load_config(self) -> Any:
-        from engine.config import PipelineConfig
+        from engine.core.config import PipelineConfig
 
         row = self._conn.execute("SELECT yaml FROM config WHERE id = 1").fetchone()
         if row is None:
@@ -807,7 +807,7 @@ class Project:
     # ----------------------------------------------------- stages and graph
     def save_stage(self, stage: str, status: str, result: Any | None, error: str | None, graph: Any) -> None:
         """A stage's status and result together with the graph state it produced (one transaction)."""
-        from engine.serialize import encode
+        from engine.app.serialize import encode
 
         data = None if result is None else json.dumps(encode(result))
         seconds = getattr(result, "seconds", None)
@@ -829,7 +829,7 @@ class Project:
 
     def stage_records(self) -> dict[str, tuple[str, Any | None, str | None]]:
         """stage -> (status, decoded result or None, error text or None)."""
-        from engine.serialize import decode
+        from engine.app.serialize import decode
 
         out = {}
         for stage, status, _secs, data, error, _upd in self._conn.execute("SELECT * FROM stage_results"):
@@ -848,7 +848,7 @@ class Project:
             self._write_graph(c, graph)
 
     def _write_graph(self, c: sqlite3.Connection, graph: Any) -> None:
-        from engine.outputs import _clean
+        from engine.app.outputs import _clean
 
         c.execute("DELETE FROM nodes")
         c.executemany(
@@ -969,12 +969,12 @@ def _kept_path(project: Project, work_dir: Path) -> Path:
 
 def _described_scans(project: Project, records: list[ScanRecord], seed: int,
                      kept: dict[str, Any] | None = None) -> Any | None:
-    """The project's scans as handles known without their points (a :class:`engine.scan_source.ScanSet`
+    """The project's scans as handles known without their points (a :class:`engine.io.scan_source.ScanSet`
     with its resolution survey, or a list when the survey must be made again), or None when the project
     lacks a description of some scan, or one that fits its record. ``kept``: use the descriptions and
     survey of :meth:`Project.kept` instead of the project's."""
-    from engine.resolution import ResolutionSurvey
-    from engine.scan_source import ScanHandle, ScanSet
+    from engine.io.scan_source import ScanHandle, ScanSet
+    from engine.matching.resolution import ResolutionSurvey
 
     descriptions: Any = project.scan_descriptions() if kept is None else kept.get("scan_descriptions")
     state: Any = project.survey_state() if kept is None else kept.get("resolution_survey")
@@ -1011,7 +1011,7 @@ def load_pipeline(project: Project, work_dir: str | Path | None = None, progress
     The scans are known from the project (their descriptions and the resolution survey, written with it)
     and none is read here: a scan is read when something needs its points that the work folder does not
     hold (a working copy, a preview). A project written before it kept descriptions reads every scan once:
-    ``scan_memory`` bytes of them are held in memory (``engine.scan_source``; default its budget).
+    ``scan_memory`` bytes of them are held in memory (``engine.io.scan_source``; default its budget).
 
     ``work_dir``: the pipeline's work folder (default: the one recorded in the project, see
     :meth:`Project.work_folder`, else ``PROJECT.work`` beside it); it is recorded as the project's.
@@ -1019,9 +1019,9 @@ def load_pipeline(project: Project, work_dir: str | Path | None = None, progress
     Raises ``ProjectError`` naming the scans that are missing or changed (relocate with
     :meth:`Project.relocate`).
     """
+    from engine.app.pipeline import Pipeline
     from engine.io import iter_scan_file
-    from engine.pipeline import Pipeline
-    from engine.scan_source import ScanSet
+    from engine.io.scan_source import ScanSet
     from engine.stages.base import StageStatus
 
     problems = project.check_scans()

@@ -19,8 +19,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from engine.config import CandidatePairsConfig
-from engine.preprocess import WorkingScan
+from engine.core.config import CandidatePairsConfig
+from engine.matching.preprocess import WorkingScan
 
 log = logging.getLogger(__name__)
 

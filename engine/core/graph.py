@@ -16,8 +16,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from engine.errors import DisconnectedGraphError, EdgeError
-from engine.geometry import invert, validate_transform
+from engine.core.errors import DisconnectedGraphError, EdgeError
+from engine.core.geometry import invert, validate_transform
 
 log = logging.getLogger(__name__)
 
@@ -34,7 +34,7 @@ class Node:
     #: False for scans left out because they are not connected to the main component
     included: bool = True
     num_points: int = 0
-    #: content fingerprint of the scan (``engine.cache.scan_fingerprint``; "" unknown): a results folder keeps
+    #: content fingerprint of the scan (``engine.matching.cache.scan_fingerprint``; "" unknown): a results folder keeps
     #: it so that an export or report from it notices a scan file changed since the alignment
     fingerprint: str = ""
 
@@ -176,7 +176,7 @@ class PoseGraph:
         """Set the poses a stage solved. The scans it did not solve (left out of the alignment) keep their
         pose relative to the ``reference`` scan: when the reference, or its pose, changes, every pose stays
         in the one frame."""
-        from engine.geometry import invert
+        from engine.core.geometry import invert
 
         carried: dict[str, np.ndarray] = {}
         if reference in poses and reference in self.nodes:
@@ -352,7 +352,7 @@ class PoseGraph:
         correspondences mapped with the global poses (in the target frame); ``inlier_rmse`` is the
         same over the correspondences that the edge itself fits (its own inliers).
         """
-        from engine.geometry import pose_errors, transform_points
+        from engine.core.geometry import pose_errors, transform_points
 
         T_glob = invert(self.pose(edge.target)) @ self.pose(edge.source)
         rot, trans = pose_errors(T_glob, edge.target_from_source)

@@ -6,7 +6,7 @@ resolution and to make each scan's working copy, and an export needs them once m
 into :class:`ScanHandle` objects, one scan at a time:
 
 * every scan is checked (finite coordinates), fingerprinted and measured for the resolution survey
-  (:class:`engine.resolution.ResolutionSurvey`) and the units check while its points are in memory;
+  (:class:`engine.matching.resolution.ResolutionSurvey`) and the units check while its points are in memory;
 * scans are held in full while the held ones stay within a memory budget; past it a scan keeps only a
   preview (a fixed random subset of up to 2 million points with its colours and intensities, for display
   and picking; a smaller scan is its own preview) and its points are read again from the file when the
@@ -15,7 +15,7 @@ into :class:`ScanHandle` objects, one scan at a time:
   the file changed since the folder was opened).
 
 Held or released, the pipeline computes the same results: the survey draws from the same random stream in
-the same order as :func:`engine.resolution.choose_resolution` on all scans at once.
+the same order as :func:`engine.matching.resolution.choose_resolution` on all scans at once.
 
 A project keeps each scan's description (:meth:`ScanHandle.describe`) and the survey's state, and the work
 folder keeps the working copies and the previews (:class:`PreviewStore`). So a reopened project knows its
@@ -40,10 +40,10 @@ from typing import Any
 
 import numpy as np
 
-from engine.errors import ConfigError, ScanReadError
-from engine.fileio import atomic_open
-from engine.resolution import ResolutionSurvey, robust_extent
-from engine.scan import Scan
+from engine.core.errors import ConfigError, ScanReadError
+from engine.core.fileio import atomic_open
+from engine.core.scan import Scan
+from engine.matching.resolution import ResolutionSurvey, robust_extent
 
 log = logging.getLogger(__name__)
 
@@ -139,7 +139,7 @@ class ScanHandle:
            preview_points: int = PREVIEW_POINTS) -> ScanHandle:
         """Check and describe ``scan`` (``InvalidScanError`` for NaN/inf coordinates); keep its points if
         ``hold``, else only a preview of ``preview_points`` (none for 0)."""
-        from engine.cache import scan_fingerprint
+        from engine.matching.cache import scan_fingerprint
 
         scan.check_finite()
         return cls(
@@ -158,7 +158,7 @@ class ScanHandle:
     def describe(self) -> dict[str, Any]:
         """What is known of the scan beyond its file, JSON-safe: with it (:meth:`described`) a project's scan
         is known again without reading its points."""
-        from engine.serialize import encode
+        from engine.app.serialize import encode
 
         return {"fingerprint": self.fingerprint, "file_name": self.file_name, "attributes": self.attributes,
                 **encode({"metadata": self.metadata, "extent": self.extent,
@@ -170,7 +170,7 @@ class ScanHandle:
                   description: dict[str, Any]) -> ScanHandle:
         """A scan known from :meth:`describe` and its file record, its points not read (``KeyError``,
         ``TypeError`` or ``ValueError`` for a damaged description)."""
-        from engine.serialize import decode
+        from engine.app.serialize import decode
 
         if not isinstance(description, dict):
             raise TypeError(f"a description is a mapping, not {type(description).__name__}")
@@ -198,8 +198,8 @@ class ScanHandle:
         longer holds the points it was read with)."""
         if self.scan is not None:
             return self.scan
-        from engine.cache import scan_fingerprint
         from engine.io import iter_scan_file
+        from engine.matching.cache import scan_fingerprint
 
         try:
             s = next(iter(iter_scan_file(self.source_path, self.file_name, self.index_in_file)))

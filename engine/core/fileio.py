@@ -16,7 +16,7 @@ from typing import IO, Any
 
 @functools.cache
 def code_digest(*modules: str) -> str:
-    """A digest of the source files of the named modules (``"engine.preprocess"``), for cache keys: what
+    """A digest of the source files of the named modules (``"engine.matching.preprocess"``), for cache keys: what
     other code made is never taken for what this code would make."""
     import importlib
 
@@ -95,7 +95,7 @@ def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
 def read_input_text(path: str | Path, error: Callable[[str], Exception] | None = None) -> str:
     """The text of a file the user handed in (UTF-8, a byte-order mark allowed). When it cannot be read
     (missing, unreadable, not UTF-8) raises ``error(reason)``, by default ``InputFileError`` naming it."""
-    from engine.errors import InputFileError
+    from engine.core.errors import InputFileError
 
     try:
         return Path(path).read_text(encoding="utf-8-sig")

@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from engine.errors import InvalidTransformError
+from engine.core.errors import InvalidTransformError
 
 _ORTHO_TOL = 1e-4
 

@@ -9,7 +9,7 @@ per-scan residual statistics (distances of each scan's working points to the nea
 scan under the global poses, point-to-point and point-to-plane, over the overlapping points), stage
 timings and summaries, the configuration (YAML) and the software versions.
 
->>> from engine.report import write_report
+>>> from engine.export.report import write_report
 >>> write_report(pipeline, "results/")            # [results/report.html, results/report.pdf]
 """
 
@@ -30,9 +30,9 @@ from typing import Any
 import numpy as np
 
 from engine import __version__
-from engine.errors import ExportError, WednesdayError
-from engine.geometry import transform_points
-from engine.georef import TABLE_COLUMNS, residual_cells
+from engine.app.georef import TABLE_COLUMNS, residual_cells
+from engine.core.errors import ExportError, WednesdayError
+from engine.core.geometry import transform_points
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +82,7 @@ def pct(v: float | None) -> str:
 
 
 def _clean(v: Any) -> Any:
-    from engine.outputs import _clean as clean
+    from engine.app.outputs import _clean as clean
 
     return clean(v)
 
@@ -128,7 +128,7 @@ def _state(e: Any) -> str:
 
 # ------------------------------------------------------------------------------ per-scan residuals
 def _estimate_normals(points: np.ndarray, radius: float) -> np.ndarray:
-    from engine.o3dutil import open3d
+    from engine.core.o3dutil import open3d
 
     o3d = open3d()
 
@@ -139,7 +139,7 @@ def _estimate_normals(points: np.ndarray, radius: float) -> np.ndarray:
 
 def _residual_clouds(pipeline: Any, names: list[str]) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], float]:
     """Scan-local working points and normals per scan, and the voxel they are sampled at."""
-    from engine.resolution import voxel_downsample
+    from engine.matching.resolution import voxel_downsample
 
     res = pipeline.resolution
     clouds: dict[str, tuple[np.ndarray, np.ndarray]] = {}
@@ -155,8 +155,8 @@ def _residual_clouds(pipeline: Any, names: list[str]) -> tuple[dict[str, tuple[n
         from engine.io import iter_scan_file
 
         if voxel is None:
-            from engine.config import ResolutionConfig
-            from engine.resolution import choose_resolution
+            from engine.core.config import ResolutionConfig
+            from engine.matching.resolution import choose_resolution
 
             sample = []
             for n in missing[:5]:
@@ -195,7 +195,7 @@ def scan_residuals(pipeline: Any, threshold: float | None = None) -> tuple[dict[
     Parameters
     ----------
     pipeline:
-        An :class:`engine.pipeline.Pipeline`.
+        An :class:`engine.app.pipeline.Pipeline`.
     threshold:
         Overlap distance (default: 3 fine voxels).
 
@@ -263,7 +263,7 @@ def _boxes_meet(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarra
 # ------------------------------------------------------------------------------------ collecting
 def collect_report(pipeline: Any, title: str | None = None) -> dict[str, Any]:
     """Everything the report shows, as plain JSON-safe data (the HTML embeds it as ``report-data``)."""
-    from engine.outputs import scene_size
+    from engine.app.outputs import scene_size
 
     graph = pipeline.graph
     stages = list(pipeline.stages)
@@ -763,7 +763,7 @@ def write_report(pipeline: Any, out_dir: str | Path, *, pdf: bool = True, title:
     Parameters
     ----------
     pipeline:
-        An :class:`engine.pipeline.Pipeline` in any state (a failed or partial run gives a partial report).
+        An :class:`engine.app.pipeline.Pipeline` in any state (a failed or partial run gives a partial report).
     out_dir:
         Destination folder (created).
     pdf:
@@ -771,7 +771,7 @@ def write_report(pipeline: Any, out_dir: str | Path, *, pdf: bool = True, title:
     title:
         Report title (default: ``"Registration report: <n> scans"``).
     georef:
-        A georeference file (:mod:`engine.georef`): the report adds its control-point table.
+        A georeference file (:mod:`engine.app.georef`): the report adds its control-point table.
 
     Returns
     -------
@@ -816,8 +816,8 @@ def write_report(pipeline: Any, out_dir: str | Path, *, pdf: bool = True, title:
 def read_georeference(path: str | Path, world_from_scan: Any = None) -> dict[str, Any]:
     """A georeference file's document (checked: its transform is rigid, its points are listed, and it was
     fitted under ``world_from_scan`` when given)."""
-    from engine.errors import InputFileError
-    from engine.georef import read_georeference as read
+    from engine.app.georef import read_georeference as read
+    from engine.core.errors import InputFileError
 
     path = Path(path)
     _, doc = read(path, world_from_scan)  # InputFileError for a file that is not one

@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from engine.errors import InvalidScanError
-from engine.geometry import validate_transform
+from engine.core.errors import InvalidScanError
+from engine.core.geometry import validate_transform
 
 log = logging.getLogger(__name__)
 

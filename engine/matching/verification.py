@@ -6,7 +6,7 @@ align with high overlap. Two checks tell such edges apart from true ones:
 * **overlap** at the fine resolution, in both directions (fraction of each scan's points with a
   neighbour in the other within the inlier distance);
 * **free-space violation** (for scans that are range images from their origin, see
-  :mod:`engine.preprocess`): points of one scan, mapped into the other, that lie clearly *in front of*
+  :mod:`engine.matching.preprocess`): points of one scan, mapped into the other, that lie clearly *in front of*
   the other's observed surface along its lines of sight. The other sensor saw through that space, so it
   must be empty; true alignments violate it rarely (moving objects, noise), wrong ones often.
 """
@@ -17,9 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from engine.config import VerificationConfig
-from engine.geometry import invert, transform_points
-from engine.preprocess import WorkingScan
+from engine.core.config import VerificationConfig
+from engine.core.geometry import invert, transform_points
+from engine.matching.preprocess import WorkingScan
 
 
 @dataclass

@@ -22,7 +22,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-log = logging.getLogger("engine.cli")
+log = logging.getLogger("engine.cli.main")
 
 
 def _library_status() -> str:
@@ -97,7 +97,7 @@ def _setup_logging(verbose: bool, log_file: Path | None = None, level: int = log
 
 
 def _fail(exc: Exception, code: int = 1) -> None:
-    from engine.errors import WednesdayError
+    from engine.core.errors import WednesdayError
 
     typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
     hint = getattr(exc, "hint", "") if isinstance(exc, WednesdayError) else ""
@@ -107,7 +107,7 @@ def _fail(exc: Exception, code: int = 1) -> None:
 
 
 def _load_config(config: Path | None):  # type: ignore[no-untyped-def]
-    from engine.config import PipelineConfig
+    from engine.core.config import PipelineConfig
 
     return PipelineConfig.load(config) if config is not None else PipelineConfig()
 
@@ -149,11 +149,11 @@ def align(
 ) -> None:
     """Register all scans of SCAN_FOLDER into one frame; write poses.json, graph.json, config.yaml."""
     _setup_logging(verbose, out / "wednesday.log")
-    from engine.errors import UsageError, WednesdayError
+    from engine.app.pipeline import Pipeline
+    from engine.core.errors import UsageError, WednesdayError
+    from engine.core.progress import TqdmProgress
     from engine.io import read_folder
-    from engine.pipeline import Pipeline
-    from engine.progress import TqdmProgress
-    from engine.scan_source import ScanSet, parse_bytes
+    from engine.io.scan_source import ScanSet, parse_bytes
 
     try:
         cfg = _load_config(config)
@@ -179,7 +179,7 @@ def align(
                 pw["workers"] = workers
             cfg = cfg.from_dict({**cfg.model_dump(), "pairwise": pw})
         if project is not None and project.exists():  # said before any scan is read
-            from engine.errors import ProjectError
+            from engine.core.errors import ProjectError
 
             perr = ProjectError(project, "already exists")
             perr.hint = f"continue it with `wednesday resume {project}`, or choose another file"
@@ -205,7 +205,7 @@ def align(
         pipe = Pipeline(scan_set, cfg, work_dir=out)
         pipe.unread_files = [{"file": str(e.path), "reason": e.reason} for e in folder.errors]
         if project is not None:
-            from engine.project import new_project
+            from engine.app.project import new_project
 
             new_project(project, pipe, scan_folder)
             log.info("recording into project %s", project)
@@ -217,9 +217,9 @@ def align(
 
 def _run_and_write(pipe, out: Path, export_formats: list[str], per_scan: bool, quiet: bool) -> None:  # type: ignore[no-untyped-def]
     """Run the pending/stale stages, write the results (also after a failure or Ctrl-C), exit."""
-    from engine.errors import Cancelled, WednesdayError
-    from engine.outputs import write_results
-    from engine.progress import TqdmProgress
+    from engine.app.outputs import write_results
+    from engine.core.errors import Cancelled, WednesdayError
+    from engine.core.progress import TqdmProgress
 
     progress = TqdmProgress(disable=quiet)
     code = 0
@@ -284,9 +284,9 @@ def resume(
     """Open a project, run what is pending or stale (finished stages and pair results are reused)."""
     out = out or project.with_name(project.stem + "_results")
     _setup_logging(verbose, out / "wednesday.log")
-    from engine.errors import WednesdayError
-    from engine.progress import TqdmProgress
-    from engine.project import Project, load_pipeline
+    from engine.app.project import Project, load_pipeline
+    from engine.core.errors import WednesdayError
+    from engine.core.progress import TqdmProgress
 
     try:
         export_formats = _export_formats(export)
@@ -333,10 +333,16 @@ def eval_cmd(
     _setup_logging(False)
     import json
 
-    from engine.errors import WednesdayError
-    from engine.evaluation import evaluate, evaluate_benchmark_pairs, load_poses, read_poses, scene_size_of
-    from engine.fileio import atomic_write_json
-    from engine.geometry import transform_points
+    from engine.app.evaluation import (
+        evaluate,
+        evaluate_benchmark_pairs,
+        load_poses,
+        read_poses,
+        scene_size_of,
+    )
+    from engine.core.errors import WednesdayError
+    from engine.core.fileio import atomic_write_json
+    from engine.core.geometry import transform_points
 
     try:
         estimate = read_poses(poses)
@@ -387,7 +393,7 @@ def dump_config(
     config: Annotated[Path | None, typer.Option("--config", "-c", help="Print this config merged with defaults.")] = None,
 ) -> None:
     """Print the default (or the given, completed) pipeline configuration as YAML."""
-    from engine.errors import WednesdayError
+    from engine.core.errors import WednesdayError
 
     try:
         typer.echo(_load_config(config).to_yaml(), nl=False)
@@ -396,12 +402,12 @@ def dump_config(
 
 
 # ==========================================================================================================
-# Exports and the registration report (engine.export, engine.report): `align --export/--per-scan`, the
+# Exports and the registration report (engine.export, engine.export.report): `align --export/--per-scan`, the
 # report written after every align, `wednesday export` and `wednesday report`.
 # ==========================================================================================================
 def _export_formats(text: str | None) -> list[str]:
     """``--export ply,e57,laz`` -> validated format names (``ConfigError`` for an unknown one)."""
-    from engine.errors import UsageError
+    from engine.core.errors import UsageError
     from engine.export import FORMATS, parse_formats
 
     if text is None:
@@ -418,10 +424,10 @@ def _export_and_report(  # type: ignore[no-untyped-def]
 ) -> int:
     """After `align`: the pose tables, the requested exports (only when the alignment finished) and the
     report (also after a failure; not after a cancel). Returns the exit code."""
-    from engine.errors import Cancelled, WednesdayError
+    from engine.core.errors import Cancelled, WednesdayError
+    from engine.core.progress import TqdmProgress
     from engine.export import ExportRequest, export_alignment, write_pose_tables
-    from engine.progress import TqdmProgress
-    from engine.report import write_report
+    from engine.export.report import write_report
 
     units = pipe.units
     try:
@@ -489,10 +495,10 @@ def export_cmd(
 ) -> None:
     """Export a finished alignment (RESULTS + its scan folder) as merged / per-scan clouds and pose tables."""
     _setup_logging(verbose)
-    from engine.errors import Cancelled, UsageError, WednesdayError
+    from engine.core.errors import Cancelled, UsageError, WednesdayError
+    from engine.core.progress import TqdmProgress
     from engine.export import ExportRequest, check_finished, export_results, write_pose_tables
     from engine.export.results import load_results_graph
-    from engine.progress import TqdmProgress
 
     progress = TqdmProgress(disable=quiet)
     try:
@@ -500,8 +506,8 @@ def export_cmd(
             raise UsageError("use either --voxel or --spacing")
         site, offered = None, None
         if georef is not None:  # checked against the poses it will be applied to
-            from engine.cli_georef import alignment_poses
-            from engine.georef import read_site_from_world
+            from engine.app.georef import read_site_from_world
+            from engine.cli.georef import alignment_poses
 
             site = read_site_from_world(georef, alignment_poses(results)[0])
         req = ExportRequest.create(
@@ -515,8 +521,8 @@ def export_cmd(
         if results.is_file():  # a project
             import tempfile
 
+            from engine.app.project import Project, load_pipeline
             from engine.export import export_alignment
-            from engine.project import Project, load_pipeline
 
             with Project.open(results, read_only=True) as proj:  # a snapshot: exporting writes nothing to it
                 offered = proj.georeference_file() if georef is None else None
@@ -531,7 +537,7 @@ def export_cmd(
             if scans is None:
                 raise UsageError("--scans FOLDER is needed to export a results folder")
             files = export_results(results, scans, req, progress)
-            from engine.evaluation import load_poses
+            from engine.app.evaluation import load_poses
 
             units = load_poses(results / "poses.json")[1]
             files += write_pose_tables(load_results_graph(results), dest, units=units, site_from_world=site)
@@ -567,13 +573,13 @@ def report_cmd(
 ) -> None:
     """(Re)write the registration report (report.html, report.pdf) of a finished alignment."""
     _setup_logging(verbose)
-    from engine.errors import UsageError, WednesdayError
+    from engine.core.errors import UsageError, WednesdayError
+    from engine.export.report import write_report
     from engine.export.results import load_results_pipeline
-    from engine.report import write_report
 
     try:
         if results.is_file():  # a project: a snapshot, its scans known from it (none read)
-            from engine.project import Project, load_pipeline
+            from engine.app.project import Project, load_pipeline
 
             with Project.open(results, read_only=True) as proj:
                 pipe = load_pipeline(proj)  # the project's work folder: its working copies, none prepared
@@ -623,14 +629,14 @@ def train_cmd(
     raise typer.Exit(int(mod.main(list(ctx.args), prog=f"wednesday train {model}") or 0))
 
 
-# Inspecting and correcting a project (engine.cli_edit): `wednesday edges`, `wednesday edit ...`
+# Inspecting and correcting a project (engine.cli.edit): `wednesday edges`, `wednesday edit ...`
 def _register_edit_commands() -> None:
-    from engine.cli_edit import edges_cmd, edit_app
+    from engine.cli.edit import edges_cmd, edit_app
 
     app.command("edges")(edges_cmd)
     app.add_typer(edit_app, name="edit")
 
-    from engine.cli_georef import georef_cmd
+    from engine.cli.georef import georef_cmd
 
     app.command("georef")(georef_cmd)
 

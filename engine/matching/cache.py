@@ -16,10 +16,10 @@ from typing import Any
 import numpy as np
 
 from engine import __version__
-from engine.fileio import atomic_open
+from engine.core.fileio import atomic_open
+from engine.core.scan import Scan
+from engine.matching.preprocess import DepthMap, WorkingScan
 from engine.matching.result import PairResult
-from engine.preprocess import DepthMap, WorkingScan
-from engine.scan import Scan
 
 log = logging.getLogger(__name__)
 

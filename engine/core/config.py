@@ -13,7 +13,7 @@ from typing import Any, Literal, TypeVar
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from engine.errors import ConfigError
+from engine.core.errors import ConfigError
 
 #: Stage names, in pipeline order. Used by ``--skip`` and in every file and message.
 STAGE_NAMES: tuple[str, ...] = (
@@ -268,7 +268,7 @@ class PipelineConfig(_Section):
         return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
 
     def save(self, path: str | Path) -> None:
-        from engine.fileio import atomic_write_text
+        from engine.core.fileio import atomic_write_text
 
         atomic_write_text(path, self.to_yaml())
 
@@ -282,7 +282,7 @@ class PipelineConfig(_Section):
 
     @classmethod
     def load(cls, path: str | Path) -> PipelineConfig:
-        from engine.fileio import read_input_text
+        from engine.core.fileio import read_input_text
 
         path = Path(path)
         text = read_input_text(path, lambda reason: ConfigError(reason, path))

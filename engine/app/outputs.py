@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from engine import __version__
-from engine.graph import Edge, PoseGraph
+from engine.core.graph import Edge, PoseGraph
 
 log = logging.getLogger(__name__)
 
@@ -161,7 +161,7 @@ class _Staged:
         """Write ``text`` for ``path`` into a temporary file in ``folder`` (on the same file system)."""
         import os
 
-        from engine.fileio import new_temporary
+        from engine.core.fileio import new_temporary
 
         fd, tmp = new_temporary(path, folder)
         self.files.append((Path(tmp), path))
@@ -209,7 +209,7 @@ def write_results(pipeline: Any, out_dir: str | Path) -> dict[str, Path]:
         When a file cannot be written (a full disk, no permission, a name taken by a file or a folder),
         naming it.
     """
-    from engine.errors import ExportError
+    from engine.core.errors import ExportError
 
     out = Path(out_dir)
     staged = _Staged()
@@ -308,8 +308,8 @@ def _json_text(data: Any) -> str:
 
 def scene_size(pipeline: Any) -> float | None:
     """Diagonal of the aligned scans' robust bounding box (working copies under the current poses)."""
-    from engine.evaluation import scene_size_of
-    from engine.geometry import transform_points
+    from engine.app.evaluation import scene_size_of
+    from engine.core.geometry import transform_points
 
     if not pipeline.working:
         return None

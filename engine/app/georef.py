@@ -38,9 +38,9 @@ from typing import Any, Literal
 
 import numpy as np
 
-from engine.errors import GeorefError, InputFileError
-from engine.fileio import is_number, read_input_text
-from engine.geometry import transform_points, validate_transform
+from engine.core.errors import GeorefError, InputFileError
+from engine.core.fileio import is_number, read_input_text
+from engine.core.geometry import transform_points, validate_transform
 
 log = logging.getLogger(__name__)
 
@@ -178,7 +178,7 @@ class Georeference:
         }
 
     def write(self, path: str | Path) -> Path:
-        from engine.fileio import atomic_write_json
+        from engine.core.fileio import atomic_write_json
 
         path = Path(path)
         try:
@@ -476,7 +476,7 @@ def read_georeference(path: str | Path, world_from_scan: Mapping[str, np.ndarray
         raise InputFileError(path, f"not JSON ({exc})") from None
     if not isinstance(doc, dict) or "site_from_world" not in doc:
         raise InputFileError(path, "no 'site_from_world' in it (write one with `wednesday georef`)")
-    from engine.errors import InvalidTransformError
+    from engine.core.errors import InvalidTransformError
 
     try:
         T = validate_transform(doc["site_from_world"], name=f"site_from_world of {path}")

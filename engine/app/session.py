@@ -2,7 +2,7 @@
 with it, without Qt.
 
 A :class:`Session` holds the loaded folder (with the files that could not be read), the
-:class:`~engine.pipeline.Pipeline`, the selection (an edge and/or a scan), and an undo/redo history of the
+:class:`~engine.app.pipeline.Pipeline`, the selection (an edge and/or a scan), and an undo/redo history of the
 user's edits (edges enabled or disabled, the reference scan, stage parameters, skipped stages). Every change
 is announced to subscribers as ``fn(event, info)``; the GUI subscribes and redraws, tests subscribe and
 assert, and a script can drive the same workflow with no display at all::
@@ -40,7 +40,7 @@ Events (``info`` keys in brackets):
 * ``saved`` [path, at] (the project file was written: every change is, at once)
 
 Projects: :meth:`Session.new_project` records the open folder's work in a project file
-(:mod:`engine.project`), :meth:`Session.open_project` restores one (scans in their poses, the pose graph, edge
+(:mod:`engine.app.project`), :meth:`Session.open_project` restores one (scans in their poses, the pose graph, edge
 and stage states, the undo history), :meth:`Session.save_project_as` copies it, :meth:`Session.close_project`
 closes it. While a project is open, every change is written at once by the pipeline, and the undo history
 *is* the project's edit history (``Pipeline.undo``/``redo``), so undo survives a restart. Without a project
@@ -64,8 +64,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from engine.config import PipelineConfig
-from engine.errors import (
+from engine.core.config import PipelineConfig
+from engine.core.errors import (
     Cancelled,
     ConfigError,
     DisconnectedGraphError,
@@ -75,13 +75,13 @@ from engine.errors import (
     StageError,
     WednesdayError,
 )
-from engine.graph import Edge, EdgeKey
+from engine.core.graph import Edge, EdgeKey
+from engine.core.progress import CallbackProgress, CancelToken
 from engine.io.registry import FolderReadResult
-from engine.progress import CallbackProgress, CancelToken
 from engine.stages.base import StageStatus
 
 if TYPE_CHECKING:
-    from engine.project import Project, ScanProblem
+    from engine.app.project import Project, ScanProblem
 
 log = logging.getLogger(__name__)
 
@@ -161,7 +161,7 @@ class ExportUnavailableError(SessionError):
 class ScansMovedError(ProjectError):
     """A project's scan files moved or changed since they were added (found by size and content hash).
 
-    ``problems``: one :class:`engine.project.ScanProblem` per scan (name, path, ``missing``/``changed``);
+    ``problems``: one :class:`engine.app.project.ScanProblem` per scan (name, path, ``missing``/``changed``);
     ``folder``: where the project expected them. :meth:`Session.relocate_project` with the folder that now
     holds them retries (the scans are recognised by their content)."""
 
@@ -205,7 +205,7 @@ def looks_like_project(path: str | Path) -> bool:
 @dataclass(frozen=True)
 class EditRecord:
     """One user edit as it is recorded (in the project, or in memory without one); see
-    ``engine.pipeline.EDIT_KINDS`` for the kinds and their payloads."""
+    ``engine.app.pipeline.EDIT_KINDS`` for the kinds and their payloads."""
 
     kind: str
     payload: dict[str, Any]
@@ -279,7 +279,7 @@ class EdgeRow:
 
     @property
     def by_hand(self) -> bool:
-        """The edge is the user's hand alignment of the pair (``engine.manual``)."""
+        """The edge is the user's hand alignment of the pair (``engine.matching.manual``)."""
         return self.method.startswith("hand-")
 
     @property
@@ -434,7 +434,7 @@ class ExportOptions:
     voxel: float | None = None
     pose_tables: bool = True
     analysis_files: bool = True
-    #: a georeference file (``engine.georef``, `wednesday georef`): clouds and pose tables (poses.json,
+    #: a georeference file (``engine.app.georef``, `wednesday georef`): clouds and pose tables (poses.json,
     #: poses.csv) in the site frame; graph.json, summary.json and the stage files stay in the alignment's
     #: frame. ``None``: the alignment's frame
     georef: Path | None = None
@@ -496,7 +496,7 @@ _EXPORT_API = ("ExportRequest", "check_finished", "export_alignment", "previous_
 
 def _write_error(exc: OSError, where: str | Path) -> WednesdayError:
     """A file system error while writing results or an export, as the ``ExportError`` naming the file."""
-    from engine.errors import ExportError
+    from engine.core.errors import ExportError
 
     return ExportError(getattr(exc, "filename", None) or where, exc.strerror or str(exc))
 
@@ -574,7 +574,7 @@ class Session:
         """``config``: the configuration new folders start with (default: the engine defaults).
         ``cache_dir``: a folder, or ``folder -> folder``, for the pipeline's work files
         (default :func:`default_cache_dir`). ``scan_memory``: bytes of full-resolution scans held in memory
-        (default :func:`engine.scan_source.default_budget`); the others keep a preview for display and are
+        (default :func:`engine.io.scan_source.default_budget`); the others keep a preview for display and are
         read again from their files to prepare or export them. ``preload_display``: opening a project
         makes every scan displayable at once (from the previews in the work folder, else read from the
         files), as a viewer needs; without it a scan is read when first shown."""
@@ -584,7 +584,7 @@ class Session:
         self.scan_memory = scan_memory
         self.folder: Path | None = None
         self.read_result: FolderReadResult | None = None
-        self.pipeline: Any = None  # engine.pipeline.Pipeline (imported lazily: it pulls in open3d)
+        self.pipeline: Any = None  # engine.app.pipeline.Pipeline (imported lazily: it pulls in open3d)
         self.selected_edge: EdgeKey | None = None
         self.selected_scan: str | None = None
         self._listeners: list[Listener] = []
@@ -695,9 +695,9 @@ class Session:
         Reading reports progress per file and stops at :meth:`cancel` (``Cancelled``; the session keeps
         what it had open).
         """
+        from engine.app.pipeline import Pipeline
         from engine.io import read_folder
-        from engine.pipeline import Pipeline
-        from engine.scan_source import ScanSet
+        from engine.io.scan_source import ScanSet
 
         folder = Path(folder)
         with self._claim("loading"):
@@ -826,7 +826,7 @@ class Session:
         undo/redo history carries over). With a project already open this is :meth:`save_project_as`.
         ``ProjectError`` when ``path`` exists and not ``overwrite``.
         """
-        from engine.project import new_project
+        from engine.app.project import new_project
 
         p = self._require_idle("create a project")
         if self.project is not None:
@@ -868,7 +868,7 @@ class Session:
     def _write_state(self, project: Project) -> tuple[int, int]:
         """Write what ``attach_project`` does not: the registered pairs and the finished stages' results.
         Returns (pairs written, pairs missing from the pair cache)."""
-        from engine.cache import PairCache
+        from engine.matching.cache import PairCache
         from engine.stages.pairwise import PairwiseInputs, pair_key
 
         p = self.pipeline
@@ -925,7 +925,7 @@ class Session:
 
     def _open_project(self, path: Path, relocate: Path | None, progress: ProgressCallback | None,
                       read_only: bool = False) -> Path:
-        from engine.project import Project, ScanProblem, load_pipeline
+        from engine.app.project import Project, ScanProblem, load_pipeline
 
         with self._claim("opening the project"):
             token = CancelToken()
@@ -1056,17 +1056,17 @@ class Session:
 
     def georeference(self, targets: str | Path, control: str | Path, *, mode: str = "rigid",
                      northing_first: bool = False, exclude: Any = ()) -> Any:
-        """Fit the site frame to surveyed control points under the current poses (``engine.georef``): the
+        """Fit the site frame to surveyed control points under the current poses (``engine.app.georef``): the
         targets file names scans of this session, the control file holds their site coordinates. Returns a
-        :class:`~engine.georef.Georeference`; nothing in the session changes (``Georeference.write`` saves
+        :class:`~engine.app.georef.Georeference`; nothing in the session changes (``Georeference.write`` saves
         it for an export). ``GeorefError`` / ``InputFileError`` say what is wrong with the files."""
-        from engine.georef import fit_georeference, read_control, read_targets
+        from engine.app.georef import fit_georeference, read_control, read_targets
 
         p = self._require("georeference")
         # global poses exist once a stage after pairwise has a result; stale ones too (an edit since the run:
         # the poses are those of the last run, the ones an export writes)
         if not any(s in p.results for s in p.stages if s != "pairwise"):
-            from engine.errors import GeorefError
+            from engine.core.errors import GeorefError
 
             raise GeorefError("the scans have no global poses yet", hint="Run the alignment first (Run all).")
         return fit_georeference(
@@ -1157,7 +1157,7 @@ class Session:
         if v is not None:
             return v
         if self._scale_estimate is None:
-            from engine.resolution import robust_extent
+            from engine.matching.resolution import robust_extent
 
             p = self._require("estimate the scan size")
             ext = [robust_extent(self.display_cloud(n, 20000).points.astype(np.float64)) for n in p.info]
@@ -1357,10 +1357,10 @@ class Session:
 
     # ------------------------------------------------------------------------------ hand alignment
     def preview_hand_alignment(self, key: EdgeKey, **options: Any) -> Any:
-        """A hand alignment of the pair ``key`` (``engine.manual.align_pair``'s options: ``source_picks``,
+        """A hand alignment of the pair ``key`` (``engine.matching.manual.align_pair``'s options: ``source_picks``,
         ``target_picks``, ``start``, ``matrix``, ``refine``), computed but not applied: a PairResult whose
         metrics show its overlap, RMSE and what the verification would say."""
-        from engine.manual import align_pair
+        from engine.matching.manual import align_pair
 
         p = self._require_idle("align a pair by hand")
         with self._claim("align a pair by hand"):
@@ -1609,7 +1609,7 @@ class Session:
                     raise err
                 site = None
                 if options.georef is not None:
-                    from engine.georef import read_site_from_world
+                    from engine.app.georef import read_site_from_world
 
                     site = read_site_from_world(options.georef, p.graph.poses())
                 out_dir = Path(options.out_dir)
@@ -1619,7 +1619,7 @@ class Session:
                     mod.check_finished(p, out_dir)  # an unfinished run's poses are not an alignment
                 out_dir.mkdir(parents=True, exist_ok=True)
                 if options.analysis_files:
-                    from engine.outputs import write_results
+                    from engine.app.outputs import write_results
 
                     out.paths.extend(write_results(p, out_dir).values())
                 if mod is not None:
@@ -1674,8 +1674,8 @@ class Session:
         )
 
     def write_results(self, out_dir: str | Path) -> dict[str, Path]:
-        """poses.json, graph.json, config.yaml, summary.json and stages/ (see ``engine.outputs``)."""
-        from engine.outputs import write_results
+        """poses.json, graph.json, config.yaml, summary.json and stages/ (see ``engine.app.outputs``)."""
+        from engine.app.outputs import write_results
 
         p = self._require_idle("write results")
         try:
@@ -1684,10 +1684,10 @@ class Session:
             raise _write_error(exc, out_dir) from None
 
     def write_report(self, out_dir: str | Path, pdf: bool = True, title: str | None = None) -> list[Path]:
-        """The registration report (``engine.report``): ``report.html`` and, with ``pdf``, ``report.pdf`` in
+        """The registration report (``engine.export.report``): ``report.html`` and, with ``pdf``, ``report.pdf`` in
         ``out_dir`` (seconds: per-scan residuals are computed; the session is busy meanwhile). ``ExportError``
         when a file cannot be written (none is left half-written)."""
-        from engine.report import write_report
+        from engine.export.report import write_report
 
         p = self._require_idle("write the report")
         if title is None and self.project is not None:
@@ -1742,7 +1742,7 @@ class Session:
         Seconds for a few hundred thousand points: a GUI calls it off its own thread."""
         from scipy.spatial import cKDTree
 
-        from engine.geometry import transform_points
+        from engine.core.geometry import transform_points
 
         p = self._require("compute residuals")
         cap = float(cap if cap is not None else 2.0 * self.length_scale())
@@ -1791,7 +1791,7 @@ class Session:
                      cap: float | None = None) -> EdgeOverlay:
         """The two scans of an edge overlaid in the target's frame, by the edge's own transform
         (``frame="edge"``) or by the global poses (``"global"``), with point-to-point distances."""
-        from engine.geometry import invert, transform_points
+        from engine.core.geometry import invert, transform_points
 
         p = self._require("look at an edge")
         e = p.graph.edge(*key)

@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from engine.config import ResolutionConfig
-from engine.fileio import code_digest
+from engine.core.config import ResolutionConfig
+from engine.core.fileio import code_digest
 
 log = logging.getLogger(__name__)
 

@@ -17,9 +17,9 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from engine.config import ClassicalMatcherConfig
-from engine.resolution import Resolution, voxel_downsample
-from engine.scan import Scan
+from engine.core.config import ClassicalMatcherConfig
+from engine.core.scan import Scan
+from engine.matching.resolution import Resolution, voxel_downsample
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +90,7 @@ class WorkingScan:
 
 
 def _normals(points: np.ndarray, radius: float, max_nn: int = 30) -> Any:
-    from engine.o3dutil import open3d
+    from engine.core.o3dutil import open3d
 
     o3d = open3d()
 
@@ -115,7 +115,7 @@ def prepare_scan(
     with_features: bool = True,
 ) -> WorkingScan:
     """Downsample, estimate normals and FPFH features, and build the visibility model of one scan."""
-    from engine.o3dutil import open3d
+    from engine.core.o3dutil import open3d
 
     o3d = open3d()
 
