@@ -14,6 +14,8 @@ from scipy.sparse.csgraph import connected_components
 from engine import synthetic as sy
 from engine.core.geometry import invert, pose_errors, relative_pose, rotation_angle, transform_points
 from engine.core.scan import Scan
+from engine.synthetic import dataset as sy_dataset
+from engine.synthetic import mesh as sy_mesh
 
 
 def _connected(n: int, pairs: list[tuple[int, int]]) -> bool:
@@ -134,7 +136,7 @@ def test_rgbd_noise_model_on_a_plane():
     np.testing.assert_allclose(e.points[:, 2], z0, atol=1e-5)
     # grazing incidence: most pixels go missing
     G = np.eye(4)
-    G[:3, :3] = sy._look_rotation(np.array([1.0, 0.0, 0.2]))
+    G[:3, :3] = sy_mesh._look_rotation(np.array([1.0, 0.0, 0.2]))
     kw = dict(noise_scale=0.0, depth_quantization=0.0, dropout=0.0, edge_drop=0.0, max_range=30.0)
     graze = sy.scan_rgbd(mesh, G, 0, 80, 60, 30.0, **kw)
     no_graze = sy.scan_rgbd(mesh, G, 0, 80, 60, 30.0, grazing_deg=(89.9, 90.0), **kw)
@@ -144,7 +146,7 @@ def test_rgbd_noise_model_on_a_plane():
 def test_rgbd_frame_and_outliers():
     mesh = sy.make_room_scene(np.random.default_rng(2))
     Lx, Ly, H = mesh.meta["size"]
-    R = sy._look_rotation(np.array([1.0, 0.3, -0.3]))
+    R = sy_mesh._look_rotation(np.array([1.0, 0.3, -0.3]))
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, [Lx / 2, Ly / 2, 1.5]
     s = sy.scan_rgbd(mesh, T, np.random.default_rng(0), 200, 150, outlier_fraction=0.1, max_points=10000)
@@ -165,10 +167,10 @@ def test_terrestrial_scanner():
     mesh = sy.make_site_scene(np.random.default_rng(5))
     origin = np.array([0.0, 0.0, 0.0])
     # stand on the ground: find the ground height below the origin
-    b = sy._DatasetBuilder("site", "terrestrial", mesh, np.random.default_rng(0), 1.0, 0.0, 1000, False)
+    b = sy_dataset._DatasetBuilder("site", "terrestrial", mesh, np.random.default_rng(0), 1.0, 0.0, 1000, False)
     for x in np.linspace(-20, 20, 41):
         gz = b._ground_z(float(x), 0.0)
-        if gz is not None and sy._footprint_free(mesh.meta["obstacles"], float(x), 0.0, 1.0):
+        if gz is not None and sy_mesh._footprint_free(mesh.meta["obstacles"], float(x), 0.0, 1.0):
             origin = np.array([x, 0.0, gz + 1.6])
             break
     s = sy.scan_terrestrial(mesh, origin, 0, 1.0, 1.0, (-40, 60), 40.0, 0.005, outlier_fraction=0.05)
