@@ -16,6 +16,20 @@ SAMPLE = REPO / "assets" / "sample"
 GLOBAL = ["spanning_tree", "rotation_averaging", "translation_reestimation", "translation_averaging"]
 
 
+def converged_atol(loss_scale: float) -> float:
+    """How closely two runs agree whose inputs differ only in their last bits, for positions from translation
+    averaging with soft-L1 scale ``loss_scale``.
+
+    Runs on one machine are bit-identical (``tests/test_determinism.py``). Two computations of the same poses by
+    different routes (an edge left out of the spanning tree's triangles, say), or on another CPU, where BLAS and
+    libm kernels round differently (Intel against AMD), start the solvers from inputs that differ by ~1e-15.
+    Translation averaging's Levenberg-Marquardt stops once a step lowers the cost by less than 1e-12 of it, which
+    fixes the positions to about sqrt(1e-12) = 1e-6 of the loss scale, not to the bit: on an AMD EPYC, rotations
+    1e-15 apart gave positions 4e-8 apart with scale 0.2 (on an Intel machine 2e-15). So such comparisons allow
+    1e-6 of the loss scale."""
+    return 1e-6 * loss_scale
+
+
 def removable_edge(session: Any) -> Any:
     """The worst enabled edge of ``session`` (an :class:`engine.app.session.Session` that has run) that can be
     disabled without splitting the graph, as its row. The probe leaves no undo, redo or history behind."""

@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 import pytest
-from helpers import GLOBAL
+from helpers import GLOBAL, converged_atol
 
 from engine.app.pipeline import Pipeline
 from engine.core.config import PipelineConfig
@@ -272,8 +272,9 @@ def test_disabling_an_auto_disabled_outlier_changes_nothing(tmp_path):
     pl.set_edge_enabled(e.source, e.target, False)
     assert e.user_set and not e.enabled
     pl.run()
-    # not bitwise: the tree no longer sees the edge at all (its triangles no longer count), measured 2e-15
-    _assert_same_poses(pl.poses(), base, atol=1e-9)
+    # not bitwise: the tree no longer sees the edge at all (its triangles no longer count), so the rotations
+    # differ by ~1e-15 and the positions within translation averaging's convergence (see converged_atol)
+    _assert_same_poses(pl.poses(), base, atol=converged_atol(2 * VOXEL))
 
 
 # --------------------------------------------------------------------------------- (c) skipped stages
