@@ -239,46 +239,14 @@ def _write_results(pipeline: Any, out: Path, staged: _Staged) -> dict[str, Path]
         "summary": out / "summary.json",
     }
     unfinished = pipeline.unfinished()
-    stage_rows = []
-    stage_files: list[tuple[Path, dict[str, Any]]] = []
-    for s in pipeline.stages:
-        res = pipeline.results.get(s)
-        row = {
-            "stage": s,
-            "status": pipeline.status[s].value,
-            "seconds": res.seconds if res is not None else None,
-            "summary": res.summary if res is not None else {},
-            "error": str(pipeline.errors[s]) if s in pipeline.errors else None,
-        }
-        stage_rows.append(row)
-        if res is not None or s in pipeline.errors or pipeline.status[s] == StageStatus.SKIPPED:
-            stage_files.append((out / "stages" / f"{s}.json", _clean(row)))
-    summary = {
-        "engine_version": __version__,
-        "scans": len(pipeline.info),
-        "units": units,
-        "resolution": pipeline.resolution.to_dict() if pipeline.resolution else None,
-        "scene_size": scene_size(pipeline),
-        "final_stage": pipeline.final_stage(),
-        "complete": unfinished is None,
-        "unfinished": unfinished,
-        "left_out_scans": pipeline.left_out,
-        # files of the scan folder that could not be read (not in the alignment at all), with why
-        "unread_files": list(pipeline.unread_files),
-        "notices": list(pipeline.notices),
-        "excluded_scans": list(pipeline.config.excluded_scans),
-        "edges": {
-            "candidates": len(pipeline.graph.edges),
-            "accepted": sum(e.accepted for e in pipeline.graph.edges),
-            "enabled": sum(e.enabled for e in pipeline.graph.edges),
-            # used by the global stages: enabled, and both scans in the alignment
-            "used": sum(pipeline.graph.is_used(e) for e in pipeline.graph.edges),
-        },
-        "stages": stage_rows,
-    }
+    rows = stage_rows(pipeline)
+    stage_files = [(out / "stages" / f"{r['stage']}.json", _clean(r)) for r in rows
+                   if pipeline.results.get(r["stage"]) is not None or r["stage"] in pipeline.errors
+                   or pipeline.status[r["stage"]] == StageStatus.SKIPPED]
+    summary = summary_document(pipeline, rows)
     # every document is made before anything is written, then written under temporary names
     texts = [(f, _json_text(d)) for f, d in stage_files] + [
-        (paths["summary"], _json_text(_clean(summary))),
+        (paths["summary"], _json_text(summary)),
         (paths["config"], pipeline.config.to_yaml()),
         (paths["graph"], _json_text(graph_document(pipeline.graph))),
         (paths["poses"], _json_text(poses_document(pipeline.graph, units, unfinished=unfinished))),
@@ -299,6 +267,50 @@ def _write_results(pipeline: Any, out: Path, staged: _Staged) -> dict[str, Path]
     staged.commit()
     return paths
 
+
+
+def stage_rows(pipeline: Any) -> list[dict[str, Any]]:
+    """One row per stage of ``pipeline``: its status, wall time, summary numbers and error."""
+    rows = []
+    for s in pipeline.stages:
+        res = pipeline.results.get(s)
+        rows.append({
+            "stage": s,
+            "status": pipeline.status[s].value,
+            "seconds": res.seconds if res is not None else None,
+            "summary": res.summary if res is not None else {},
+            "error": str(pipeline.errors[s]) if s in pipeline.errors else None,
+        })
+    return rows
+
+
+def summary_document(pipeline: Any, rows: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+    """The content of ``summary.json``: the whole run at a glance (JSON-safe)."""
+    unfinished = pipeline.unfinished()
+    summary = {
+        "engine_version": __version__,
+        "scans": len(pipeline.info),
+        "units": pipeline.units,
+        "resolution": pipeline.resolution.to_dict() if pipeline.resolution else None,
+        "scene_size": scene_size(pipeline),
+        "final_stage": pipeline.final_stage(),
+        "complete": unfinished is None,
+        "unfinished": unfinished,
+        "left_out_scans": pipeline.left_out,
+        # files of the scan folder that could not be read (not in the alignment at all), with why
+        "unread_files": list(pipeline.unread_files),
+        "notices": list(pipeline.notices),
+        "excluded_scans": list(pipeline.config.excluded_scans),
+        "edges": {
+            "candidates": len(pipeline.graph.edges),
+            "accepted": sum(e.accepted for e in pipeline.graph.edges),
+            "enabled": sum(e.enabled for e in pipeline.graph.edges),
+            # used by the global stages: enabled, and both scans in the alignment
+            "used": sum(pipeline.graph.is_used(e) for e in pipeline.graph.edges),
+        },
+        "stages": rows if rows is not None else stage_rows(pipeline),
+    }
+    return dict(_clean(summary))
 
 def _json_text(data: Any) -> str:
     import json

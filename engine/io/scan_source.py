@@ -221,6 +221,8 @@ class ScanSet:
     survey: ResolutionSurvey = field(default_factory=ResolutionSurvey)
     budget: int = 0
     held_bytes: int = 0
+    #: files that could not be read, as (path, reason) (:func:`engine.api.read_scans` fills it)
+    unread: list[tuple[Path, str]] = field(default_factory=list)
 
     @classmethod
     def start(cls, seed: int = 0, budget: int | None = None) -> ScanSet:
