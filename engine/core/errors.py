@@ -57,18 +57,32 @@ class InvalidTransformError(WednesdayError):
 
 
 class DisconnectedGraphError(WednesdayError):
-    """The enabled edges of the pose graph do not connect all scans."""
+    """The enabled edges of the pose graph do not connect all scans.
+
+    ``components``: the groups, largest first; ``cut_off``: the scans of every group but the largest, which
+    the message names (the largest group is only counted: with 65 scans in it, its names say nothing)."""
 
     def __init__(self, components: Sequence[Sequence[str]], context: str = ""):
         self.components = [sorted(c) for c in sorted(components, key=lambda c: (-len(c), sorted(c)))]
         self.context = context
+        self.cut_off = [n for c in self.components[1:] for n in c]
         self.hint = (
-            "Re-enable an edge between the groups, add a scan that bridges them, or set "
-            "`disconnected: largest_component` to continue with the largest group."
+            "Re-enable an edge between the groups, add a scan that bridges them, or continue with the largest "
+            "group and leave the cut-off scans out: `--largest-component` on the command line "
+            "(`disconnected: largest_component` in the config)."
         )
-        parts = "; ".join("{" + ", ".join(c) + "}" for c in self.components)
+        big = self.components[0] if self.components else []
+        shown = ", ".join(big[:3]) + (f" and {len(big) - 3} more" if len(big) > 3 else "")
+        groups = self.components[1:]
+        listed = "; ".join("{" + ", ".join(c) + "}" for c in groups[:20])
+        if len(groups) > 20:
+            listed += f"; and {len(groups) - 20} more groups ({sum(len(c) for c in groups[20:])} scans)"
         prefix = f"{context}: " if context else ""
-        super().__init__(f"{prefix}pose graph is disconnected into {len(self.components)} components: {parts}")
+        what = "scan" if len(self.cut_off) == 1 else "scans"
+        super().__init__(
+            f"{prefix}pose graph is disconnected into {len(self.components)} groups: {len(self.cut_off)} {what} "
+            f"cut off from the largest group ({len(big)} scan{'' if len(big) == 1 else 's'}: {shown}): {listed}"
+        )
 
 
 class EdgeError(WednesdayError):
