@@ -331,8 +331,9 @@ def test_disconnected_scans_are_named_and_largest_component_continues(room, tmp_
     assert ["stranger.ply"] in ei.value.components
     # the message names the scan cut off, not the whole group it is cut off from, and the hint gives the flag
     assert ei.value.cut_off == ["stranger.ply"]
-    assert str(ei.value).endswith("cut off from the largest group (%d scans: %s): {stranger.ply}" % (
-        len(scans), ", ".join(sorted(s.name for s in scans)[:3]) + (f" and {len(scans) - 3} more" if len(scans) > 3 else "")))
+    names = sorted(s.name for s in scans)
+    shown = ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+    assert str(ei.value).endswith(f"cut off from the largest group ({len(names)} scans: {shown}): {{stranger.ply}}")
     assert "--largest-component" in ei.value.hint
     assert pipe.status["pairwise"] == StageStatus.DONE  # the registered pairs are kept
     assert pipe.status["spanning_tree"] == StageStatus.FAILED

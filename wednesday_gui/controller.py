@@ -518,8 +518,35 @@ class Controller(QtCore.QObject):
         else:
             ran = outcome.stages_run  # short: the status bar's right side holds the graph's numbers
             what = fmt.stage_title(ran[0]) if len(ran) == 1 else f"{len(ran)} stages"
-            self.message.emit(f"Done: {what} in {fmt.seconds(outcome.seconds)}", 10000)
+            joins = self.session.flagged_joins()
+            if joins:
+                self.message.emit(f"Done: {what}, but {len(joins)} weak join{'s' if len(joins) != 1 else ''} "
+                                  "(see the message)", 0)
+                self._report_joins(joins)
+            else:
+                self.message.emit(f"Done: {what} in {fmt.seconds(outcome.seconds)}", 10000)
         self.run_finished.emit(outcome)
+
+    def _report_joins(self, joins: Sequence[Any]) -> None:
+        """Warn about joins between groups of scans that nothing but their own edges supports, offering to
+        select the first one's edge."""
+        lines = [f"  {j.verdict.upper()}: {j.describe()}" for j in joins[:8]]
+        if len(joins) > 8:
+            lines.append(f"  … {len(joins) - 8} more (summary.json, the report)")
+        rep = Report(
+            f"{len(joins)} join{'s' if len(joins) != 1 else ''} not supported by independent evidence",
+            "The alignment finished, but these groups of scans are held to the rest only by their own edges: "
+            "no other overlapping pair confirms them.\n" + "\n".join(lines),
+            "Look at each join in the 3D view. Disable a wrong edge, leave the group out, or add a scan that "
+            "overlaps both groups.",
+            "\n".join(j.describe() for j in joins),
+            warning=True,
+        )
+        log.warning("%s", rep.text)
+        self.error_reported.emit(rep)
+        if self.interactive:
+            first = joins[0].edges[0]
+            self._box(rep, [("Select its edge", lambda: self.select_edge(first))])
 
     def _fixes_for(self, exc: WednesdayError) -> list[Fix]:
         fixes: list[Fix] = []

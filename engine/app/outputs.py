@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from engine import __version__
+from engine.app.joins import join_summary
 from engine.core.graph import Edge, PoseGraph
 
 log = logging.getLogger(__name__)
@@ -309,6 +310,8 @@ def summary_document(pipeline: Any, rows: list[dict[str, Any]] | None = None) ->
             "used": sum(pipeline.graph.is_used(e) for e in pipeline.graph.edges),
         },
         "stages": rows if rows is not None else stage_rows(pipeline),
+        # joins between groups of scans that few edges hold together, and whether other pairs support them
+        "joins": join_summary(pipeline.check_joins()),
     }
     return dict(_clean(summary))
 

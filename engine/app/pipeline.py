@@ -23,7 +23,7 @@ import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -48,6 +48,9 @@ from engine.matching.pairs import select_pairs
 from engine.matching.preprocess import WorkingScan, prepare_scan
 from engine.matching.resolution import Resolution
 from engine.stages.base import GlobalState, StageResult, StageStatus, reference_name
+
+if TYPE_CHECKING:
+    from engine.app.joins import Join
 
 log = logging.getLogger(__name__)
 
@@ -289,6 +292,8 @@ class Pipeline:
             self.graph.nodes[h.name].num_points = h.num_points
             self.graph.nodes[h.name].fingerprint = h.fingerprint
         self.working: dict[str, WorkingScan] = {}
+        #: the last join check (:meth:`check_joins`): the digest of what it read, and its joins
+        self._joins: tuple[str, list[Join]] | None = None
         #: the file holding each working copy (the worker processes load them from there)
         self.working_files: dict[str, Path] = {}
         self.resolution: Resolution | None = None
@@ -497,8 +502,9 @@ class Pipeline:
         import hashlib
         import json
 
-        # units is a label; units_check is read when the scans are; neither is an input of these stages
-        cfg = self.config.model_dump(mode="json", exclude={"units", "units_check"})
+        # units is a label; units_check is read when the scans are; the join check reads the final poses:
+        # none is an input of these stages
+        cfg = self.config.model_dump(mode="json", exclude={"units", "units_check", "joins"})
         h = hashlib.sha256(json.dumps(cfg, sort_keys=True).encode())
         for e in sorted(self.graph.edges, key=lambda e: e.key):
             on = e.enabled or (e.auto_disabled and not e.user_set)
@@ -936,6 +942,10 @@ class Pipeline:
             if not force and only is None and from_stage is None and self.status[stage] == StageStatus.DONE:
                 continue
             self.run_stage(stage, progress)
+        joins = self.check_joins(progress)
+        for j in joins or []:
+            if j.flagged:
+                log.warning("weak join: %s", j.describe())
 
     def run_stage(self, stage: str, progress: Progress | None = None) -> StageResult:
         progress = progress or NullProgress()
@@ -1316,3 +1326,33 @@ class Pipeline:
     def final_stage(self) -> str | None:
         done = [s for s in self.stages if self.status[s] == StageStatus.DONE]
         return done[-1] if done else None
+
+    def check_joins(self, progress: Progress | None = None) -> list[Join] | None:
+        """The joins between groups of scans that a few edges hold together, each with its verdict
+        (:mod:`engine.app.joins`), for the poses in the graph; ``None`` when they cannot be checked: the check
+        is off, the alignment did not finish, or the working copies are not loaded. Computed once per poses,
+        used edges and check settings."""
+        import hashlib
+
+        from engine.app.joins import check_joins
+
+        cfg = self.config.joins
+        if not cfg.enabled or self.unfinished() is not None or self.resolution is None:
+            return None
+        names = self.graph.included_names()
+        if any(n not in self.working for n in names):
+            return None
+        edges = sorted(e.key for e in self.graph.edges if self.graph.is_used(e))
+        poses = {n: self.graph.pose(n) for n in names}
+        h = hashlib.sha256(cfg.model_dump_json().encode() + repr(edges).encode())
+        for n in names:
+            h.update(np.ascontiguousarray(poses[n]).tobytes())
+        if self._joins is not None and self._joins[0] == h.hexdigest():
+            return self._joins[1]
+        pw = self.results.get("pairwise")
+        free_space = str(pw.summary.get("free_space_check", "") if pw is not None else "").startswith("on")
+        joins = check_joins(names, edges, poses, self.working, self.resolution.voxel, cfg, free_space=free_space,
+                            max_free_space_violation=self.config.pairwise.verification.max_free_space_violation,
+                            check=(progress or NullProgress()).check)
+        self._joins = (h.hexdigest(), joins)
+        return joins

@@ -790,6 +790,15 @@ class Session:
         """Notes on the scans of the open folder (``Pipeline.notices``: likely copies, points dropped)."""
         return list(self.pipeline.notices) if self.pipeline is not None else []
 
+    def flagged_joins(self) -> list[Any]:
+        """The joins of the alignment that nothing but their own edges supports (:mod:`engine.app.joins`),
+        worst first; empty when there are none or they cannot be checked."""
+        if self.pipeline is None:
+            return []
+        order = {"contradicted": 0, "unverified": 1}
+        joins = [j for j in self.pipeline.check_joins() or [] if j.flagged]
+        return sorted(joins, key=lambda j: (order[j.verdict], -len(j.group)))
+
     @property
     def unsaved_work(self) -> bool:
         """Whether closing the open folder would lose work: it is in no project file, and a stage has run or

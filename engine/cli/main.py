@@ -147,7 +147,11 @@ def align(
                                  "read again from their files when needed. The results are the same.")
     ] = None,
 ) -> None:
-    """Register all scans of SCAN_FOLDER into one frame; write poses.json, graph.json, config.yaml."""
+    """Register all scans of SCAN_FOLDER into one frame; write poses.json, graph.json, config.yaml.
+
+    Exit codes: 0 aligned; 1 an error (named); 3 aligned and written, but a join between groups of scans is
+    not supported by independent evidence (listed on stderr, in summary.json and in the report); 130
+    cancelled."""
     _setup_logging(verbose, out / "wednesday.log")
     from engine.app.pipeline import Pipeline
     from engine.core.errors import UsageError, WednesdayError
@@ -251,6 +255,7 @@ def _run_and_write(pipe, out: Path, export_formats: list[str], per_scan: bool, q
                         fg=typer.colors.YELLOW, err=True)
             raise typer.Exit(code or 1) from None
         code = _export_and_report(pipe, out, code, export_formats, per_scan, quiet)
+        code = _flag_joins(pipe, code)
         for s in pipe.stages:
             res = pipe.results.get(s)
             secs = f"{res.seconds:8.2f} s" if res is not None else " " * 10
@@ -417,6 +422,25 @@ def _export_formats(text: str | None) -> list[str]:
     if bad or not formats:
         raise UsageError(f"unknown export format(s) {bad or [text]}; known: {', '.join(FORMATS)}")
     return formats
+
+
+def _flag_joins(pipe, code: int) -> int:  # type: ignore[no-untyped-def]
+    """After a finished run: name the joins that nothing but their own edges supports; exit code 3 for them."""
+    from engine.app.joins import FLAGGED_EXIT_CODE
+
+    if code != 0:
+        return code
+    flagged = [j for j in pipe.check_joins() or [] if j.flagged]
+    if not flagged:
+        return code
+    typer.secho(f"warning: {len(flagged)} join(s) between groups of scans are not supported by independent "
+                "evidence:", fg=typer.colors.YELLOW, err=True)
+    for j in flagged:
+        typer.secho(f"  {j.verdict}: {j.describe()}", fg=typer.colors.YELLOW, err=True)
+    typer.secho(f"hint: the alignment is written, but check these joins in the GUI or the report; disable a "
+                f"wrong edge with `wednesday edit`, or leave the group out with --exclude (exit code "
+                f"{FLAGGED_EXIT_CODE})", fg=typer.colors.YELLOW, err=True)
+    return FLAGGED_EXIT_CODE
 
 
 def _export_and_report(  # type: ignore[no-untyped-def]

@@ -225,6 +225,29 @@ class DiffusionRefinementConfig(_Section):
     )
 
 
+class JoinCheckConfig(_Section):
+    """The check of weak joins after the global stages (engine.app.joins): groups of scans held together by a
+    few edges, verified by the other pairs across them. It changes no pose; it flags."""
+
+    enabled: bool = Field(True, description="check the joins after the last global stage")
+    max_cut_edges: int = Field(
+        3, ge=1, description="a join is checked when at most this many used edges hold its two groups together",
+    )
+    min_support: int = Field(
+        1, ge=1, description="other overlapping pairs across a join that must verify for it to count as supported",
+    )
+    min_overlap: float = Field(
+        0.10, gt=0, le=1, description="fraction of the smaller scan within a voxel (normals agreeing) for a pair "
+        "across a join to count",
+    )
+    min_conditioning: float = Field(
+        0.01, ge=0, le=1, description="smallest / largest eigenvalue of a supporting pair's point-to-plane "
+        "information: a shared plane alone (floor, wall) constrains three of six motions and does not count",
+    )
+    normal_angle_deg: float = Field(30.0, gt=0, le=90, description="normals of overlapping points agree within this")
+    max_pairs: int = Field(60, ge=1, description="pairs verified per join, nearest first")
+
+
 class PipelineConfig(_Section):
     """Everything that determines a result. Same inputs + same config = same poses."""
 
@@ -254,6 +277,7 @@ class PipelineConfig(_Section):
     translation_reestimation: TranslationReestimationConfig = Field(default_factory=TranslationReestimationConfig)
     translation_averaging: TranslationAveragingConfig = Field(default_factory=TranslationAveragingConfig)
     diffusion_refinement: DiffusionRefinementConfig = Field(default_factory=DiffusionRefinementConfig)
+    joins: JoinCheckConfig = Field(default_factory=JoinCheckConfig)
 
     @field_validator("skip", "stages")
     @classmethod

@@ -31,6 +31,7 @@ import numpy as np
 
 from engine import __version__
 from engine.app.georef import TABLE_COLUMNS, residual_cells
+from engine.app.joins import join_summary
 from engine.core.errors import ExportError, WednesdayError
 from engine.core.geometry import transform_points
 
@@ -353,6 +354,7 @@ def collect_report(pipeline: Any, title: str | None = None) -> dict[str, Any]:
         "config_yaml": pipeline.config.to_yaml(),
         "versions": software_versions(),
         "georef": None,  # write_report(georef=...) puts a georeference here
+        "joins": join_summary(pipeline.check_joins()),
     }
     return _clean(data)
 
@@ -593,6 +595,13 @@ img { max-width: 100%; } .meta td:first-child { font-weight: bold; }
 <tr><td>total stage time</td><td>{{ fmt(d.total_seconds, 3) }} s</td></tr>
 </table>
 
+<h2>Joins</h2>
+<p id="joins-summary"{% if d.joins.flagged %} style="color:#b00; font-weight:bold"{% endif %}>{{ d.joins.text }}</p>
+{% if d.joins.flagged %}<ul id="joins">{% for j in d.joins.flagged %}<li>{{ j.verdict | upper }}: {{ j.text }}</li>
+{% endfor %}</ul>
+<p>A flagged join is held together only by its own edges: nothing else confirms it. Check it in the 3D view;
+disable a wrong edge, leave the group out, or add a scan that overlaps both groups.</p>{% endif %}
+
 <h2>Pose graph</h2>
 <img id="pose-graph" alt="pose graph" src="data:image/png;base64,{{ graph_png }}">
 
@@ -731,6 +740,10 @@ def render_pdf(data: dict[str, Any], path: Path) -> None:
         + (f" (by the user: {', '.join(data['excluded'])})" if data.get("excluded") else ""),
         f"files not read: {'; '.join(data['unread']) if data.get('unread') else 'none'}",
         f"total stage time: {fmt(data['total_seconds'], 3)} s",
+        f"joins: {data['joins']['text']}",
+        *(line for j in data["joins"]["flagged"][:6]
+          for line in textwrap.wrap(f"{j['verdict'].upper()}: {j['text']}", 130, initial_indent="  ",
+                                    subsequent_indent="    ")),
     ]
     meta = {"Title": data["title"], "Creator": f"Wednesday {data['versions']['wednesday']}"}
     with PdfPages(path, metadata=meta) as pdf:

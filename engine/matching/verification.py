@@ -46,7 +46,7 @@ class Verdict:
         }
 
 
-def _violation(observer: WorkingScan, pts: np.ndarray, margin: float) -> tuple[int, int]:
+def free_space_counts(observer: WorkingScan, pts: np.ndarray, margin: float) -> tuple[int, int]:
     """(violating, supporting) counts of ``pts`` (in the observer's frame) against its depth map."""
     dm = observer.depth_map
     if dm is None or len(pts) == 0:
@@ -83,8 +83,8 @@ def verify(
     both = np.concatenate([d_s[in_s], d_t[in_t]])
     rmse = float(np.sqrt(np.mean(both**2))) if len(both) else float("inf")
     margin = 1.5 * voxel
-    v1, s1 = _violation(target, ps, margin)
-    v2, s2 = _violation(source, pt, margin)
+    v1, s1 = free_space_counts(target, ps, margin)
+    v2, s2 = free_space_counts(source, pt, margin)
     ratios = [v / (v + s) for v, s in ((v1, s1), (v2, s2)) if v + s > 0]
     have_vis = target.depth_map is not None or source.depth_map is not None
     violation = max(ratios) if ratios else (0.0 if have_vis else None)

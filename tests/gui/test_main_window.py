@@ -813,3 +813,28 @@ def test_every_menu_has_distinct_access_keys(ran_window) -> None:  # noqa: ANN00
         menu.aboutToShow.emit()  # the menus filled when shown
         keys = [m.group(1).lower() for a in menu.actions() if (m := re.search(r"&(\w)", a.text()))]
         assert len(keys) == len(set(keys)), (menu.title(), sorted(keys))
+
+
+def test_a_run_with_flagged_joins_says_so(ran_window, qtbot) -> None:  # noqa: ANN001
+    from engine.core.config import JoinCheckConfig
+
+    w = ran_window
+    s = w.session
+    assert s.flagged_joins() == []  # the sample's scans form one well-connected group
+    before = s.pipeline.config
+    # a demanding check: each scan is its own group, and only its own edges cross its joins
+    s.pipeline.set_config(before.model_copy(update={"joins": JoinCheckConfig(max_cut_edges=10)}))
+    try:
+        reports = []
+        w.controller.error_reported.connect(reports.append)
+        with qtbot.waitSignal(w.controller.run_finished, timeout=300_000) as blocker:
+            w.controller.run("run_one", "translation_averaging")
+        assert blocker.args[0].ok
+        joins = s.flagged_joins()
+        assert joins and all(j.verdict == "unverified" for j in joins)
+        rep = next(r for r in reports if "not supported by independent evidence" in r.title)
+        assert rep.warning and joins[0].describe() in rep.text
+        assert "weak join" in w.statusBar().currentMessage()
+    finally:
+        w.controller.error_reported.disconnect(reports.append)
+        s.pipeline.set_config(before)

@@ -1,0 +1,244 @@
+"""Weak joins: where the alignment holds groups of scans together by a few edges, and whether anything but
+those edges supports it.
+
+The global stages average what the edges say. Where a group of scans hangs on the rest by a few edges -- a lone
+bridge, or a handful of edges that agree only with each other, as mutually consistent wrong matches on repeated
+structure do -- no loop and no robust kernel can tell a wrong join from a right one: the edges close their own
+triangles and keep full weights. This check finds those joins and looks for evidence that does not come from
+their own edges:
+
+1. the groups: the k-edge-connected components of the used edges (``k = max_cut_edges + 1``), so that two
+   groups are held together by at most ``max_cut_edges`` edges;
+2. for each join between two groups, the other pairs of scans across it that overlap under the final poses
+   (their boxes meet), nearest first, at most ``max_pairs``: each is verified on the working copies (points
+   within one voxel with agreeing normals), and counts as **support** when enough of the smaller scan
+   overlaps and the overlap constrains all six degrees of freedom (a shared floor or one wall fits a wrong
+   placement as well as the right one: its point-to-plane information is rank-deficient), or as a
+   **contradiction** when the free-space check (range images only) finds points of one in the other's free
+   space;
+3. the verdict: ``contradicted`` (any contradiction), ``supported`` (at least ``min_support`` supporting pairs),
+   else ``unverified``.
+
+Unverified and contradicted joins are flagged: the log warns, ``summary.json`` and the report list them, the
+GUI shows them, and ``wednesday align`` exits with code 3. Nothing is changed: the user decides (disable an
+edge, leave a group out, add a scan that bridges it).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from engine.core.config import JoinCheckConfig
+from engine.core.geometry import invert, transform_points
+from engine.core.graph import EdgeKey
+
+log = logging.getLogger(__name__)
+
+Verdict = Literal["supported", "unverified", "contradicted"]
+
+#: exit code of ``wednesday align`` when a join is flagged (the alignment finished and was written)
+FLAGGED_EXIT_CODE = 3
+
+
+@dataclass
+class PairCheck:
+    """One pair of scans across a join, verified under the final poses."""
+
+    a: str
+    b: str
+    overlap: float
+    #: smallest / largest eigenvalue of the overlap's point-to-plane information (0: a degenerate overlap)
+    conditioning: float
+    violation: float | None
+    role: Literal["support", "contradiction", "weak", "none"]
+
+
+@dataclass
+class Join:
+    """Two groups of scans held together by a few used edges, with the independent evidence for the join."""
+
+    group: list[str]  # the smaller group
+    other: list[str]
+    edges: list[EdgeKey]
+    verdict: Verdict
+    pairs_checked: int = 0
+    support: list[PairCheck] = field(default_factory=list)
+    contradictions: list[PairCheck] = field(default_factory=list)
+
+    @property
+    def flagged(self) -> bool:
+        return self.verdict != "supported"
+
+    def describe(self) -> str:
+        g = _names(self.group)
+        edges = ", ".join(f"{s} -> {t}" for s, t in self.edges)
+        what = "lone bridge" if len(self.edges) == 1 else f"{len(self.edges)} edges"
+        head = (f"{len(self.group)} scan{'s' if len(self.group) != 1 else ''} ({g}) joined to {len(self.other)} "
+                f"by {what} ({edges})")
+        if self.verdict == "contradicted":
+            c = self.contradictions[0]
+            return (f"{head}: contradicted: {len(self.contradictions)} of {self.pairs_checked} overlapping pairs "
+                    f"across it break the free-space check ({c.a} / {c.b}: {c.violation:.0%} of points in free "
+                    "space)")
+        if self.verdict == "unverified":
+            return (f"{head}: unverified: none of the {self.pairs_checked} other overlapping pairs across it "
+                    "confirms it; nothing but these edges supports this join")
+        return f"{head}: supported by {len(self.support)} of {self.pairs_checked} other overlapping pairs"
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["edges"] = [list(k) for k in self.edges]
+        d["flagged"] = self.flagged
+        d["text"] = self.describe()
+        return d
+
+
+def _names(names: Sequence[str], most: int = 4) -> str:
+    return ", ".join(names[:most]) + (f" and {len(names) - most} more" if len(names) > most else "")
+
+
+def groups_and_joins(names: Sequence[str], edges: Sequence[EdgeKey], max_cut_edges: int
+                     ) -> tuple[list[list[str]], dict[tuple[int, int], list[EdgeKey]]]:
+    """The k-edge-connected groups of the graph (``k = max_cut_edges + 1``), largest first, and the edges
+    between each two of them (by the groups' indices)."""
+    import networkx as nx
+
+    G = nx.Graph()
+    G.add_nodes_from(names)
+    G.add_edges_from(edges)
+    comps = [sorted(c) for c in nx.k_edge_components(G, k=max_cut_edges + 1)]
+    comps.sort(key=lambda c: (-len(c), c))
+    where = {n: i for i, c in enumerate(comps) for n in c}
+    between: dict[tuple[int, int], list[EdgeKey]] = {}
+    for s, t in edges:
+        i, j = where[s], where[t]
+        if i != j:
+            between.setdefault((min(i, j), max(i, j)), []).append((s, t))
+    return comps, between
+
+
+def conditioning(points: np.ndarray, normals: np.ndarray) -> float:
+    """How well point-to-plane residuals at ``points`` (with ``normals``) constrain a rigid motion: the smallest
+    over the largest eigenvalue of the 6x6 information ``sum J^T J``, ``J = [(p - c) x n / L, n]``, with the
+    points centred at their centroid ``c`` and scaled by their RMS radius ``L`` so that rotation and translation
+    weigh alike. A plane (a floor, one wall) leaves three motions free and gives ~0; a room corner is well
+    conditioned."""
+    if len(points) < 6:
+        return 0.0
+    c = points.mean(axis=0)
+    q = points - c
+    L = float(np.sqrt((q**2).sum(axis=1).mean())) or 1.0
+    J = np.hstack([np.cross(q / L, normals), normals])
+    w = np.linalg.eigvalsh(J.T @ J)
+    return float(max(w[0], 0.0) / w[-1]) if w[-1] > 0 else 0.0
+
+
+def check_pair(a: Any, b: Any, a_from_b: np.ndarray, voxel: float, free_space: bool,
+               config: JoinCheckConfig, margin_violation: float) -> PairCheck:
+    """Verify scans ``a`` and ``b`` (working scans) placed by ``a_from_b`` (maps b into a)."""
+    from engine.matching.verification import free_space_counts
+
+    pb = transform_points(a_from_b, b.coarse)
+    nb = b.coarse_normals @ a_from_b[:3, :3].T
+    d, idx = a.tree("coarse").query(pb, distance_upper_bound=voxel)
+    hit = np.isfinite(d)
+    agree = np.zeros(len(pb), dtype=bool)
+    if hit.any():
+        cos = np.abs(np.einsum("ij,ij->i", nb[hit], a.coarse_normals[idx[hit]]))
+        agree[np.flatnonzero(hit)[cos >= np.cos(np.radians(config.normal_angle_deg))]] = True
+    overlap = float(agree.sum()) / max(1, min(len(a.coarse), len(b.coarse)))
+    cond = conditioning(pb[agree], nb[agree]) if agree.sum() >= 6 else 0.0
+    violation = None
+    if free_space:
+        v1, s1 = free_space_counts(a, pb, 1.5 * voxel)
+        v2, s2 = free_space_counts(b, transform_points(invert(a_from_b), a.coarse), 1.5 * voxel)
+        ratios = [v / (v + s) for v, s in ((v1, s1), (v2, s2)) if v + s > 0]
+        violation = max(ratios) if ratios else None
+    if violation is not None and violation > margin_violation:
+        role: Literal["support", "contradiction", "weak", "none"] = "contradiction"
+    elif overlap >= config.min_overlap and cond >= config.min_conditioning:
+        role = "support"
+    elif overlap >= config.min_overlap:
+        role = "weak"
+    else:
+        role = "none"
+    return PairCheck(a.name, b.name, overlap, cond, violation, role)
+
+
+def check_joins(
+    names: Sequence[str],
+    edges: Sequence[EdgeKey],
+    poses: Mapping[str, np.ndarray],
+    working: Mapping[str, Any],
+    voxel: float,
+    config: JoinCheckConfig,
+    *,
+    free_space: bool = False,
+    max_free_space_violation: float = 0.1,
+    check: Callable[[], None] | None = None,
+) -> list[Join]:
+    """Every join between groups held together by at most ``config.max_cut_edges`` used ``edges``, with its
+    verdict (see the module docstring). ``poses``: the final ``world_from_scan``; ``working``: the prepared scans
+    by name (their ``coarse`` points and normals); ``check``: called between pairs (cancellation)."""
+    comps, between = groups_and_joins(names, edges, config.max_cut_edges)
+    if len(comps) <= 1:
+        return []
+    edge_pairs = {frozenset(k) for k in edges}
+    world_boxes = {}
+    for n in names:
+        w = working[n]
+        lo, hi = w.coarse.min(axis=0), w.coarse.max(axis=0)
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        c = transform_points(poses[n], corners)
+        world_boxes[n] = (c.min(axis=0), c.max(axis=0))
+    joins: list[Join] = []
+    for (i, j), join_edges in sorted(between.items()):
+        small, big = (comps[j], comps[i]) if len(comps[j]) <= len(comps[i]) else (comps[i], comps[j])
+        cands = []
+        for a in big:
+            for b in small:
+                if frozenset((a, b)) in edge_pairs:
+                    continue
+                (alo, ahi), (blo, bhi) = world_boxes[a], world_boxes[b]
+                if np.any(alo > bhi + voxel) or np.any(blo > ahi + voxel):
+                    continue
+                gap = float(np.linalg.norm((alo + ahi) / 2 - (blo + bhi) / 2))
+                cands.append((gap, a, b))
+        cands.sort()
+        checks = []
+        for _, a, b in cands[: config.max_pairs]:
+            if check is not None:
+                check()
+            a_from_b = invert(poses[a]) @ poses[b]
+            checks.append(check_pair(working[a], working[b], a_from_b, voxel, free_space, config,
+                                     max_free_space_violation))
+        support = [c for c in checks if c.role == "support"]
+        contra = [c for c in checks if c.role == "contradiction"]
+        verdict: Verdict = ("contradicted" if contra else
+                            "supported" if len(support) >= config.min_support else "unverified")
+        joins.append(Join(small, big, sorted(join_edges), verdict, len(checks), support, contra))
+    return joins
+
+
+def join_summary(joins: list[Join] | None) -> dict[str, Any]:
+    """What ``summary.json`` and the report say of the join check: whether it ran, how many joins it checked,
+    and the flagged ones (with their text), worst first."""
+    if joins is None:
+        return {"checked": False, "joins": 0, "flagged": [], "text": "joins not checked (the alignment did not "
+                "finish, the check is off, or the working copies are not loaded)"}
+    order = {"contradicted": 0, "unverified": 1, "supported": 2}
+    flagged = sorted((j for j in joins if j.flagged), key=lambda j: (order[j.verdict], -len(j.group)))
+    text = (f"{len(flagged)} of {len(joins)} joins between groups of scans are not supported by independent "
+            "evidence" if flagged else
+            f"every join between groups of scans is supported by independent evidence ({len(joins)} checked)"
+            if joins else "the scans form one well-connected group: no weak join")
+    return {"checked": True, "joins": len(joins), "flagged": [j.to_dict() for j in flagged], "text": text}
+
+
+__all__ = ["FLAGGED_EXIT_CODE", "Join", "PairCheck", "check_joins", "check_pair", "conditioning",
+           "groups_and_joins", "join_summary"]
