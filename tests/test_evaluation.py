@@ -185,3 +185,29 @@ def test_an_unfinished_estimate_and_one_sided_scans_are_reported(tmp_path: Path)
     assert pf.complete and pf.unfinished is None and pf.left_out == []
     text = "\n".join(evaluate(pf.poses, gt).lines())
     assert "did not finish" not in text and "not scored" not in text
+
+
+def test_wrong_edges_names_the_used_edges_the_truth_contradicts_and_the_checks_they_passed():
+    from engine.app.evaluation import wrong_edges
+
+    rng = np.random.default_rng(3)
+    gt = {n: make_transform(so3_exp(rng.normal(size=3)), rng.normal(size=3)) for n in "abcd"}
+
+    def edge(s, t, T, used=True, **metrics):
+        return {"source": s, "target": t, "target_from_source": T.tolist(), "used": used, "weight": 0.97,
+                "metrics": metrics}
+
+    right = invert(gt["b"]) @ gt["a"]
+    off = make_transform(so3_exp(np.radians([0.0, 0.0, 90.0])), np.zeros(3)) @ (invert(gt["c"]) @ gt["b"])
+    slid = make_transform(np.eye(3), np.array([0.5, 0.0, 0.0])) @ (invert(gt["d"]) @ gt["c"])
+    doc = {"edges": [edge("a", "b", right, overlap=0.5), edge("b", "c", off, overlap=0.4, score=0.8,
+                                                                consistent_triangles=2),
+                     edge("c", "d", slid, overlap=0.3), edge("a", "d", off, used=False)]}
+    scored, wrong = wrong_edges(doc, gt, 15.0, 0.3, flagged_edges={("c", "d")})
+    assert scored == 3  # the unused edge is not scored
+    assert [(w["source"], w["target"]) for w in wrong] == [("b", "c"), ("c", "d")]  # worst first
+    assert wrong[0]["rotation_error_deg"] == pytest.approx(90.0, abs=1e-6)
+    assert wrong[1]["translation_error"] == pytest.approx(0.5, abs=1e-9) and wrong[1]["flagged_join"]
+    assert not wrong[0]["flagged_join"]
+    assert wrong[0]["passed"] == ["verification (overlap 0.40, score 0.80)", "2 consistent triangle(s)",
+                                  "rotation-averaging weight 0.97"]

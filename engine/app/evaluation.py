@@ -346,6 +346,46 @@ def _redwood_rmse2(error: np.ndarray, info: np.ndarray) -> float:
     return float(e @ info @ e / (info[0, 0] + 1e-6))
 
 
+def wrong_edges(graph_doc: dict[str, Any], gt: dict[str, np.ndarray], rotation_deg: float, translation: float,
+                flagged_edges: set[tuple[str, str]] | None = None) -> tuple[int, list[dict[str, Any]]]:
+    """The edges the global stages used (``graph.json``'s ``used``) whose transform is wrong against the ground
+    truth (rotation beyond ``rotation_deg`` or translation beyond ``translation``), worst first, each with the
+    checks it passed: the pairwise verification (overlap, score), the triangles it closed, its weight from
+    rotation averaging, and whether a flagged join held it (``flagged_edges``). Returns (edges scored, wrong)."""
+    from engine.core.geometry import invert, pose_errors
+
+    scored, wrong = 0, []
+    for e in graph_doc.get("edges", []):
+        if not isinstance(e, dict) or not e.get("used"):
+            continue
+        s, t = e.get("source"), e.get("target")
+        if s not in gt or t not in gt:
+            continue
+        try:
+            T = np.asarray(e["target_from_source"], dtype=np.float64).reshape(4, 4)
+        except (KeyError, TypeError, ValueError):
+            continue
+        scored += 1
+        r, d = pose_errors(T, invert(gt[t]) @ gt[s])
+        if r <= rotation_deg and d <= translation:
+            continue
+        m = e.get("metrics") or {}
+        checks = []
+        if m.get("overlap") is not None:
+            checks.append(f"verification (overlap {float(m['overlap']):.2f}"
+                          + (f", score {float(m['score']):.2f}" if m.get("score") is not None else "") + ")")
+        if m.get("consistent_triangles"):
+            checks.append(f"{int(m['consistent_triangles'])} consistent triangle(s)"
+                          + (f" ({int(m['inconsistent_triangles'])} not)" if m.get("inconsistent_triangles") else ""))
+        if e.get("weight") is not None:
+            checks.append(f"rotation-averaging weight {float(e['weight']):.2f}")
+        in_flagged = flagged_edges is not None and (s, t) in flagged_edges
+        wrong.append({"source": s, "target": t, "rotation_error_deg": r, "translation_error": d,
+                      "passed": checks, "flagged_join": in_flagged})
+    wrong.sort(key=lambda w: -w["rotation_error_deg"])
+    return scored, wrong
+
+
 def evaluate_benchmark_pairs(
     estimate: dict[str, np.ndarray],
     log_path: str | Path,

@@ -373,6 +373,7 @@ def eval_cmd(
                     log.info("scene size %.4g from %s (the estimate); pass --scans for the GT one", size, summary)
         report = evaluate(est, ref, rot or [5.0], trans, size, units, unfinished=estimate.unfinished)
         bench = [evaluate_benchmark_pairs(est, p) for p in benchmark_log or []]
+        edges_doc = _wrong_edges(poses.parent, ref, (rot or [5.0])[0], trans or [])
     except WednesdayError as exc:
         _fail(exc)
         return
@@ -385,12 +386,54 @@ def eval_cmd(
     if outside:
         typer.secho(f"note: {len(outside)} scan(s) were not in the alignment ({', '.join(outside)}); they count "
                     "with their last poses", fg=typer.colors.YELLOW, err=True)
+    if edges_doc is not None and edges_doc["wrong"]:
+        w = edges_doc["wrong"]
+        typer.secho(f"{len(w)} of {edges_doc['scored']} used edges are wrong against the ground truth "
+                    f"(> {edges_doc['rotation_deg']:g} deg or > {edges_doc['translation']:g} {units}):",
+                    fg=typer.colors.YELLOW, err=True)
+        for e in w[:20]:
+            typer.secho(f"  {e['source']} -> {e['target']}: {e['rotation_error_deg']:.1f} deg / "
+                        f"{e['translation_error']:.3g} {units}; passed {', '.join(e['passed']) or 'no recorded check'}"
+                        + ("; its join was flagged" if e["flagged_join"] else "; its join was NOT flagged"),
+                        fg=typer.colors.YELLOW, err=True)
+        if len(w) > 20:
+            typer.secho(f"  ... {len(w) - 20} more in eval.json", fg=typer.colors.YELLOW, err=True)
     dest = out or poses.parent / "eval.json"
     data = report.to_dict()
+    if edges_doc is not None:
+        data["edges"] = edges_doc
     if bench:
         data["benchmark_pairs"] = [b.to_dict() for b in bench]
     atomic_write_json(dest, data)
     typer.echo(f"written: {dest}")
+
+
+def _wrong_edges(results: Path, gt: dict, rotation_deg: float, trans: list[str]) -> dict | None:
+    """The used edges of the results folder's graph.json that the ground truth says are wrong (None without a
+    readable graph.json); the translation threshold is the evaluation's first absolute one (else 0.3 in the
+    scans' units, the recall threshold of the 3DMatch literature)."""
+    import json
+
+    from engine.app.evaluation import parse_threshold, wrong_edges
+
+    graph = results / "graph.json"
+    if not graph.is_file():
+        return None
+    try:
+        doc = json.loads(graph.read_text(encoding="utf-8"))
+        summary = results / "summary.json"
+        joins = json.loads(summary.read_text(encoding="utf-8")).get("joins", {}) if summary.is_file() else {}
+    except (OSError, ValueError, RecursionError, AttributeError):
+        log.warning("%s: unreadable, the edges are not scored", graph)
+        return None
+    if not isinstance(doc, dict):
+        return None
+    flagged = {(str(k[0]), str(k[1])) for j in (joins.get("flagged") or []) if isinstance(j, dict)
+               for k in j.get("edges", []) if isinstance(k, list) and len(k) == 2}
+    absolute = [v for v, rel in map(parse_threshold, trans) if not rel]
+    limit = absolute[0] if absolute else 0.3
+    scored, wrong = wrong_edges(doc, gt, rotation_deg, limit, flagged)
+    return {"scored": scored, "rotation_deg": rotation_deg, "translation": limit, "wrong": wrong}
 
 
 @app.command("dump-config")
