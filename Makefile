@@ -4,6 +4,7 @@
 #   make test    setup, then the whole test suite (GUI tests run under Xvfb through pytest-xvfb)
 #   make run     setup, then the GUI on assets/sample when a display exists, else a headless alignment
 #   make lint    ruff + mypy
+#   make docs    setup, then the documentation site (mkdocs build --strict) into build/site
 #   make bench   run the benchmarks (bench/bench_*.py; BENCH=... BENCH_ARGS=... to choose)
 #   make clean   remove caches and outputs (keeps .venv and bench/results); `make distclean` also removes .venv
 #   make clean-bench   remove bench/results (the benchmark results and their cached pair results)
@@ -19,7 +20,7 @@ PYTHON ?= python3.11
 VENV ?= .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
-REQUIREMENTS := requirements/base.txt requirements/gui.txt requirements/test.txt
+REQUIREMENTS := requirements/base.txt requirements/gui.txt requirements/test.txt requirements/docs.txt
 DEPS_STAMP := $(VENV)/.stamp-deps
 
 PYTEST_ARGS ?=
@@ -37,7 +38,7 @@ APT_PACKAGES := libusb-1.0-0 xvfb xauth libxcb-icccm4 libxcb-keysyms1 libxcb-ima
 	libxcb-render-util0 libxcb-xinerama0 libxcb-xkb1 libxkbcommon-x11-0 libxcb-cursor0 \
 	libgl1 libegl1 libglib2.0-0 libfontconfig1 libdbus-1-3
 
-.PHONY: help setup system test run lint bench clean clean-bench distclean
+.PHONY: help setup system test run lint docs bench clean clean-bench distclean
 
 help:
 	@sed -n '/^$$/q; 2,$$s/^# \{0,1\}//p' $(firstword $(MAKEFILE_LIST))
@@ -93,14 +94,18 @@ run: setup
 	fi
 
 lint: setup
-	$(VENV)/bin/ruff check engine wednesday_gui tests bench assets
+	$(VENV)/bin/ruff check engine wednesday_gui tests bench assets docs
 	$(VENV)/bin/mypy
+
+# mkdocs.yml, docs/; docs/hooks.py generates the CLI, settings and API references from the code
+docs: setup
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --site-dir build/site
 
 bench: setup
 	@if [ -z "$(strip $(BENCH))" ]; then echo "no benchmark scripts yet (bench/bench_*.py)"; fi
 	@for b in $(BENCH); do echo "== $$b $(BENCH_ARGS)"; $(PY) "$$b" $(BENCH_ARGS); done
 
-# bench/results is kept: it holds the benchmark results the README quotes and the cached pair results
+# bench/results is kept: it holds the benchmark results the documentation quotes and the cached pair results
 # that later benchmark runs reuse (slow to compute again). `make clean-bench` removes it.
 clean:
 	rm -rf out build dist .pytest_cache .ruff_cache .mypy_cache .wednesday-cache

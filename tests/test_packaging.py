@@ -176,6 +176,6 @@ def test_sample_reads_as_five_scans():
         assert s.metadata.get("dropped_invalid_points", 0) == 0
 
 
-@pytest.mark.parametrize("name", ["README.md", "DEVELOPERS.md"])
+@pytest.mark.parametrize("name", ["README.md", "mkdocs.yml", "docs/development.md"])
 def test_top_level_docs_exist(name):
     assert (REPO / name).is_file()
