@@ -92,14 +92,20 @@ class VerificationConfig(_Section):
 
 
 class ClassicalMatcherConfig(_Section):
-    """FPFH features + RANSAC global registration + point-to-plane ICP."""
+    """FPFH features, hypotheses ranked by second-order spatial compatibility (SC^2, deterministic: no random
+    sampling), point-to-plane ICP of the best distinct ones, verification (engine.matching.classical)."""
 
     normal_radius_factor: float = Field(2.0, gt=0, description="normal estimation radius / voxel")
     feature_radius_factor: float = Field(5.0, gt=0, description="FPFH radius / voxel")
-    ransac_iterations: int = Field(100_000, ge=100)
-    ransac_confidence: float = Field(0.999, gt=0, lt=1)
-    ransac_distance_factor: float = Field(1.5, gt=0, description="RANSAC inlier distance / voxel")
-    hypotheses: int = Field(8, ge=1, description="distinct RANSAC hypotheses verified per pair")
+    ransac_iterations: int = Field(
+        100_000, ge=100, description="not used: the hypotheses come from SC^2, not random sampling (kept so that "
+        "configs of earlier versions load)",
+    )
+    ransac_confidence: float = Field(0.999, gt=0, lt=1, description="not used (see ransac_iterations)")
+    ransac_distance_factor: float = Field(
+        1.5, gt=0, description="inlier distance of feature correspondences / voxel (SC^2 compatibility, support)"
+    )
+    hypotheses: int = Field(8, ge=1, description="distinct hypotheses refined and verified per pair")
     icp_distance_factor: float = Field(2.0, gt=0, description="coarse ICP max correspondence distance / voxel")
     icp_fine_distance_factor: float = Field(1.0, gt=0, description="fine ICP distance / voxel (on the fine cloud)")
     icp_final_distance_factor: float = Field(
