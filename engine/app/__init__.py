@@ -4,7 +4,6 @@
 * :mod:`engine.app.session`: one open folder or project, its undo history and its notices (the GUI's model);
 * :mod:`engine.app.project`: ``.wedproj`` project files (SQLite);
 * :mod:`engine.app.outputs`: the results folder (``poses.json``, ``graph.json``, ``summary.json``, ...);
-* :mod:`engine.app.executor`: the pool that runs pairwise registration;
 * :mod:`engine.app.serialize`: JSON encoding of the stage results;
 * :mod:`engine.app.evaluation`: scoring poses against a ground truth;
 * :mod:`engine.app.georef`: georeferencing to control points.

@@ -8,7 +8,8 @@
 * :mod:`engine.core.config`: the pydantic configs of every stage (saved next to every result);
 * :mod:`engine.core.fileio`: atomic writes and the reading of handed-in text files;
 * :mod:`engine.core.o3dutil`: open3d, on one thread so that runs are bit-identical;
-* :mod:`engine.core.progress`: progress reporting and cancellation.
+* :mod:`engine.core.progress`: progress reporting and cancellation;
+* :mod:`engine.core.executor`: the pool that runs independent tasks (pair registrations).
 
 Nothing here imports another layer.
 """

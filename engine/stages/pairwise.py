@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from engine.app.executor import make_executor
 from engine.core.config import PairwiseConfig, SpanningTreeConfig
 from engine.core.errors import ConfigError
+from engine.core.executor import make_executor
 from engine.core.progress import NullProgress, Progress
 from engine.matching.cache import PairCache, config_key, load_working_scan
 from engine.matching.preprocess import WorkingScan
