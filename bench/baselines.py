@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -52,101 +54,220 @@ def open3d_multiway(pipeline: Pipeline, initial: dict[str, np.ndarray], referenc
     return poses, time.perf_counter() - t0
 
 
-def open3d_full_recipe(scans: dict[str, np.ndarray], voxel: float, cache: str | None = None,
-                       odometry: str = "name-order") -> tuple[dict[str, np.ndarray], float]:
+#: Version of the full recipe's pairwise cache (``open3d_full_recipe(cache=...)``): a cache written with
+#: another version, for other scans or at another voxel is recomputed. 2: point counts and the RANSAC
+#: pose's information matrix stored for the overlap filter.
+FULL_RECIPE_CACHE_VERSION = 2
+
+
+@dataclass
+class FullRecipeResult:
+    """What :func:`open3d_full_recipe` returns. Pairs are ``(target, source)`` scan names: the pair's
+    transform maps the second scan into the first."""
+
+    poses: dict[str, np.ndarray]
+    #: wall time, pairwise registration (as measured when the pairs were computed) + pose graph
+    seconds: float
+    pairwise_seconds: float
+    optimization_seconds: float
+    #: the pairs in the pose graph (those the overlap filter kept)
+    edges: list[tuple[str, str]]
+    #: the pairs the overlap filter dropped
+    dropped: list[tuple[str, str]]
+    #: edges left after ``global_optimization`` pruned the loop closures of small line-process weight
+    edges_after_pruning: int
+    #: scans the start (odometry chain or spanning tree) did not reach: they start at the identity
+    unreached: list[str]
+    #: whether the pairwise part came from the cache
+    cached: bool
+
+
+@dataclass(frozen=True)
+class FullRecipeVariant:
+    """One setting of :func:`open3d_full_recipe` that the benchmarks run, with its label."""
+
+    label: str
+    odometry: str
+    min_overlap: float | None
+    overlap_info: str = "icp"
+
+    def kwargs(self) -> dict[str, object]:
+        return {"odometry": self.odometry, "min_overlap": self.min_overlap, "overlap_info": self.overlap_info}
+
+
+#: The variants of the full recipe the benchmarks run; the first is the default (the documented recipe:
+#: overlap filter on; a spanning-tree start, since the scans are unordered).
+FULL_RECIPE_VARIANTS: tuple[FullRecipeVariant, ...] = (
+    FullRecipeVariant("spanning-tree start, overlap >= 0.3", "spanning-tree", 0.3),
+    FullRecipeVariant("spanning-tree start, overlap >= 0.3 of the RANSAC pose at 1.4 v", "spanning-tree", 0.3,
+                      "ransac"),
+    FullRecipeVariant("spanning-tree start, no overlap filter", "spanning-tree", None),
+    FullRecipeVariant("name-order odometry, overlap >= 0.3", "name-order", 0.3),
+    FullRecipeVariant("name-order odometry, no overlap filter", "name-order", None),
+)
+
+
+def overlap_ratio(info: np.ndarray, n_source: int, n_target: int) -> float:
+    """The reconstruction system's overlap measure of a pair: the information matrix's last diagonal entry
+    (the number of correspondences it was computed from) over the smaller cloud's point count."""
+    return float(info[5, 5]) / max(min(n_source, n_target), 1)
+
+
+def open3d_full_recipe(
+    scans: dict[str, np.ndarray],
+    voxel: float,
+    cache: str | None = None,
+    odometry: str = "spanning-tree",
+    min_overlap: float | None = 0.3,
+    overlap_info: str = "icp",
+    max_correspondence_factor: float = 1.4,
+    preference_loop_closure: float = 5.0,
+    edge_prune_threshold: float = 0.25,
+) -> FullRecipeResult:
     """The standard Open3D multiway recipe end to end, with its own pairwise registration.
 
-    As in the Open3D multiway / reconstruction-system tutorials: voxel downsampling, normals (radius 2v),
-    FPFH (radius 5v); for every pair RANSAC on FPFH matches (mutual filter, edge-length and distance
-    checkers, 100k iterations, confidence 0.999) then point-to-plane ICP (coarse to fine: 1.5v then 0.5v),
-    information matrix from the clouds; consecutive scans (in name order) are
-    odometry edges that chain the initial poses, all other pairs are uncertain loop closures; then
-    ``global_optimization`` (Levenberg-Marquardt, line process, edge prune threshold 0.25). Returns the poses
-    and the wall time (pairwise included). ``cache``: an .npz path to reuse the pairwise part.
+    Pairwise, every pair of scans (as in Open3D's global-registration and multiway tutorials): voxel
+    downsampling at ``voxel``, normals (radius 2 v, 30 neighbours), FPFH (radius 5 v, 100 neighbours);
+    RANSAC on FPFH matches (mutual filter, 3 points, edge-length 0.9 and distance 1.5 v checkers, 100k
+    iterations, confidence 0.999), then point-to-plane ICP coarse to fine (1.5 v, then 0.5 v) on the
+    downsampled clouds, and the information matrix of the result at 0.5 v.
 
-    ``odometry="spanning-tree"`` is a variant for unordered scans: no pair is certain, and the initial
-    poses chain the maximum spanning tree of the pairs weighted by their correspondence counts (the
-    information matrices' first entry), so one wrong consecutive pair cannot break the whole result.
+    Pose graph, as in the reconstruction system (``register_fragments.py``, ``optimize_posegraph.py``):
+
+    * overlap filter: a pair is an edge only when :func:`overlap_ratio` of its information matrix is at
+      least ``min_overlap`` (0.3 there; ``None`` keeps every pair). ``overlap_info="icp"`` measures it on
+      the edge's own information matrix (after ICP, at 0.5 v); ``"ransac"`` on the information matrix of
+      the RANSAC pose at 1.4 v, where ``register_fragments.py`` measures it (it has no ICP at that stage);
+    * ``odometry="name-order"``: consecutive scans in name order are odometry edges, certain, never
+      filtered (the reconstruction system's odometry comes from the fragments themselves), and chain the
+      initial poses; all other pairs are uncertain loop closures. ``"spanning-tree"``, for unordered scans:
+      every pair is an uncertain loop closure and the initial poses chain the maximum spanning tree of
+      the kept pairs weighted by their overlap ratio (scans it does not reach start at the identity);
+    * ``global_optimization``: Levenberg-Marquardt, ``max_correspondence_distance``
+      ``max_correspondence_factor * voxel`` (1.4 v), ``edge_prune_threshold`` 0.25,
+      ``preference_loop_closure`` 5.0 (the reconstruction system's values for fragment registration),
+      reference node 0 (the first scan in name order).
+
+    ``cache``: an .npz path for the pairwise part (it does not depend on the pose-graph settings); a cache
+    of another :data:`FULL_RECIPE_CACHE_VERSION`, other scan names or another voxel is recomputed.
     """
-    import os
-
     import open3d as o3d
 
+    if odometry not in ("name-order", "spanning-tree"):
+        raise ValueError(f"unknown odometry {odometry!r}")
+    if overlap_info not in ("icp", "ransac"):
+        raise ValueError(f"unknown overlap_info {overlap_info!r}")
     reg = o3d.pipelines.registration
-    t0 = time.perf_counter()
-    names = sorted(scans)
+    names, pairs, points, t_pairs, cached = _open3d_pairs(scans, voxel, cache)
     n = len(names)
-    pair_T: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
-    if cache and os.path.isfile(cache):
-        z = np.load(cache)
-        for k in range(len(z["i"])):
-            pair_T[(int(z["i"][k]), int(z["j"][k]))] = (z["T"][k], z["info"][k])
-        t_pairs = float(z["seconds"])
-    else:
-        pcs, feats = [], []
-        for nm in names:
-            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scans[nm])).voxel_down_sample(voxel)
-            pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
-            pcs.append(pc)
-            feats.append(reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)))
-        o3d.utility.random.seed(0)
-        for i in range(n):
-            for j in range(i + 1, n):
-                # source j into target i
-                res = reg.registration_ransac_based_on_feature_matching(
-                    pcs[j], pcs[i], feats[j], feats[i], True, 1.5 * voxel,
-                    reg.TransformationEstimationPointToPoint(False), 3,
-                    [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
-                    reg.RANSACConvergenceCriteria(100000, 0.999),
-                )
-                icp = reg.registration_icp(pcs[j], pcs[i], 1.5 * voxel, res.transformation,
-                                           reg.TransformationEstimationPointToPlane())
-                icp = reg.registration_icp(pcs[j], pcs[i], 0.5 * voxel, icp.transformation,
-                                           reg.TransformationEstimationPointToPlane())
-                info = reg.get_information_matrix_from_point_clouds(pcs[j], pcs[i], 0.5 * voxel, icp.transformation)
-                pair_T[(i, j)] = (np.asarray(icp.transformation).copy(), np.asarray(info).copy())
-        t_pairs = time.perf_counter() - t0
-        if cache:
-            keys = sorted(pair_T)
-            np.savez(cache, i=[k[0] for k in keys], j=[k[1] for k in keys], T=[pair_T[k][0] for k in keys],
-                     info=[pair_T[k][1] for k in keys], seconds=t_pairs)
     t1 = time.perf_counter()
-    pg = reg.PoseGraph()
+    certain = {(i, i + 1) for i in range(n - 1)} if odometry == "name-order" else set()
+    kept: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+    dropped = []
+    for (i, j), (T, info, info_ransac) in sorted(pairs.items()):
+        measured = info if overlap_info == "icp" else info_ransac
+        if min_overlap is not None and (i, j) not in certain and overlap_ratio(measured, points[j], points[i]) < min_overlap:
+            dropped.append((names[i], names[j]))
+            continue
+        kept[(i, j)] = (T, info)
     if odometry == "name-order":
-        certain = {(i, i + 1) for i in range(n - 1)}
         init = [np.eye(4)]
         for i in range(n - 1):
-            init.append(init[-1] @ pair_T[(i, i + 1)][0])  # T maps scan i+1 into scan i
-    elif odometry == "spanning-tree":
-        certain = set()
-        init = _spanning_tree_poses(n, pair_T)
+            init.append(init[-1] @ kept[(i, i + 1)][0])  # T maps scan i+1 into scan i
+        reached = list(range(n))
     else:
-        raise ValueError(f"unknown odometry {odometry!r}")
+        init, reached = _spanning_tree_poses(n, kept, points)
+    pg = reg.PoseGraph()
     for P in init:
         pg.nodes.append(reg.PoseGraphNode(P.copy()))
-    for (i, j), (T, info) in sorted(pair_T.items()):
+    for (i, j), (T, info) in kept.items():
         pg.edges.append(reg.PoseGraphEdge(j, i, T, info, uncertain=(i, j) not in certain))
-    option = reg.GlobalOptimizationOption(max_correspondence_distance=0.5 * voxel, edge_prune_threshold=0.25,
-                                          preference_loop_closure=1.0, reference_node=0)
+    option = reg.GlobalOptimizationOption(
+        max_correspondence_distance=max_correspondence_factor * voxel, edge_prune_threshold=edge_prune_threshold,
+        preference_loop_closure=preference_loop_closure, reference_node=0,
+    )
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         reg.global_optimization(pg, reg.GlobalOptimizationLevenbergMarquardt(),
                                 reg.GlobalOptimizationConvergenceCriteria(), option)
     poses = {nm: np.asarray(pg.nodes[k].pose).copy() for k, nm in enumerate(names)}
-    return poses, t_pairs + (time.perf_counter() - t1)
+    t_opt = time.perf_counter() - t1
+    return FullRecipeResult(
+        poses=poses, seconds=t_pairs + t_opt, pairwise_seconds=t_pairs, optimization_seconds=t_opt,
+        edges=[(names[i], names[j]) for i, j in kept], dropped=dropped, edges_after_pruning=len(pg.edges),
+        unreached=[names[k] for k in range(n) if k not in reached], cached=cached,
+    )
 
 
+def _open3d_pairs(
+    scans: dict[str, np.ndarray], voxel: float, cache: str | None
+) -> tuple[list[str], dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]], list[int], float, bool]:
+    """The full recipe's pairwise part: scan names (sorted), ``{(i, j): (T, info, info_ransac)}`` for
+    ``i < j`` (T maps scan j into scan i; info: of the ICP result at 0.5 v; info_ransac: of the RANSAC
+    pose at 1.4 v), the downsampled clouds' point counts, the seconds it took, and whether it was cached."""
+    import open3d as o3d
 
-def _spanning_tree_poses(n: int, pair_T: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]:
+    reg = o3d.pipelines.registration
+    names = sorted(scans)
+    n = len(names)
+    if cache and os.path.isfile(cache):
+        with np.load(cache) as z:
+            ok = ("version" in z and int(z["version"]) == FULL_RECIPE_CACHE_VERSION and "names" in z
+                  and list(z["names"]) == names and np.isclose(float(z["voxel"]), voxel, rtol=1e-9, atol=0.0))
+            if ok:
+                pairs = {(int(z["i"][k]), int(z["j"][k])): (z["T"][k], z["info"][k], z["info_ransac"][k])
+                         for k in range(len(z["i"]))}
+                return names, pairs, [int(c) for c in z["points"]], float(z["seconds"]), True
+    t0 = time.perf_counter()
+    pcs, feats = [], []
+    for nm in names:
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scans[nm])).voxel_down_sample(voxel)
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
+        pcs.append(pc)
+        feats.append(reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)))
+    o3d.utility.random.seed(0)
+    pairs = {}
+    for i in range(n):
+        for j in range(i + 1, n):
+            # source j into target i
+            res = reg.registration_ransac_based_on_feature_matching(
+                pcs[j], pcs[i], feats[j], feats[i], True, 1.5 * voxel,
+                reg.TransformationEstimationPointToPoint(False), 3,
+                [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+                reg.RANSACConvergenceCriteria(100000, 0.999),
+            )
+            info_ransac = reg.get_information_matrix_from_point_clouds(pcs[j], pcs[i], 1.4 * voxel, res.transformation)
+            icp = reg.registration_icp(pcs[j], pcs[i], 1.5 * voxel, res.transformation,
+                                       reg.TransformationEstimationPointToPlane())
+            icp = reg.registration_icp(pcs[j], pcs[i], 0.5 * voxel, icp.transformation,
+                                       reg.TransformationEstimationPointToPlane())
+            info = reg.get_information_matrix_from_point_clouds(pcs[j], pcs[i], 0.5 * voxel, icp.transformation)
+            pairs[(i, j)] = (np.asarray(icp.transformation).copy(), np.asarray(info).copy(),
+                             np.asarray(info_ransac).copy())
+    points = [len(pc.points) for pc in pcs]
+    t_pairs = time.perf_counter() - t0
+    if cache:
+        keys = sorted(pairs)
+        tmp = f"{cache}.tmp.npz"
+        np.savez(tmp, version=FULL_RECIPE_CACHE_VERSION, names=np.array(names), voxel=voxel, points=points,
+                 i=[k[0] for k in keys], j=[k[1] for k in keys], T=[pairs[k][0] for k in keys],
+                 info=[pairs[k][1] for k in keys], info_ransac=[pairs[k][2] for k in keys], seconds=t_pairs)
+        os.replace(tmp, cache)
+    return names, pairs, points, t_pairs, False
+
+
+def _spanning_tree_poses(
+    n: int, pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], points: list[int]
+) -> tuple[list[np.ndarray], list[int]]:
     """Poses (scan 0 = identity) chained along the maximum spanning tree of the pairs (Prim), weighted by
-    each pair's correspondence count; scans the tree does not reach keep the identity."""
+    each pair's :func:`overlap_ratio`, and the scans it reaches; the others keep the identity."""
     poses: list[np.ndarray | None] = [None] * n
     poses[0] = np.eye(4)
     while True:
         best = None
-        for (i, j), (T, info) in pair_T.items():
+        for (i, j), (T, info) in sorted(pairs.items()):
             if (poses[i] is None) == (poses[j] is None):
                 continue
-            w = float(info[0, 0])
+            w = overlap_ratio(info, points[j], points[i])
             if best is None or w > best[0]:
                 best = (w, i, j, T)
         if best is None:
@@ -156,7 +277,8 @@ def _spanning_tree_poses(n: int, pair_T: dict[tuple[int, int], tuple[np.ndarray,
             poses[j] = poses[i] @ T
         else:
             poses[i] = poses[j] @ np.linalg.inv(T)
-    return [np.eye(4) if P is None else P for P in poses]
+    reached = [k for k in range(n) if poses[k] is not None]
+    return [np.eye(4) if P is None else P for P in poses], reached
 
 
 def ground_truth_started_edges(pipeline: Pipeline, gt: dict[str, np.ndarray], seed: int = 0) -> Pipeline:

@@ -8,6 +8,9 @@ once (cached under bench/results/<dataset>/), then each multiway method runs on 
 * R+TR+TA: Wednesday (rotation averaging, translation re-estimation, translation averaging)
 * Shonan+TR+TA: gtsam Shonan averaging instead of L1+IRLS rotation averaging
 * Open3D multiway: pose graph + global_optimization (LM, line process) from the spanning-tree poses
+* the Open3D recipe end to end with its own FPFH + RANSAC + ICP pairs (bench.baselines.open3d_full_recipe),
+  in every variant of bench.baselines.FULL_RECIPE_VARIANTS (start, overlap filter), each labelled with its
+  settings, the best first; the pairs are computed once per dataset (cached) and shared by the variants
 * diagnostics that use the ground truth: the global stages on GT-started edges, and a dense multi-view
   point-to-plane ICP of all pairs (bench.baselines.dense_multiview_icp) started at the ground truth and at
   Wednesday's poses: where the scans' own optimum lies relative to the ground truth
@@ -35,6 +38,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.baselines import (  # noqa: E402
+    FULL_RECIPE_VARIANTS,
     dense_multiview_icp,
     ground_truth_started_edges,
     open3d_full_recipe,
@@ -71,6 +75,7 @@ WEDNESDAY = "R+TR+TA (Wednesday)"
 O3D_SAME = "Open3D multiway (LM + line process)"
 UNPOLISHED = "R+TR+TA, edges without the GICP polish"
 O3D_UNPOLISHED = "Open3D multiway on the edges without the polish"
+O3D_FULL = "Open3D full recipe"  # the rows of its variants: f"{O3D_FULL}: {variant.label}"
 
 
 def variants(base: PipelineConfig) -> dict[str, PipelineConfig]:
@@ -118,7 +123,8 @@ def run_dataset(ds: Dataset, workers: int, full_recipe: bool = True) -> tuple[li
     n_workers = workers or (os.cpu_count() or 1)
     t_pair_compute = sum(r.seconds for r in pw.results) / n_workers
 
-    def record(method: str, poses: dict, stage_times: dict[str, float], note: str = "") -> None:
+    def record(method: str, poses: dict, stage_times: dict[str, float], note: str = "",
+               t_pairwise: float | None = None) -> None:
         rep = evaluate(poses, gt, [5.0], ["2%"], size, units)
         three = sum(stage_times.get(s, 0.0) for s in GLOBAL)
         rows.append({
@@ -128,7 +134,7 @@ def run_dataset(ds: Dataset, workers: int, full_recipe: bool = True) -> tuple[li
             "te_mean": rep.translation_mean, "te_med": rep.translation_median,
             "recall": next(iter(rep.recall.values())),
             "t_tree": stage_times.get("spanning_tree"), "t_three": three if three else None,
-            "t_pairwise": t_pair_compute, "times": stage_times, "note": note,
+            "t_pairwise": t_pair_compute if t_pairwise is None else t_pairwise, "times": stage_times, "note": note,
         })
 
     def stage_times(q: Pipeline) -> dict[str, float]:
@@ -190,18 +196,32 @@ def run_dataset(ds: Dataset, workers: int, full_recipe: bool = True) -> tuple[li
         record(O3D_SAME, poses, times)
     except Exception as exc:  # a baseline failing is a result, not a crash
         rows.append({"dataset": ds.name, "method": O3D_SAME, "note": f"failed: {exc}"})
-    # the full Open3D recipe with its own pairwise registration (RANSAC + ICP on all pairs)
+    # the full Open3D recipe with its own pairwise registration (RANSAC + ICP on all pairs, cached), in each
+    # of its variants; the rows go in best first (ties at the table's precision keep the declared order)
     if full_recipe:
-        try:
-            pts = {s.name: s.points for s in scans}
-            poses, secs = open3d_full_recipe(pts, pipe.resolution.voxel, cache=str(work / "open3d_pairs.npz"))
-            record("Open3D full recipe (own RANSAC+ICP pairs)", poses, {"open3d_total": secs})
-            poses, secs = open3d_full_recipe(pts, pipe.resolution.voxel, cache=str(work / "open3d_pairs.npz"),
-                                             odometry="spanning-tree")
-            record("Open3D full recipe, spanning-tree start", poses, {"open3d_total": secs},
-                   note="no certain edges; initial poses from the max spanning tree")
-        except Exception as exc:
-            rows.append({"dataset": ds.name, "method": "Open3D full recipe", "note": f"failed: {exc}"})
+        pts = {s.name: s.points for s in scans}
+        n_pairs = len(pts) * (len(pts) - 1) // 2
+        first = len(rows)
+        for k, variant in enumerate(FULL_RECIPE_VARIANTS):
+            method = f"{O3D_FULL}: {variant.label}"
+            try:
+                res = open3d_full_recipe(pts, pipe.resolution.voxel, cache=str(work / "open3d_pairs.npz"),
+                                         **variant.kwargs())
+            except Exception as exc:  # noqa: BLE001 - a baseline failing is a result, not a crash
+                rows.append({"dataset": ds.name, "method": method, "note": f"failed: {exc}"[:120], "variant": k})
+                continue
+            note = (("default; " if k == 0 else "") + f"{len(res.edges)}/{n_pairs} pairs kept, "
+                    f"{res.edges_after_pruning} after pruning; LM, max corr 1.4 v, prune 0.25, loop-closure pref 5")
+            if res.unreached:
+                note += f"; start misses {len(res.unreached)} scans"
+            record(method, res.poses, {"open3d_pairwise": res.pairwise_seconds,
+                                       "open3d_global_optimization": res.optimization_seconds},
+                   note=note, t_pairwise=res.pairwise_seconds)
+            rows[-1]["variant"] = k
+            log.info("%s: %s: RE %.3f deg, %d/%d pairs kept, pairwise %.1f s%s, pose graph %.3f s", ds.name, method,
+                     rows[-1]["re_mean"], len(res.edges), n_pairs, res.pairwise_seconds,
+                     " (cached)" if res.cached else "", res.optimization_seconds)
+        rows[first:] = sorted(rows[first:], key=lambda r: (round(r.get("re_mean", float("inf")), 3), r["variant"]))
     # translation re-estimation micro-benchmark on the real edges (rotations from rotation averaging)
     q = pipe.branch(base)
     q.run(only=["spanning_tree", "rotation_averaging"])
@@ -258,11 +278,17 @@ def main() -> int:
         micro += m
         edges += e
     # ratios against the Open3D recipes on the same dataset: the pose graph on the same edges (the edges
-    # without the polish against the pose graph on those) and the full recipe
+    # without the polish against the pose graph on those) and the full recipe in its best variant there
+    best_full = {}
+    for x in rows:
+        if x["method"].startswith(O3D_FULL) and "re_mean" in x and (
+                x["dataset"] not in best_full or x["re_mean"] < best_full[x["dataset"]]["re_mean"]):
+            best_full[x["dataset"]] = x
     for r in rows:
         same = O3D_UNPOLISHED if r["method"] in (UNPOLISHED, O3D_UNPOLISHED) else O3D_SAME
-        for tag, ref in (("same", same), ("full", "Open3D full recipe (own RANSAC+ICP pairs)")):
-            o3d = next((x for x in rows if x["dataset"] == r["dataset"] and x["method"] == ref), None)
+        for tag, ref in (("same", same), ("full", None)):
+            o3d = (best_full.get(r["dataset"]) if ref is None else
+                   next((x for x in rows if x["dataset"] == r["dataset"] and x["method"] == ref), None))
             if o3d and "re_mean" in o3d and "re_mean" in r:
                 r[f"re_{tag}"] = r["re_mean"] / max(o3d["re_mean"], 1e-12)
                 r[f"te_{tag}"] = r["te_mean"] / max(o3d["te_mean"], 1e-12)
@@ -297,7 +323,11 @@ def main() -> int:
         "5 deg / 2% of the scene size; translation errors in scene units (m). O3D-same: the Open3D pose graph "
         "(LM + line process) on Wednesday's pairwise edges (for the rows on the edges without the GICP polish: on "
         "those edges); O3D-full: the whole Open3D recipe with its own "
-        "RANSAC+ICP pairs. 'pairwise s': the pairwise stage's compute time (sum of per-pair times / workers); "
+        "FPFH+RANSAC+ICP pairs, in its best variant on the dataset (the first 'Open3D full recipe' row; every "
+        "variant is labelled with its start and overlap filter, all with Levenberg-Marquardt, max correspondence "
+        "distance 1.4 voxel, edge prune threshold 0.25, loop-closure preference 5, as in Open3D's reconstruction "
+        "system). 'pairwise s': the pairwise stage's compute time (sum of per-pair times / workers; for the "
+        "Open3D full recipe its own pairwise wall time, shared by its variants); "
         "'3 stages': rotation averaging + translation re-estimation + translation averaging. The rows marked "
         "(diagnostic) use the ground truth and are not methods: 'dense multi-view ICP from GT' starts a joint "
         "point-to-plane ICP of all pairs of the fine clouds at the ground truth and shows how far from it the "
