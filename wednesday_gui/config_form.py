@@ -88,8 +88,9 @@ class _Field:
         else:  # floats (any magnitude: 1e-9 tolerances, 100000 iterations), optional numbers, strings
             self.kind = "float" if tp is float else ("int" if tp is int else "text")
             w = QtWidgets.QLineEdit()
-            if self.optional:
-                w.setPlaceholderText("auto")
+            if self.optional:  # what null means: "auto", unless the field says (json_schema_extra placeholder)
+                extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
+                w.setPlaceholderText(str(extra.get("placeholder", "auto")))
             w.textEdited.connect(on_change)
         w.setToolTip(_tooltip(name, info))
         w.setObjectName(f"field_{name}")

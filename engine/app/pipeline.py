@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from engine.core.config import STAGE_NAMES, PipelineConfig
+from engine.core.config import DISPATCH_FIELDS, STAGE_NAMES, PipelineConfig
 from engine.core.errors import (
     Cancelled,
     ConfigError,
@@ -214,6 +214,12 @@ def _unit_mix(ratio: float) -> str | None:
     """The units mix-up a size ratio (> 1) looks like ("mm vs m"), or None when it is close to none."""
     guess = min(_UNIT_FACTORS, key=lambda f: abs(np.log(ratio / f)))
     return _UNIT_FACTORS[guess] if abs(np.log(ratio / guess)) < 0.5 else None
+
+
+def _results_config(config: PipelineConfig, stage: str) -> Any:
+    """A stage's config section without the settings of where its tasks run (they change no result)."""
+    section = getattr(config, stage)
+    return section.model_dump(exclude=set(DISPATCH_FIELDS)) if stage == "pairwise" else section
 
 
 def _check_excluded(config: PipelineConfig, names: list[str]) -> None:
@@ -471,7 +477,7 @@ class Pipeline:
             graph_level = ((old.reference_scan, old.disconnected, sorted(old.excluded_scans))
                            != (config.reference_scan, config.disconnected, sorted(config.excluded_scans)))
             for s in self.stages:
-                if getattr(old, s) != getattr(config, s) or (graph_level and s == "spanning_tree"):
+                if _results_config(old, s) != _results_config(config, s) or (graph_level and s == "spanning_tree"):
                     first = s
                     break
         if old.resolution != config.resolution:
@@ -503,8 +509,9 @@ class Pipeline:
         import json
 
         # units is a label; units_check is read when the scans are; the join check reads the final poses:
-        # none is an input of these stages
-        cfg = self.config.model_dump(mode="json", exclude={"units", "units_check", "joins"})
+        # none is an input of these stages; where the pairs run (the Dask scheduler settings) changes no result
+        cfg = self.config.model_dump(mode="json", exclude={"units": True, "units_check": True, "joins": True,
+                                                           "pairwise": set(DISPATCH_FIELDS)})
         h = hashlib.sha256(json.dumps(cfg, sort_keys=True).encode())
         for e in sorted(self.graph.edges, key=lambda e: e.key):
             on = e.enabled or (e.auto_disabled and not e.user_set)

@@ -112,6 +112,25 @@ def _load_config(config: Path | None):  # type: ignore[no-untyped-def]
     return PipelineConfig.load(config) if config is not None else PipelineConfig()
 
 
+_SCHEDULER_HELP = ("Dask scheduler that registers the pairs: tcp://HOST:PORT, local:N (a local cluster of N worker "
+                   "processes) or pool (the local process pool). Default: the config's pairwise.scheduler, else "
+                   "$WEDNESDAY_SCHEDULER, else the local pool. The results are the same.")
+_SHIP_HELP = ("With a scheduler: send the working copies to the workers instead of having them read the files "
+              "(automatic when a worker cannot read them).")
+
+
+def _with_dispatch(cfg, scheduler: str | None, ship_scans: bool):  # type: ignore[no-untyped-def]
+    """The config with ``--scheduler`` and ``--ship-scans`` applied (validated)."""
+    if scheduler is None and not ship_scans:
+        return cfg
+    pw = cfg.pairwise.model_dump()
+    if scheduler is not None:
+        pw["scheduler"] = scheduler
+    if ship_scans:
+        pw["ship_scans"] = True
+    return cfg.from_dict({**cfg.model_dump(), "pairwise": pw})
+
+
 @app.command()
 def align(
     scan_folder: Annotated[Path, typer.Argument(help="Folder of scans (PLY, PCD, XYZ/TXT/CSV/PTS, LAS/LAZ, E57).", metavar="SCAN_FOLDER")],
@@ -146,12 +165,14 @@ def align(
                                  "8G (default: $WEDNESDAY_SCAN_MEMORY, else 30% of the RAM); the other scans are "
                                  "read again from their files when needed. The results are the same.")
     ] = None,
+    scheduler: Annotated[str | None, typer.Option("--scheduler", help=_SCHEDULER_HELP, metavar="ADDRESS")] = None,
+    ship_scans: Annotated[bool, typer.Option("--ship-scans", help=_SHIP_HELP, metavar="")] = False,
 ) -> None:
     """Register all scans of SCAN_FOLDER into one frame; write poses.json, graph.json, config.yaml.
 
     Exit codes: 0 aligned; 1 an error (named); 3 aligned and written, but a join between groups of scans is
-    not supported by independent evidence (listed on stderr, in summary.json and in the report); 130
-    cancelled."""
+    not supported by independent evidence (listed on stderr, in summary.json and in the report); 4 aligned
+    and written, but a value is beyond the config's tolerances (listed); 130 cancelled."""
     _setup_logging(verbose, out / "wednesday.log")
     from engine.app.pipeline import Pipeline
     from engine.core.errors import UsageError, WednesdayError
@@ -182,6 +203,7 @@ def align(
             if workers is not None:
                 pw["workers"] = workers
             cfg = cfg.from_dict({**cfg.model_dump(), "pairwise": pw})
+        cfg = _with_dispatch(cfg, scheduler, ship_scans)
         if project is not None and project.exists():  # said before any scan is read
             from engine.core.errors import ProjectError
 
@@ -285,6 +307,8 @@ def resume(
     per_scan: Annotated[bool, typer.Option("--per-scan", help="With --export: also one file per scan.", metavar="")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).", metavar="")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.", metavar="")] = False,
+    scheduler: Annotated[str | None, typer.Option("--scheduler", help=_SCHEDULER_HELP, metavar="ADDRESS")] = None,
+    ship_scans: Annotated[bool, typer.Option("--ship-scans", help=_SHIP_HELP, metavar="")] = False,
 ) -> None:
     """Open a project, run what is pending or stale (finished stages and pair results are reused)."""
     out = out or project.with_name(project.stem + "_results")
@@ -303,6 +327,8 @@ def resume(
                     typer.secho(f"warning: {p.name}: {p.problem} at {p.path}", fg=typer.colors.YELLOW, err=True)
             # the caches of the project's work folder where it still is, else the output folder
             pipe = load_pipeline(proj, work_dir=proj.work_folder() or out, progress=TqdmProgress(disable=quiet))
+            # for this run only: the project keeps its own setting (a cluster is seldom there for good)
+            pipe.config = _with_dispatch(pipe.config, scheduler, ship_scans)
         except BaseException:
             proj.close()  # and its lock
             raise

@@ -25,6 +25,9 @@ STAGE_NAMES: tuple[str, ...] = (
     "diffusion_refinement",
 )
 
+#: settings of ``pairwise`` that say where the pairs run, not what comes out: changing them makes no stage stale
+DISPATCH_FIELDS: tuple[str, ...] = ("scheduler", "ship_scans")
+
 
 _D = TypeVar("_D")
 
@@ -147,7 +150,23 @@ class PairwiseConfig(_Section):
     odin: OdinMatcherConfig = Field(default_factory=OdinMatcherConfig)
     verification: VerificationConfig = Field(default_factory=VerificationConfig)
     workers: int = Field(0, ge=0, description="worker processes; 0 = number of CPU cores")
+    scheduler: str | None = Field(
+        None, description="Dask scheduler that registers the pairs: tcp://host:port, local:N (a local cluster of N "
+        "worker processes) or pool (the local process pool); null = $WEDNESDAY_SCHEDULER, else the local pool. "
+        "The results are the same", json_schema_extra={"placeholder": "local process pool"},
+    )
+    ship_scans: bool = Field(
+        False, description="with a scheduler: send the working copies to the workers instead of having them read "
+        "the files (automatic when a worker cannot read them)",
+    )
     cache: bool = Field(True, description="reuse pair results cached under the output folder")
+
+    @field_validator("scheduler")
+    @classmethod
+    def _scheduler_address(cls, v: str | None) -> str | None:
+        from engine.core.distributed import normalize_scheduler
+
+        return normalize_scheduler(v)
 
 
 class SpanningTreeConfig(_Section):

@@ -187,3 +187,18 @@ class ProjectLockedError(ProjectError):
         super().__init__(path, f"open in another Wednesday ({who})")
         self.hint = (f"Close the project there first. If that program is no longer running, delete {self.lock_path} "
                      "and open the project again.")
+
+
+class SchedulerError(WednesdayError):
+    """The Dask scheduler given for pairwise registration (``pairwise.scheduler``, ``--scheduler``,
+    ``WEDNESDAY_SCHEDULER``) cannot be used: unreachable, its workers run other versions, or a worker died
+    under a task. ``address`` is the scheduler's; ``hint`` says what to do."""
+
+    def __init__(self, address: str, reason: str, hint: str = ""):
+        self.address = address
+        self.reason = reason
+        self.hint = hint or (
+            "Check that the scheduler runs (`dask scheduler`) and that this machine can reach it, or run without "
+            "it: `--scheduler pool` (the local process pool)."
+        )
+        super().__init__(f"Dask scheduler {address}: {reason}")

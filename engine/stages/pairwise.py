@@ -18,8 +18,9 @@ from typing import Any
 import numpy as np
 
 from engine.core.config import PairwiseConfig, SpanningTreeConfig
+from engine.core.distributed import resolve_scheduler
 from engine.core.errors import ConfigError
-from engine.core.executor import make_executor
+from engine.core.executor import Executor, make_executor
 from engine.core.progress import NullProgress, Progress
 from engine.matching.cache import PairCache, config_key, load_working_scan
 from engine.matching.preprocess import WorkingScan
@@ -73,6 +74,28 @@ def _init_worker(
     _WORKER.clear()
     _WORKER.update(
         scans=scans, files=scan_files, resolution=resolution, config=config, seed=seed, lru=OrderedDict()
+    )
+
+
+def _release_worker() -> None:
+    """Free what a long-lived (Dask) worker holds after a run: the working copies it loaded."""
+    _WORKER.clear()
+
+
+def _dask_executor(address: str, inputs: PairwiseInputs, config: PairwiseConfig) -> Executor:
+    """The pairs on a Dask cluster (engine.core.distributed): the workers read the working copies' files
+    (absolute paths; shared storage), or get the copies from this process when they cannot read them, with
+    ``ship_scans``, or when the copies have no files."""
+    from engine.core.distributed import DaskExecutor, Shipped
+
+    files = None
+    if inputs.scan_files is not None:
+        files = {n: str(Path(inputs.scan_files[n]).resolve()) for n in inputs.scans}
+    return DaskExecutor(
+        address, _init_worker, (None, files, inputs.resolution, config, inputs.seed),
+        files=files, objects=inputs.scans, needs=lambda pair: pair,  # a pair's task reads its two scans
+        ship_initargs=(Shipped(), None, inputs.resolution, config, inputs.seed), ship=config.ship_scans,
+        finalizer=_release_worker,
     )
 
 
@@ -204,7 +227,12 @@ def _register_batch(
     # always worker processes (single-threaded native code): results are bit-identical whatever the number
     # of workers or the order in which pairs finish
     workers = min(config.workers or (os.cpu_count() or 1), len(todo))
-    executor = make_executor(workers, _init_worker, initargs, in_process=False)
+    address, source = resolve_scheduler(config.scheduler)
+    if address is not None:
+        log.info("pairwise: %d pairs on the Dask scheduler %s (%s)", len(todo), address, source)
+        executor: Executor = _dask_executor(address, inputs, config)
+    else:
+        executor = make_executor(workers, _init_worker, initargs, in_process=False)
     for p, res in executor.map_unordered(_register_task, todo, progress):
         out[p] = res
         cache.put(pair_key(inputs, config, *p), res)  # kept even if the run is cancelled later
