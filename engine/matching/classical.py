@@ -246,6 +246,20 @@ def edge_correspondences(
     return source.fine[ok].copy(), target.fine[j[ok]].copy()
 
 
+class _Clock:
+    """Adds the seconds since the last lap to ``timings[step]`` (nothing when ``timings`` is None)."""
+
+    def __init__(self, timings: dict[str, float] | None):
+        self.timings = timings
+        self.t = time.perf_counter()
+
+    def lap(self, step: str) -> None:
+        if self.timings is not None:
+            now = time.perf_counter()
+            self.timings[step] = self.timings.get(step, 0.0) + now - self.t
+            self.t = now
+
+
 def register_pair(
     source: WorkingScan,
     target: WorkingScan,
@@ -253,14 +267,20 @@ def register_pair(
     config: ClassicalMatcherConfig,
     verification: VerificationConfig,
     seed: int = 0,
+    timings: dict[str, float] | None = None,
 ) -> PairResult:
     """Register ``source`` into ``target``; returns the verified best hypothesis as a PairResult.
 
     Two choices are kept: the best hypothesis scored *with* the free-space check (the result) and, if it
     differs, the best scored by overlap alone (``alternatives[0]`` with ``"selection": "overlap"``), so the
     pairwise stage can fall back when the free-space model does not fit the data.
+
+    ``timings``: filled with the seconds of each step (``features``, ``hypotheses``, ``coarse_icp``,
+    ``coarse_verify``, ``fine_icp``, ``fine_verify``, ``decision``, ``polish``, ``correspondences``), for
+    profiling; the result does not depend on it.
     """
     t0 = time.perf_counter()
+    clock = _Clock(timings)
     v, fv = resolution.voxel, resolution.fine_voxel
     if len(source.coarse) < 10 or len(target.coarse) < 10:
         return PairResult(
@@ -270,15 +290,19 @@ def register_pair(
         )
     fm = feature_matches(source, target, config.max_correspondences // 4)
     S, T = source.coarse[fm.ranked_source], target.coarse[fm.ranked_target]
+    clock.lap("features")
     radius = config.ransac_distance_factor * v
     Hs, counts = sc2_hypotheses(S, T, thr=2.0 * v, inlier_thr=radius)
     cand = _distinct(Hs, counts, config.hypotheses, rot_deg=10.0, trans=3.0 * v)
+    clock.lap("hypotheses")
     coarse: list[Candidate] = []
     for h in cand:
         Tc = point_to_plane_icp(source.coarse, target.coarse, target.coarse_normals, Hs[h],
                                 config.icp_distance_factor * v, max(5, config.icp_iterations // 3))
+        clock.lap("coarse_icp")
         vd = verify(source, target, Tc, v, fv, verification, level="coarse")
         coarse.append(Candidate(Tc, vd, fm.support(source, target, Tc, radius), "coarse"))
+        clock.lap("coarse_verify")
     base_metrics = {"feature_correspondences": len(S), "hypotheses": len(cand)}
     if not coarse:
         return PairResult(
@@ -300,10 +324,13 @@ def register_pair(
     finals: dict[int, Candidate] = {}
     for i in dict.fromkeys(by_vis + by_ov):
         Tf = refine_fine(source, target, coarse[i].T, v, config)
+        clock.lap("fine_icp")
         vd = verify(source, target, Tf, v, fv, verification, level="fine")
         finals[i] = Candidate(Tf, vd, fm.support(source, target, Tf, radius), "fine")
+        clock.lap("fine_verify")
     others = list(finals.values()) + [c for i, c in enumerate(coarse) if i not in finals]
     j = judge(list(finals.values()), others, verification)
+    clock.lap("decision")
     primary = j.primary
     T_final = primary.T
     polish_metrics: dict[str, float] = {}
@@ -316,7 +343,9 @@ def register_pair(
             if alt.get("selection") == "overlap" and alt.get("accepted"):
                 alt["target_from_source"] = polish(source, target, np.asarray(alt["target_from_source"]), v,
                                                    config).tolist()
+    clock.lap("polish")
     src_pts, tgt_pts = edge_correspondences(source, target, T_final, 2.0 * fv, config.max_correspondences, seed)
+    clock.lap("correspondences")
     metrics = {
         **primary.verdict.as_metrics(),
         **base_metrics,
