@@ -94,14 +94,15 @@ def test_conditioning_tells_a_plane_from_a_corner():
 def test_groups_and_joins_find_the_few_edges_between_groups():
     names = [f"s{i:02d}" for i in range(10)]
     a, b, edges = _two_cliques(names)
-    comps, between = groups_and_joins(names, [*edges, ("s04", "s05")], max_cut_edges=3)
-    assert comps == [a, b] and between == {(0, 1): [("s04", "s05")]}
+    assert groups_and_joins(names, [*edges, ("s04", "s05")], max_cut_edges=3) == [(b, a, [("s04", "s05")])]
     three = [("s04", "s05"), ("s03", "s06"), ("s02", "s07")]
-    comps, between = groups_and_joins(names, [*edges, *three], max_cut_edges=3)
-    assert comps == [a, b] and sorted(between[(0, 1)]) == sorted(three)
-    # held by three edges: one group when only cuts of up to two edges count as weak
-    comps, between = groups_and_joins(names, [*edges, *three], max_cut_edges=2)
-    assert comps == [sorted(names)] and between == {}
+    assert groups_and_joins(names, [*edges, *three], max_cut_edges=3) == [(b, a, sorted(three))]
+    # held by three edges: no weak join when only cuts of up to two edges count as weak
+    assert groups_and_joins(names, [*edges, *three], max_cut_edges=2) == []
+    # a scan hanging on one edge is a bridge; one held by two edges closes loops and is no join
+    leaf = groups_and_joins([*names, "x"], [*edges, *three, ("x", "s00")], max_cut_edges=2)
+    assert leaf == [(["x"], names, [("x", "s00")])]
+    assert groups_and_joins([*names, "x"], [*edges, *three, ("x", "s00"), ("x", "s01")], max_cut_edges=2) == []
 
 
 def test_a_right_join_is_supported_by_other_overlapping_pairs():
@@ -156,7 +157,7 @@ def test_a_lone_bridge_with_nothing_else_across_is_unverified():
     _, b, edges = _two_cliques(names)
     joins = check_joins(names, [*edges, ("s04", "s05")], truth, working, 0.1, JoinCheckConfig())
     assert [j.verdict for j in joins] == ["unverified"]
-    assert "lone bridge" in joins[0].describe()
+    assert "a lone bridge" in joins[0].describe()
 
 
 def test_one_well_connected_group_has_no_join():

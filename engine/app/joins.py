@@ -7,9 +7,10 @@ structure do -- no loop and no robust kernel can tell a wrong join from a right 
 triangles and keep full weights. This check finds those joins and looks for evidence that does not come from
 their own edges:
 
-1. the groups: the k-edge-connected components of the used edges (``k = max_cut_edges + 1``), so that two
-   groups are held together by at most ``max_cut_edges`` edges;
-2. for each join between two groups, the other pairs of scans across it that overlap under the final poses
+1. the joins (:func:`groups_and_joins`): the groups of at least two scans that at most ``max_cut_edges`` used
+   edges hold to the rest (k-edge-connected components, ``k = max_cut_edges + 1``), and the bridges: a scan
+   or a chain of scans hanging on one edge that no loop checks;
+2. for each join, the other pairs of scans across it that overlap under the final poses
    (their boxes meet), nearest first, at most ``max_pairs``: each is verified on the working copies (points
    within one voxel with agreeing normals), and counts as **support** when enough of the smaller scan
    overlaps and the overlap constrains all six degrees of freedom (a shared floor or one wall fits a wrong
@@ -69,6 +70,8 @@ class Join:
     pairs_checked: int = 0
     support: list[PairCheck] = field(default_factory=list)
     contradictions: list[PairCheck] = field(default_factory=list)
+    #: supporting pairs needed (``joins.min_support``)
+    needed: int = 1
 
     @property
     def flagged(self) -> bool:
@@ -77,17 +80,20 @@ class Join:
     def describe(self) -> str:
         g = _names(self.group)
         edges = ", ".join(f"{s} -> {t}" for s, t in self.edges)
-        what = "lone bridge" if len(self.edges) == 1 else f"{len(self.edges)} edges"
-        head = (f"{len(self.group)} scan{'s' if len(self.group) != 1 else ''} ({g}) joined to {len(self.other)} "
-                f"by {what} ({edges})")
+        what = "a lone bridge" if len(self.edges) == 1 else f"{len(self.edges)} edges"
+        head = (f"{len(self.group)} scan{'s' if len(self.group) != 1 else ''} ({g}) held to the other "
+                f"{len(self.other)} by {what} ({edges})")
         if self.verdict == "contradicted":
             c = self.contradictions[0]
             return (f"{head}: contradicted: {len(self.contradictions)} of {self.pairs_checked} overlapping pairs "
                     f"across it break the free-space check ({c.a} / {c.b}: {c.violation:.0%} of points in free "
                     "space)")
-        if self.verdict == "unverified":
+        if self.verdict == "unverified" and not self.support:
             return (f"{head}: unverified: none of the {self.pairs_checked} other overlapping pairs across it "
                     "confirms it; nothing but these edges supports this join")
+        if self.verdict == "unverified":
+            return (f"{head}: unverified: {len(self.support)} of the {self.pairs_checked} other overlapping pairs "
+                    f"across it confirm it, {self.needed} needed")
         return f"{head}: supported by {len(self.support)} of {self.pairs_checked} other overlapping pairs"
 
     def to_dict(self) -> dict[str, Any]:
@@ -103,23 +109,46 @@ def _names(names: Sequence[str], most: int = 4) -> str:
 
 
 def groups_and_joins(names: Sequence[str], edges: Sequence[EdgeKey], max_cut_edges: int
-                     ) -> tuple[list[list[str]], dict[tuple[int, int], list[EdgeKey]]]:
-    """The k-edge-connected groups of the graph (``k = max_cut_edges + 1``), largest first, and the edges
-    between each two of them (by the groups' indices)."""
+                     ) -> list[tuple[list[str], list[str], list[EdgeKey]]]:
+    """The joins to check, as (group, the other scans, the edges between them):
+
+    * every group of at least two scans that at most ``max_cut_edges`` edges hold to the rest: the groups are
+      the k-edge-connected components of the graph (``k = max_cut_edges + 1``), the largest excepted;
+    * every bridge (an edge whose removal splits the graph) that no such group's join already is, with the
+      smaller side as the group: a scan or a chain of scans that hangs on that one edge.
+
+    A single scan held by two or three edges is no join: its edges close loops through the rest, which the
+    spanning tree and the averaging check. The joins come largest group first."""
     import networkx as nx
 
     G = nx.Graph()
     G.add_nodes_from(names)
     G.add_edges_from(edges)
+    everyone = set(names)
     comps = [sorted(c) for c in nx.k_edge_components(G, k=max_cut_edges + 1)]
     comps.sort(key=lambda c: (-len(c), c))
-    where = {n: i for i, c in enumerate(comps) for n in c}
-    between: dict[tuple[int, int], list[EdgeKey]] = {}
-    for s, t in edges:
-        i, j = where[s], where[t]
-        if i != j:
-            between.setdefault((min(i, j), max(i, j)), []).append((s, t))
-    return comps, between
+    joins: list[tuple[list[str], list[str], list[EdgeKey]]] = []
+    seen: set[frozenset[EdgeKey]] = set()  # the cuts already listed
+    for comp in comps[1:]:
+        if len(comp) < 2:
+            continue
+        inside = set(comp)
+        cut = sorted((s, t) for s, t in edges if (s in inside) != (t in inside))
+        if 1 <= len(cut) <= max_cut_edges:
+            joins.append((comp, sorted(everyone - inside), cut))
+            seen.add(frozenset(cut))
+    for u, v in sorted(tuple(sorted(b)) for b in nx.bridges(G)):
+        H = G.copy()
+        H.remove_edge(u, v)
+        sides: list[list[str]] = [sorted(nx.node_connected_component(H, x)) for x in (u, v)]
+        group = min(sides, key=lambda c: (len(c), c))
+        key = next(k for k in edges if set(k) == {u, v})
+        if frozenset([key]) in seen:
+            continue
+        joins.append((group, sorted(everyone - set(group)), [key]))
+        seen.add(frozenset([key]))
+    joins.sort(key=lambda j: (-len(j[0]), j[0]))
+    return joins
 
 
 def conditioning(points: np.ndarray, normals: np.ndarray) -> float:
@@ -185,8 +214,8 @@ def check_joins(
     """Every join between groups held together by at most ``config.max_cut_edges`` used ``edges``, with its
     verdict (see the module docstring). ``poses``: the final ``world_from_scan``; ``working``: the prepared scans
     by name (their ``coarse`` points and normals); ``check``: called between pairs (cancellation)."""
-    comps, between = groups_and_joins(names, edges, config.max_cut_edges)
-    if len(comps) <= 1:
+    todo = groups_and_joins(names, edges, config.max_cut_edges)
+    if not todo:
         return []
     edge_pairs = {frozenset(k) for k in edges}
     world_boxes = {}
@@ -197,8 +226,7 @@ def check_joins(
         c = transform_points(poses[n], corners)
         world_boxes[n] = (c.min(axis=0), c.max(axis=0))
     joins: list[Join] = []
-    for (i, j), join_edges in sorted(between.items()):
-        small, big = (comps[j], comps[i]) if len(comps[j]) <= len(comps[i]) else (comps[i], comps[j])
+    for small, big, join_edges in todo:
         cands = []
         for a in big:
             for b in small:
@@ -221,7 +249,7 @@ def check_joins(
         contra = [c for c in checks if c.role == "contradiction"]
         verdict: Verdict = ("contradicted" if contra else
                             "supported" if len(support) >= config.min_support else "unverified")
-        joins.append(Join(small, big, sorted(join_edges), verdict, len(checks), support, contra))
+        joins.append(Join(small, big, list(join_edges), verdict, len(checks), support, contra, config.min_support))
     return joins
 
 
