@@ -43,6 +43,7 @@ nav:
   - Desktop application: desktop.md
   - Command line: cli.md
   - Pipeline and settings: pipeline.md
+  - Quality and tolerances: quality.md
   - Formats and units: formats.md
   - Projects: projects.md
   - Exports and the report: exports.md

@@ -138,7 +138,8 @@ class Alignment:
         from engine.export import write_pose_tables
 
         paths = write_results(self.pipeline, out_dir)
-        write_pose_tables(self.pipeline.graph, out_dir, self.pipeline.units, unfinished=self.pipeline.unfinished())
+        write_pose_tables(self.pipeline.graph, out_dir, self.pipeline.units, unfinished=self.pipeline.unfinished(),
+                          uncertainty=self.pipeline.pose_uncertainty())
         return paths
 
     def export(self, out_dir: PathLike, formats: Iterable[str] | str = ("ply",), *, per_scan: bool = False,

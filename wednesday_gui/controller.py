@@ -519,13 +519,35 @@ class Controller(QtCore.QObject):
             ran = outcome.stages_run  # short: the status bar's right side holds the graph's numbers
             what = fmt.stage_title(ran[0]) if len(ran) == 1 else f"{len(ran)} stages"
             joins = self.session.flagged_joins()
-            if joins:
-                self.message.emit(f"Done: {what}, but {len(joins)} weak join{'s' if len(joins) != 1 else ''} "
-                                  "(see the message)", 0)
-                self._report_joins(joins)
+            quality = self.session.quality()
+            failed = quality.get("passed") is False
+            if joins or failed:
+                said = [f"{len(joins)} weak join{'s' if len(joins) != 1 else ''}"] if joins else []
+                said += ["tolerances FAIL"] if failed else []
+                self.message.emit(f"Done: {what}, but {' and '.join(said)} (see the message)", 0)
+                if joins:
+                    self._report_joins(joins)
+                if failed:
+                    self._report_tolerances(quality)
             else:
-                self.message.emit(f"Done: {what} in {fmt.seconds(outcome.seconds)}", 10000)
+                passed = "; tolerances pass" if quality.get("passed") else ""
+                self.message.emit(f"Done: {what} in {fmt.seconds(outcome.seconds)}{passed}", 10000)
         self.run_finished.emit(outcome)
+
+    def _report_tolerances(self, quality: dict[str, Any]) -> None:
+        """Say which values are beyond the config's tolerances."""
+        fails = quality["failures"]
+        lines = [f"  {f['kind']} {f['what']}: {f['value']:.4g} > {f['limit']:g}" for f in fails[:10]]
+        if len(fails) > 10:
+            lines.append(f"  … {len(fails) - 10} more (summary.json, the report)")
+        rep = Report("Tolerances not met", f"{quality['text']}:\n" + "\n".join(lines),
+                     "Check the edges and scans named; tighten the alignment (disable a bad edge, add a scan) or "
+                     "review the tolerances (Edit the parameters: tolerances).",
+                     "\n".join(lines), warning=True)
+        log.warning("%s", rep.text)
+        self.error_reported.emit(rep)
+        if self.interactive:
+            self._box(rep, ())
 
     def _report_joins(self, joins: Sequence[Any]) -> None:
         """Warn about joins between groups of scans that nothing but their own edges supports, offering to

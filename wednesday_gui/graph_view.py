@@ -331,6 +331,8 @@ class PoseGraphView(QtWidgets.QWidget):
             val = r.global_rmse if r.global_rmse is not None else r.fit_rmse
             if not r.accepted and not r.enabled:
                 color = QtGui.QColor("#c0c0c0")
+            elif r.check_link and r.enabled and not r.left_out_ends:  # held out: coloured by its residual
+                color = residual_qcolor(val, voxel)
             elif not r.used:
                 color = QtGui.QColor("#d08a3c" if r.auto_disabled else "#8a8a8a")
             else:
@@ -343,6 +345,9 @@ class PoseGraphView(QtWidgets.QWidget):
             pen.setCapStyle(QtCore.Qt.PenCapStyle.RoundCap)
             if not r.accepted:  # rejected; enabled, it is the user's override of the verification
                 pen.setStyle(QtCore.Qt.PenStyle.DashDotLine if r.enabled else QtCore.Qt.PenStyle.DotLine)
+            elif r.check_link and r.enabled:  # a check link: its own style, dash-dot-dot
+                pen.setStyle(QtCore.Qt.PenStyle.DashDotDotLine)
+                pen.setWidthF(2.0)
             elif not r.used:
                 pen.setStyle(QtCore.Qt.PenStyle.DashLine)
             it.setPen(pen)

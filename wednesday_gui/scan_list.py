@@ -7,6 +7,7 @@ from typing import Any
 
 from PySide6 import QtCore, QtGui, QtWidgets
 
+from wednesday_gui import fmt
 from wednesday_gui.colors import scan_color
 from wednesday_gui.controller import Controller
 
@@ -23,8 +24,10 @@ class ScanList(QtWidgets.QWidget):
         self.session = controller.session
         self.tree = QtWidgets.QTreeWidget()
         self.tree.setObjectName("scanList")
-        self.tree.setColumnCount(3)
-        self.tree.setHeaderLabels(["Scan", "Points", ""])
+        self.tree.setColumnCount(4)
+        self.tree.setHeaderLabels(["Scan", "Points", "", "σ pos."])
+        self.tree.headerItem().setToolTip(3, "Pose uncertainty after a run: the largest 1-sigma position error at the "
+                                             "scan's centroid (the tooltip has the rotation and the 95 % bounds)")
         self.tree.setRootIsDecorated(False)
         self.tree.setUniformRowHeights(True)
         self.tree.setAlternatingRowColors(True)
@@ -39,6 +42,7 @@ class ScanList(QtWidgets.QWidget):
         hdr.setSectionResizeMode(0, QtWidgets.QHeaderView.ResizeMode.Stretch)
         hdr.setSectionResizeMode(1, QtWidgets.QHeaderView.ResizeMode.ResizeToContents)
         hdr.setSectionResizeMode(2, QtWidgets.QHeaderView.ResizeMode.ResizeToContents)
+        hdr.setSectionResizeMode(3, QtWidgets.QHeaderView.ResizeMode.ResizeToContents)
         hdr.setStretchLastSection(False)
         bar = QtWidgets.QHBoxLayout()
         self.all_btn = QtWidgets.QToolButton(text="All")
@@ -73,7 +77,7 @@ class ScanList(QtWidgets.QWidget):
         self._updating = True
         self.tree.clear()
         for row in self.session.scan_rows():
-            it = QtWidgets.QTreeWidgetItem([row.name, f"{row.num_points:,}", ""])
+            it = QtWidgets.QTreeWidgetItem([row.name, f"{row.num_points:,}", "", ""])
             it.setData(0, QtCore.Qt.ItemDataRole.UserRole, row.name)
             it.setFlags(it.flags() | QtCore.Qt.ItemFlag.ItemIsUserCheckable)
             it.setCheckState(0, QtCore.Qt.CheckState.Checked)
@@ -81,6 +85,7 @@ class ScanList(QtWidgets.QWidget):
             pm.fill(QtGui.QColor(scan_color(row.index)))
             it.setIcon(0, QtGui.QIcon(pm))
             it.setTextAlignment(1, QtCore.Qt.AlignmentFlag.AlignRight | QtCore.Qt.AlignmentFlag.AlignVCenter)
+            it.setTextAlignment(3, QtCore.Qt.AlignmentFlag.AlignRight | QtCore.Qt.AlignmentFlag.AlignVCenter)
             it.setToolTip(0, str(row.source_path))
             self.tree.addTopLevelItem(it)
         self._updating = False
@@ -110,6 +115,19 @@ class ScanList(QtWidgets.QWidget):
                     "" if r.included else left,
                     "has colours" if r.has_colors else "", "has intensity" if r.has_intensity else ""]
             it.setToolTip(2, "\n".join(t for t in tips if t) or "")
+            u = r.uncertainty
+            if u is None or not r.included:
+                it.setText(3, "")
+                it.setToolTip(3, "no uncertainty: the alignment has not finished" if r.included else "")
+            elif u.reference:
+                it.setText(3, "ref.")
+                it.setToolTip(3, "the reference scan fixes the frame: the others' uncertainty is relative to it")
+            else:
+                it.setText(3, fmt.length(u.position_sigma, r.units))
+                it.setToolTip(3, f"pose uncertainty (1 sigma, at the scan's centroid): position "
+                                 f"{fmt.length(u.position_sigma, r.units)}, rotation {u.rotation_sigma_deg:.3g}°\n"
+                                 f"95 %: position {fmt.length(u.position_95, r.units)}, rotation "
+                                 f"{u.rotation_95_deg:.3g}°")
             font = it.font(0)
             font.setBold(r.is_reference)
             font.setStrikeOut(not r.included)

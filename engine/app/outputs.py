@@ -20,6 +20,7 @@ import numpy as np
 
 from engine import __version__
 from engine.app.joins import join_summary
+from engine.app.quality import quality_document
 from engine.core.graph import Edge, PoseGraph
 
 log = logging.getLogger(__name__)
@@ -46,11 +47,12 @@ def _clean(v: Any) -> Any:
 
 
 def poses_document(graph: PoseGraph, units: str = "m", site_from_world: np.ndarray | None = None,
-                   unfinished: str | None = None) -> dict[str, Any]:
+                   unfinished: str | None = None, uncertainty: dict[str, Any] | None = None) -> dict[str, Any]:
     """``poses.json``; with ``site_from_world`` (a georeference) the poses are ``site_from_scan``, under a
     ``site_from_scan`` key, and the document says so. ``unfinished`` (``Pipeline.unfinished``): the run did
     not finish, so the poses are not an alignment; the document says ``"complete": false`` and why, and
-    export refuses it (:func:`alignment_unfinished`)."""
+    export refuses it (:func:`alignment_unfinished`). ``uncertainty`` (``Pipeline.pose_uncertainty``): each
+    scan's entry gets its pose uncertainty (sigmas at its centroid, see :mod:`engine.app.uncertainty`)."""
     doc: dict[str, Any] = {"convention": POSE_CONVENTION if site_from_world is None else SITE_CONVENTION,
                            "units": units, "complete": unfinished is None}
     if unfinished is not None:
@@ -60,11 +62,19 @@ def poses_document(graph: PoseGraph, units: str = "m", site_from_world: np.ndarr
         # its pose is the last one it had
         doc["scans"] = [{"name": n, "world_from_scan": node.world_from_scan.tolist(), "included": node.included}
                         for n, node in graph.nodes.items()]
-        return doc
-    S = np.asarray(site_from_world, dtype=np.float64)
-    doc["site_from_world"] = S.tolist()
-    doc["scans"] = [{"name": n, "site_from_scan": (S @ node.world_from_scan).tolist(), "included": node.included}
-                    for n, node in graph.nodes.items()]
+    else:
+        S = np.asarray(site_from_world, dtype=np.float64)
+        doc["site_from_world"] = S.tolist()
+        doc["scans"] = [{"name": n, "site_from_scan": (S @ node.world_from_scan).tolist(), "included": node.included}
+                        for n, node in graph.nodes.items()]
+    if uncertainty:
+        for entry in doc["scans"]:
+            u = uncertainty.get(entry["name"])
+            if u is not None:
+                # in site coordinates only the sizes: the directions and the anchor are world coordinates
+                entry["uncertainty"] = _clean({k: v for k, v in u.to_dict().items()
+                                               if k not in ("position_directions", "anchor")}
+                                              if site_from_world is not None else u.to_dict())
     return doc
 
 
@@ -109,7 +119,9 @@ def edge_document(e: Edge, graph: PoseGraph | None = None) -> dict[str, Any]:
     """An edge of ``graph.json``; with its ``graph``, whether the global stages use it (``used``: enabled,
     and both scans in the alignment; an enabled edge of a scan left out is ``unused``)."""
     used = e.enabled if graph is None else graph.is_used(e)
-    if e.enabled:
+    if e.enabled and e.check_link:
+        state = "check-link"  # held out of the global stages to check their result
+    elif e.enabled:
         state = "enabled" if used else "unused"
     elif not e.accepted:
         state = "rejected"
@@ -250,7 +262,8 @@ def _write_results(pipeline: Any, out: Path, staged: _Staged) -> dict[str, Path]
         (paths["summary"], _json_text(summary)),
         (paths["config"], pipeline.config.to_yaml()),
         (paths["graph"], _json_text(graph_document(pipeline.graph))),
-        (paths["poses"], _json_text(poses_document(pipeline.graph, units, unfinished=unfinished))),
+        (paths["poses"], _json_text(poses_document(pipeline.graph, units, unfinished=unfinished,
+                                                   uncertainty=pipeline.pose_uncertainty()))),
     ]
     stages = out / "stages"
     if (stages.exists() or stages.is_symlink()) and not stages.is_dir():
@@ -312,6 +325,8 @@ def summary_document(pipeline: Any, rows: list[dict[str, Any]] | None = None) ->
         "stages": rows if rows is not None else stage_rows(pipeline),
         # joins between groups of scans that few edges hold together, and whether other pairs support them
         "joins": join_summary(pipeline.check_joins()),
+        # pose uncertainty, loop misclosures, and the tolerance checks
+        "quality": quality_document(pipeline),
     }
     return dict(_clean(summary))
 

@@ -51,6 +51,7 @@ from engine.stages.base import GlobalState, StageResult, StageStatus, reference_
 
 if TYPE_CHECKING:
     from engine.app.joins import Join
+    from engine.app.uncertainty import Loop, PoseUncertainty
 
 log = logging.getLogger(__name__)
 
@@ -300,6 +301,10 @@ class Pipeline:
         self.working: dict[str, WorkingScan] = {}
         #: the last join check (:meth:`check_joins`): the digest of what it read, and its joins
         self._joins: tuple[str, list[Join]] | None = None
+        #: the a posteriori variance factor of the last :meth:`pose_uncertainty` and its degrees of freedom
+        self.variance_factor: tuple[float | None, int] = (None, 0)
+        #: the last pose uncertainty (:meth:`pose_uncertainty`), with the digest of what it read
+        self._uncertainty: tuple[str, dict[str, PoseUncertainty]] | None = None
         #: the file holding each working copy (the worker processes load them from there)
         self.working_files: dict[str, Path] = {}
         self.resolution: Resolution | None = None
@@ -474,8 +479,9 @@ class Pipeline:
         if old.resolution != config.resolution or old.seed != config.seed:
             first = "pairwise"
         else:
-            graph_level = ((old.reference_scan, old.disconnected, sorted(old.excluded_scans))
-                           != (config.reference_scan, config.disconnected, sorted(config.excluded_scans)))
+            graph_level = ((old.reference_scan, old.disconnected, sorted(old.excluded_scans), old.check_links)
+                           != (config.reference_scan, config.disconnected, sorted(config.excluded_scans),
+                               config.check_links))
             for s in self.stages:
                 if _results_config(old, s) != _results_config(config, s) or (graph_level and s == "spanning_tree"):
                     first = s
@@ -508,10 +514,11 @@ class Pipeline:
         import hashlib
         import json
 
-        # units is a label; units_check is read when the scans are; the join check reads the final poses:
-        # none is an input of these stages; where the pairs run (the Dask scheduler settings) changes no result
+        # units is a label; units_check is read when the scans are; the join check and the tolerances read
+        # the final poses: none is an input of these stages
+        # where the pairs run (the Dask scheduler settings) changes no result
         cfg = self.config.model_dump(mode="json", exclude={"units": True, "units_check": True, "joins": True,
-                                                           "pairwise": set(DISPATCH_FIELDS)})
+                                                           "tolerances": True, "pairwise": set(DISPATCH_FIELDS)})
         h = hashlib.sha256(json.dumps(cfg, sort_keys=True).encode())
         for e in sorted(self.graph.edges, key=lambda e: e.key):
             on = e.enabled or (e.auto_disabled and not e.user_set)
@@ -953,6 +960,7 @@ class Pipeline:
         for j in joins or []:
             if j.flagged:
                 log.warning("weak join: %s", j.describe())
+        self.pose_uncertainty()  # here, in the run's thread: the GUI's scan list shows it
 
     def run_stage(self, stage: str, progress: Progress | None = None) -> StageResult:
         progress = progress or NullProgress()
@@ -1071,6 +1079,7 @@ class Pipeline:
             if e.auto_disabled and not e.user_set:
                 e.enabled, e.auto_disabled, e.disabled_reason = True, False, ""
         self._check_connected()
+        self.graph.choose_check_links(0.0, self.config.seed)  # the tree sees every enabled edge
         ref = self._reference()
         v = self.resolution.voxel if self.resolution else 1.0
         # the tree works in the scans' frames moved to their anchors (see _anchors): its translation
@@ -1102,6 +1111,12 @@ class Pipeline:
                 e = self.graph.edge(*key)
                 e.enabled, e.auto_disabled, e.disabled_reason = False, True, why
             self._check_connected()
+        # check links: held out of the later stages, from the edges that agree with the tree (a wrong edge the
+        # tree turned off checks nothing)
+        held = self.graph.choose_check_links(self.config.check_links, self.config.seed)
+        if self.config.check_links > 0:
+            log.info("check links: %d of %d enabled edges held out of the global stages", len(held),
+                     len(held) + len(self.graph.enabled_edges()))
         self.graph.set_solved_poses(result.poses, ref)
         self.graph.record_residuals("spanning_tree")
         self._emit("edges", keys=list(result.inconsistent))
@@ -1333,6 +1348,81 @@ class Pipeline:
     def final_stage(self) -> str | None:
         done = [s for s in self.stages if self.status[s] == StageStatus.DONE]
         return done[-1] if done else None
+
+    def _quality_key(self, *parts: str) -> str:
+        """A digest of the poses and the used edges (and ``parts``): what the checks after the run read."""
+        import hashlib
+
+        h = hashlib.sha256("\0".join(parts).encode())
+        for e in sorted(self.graph.edges, key=lambda e: e.key):
+            if self.graph.is_used(e):
+                h.update(f"{e.source}\0{e.target}\0".encode())
+                h.update(np.ascontiguousarray(e.target_from_source).tobytes())
+        for n in self.graph.included_names():
+            h.update(n.encode() + np.ascontiguousarray(self.graph.pose(n)).tobytes())
+        return h.hexdigest()
+
+    def anchors(self) -> dict[str, np.ndarray]:
+        """Each scan's anchor in its own frame: the centroid of its working copy (else of its bounds, else the
+        origin). Positions are judged there: a scan's frame origin may lie far from its points."""
+        out = {}
+        for n, info in self.info.items():
+            w = self.working.get(n)
+            if w is not None and len(w.coarse):
+                out[n] = w.coarse.mean(axis=0)
+            elif info.bounds is not None:
+                out[n] = 0.5 * (np.asarray(info.bounds[0]) + np.asarray(info.bounds[1]))
+            else:
+                out[n] = np.zeros(3)
+        return out
+
+    def pose_uncertainty(self) -> dict[str, PoseUncertainty] | None:
+        """Each scan's pose uncertainty (:mod:`engine.app.uncertainty`): rotation and position sigmas at its
+        anchor, with the reference scan as the gauge, from the information of the used edges' correspondences
+        (point-to-plane with the target's normals when its working copy is loaded). ``None`` when the alignment
+        did not finish. Computed once per poses and used edges."""
+        from engine.app.uncertainty import describe_pose, edge_information, pose_covariances, variance_factor
+
+        if self.unfinished() is not None:
+            return None
+        key = self._quality_key("uncertainty")
+        if self._uncertainty is not None and self._uncertainty[0] == key:
+            return self._uncertainty[1]
+        names = self.graph.included_names()
+        ref = self._reference()
+        poses = {n: self.graph.pose(n) for n in names}
+        floor = 1e-3 * (self.resolution.fine_voxel if self.resolution is not None else 1e-3)
+        infos = []
+        for e in self.graph.edges:
+            if not self.graph.is_used(e):
+                continue
+            w = self.working.get(e.target)
+            normals = None
+            if w is not None and len(e.target_points):
+                _, idx = w.tree("coarse").query(e.target_points)
+                normals = w.coarse_normals[idx]
+            ei = edge_information(e.source_points, e.target_points, e.target_from_source, normals, floor)
+            if ei is not None:
+                infos.append((e.source, e.target, e.target_from_source, ei.information))
+        # the edges err more than their correspondences say (neighbouring residuals correlate): the a posteriori
+        # variance factor of the graph scales the covariances up, as a network adjustment's does
+        factor, dof = variance_factor(names, ref, poses, infos)
+        scale = max(1.0, factor) if factor is not None else 1.0
+        cov = pose_covariances(names, ref, poses, [(s, t, L) for s, t, _, L in infos])
+        anchors = self.anchors()
+        out = {n: describe_pose(scale * cov[n], poses[n][:3, :3] @ anchors[n] + poses[n][:3, 3], reference=(n == ref))
+               for n in names}
+        self.variance_factor = (factor, dof)
+        self._uncertainty = (key, out)
+        return out
+
+    def loops(self) -> list[Loop]:
+        """The misclosure of each loop of a cycle basis of the used edges, worst first
+        (:func:`engine.app.uncertainty.loop_misclosures`)."""
+        from engine.app.uncertainty import loop_misclosures
+
+        edges = {e.key: e.target_from_source for e in self.graph.edges if self.graph.is_used(e)}
+        return loop_misclosures(edges, self.anchors(), root=self._reference() if self.graph.nodes else None)
 
     def check_joins(self, progress: Progress | None = None) -> list[Join] | None:
         """The joins between groups of scans that a few edges hold together, each with its verdict

@@ -1099,6 +1099,7 @@ def load_pipeline(project: Project, work_dir: str | Path | None = None, progress
             e.weight, e.residuals = st["weight"], st["residuals"]
             e.metrics.update(st["metrics"])
             e.user_set, e.auto_disabled, e.disabled_reason = st["user_set"], st["auto_disabled"], st["disabled_reason"]
+            e.check_link = bool(e.metrics.get("check_link", False))
     for stage, (status, result, _error) in records_by_stage.items():
         if stage not in pipe.status or stage == "pairwise":
             continue

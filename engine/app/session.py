@@ -276,6 +276,8 @@ class EdgeRow:
     user_set: bool = False
     #: its scans that are not in the alignment (left out by the user, or not connected): the edge is unused
     left_out_ends: tuple[str, ...] = ()
+    #: held out of the global stages to check their result (config ``check_links``)
+    check_link: bool = False
 
     @property
     def by_hand(self) -> bool:
@@ -288,8 +290,8 @@ class EdgeRow:
 
     @property
     def used(self) -> bool:
-        """Enabled, with both scans in the alignment: the global stages use it."""
-        return self.enabled and not self.left_out_ends
+        """Enabled, not a check link, with both scans in the alignment: the global stages use it."""
+        return self.enabled and not self.left_out_ends and not self.check_link
 
     @property
     def state(self) -> str:
@@ -297,7 +299,7 @@ class EdgeRow:
         the user), ``auto-disabled`` (by a global consistency check) or ``rejected`` (by pairwise
         verification)."""
         if self.enabled:
-            return "unused" if self.left_out_ends else "enabled"
+            return "unused" if self.left_out_ends else ("check-link" if self.check_link else "enabled")
         if not self.accepted:
             return "rejected"
         return "auto-disabled" if self.auto_disabled else "disabled"
@@ -308,6 +310,8 @@ class EdgeRow:
         user enabled, that it overrides the verification)."""
         if self.enabled and self.left_out_ends:
             return f"unused: {' and '.join(self.left_out_ends)} left out of the alignment"
+        if self.enabled and self.check_link:
+            return "check link: held out of the global stages, its residuals check their result"
         if not self.accepted:
             return f"override: verification rejected it ({self.reason})" if self.enabled else self.reason
         return self.disabled_reason if not self.enabled else ""
@@ -376,6 +380,8 @@ class ScanRow:
     units: str
     #: the user left it out of the alignment (``excluded_scans``); ``included`` is then False too
     excluded: bool = False
+    #: its pose uncertainty after a finished run (:meth:`engine.app.pipeline.Pipeline.pose_uncertainty`), or None
+    uncertainty: Any = None
 
 
 @dataclass(frozen=True)
@@ -557,6 +563,7 @@ def edge_row_of(e: Edge, stage_order: Sequence[str], graph: Any = None) -> EdgeR
         metrics=dict(e.metrics), residuals=res, auto_disabled=bool(getattr(e, "auto_disabled", False)),
         disabled_reason=str(getattr(e, "disabled_reason", "") or ""), user_set=bool(getattr(e, "user_set", False)),
         left_out_ends=tuple(n for n in e.key if graph is not None and not graph.nodes[n].included),
+        check_link=bool(getattr(e, "check_link", False) or e.metrics.get("check_link", False)),
     )
 
 
@@ -789,6 +796,14 @@ class Session:
     def notices(self) -> list[str]:
         """Notes on the scans of the open folder (``Pipeline.notices``: likely copies, points dropped)."""
         return list(self.pipeline.notices) if self.pipeline is not None else []
+
+    def quality(self) -> dict[str, Any]:
+        """Pose uncertainty, loops and the tolerance checks of the alignment (:mod:`engine.app.quality`)."""
+        from engine.app.quality import quality_document
+
+        if self.pipeline is None:
+            return {"checked": False, "passed": None, "failures": [], "text": "no folder open"}
+        return quality_document(self.pipeline)
 
     def flagged_joins(self) -> list[Any]:
         """The joins of the alignment that nothing but their own edges supports (:mod:`engine.app.joins`),
@@ -1130,13 +1145,14 @@ class Session:
             return []
         p = self.pipeline
         ref = self.reference
+        unc = p.pose_uncertainty() or {}
         rows = []
         for i, (n, info) in enumerate(p.info.items()):
             rows.append(ScanRow(
                 name=n, index=i, num_points=info.num_points, source_path=info.source_path,
                 included=p.graph.nodes[n].included, is_reference=n == ref,
                 has_colors=info.has_colors, has_intensity=info.has_intensity, units=info.units,
-                excluded=n in p.graph.excluded,
+                excluded=n in p.graph.excluded, uncertainty=unc.get(n),
             ))
         return rows
 

@@ -49,7 +49,7 @@ Verbose = Annotated[bool, typer.Option("--verbose", "-v", metavar="",
                                        help="Debug messages on the console (the log file always has them).")]
 
 #: edge states as `wednesday edges --state` names them (``EdgeRow.state`` plus the user's overrides)
-STATES = ("enabled", "unused", "override", "by-hand", "disabled", "auto-disabled", "rejected")
+STATES = ("enabled", "check-link", "unused", "override", "by-hand", "disabled", "auto-disabled", "rejected")
 
 
 def _setup_logging(verbose: bool) -> None:
@@ -155,6 +155,8 @@ def _edge_key(session: Any, a: str, b: str) -> tuple[str, str]:
 
 
 def _state(row: Any) -> str:
+    if row.enabled and row.check_link and not row.left_out_ends:
+        return "check-link"
     if row.enabled and not row.used:
         return "unused"
     if row.by_hand:
@@ -229,6 +231,35 @@ def _results_rows(folder: Path) -> tuple[list[Any], str, list[str]]:
     return rows, units, head
 
 
+def _print_loops(project: Path, limit: int | None, verbose: bool) -> None:
+    """``wednesday edges --loops``: a cycle basis of the used edges, each loop's rotation and translation
+    misclosure (the edges' transforms composed round it; translation at its first scan's centroid)."""
+    import json
+
+    with _command(verbose):
+        if project.is_dir():
+            summary = project / "summary.json"
+            try:
+                doc = json.loads(summary.read_text(encoding="utf-8"))
+                loops, units = doc["quality"]["loops"]["worst"], doc.get("units", "m")
+            except (OSError, ValueError, KeyError, TypeError, RecursionError):
+                _usage(f"{summary}: no loops recorded (written by an earlier version, or the run did not finish); "
+                       "run `wednesday align` again")
+        else:
+            with open_session(project, read_only=True) as session:
+                assert session.pipeline is not None
+                loops = [lp.to_dict() for lp in session.pipeline.loops()]
+                units = session.units
+    typer.echo(f"{len(loops)} loops in a cycle basis of the used edges, worst first")
+    shown = loops[:limit] if limit is not None else loops
+    if shown:
+        typer.echo(f"{'rot deg':>9}  {'trans ' + units:>12}  loop")
+    for lp in shown:
+        typer.echo(f"{lp['rotation_deg']:9.3f}  {lp['translation']:12.4g}  {' -> '.join(lp['scans'])}")
+    if limit is not None and len(loops) > limit:
+        typer.echo(f"... {len(loops) - limit} more (--limit)")
+
+
 def edges_cmd(
     project: ProjectOrResults,
     state: Annotated[
@@ -239,9 +270,16 @@ def edges_cmd(
     ] = "worst",
     limit: Annotated[int | None, typer.Option("--limit", "-n", min=0, help="Show only the first N rows.")] = None,
     csv_path: Annotated[Path | None, typer.Option("--csv", help="Also write every listed edge to this CSV.")] = None,
+    loops: Annotated[
+        bool, typer.Option("--loops", help="List the loops of the used edges instead, worst misclosure first.",
+                           metavar="")
+    ] = False,
     verbose: Verbose = False,
 ) -> None:
     """The pose graph's edges with their state, trust weight, pairwise fit and residuals under the global poses."""
+    if loops:
+        _print_loops(project, limit, verbose)
+        return
     with _command(verbose):
         bad = [s for s in state or [] if s not in STATES]
         if bad:

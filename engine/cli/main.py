@@ -151,6 +151,11 @@ def align(
         bool, typer.Option("--largest-component", help="Continue with the largest connected group of scans.", metavar="")
     ] = False,
     recursive: Annotated[bool, typer.Option("--recursive", help="Also read scans in sub-folders.", metavar="")] = False,
+    check_links: Annotated[
+        float | None, typer.Option("--check-links", min=0.0, max=0.99, metavar="FRACTION",
+                                   help="Hold this share of the enabled edges out of the global stages (seeded, "
+                                   "never a bridge) and report their residuals as an independent check.")
+    ] = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).", metavar="")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.", metavar="")] = False,
     export: Annotated[
@@ -190,6 +195,8 @@ def align(
             updates["reference_scan"] = reference
         if largest_component:
             updates["disconnected"] = "largest_component"
+        if check_links is not None:
+            updates["check_links"] = check_links
         if units is not None:
             updates["units"] = units
         if exclude:
@@ -278,6 +285,7 @@ def _run_and_write(pipe, out: Path, export_formats: list[str], per_scan: bool, q
             raise typer.Exit(code or 1) from None
         code = _export_and_report(pipe, out, code, export_formats, per_scan, quiet)
         code = _flag_joins(pipe, code)
+        code = _check_tolerances(pipe, code)
         for s in pipe.stages:
             res = pipe.results.get(s)
             secs = f"{res.seconds:8.2f} s" if res is not None else " " * 10
@@ -512,6 +520,26 @@ def _flag_joins(pipe, code: int) -> int:  # type: ignore[no-untyped-def]
     return FLAGGED_EXIT_CODE
 
 
+def _check_tolerances(pipe, code: int) -> int:  # type: ignore[no-untyped-def]
+    """After a finished run: the tolerance checks (config ``tolerances``); exit code 4 when one fails."""
+    from engine.app.quality import TOLERANCE_EXIT_CODE, quality_document
+
+    if code not in (0, 3):
+        return code
+    q = quality_document(pipe)
+    if q.get("passed") is None:
+        return code
+    if q["passed"]:
+        typer.echo(f"tolerances: {q['text']}")
+        return code
+    typer.secho(f"tolerances: {q['text']}:", fg=typer.colors.RED, err=True)
+    for f in q["failures"][:20]:
+        typer.secho(f"  {f['kind']} {f['what']}: {f['value']:.4g} > {f['limit']:g}", fg=typer.colors.RED, err=True)
+    if len(q["failures"]) > 20:
+        typer.secho(f"  ... {len(q['failures']) - 20} more in summary.json (quality)", fg=typer.colors.RED, err=True)
+    return TOLERANCE_EXIT_CODE
+
+
 def _export_and_report(  # type: ignore[no-untyped-def]
     pipe, out: Path, code: int, formats: list[str], per_scan: bool, quiet: bool
 ) -> int:
@@ -524,7 +552,7 @@ def _export_and_report(  # type: ignore[no-untyped-def]
 
     units = pipe.units
     try:
-        write_pose_tables(pipe.graph, out, units, unfinished=pipe.unfinished())
+        write_pose_tables(pipe.graph, out, units, unfinished=pipe.unfinished(), uncertainty=pipe.pose_uncertainty())
     except WednesdayError as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
         code = code or 1

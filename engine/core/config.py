@@ -273,6 +273,21 @@ class JoinCheckConfig(_Section):
     max_pairs: int = Field(60, ge=1, description="pairs verified per join, nearest first")
 
 
+class TolerancesConfig(_Section):
+    """The tolerances a survey is checked against after the run (engine.app.quality): each value beyond one
+    fails the check (report, GUI, ``wednesday align`` exit code 4). ``null``: not checked."""
+
+    max_rotation_sigma_deg: float | None = Field(None, gt=0, description="largest 1-sigma rotation uncertainty of a pose")
+    max_position_sigma: float | None = Field(
+        None, gt=0, description="largest 1-sigma position uncertainty of a pose at its scan's centroid (scan units)"
+    )
+    max_edge_rmse: float | None = Field(None, gt=0, description="largest RMSE of a used edge under the final poses (scan units)")
+    max_loop_rotation_deg: float | None = Field(None, gt=0, description="largest rotation misclosure of a loop of used edges")
+    max_loop_translation: float | None = Field(
+        None, gt=0, description="largest translation misclosure of a loop, at its first scan's centroid (scan units)"
+    )
+
+
 class PipelineConfig(_Section):
     """Everything that determines a result. Same inputs + same config = same poses."""
 
@@ -284,6 +299,10 @@ class PipelineConfig(_Section):
         description="scans left out of the alignment by the user (kept in the project, their pairs unused)",
     )
     units_check: bool = Field(True, description="refuse a scan whose size is off by a units-like factor")
+    check_links: float = Field(
+        0.0, ge=0, lt=1, description="share of the enabled edges held out of the global stages (seeded, never a "
+        "bridge the graph needs), whose residuals under the final poses check the result independently",
+    )
     units: Literal["m", "cm", "mm", "ft", "us-ft", "in"] | None = Field(
         None, description="length unit of the scans' coordinates, for labels and files (null: what the files "
         "say, else metres); no computation depends on it",
@@ -303,6 +322,7 @@ class PipelineConfig(_Section):
     translation_averaging: TranslationAveragingConfig = Field(default_factory=TranslationAveragingConfig)
     diffusion_refinement: DiffusionRefinementConfig = Field(default_factory=DiffusionRefinementConfig)
     joins: JoinCheckConfig = Field(default_factory=JoinCheckConfig)
+    tolerances: TolerancesConfig = Field(default_factory=TolerancesConfig)
 
     @field_validator("skip", "stages")
     @classmethod

@@ -63,6 +63,9 @@ class Edge:
     #: disabled by an automatic global check (re-decided whenever that check runs again)
     auto_disabled: bool = False
     disabled_reason: str = ""
+    #: held out of the global stages as an independent check of their result (config ``check_links``); chosen
+    #: again whenever the spanning tree runs, never a bridge the graph needs
+    check_link: bool = False
 
     def __post_init__(self) -> None:
         if self.source == self.target:
@@ -227,7 +230,7 @@ class PoseGraph:
         return [
             e
             for e in self._edges.values()
-            if e.enabled and self.nodes[e.source].included and self.nodes[e.target].included
+            if e.enabled and not e.check_link and self.nodes[e.source].included and self.nodes[e.target].included
         ]
 
     def __iter__(self) -> Iterator[Edge]:
@@ -280,7 +283,9 @@ class PoseGraph:
             return x
 
         if edges is None:
-            use = [e for e in self._edges.values() if e.enabled or (pending and e.auto_disabled and not e.user_set)]
+            # pending: a check link, like an edge the automatic checks turned off, is decided again by the tree
+            use = [e for e in self._edges.values()
+                   if (e.enabled and (not e.check_link or pending)) or (pending and e.auto_disabled and not e.user_set)]
         else:
             use = list(edges)
         for e in use:
@@ -336,8 +341,42 @@ class PoseGraph:
             raise
 
     def is_used(self, e: Edge) -> bool:
-        """Whether the global stages use the edge: enabled, and both of its scans in the alignment."""
-        return e.enabled and self.nodes[e.source].included and self.nodes[e.target].included
+        """Whether the global stages use the edge: enabled, not a check link, and both of its scans in the
+        alignment."""
+        return e.enabled and not e.check_link and self.nodes[e.source].included and self.nodes[e.target].included
+
+    def choose_check_links(self, fraction: float, seed: int) -> list[EdgeKey]:
+        """Hold ``fraction`` of the enabled edges out of the global stages as check links (seeded), never an
+        edge the user set and never a bridge of what remains, so that the graph stays connected. Earlier check
+        links are put back first. Returns the keys held out."""
+        import networkx as nx
+
+        for e in self._edges.values():
+            e.check_link = False
+            e.metrics.pop("check_link", None)
+        pool = [e for e in self.enabled_edges() if not e.user_set]
+        want = int(round(fraction * len(self.enabled_edges()))) if fraction > 0 else 0
+        if want == 0:
+            return []
+        G = nx.Graph()
+        G.add_nodes_from(self.included_names())
+        G.add_edges_from(e.key for e in self.enabled_edges())
+        order = np.random.default_rng(seed).permutation(len(pool))
+        held: list[EdgeKey] = []
+        for i in order:
+            if len(held) >= want:
+                break
+            e = pool[int(i)]
+            if G.number_of_edges(e.source, e.target) == 0:
+                continue
+            G.remove_edge(e.source, e.target)
+            if nx.has_path(G, e.source, e.target):
+                e.check_link = True
+                e.metrics["check_link"] = True  # so that a project keeps it (metrics are stored with the edge)
+                held.append(e.key)
+            else:  # a bridge of what remains: the graph needs it
+                G.add_edge(e.source, e.target)
+        return held
 
     def included_names(self) -> list[str]:
         return [n for n, node in self.nodes.items() if node.included]
@@ -398,3 +437,15 @@ class PoseGraph:
         """Raise ``InvalidTransformError`` naming the first node whose pose is not a rigid transform."""
         for node in self.nodes.values():
             validate_transform(node.world_from_scan, f"pose of {node.name!r}")
+
+
+def edge_rmse(edge: Any, stages: list[str]) -> tuple[float | None, str | None]:
+    """An edge's RMSE under the global poses: from the last stage (in ``stages`` order) that recorded
+    residuals (its own-inlier RMSE when available, else all correspondences), with that stage's name."""
+    for s in reversed(stages):
+        r = edge.residuals.get(s)
+        if r:
+            v = r.get("inlier_rmse", r.get("rmse"))
+            if v is not None:
+                return float(v), s
+    return None, None

@@ -7,6 +7,7 @@ import csv
 import io
 import logging
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -54,7 +55,8 @@ def read_pose_csv(path: str | Path) -> dict[str, dict[str, str]]:
 
 
 def write_pose_tables(graph: PoseGraph, out_dir: str | Path, units: str = "m",
-                      site_from_world: np.ndarray | None = None, unfinished: str | None = None) -> list[Path]:
+                      site_from_world: np.ndarray | None = None, unfinished: str | None = None,
+                      uncertainty: dict[str, Any] | None = None) -> list[Path]:
     """Write ``poses.json``, ``poses.csv`` and ``graph.json`` into ``out_dir``.
 
     Parameters
@@ -69,6 +71,8 @@ def write_pose_tables(graph: PoseGraph, out_dir: str | Path, units: str = "m",
         A georeference: the pose tables hold ``site_from_scan = site_from_world @ world_from_scan``.
     unfinished:
         Why the poses are not an alignment yet (``Pipeline.unfinished``), recorded in ``poses.json``.
+    uncertainty:
+        Each scan's pose uncertainty (``Pipeline.pose_uncertainty``), recorded in ``poses.json``.
 
     Returns
     -------
@@ -91,7 +95,7 @@ def write_pose_tables(graph: PoseGraph, out_dir: str | Path, units: str = "m",
     current = paths[0]
     try:
         out.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(paths[0], poses_document(graph, units, site_from_world, unfinished))
+        atomic_write_json(paths[0], poses_document(graph, units, site_from_world, unfinished, uncertainty))
         current = paths[1]
         atomic_write_text(paths[1], buf.getvalue())
         current = paths[2]

@@ -32,8 +32,10 @@ import numpy as np
 from engine import __version__
 from engine.app.georef import TABLE_COLUMNS, residual_cells
 from engine.app.joins import join_summary
+from engine.app.quality import quality_document
 from engine.core.errors import ExportError, WednesdayError
 from engine.core.geometry import transform_points
+from engine.core.graph import edge_rmse
 
 log = logging.getLogger(__name__)
 
@@ -109,18 +111,6 @@ def software_versions() -> dict[str, str]:
                 continue
         out[mod] = ver or "not installed"
     return out
-
-
-def edge_rmse(edge: Any, stages: list[str]) -> tuple[float | None, str | None]:
-    """An edge's RMSE under the global poses: from the last stage (in ``stages`` order) that recorded
-    residuals (its own-inlier RMSE when available, else all correspondences), with that stage's name."""
-    for s in reversed(stages):
-        r = edge.residuals.get(s)
-        if r:
-            v = r.get("inlier_rmse", r.get("rmse"))
-            if v is not None:
-                return float(v), s
-    return None, None
 
 
 def _state(e: Any) -> str:
@@ -355,6 +345,7 @@ def collect_report(pipeline: Any, title: str | None = None) -> dict[str, Any]:
         "versions": software_versions(),
         "georef": None,  # write_report(georef=...) puts a georeference here
         "joins": join_summary(pipeline.check_joins()),
+        "quality": quality_document(pipeline),
     }
     return _clean(data)
 
@@ -602,6 +593,31 @@ img { max-width: 100%; } .meta td:first-child { font-weight: bold; }
 <p>A flagged join is held together only by its own edges: nothing else confirms it. Check it in the 3D view;
 disable a wrong edge, leave the group out, or add a scan that overlaps both groups.</p>{% endif %}
 
+<h2>Tolerances and uncertainty</h2>
+<p id="quality-summary"{% if d.quality.passed == false %} style="color:#b00; font-weight:bold"{% endif %}>{{ d.quality.text }}</p>
+{% if d.quality.failures %}<ul id="quality-failures">{% for f in d.quality.failures[:30] %}<li>{{ f.kind }}
+ {{ f.what }}: {{ fmt(f.value) }} &gt; {{ fmt(f.limit) }}</li>{% endfor %}</ul>{% endif %}
+{% if d.quality.checked %}<p>Pose uncertainty from the pose graph: each edge's information from its correspondences,
+propagated through the global solution with the reference scan fixed; positions at each scan's centroid
+({{ d.units }}). The correspondences are taken as independent, so on real scans these sigmas are a lower bound.</p>
+<table id="uncertainty">
+<tr><th>scan</th><th>rotation 1σ (°)</th><th>rotation 95 % (°)</th><th>position 1σ</th><th>position 95 %</th></tr>
+{% for row in uncertainty %}<tr>{% for v in row %}<td{% if loop.index > 1 %} class="num"{% endif %}>{{ v }}</td>{% endfor %}</tr>
+{% endfor %}</table>
+{% if d.quality.check_links.held_out %}<p id="check-links">Check links: {{ d.quality.check_links.held_out | length }}
+ edges held out of the global stages (config check_links). Under the final poses their rotation residual is
+ {{ fmt(d.quality.check_links.check.rotation_median_deg) }}° median / {{ fmt(d.quality.check_links.check.rotation_max_deg) }}° max
+ and their RMSE {{ fmt(d.quality.check_links.check.rmse_median) }} / {{ fmt(d.quality.check_links.check.rmse_max) }} {{ d.units }},
+ against {{ fmt(d.quality.check_links.used.rotation_median_deg) }}° / {{ fmt(d.quality.check_links.used.rotation_max_deg) }}° and
+ {{ fmt(d.quality.check_links.used.rmse_median) }} / {{ fmt(d.quality.check_links.used.rmse_max) }} {{ d.units }} for the
+ {{ d.quality.check_links.used.edges }} edges that were used.</p>{% endif %}
+<p>Loops: {{ d.quality.loops.count }} in a cycle basis of the used edges; the worst misclosures (the edges'
+transforms composed round the loop; translation at its first scan's centroid):</p>
+<table id="loops">
+<tr><th>loop</th><th>rotation (°)</th><th>translation</th></tr>
+{% for lp in d.quality.loops.worst[:10] %}<tr><td>{{ lp.scans | join(" → ") }}</td><td class="num">{{ fmt(lp.rotation_deg) }}</td>
+<td class="num">{{ fmt(lp.translation) }}</td></tr>{% endfor %}</table>{% endif %}
+
 <h2>Pose graph</h2>
 <img id="pose-graph" alt="pose graph" src="data:image/png;base64,{{ graph_png }}">
 
@@ -657,6 +673,18 @@ the scans put them.</p>
 """
 
 
+def uncertainty_rows(data: dict[str, Any]) -> list[list[str]]:
+    """The pose uncertainty table: scan, rotation 1 sigma and 95 % (degrees), position 1 sigma and 95 %."""
+    rows = []
+    for name, u in (data.get("quality", {}).get("uncertainty") or {}).items():
+        if u.get("reference"):
+            rows.append([name, "reference", "", "", ""])
+        else:
+            rows.append([name, fmt(u["rotation_sigma_deg"]), fmt(u["rotation_95_deg"]), fmt(u["position_sigma"]),
+                         fmt(u["position_95"])])
+    return rows
+
+
 def render_html(data: dict[str, Any]) -> str:
     """The self-contained HTML report of :func:`collect_report`'s data."""
     import jinja2
@@ -678,6 +706,7 @@ def render_html(data: dict[str, Any]) -> str:
         georef_columns=TABLE_COLUMNS,
         georef=georef_rows(data),
         georef_summary=georef_summary(data),
+        uncertainty=uncertainty_rows(data),
         data_json=data_json,
     )
 
@@ -740,6 +769,14 @@ def render_pdf(data: dict[str, Any], path: Path) -> None:
         + (f" (by the user: {', '.join(data['excluded'])})" if data.get("excluded") else ""),
         f"files not read: {'; '.join(data['unread']) if data.get('unread') else 'none'}",
         f"total stage time: {fmt(data['total_seconds'], 3)} s",
+        f"tolerances: {data['quality']['text']}",
+        *([f"check links: {len(data['quality']['check_links']['held_out'])} held out; rotation residual median "
+           f"{fmt(data['quality']['check_links']['check']['rotation_median_deg'])} deg (used edges "
+           f"{fmt(data['quality']['check_links']['used']['rotation_median_deg'])}), RMSE median "
+           f"{fmt(data['quality']['check_links']['check']['rmse_median'])} (used "
+           f"{fmt(data['quality']['check_links']['used']['rmse_median'])})"]
+          if data["quality"].get("check_links", {}).get("held_out") else []),
+        *(f"  {f['kind']} {f['what']}: {fmt(f['value'])} > {fmt(f['limit'])}" for f in data["quality"]["failures"][:6]),
         f"joins: {data['joins']['text']}",
         *(line for j in data["joins"]["flagged"][:6]
           for line in textwrap.wrap(f"{j['verdict'].upper()}: {j['text']}", 130, initial_indent="  ",
@@ -755,6 +792,12 @@ def render_pdf(data: dict[str, Any], path: Path) -> None:
         pdf.savefig(residual_figure(data, figsize=(_A4[1], _A4[0] * 0.8)))
         _table_pages(pdf, "Edges", EDGE_COLUMNS, edge_rows(data), [18, 18, 24, 8, 9, 9, 7, 9, 40])
         _table_pages(pdf, "Per-scan residuals", SCAN_COLUMNS, scan_rows(data), [24, 9, 6, 8, 9, 9, 9, 9, 9, 24])
+        if data["quality"].get("checked"):
+            _table_pages(pdf, "Pose uncertainty", ["scan", "rot 1σ (°)", "rot 95 % (°)", "pos 1σ", "pos 95 %"],
+                         uncertainty_rows(data), [30, 12, 12, 12, 12])
+            _text_page(pdf, "Loops (worst misclosures)", [
+                f"{lp['rotation_deg']:8.3f} deg  {fmt(lp['translation']):>10}  {' -> '.join(lp['scans'])}"
+                for lp in data["quality"]["loops"]["worst"][:40]] or ["no loop"])
         if data.get("georef"):
             _text_page(pdf, "Georeference", georef_summary(data))
             _table_pages(pdf, "Georeference: control points", TABLE_COLUMNS, georef_rows(data),

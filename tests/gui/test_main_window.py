@@ -838,3 +838,28 @@ def test_a_run_with_flagged_joins_says_so(ran_window, qtbot) -> None:  # noqa: A
     finally:
         w.controller.error_reported.disconnect(reports.append)
         s.pipeline.set_config(before)
+
+
+def test_scan_list_shows_pose_uncertainty_and_tolerances_fail_in_the_status_bar(ran_window, qtbot) -> None:  # noqa: ANN001
+    from engine.core.config import TolerancesConfig
+
+    w = ran_window
+    s = w.session
+    tree = w.scan_list.tree
+    assert tree.headerItem().text(3) == "σ pos."
+    texts = {tree.topLevelItem(i).text(0): tree.topLevelItem(i).text(3) for i in range(tree.topLevelItemCount())}
+    assert texts[s.reference] == "ref."
+    assert all(t.endswith(" mm") for n, t in texts.items() if n != s.reference), texts
+    before = s.pipeline.config
+    s.pipeline.set_config(before.model_copy(update={"tolerances": TolerancesConfig(max_position_sigma=1e-9)}))
+    try:
+        reports = []
+        w.controller.error_reported.connect(reports.append)
+        with qtbot.waitSignal(w.controller.run_finished, timeout=300_000):
+            w.controller.run("run_one", "translation_averaging")
+        assert "tolerances FAIL" in w.statusBar().currentMessage()
+        rep = next(r for r in reports if r.title == "Tolerances not met")
+        assert "position sigma" in rep.text
+    finally:
+        w.controller.error_reported.disconnect(reports.append)
+        s.pipeline.set_config(before)
