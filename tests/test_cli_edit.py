@@ -127,7 +127,9 @@ def aligned(tmp_path_factory: pytest.TempPathFactory) -> tuple:  # type: ignore[
     with logging_kept():
         res = CliRunner().invoke(app, ["align", str(base / "chain"), "-o", str(base / "out"), "-c", str(cfg), "-q",
                                        "--project", str(base / "chain.wedproj")])
-    assert res.exit_code == 0, res.output
+    # the last scan of the chain hangs on one edge that nothing else checks: aligned, and flagged (exit code 3)
+    assert res.exit_code == 3, res.output
+    assert "scan_004.ply" in res.output and "a lone bridge" in res.output
     M = ds.overlap_matrix()
     overlap = {(a, b): float(min(M[i, j], M[j, i])) for i, a in enumerate(ds.names) for j, b in enumerate(ds.names)}
     gt = {n: np.asarray(T) for n, T in ds.gt_world_from_scan.items()}
@@ -210,7 +212,7 @@ def test_disable_undo_redo_and_resume(cli, aligned: tuple, tmp_path: Path) -> No
     assert len(history) == 1 and history[0].split()[0] == "1" and history[0].endswith(f"Disable edge {key[0]} – {key[1]}")
     assert "nothing changed" in cli("edit", "disable", project, *key)  # already disabled: no edit recorded
     assert len(cli("edit", "history", project).splitlines()) == 1
-    out = cli("resume", project, "-q", "-o", tmp_path / "res")
+    out = cli("resume", project, "-q", "-o", tmp_path / "res", code=3)  # the chain's last scan hangs on one edge: flagged
     after = _rows(project)
     assert not after[key].enabled and after[key].why == "disabled by the user"
     # undo, then redo: the edge's state follows, the history shows the undone edit until it is redone
@@ -265,7 +267,7 @@ def test_align_a_rejected_pair_from_a_picks_file(cli, aligned: tuple, tmp_path: 
     row = _rows(project)[key]
     assert row.by_hand and row.enabled
     assert f"Align {key[0]} – {key[1]} by hand" in cli("edit", "history", project)
-    cli("resume", project, "-q", "-o", tmp_path / "res")
+    cli("resume", project, "-q", "-o", tmp_path / "res", code=3)  # scan_004 still hangs on one edge: flagged
     s = Session(cache_dir=tmp_path / "cache")
     s.open_project(project)
     e = s.pipeline.graph.edge(*key)

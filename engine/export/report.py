@@ -599,7 +599,9 @@ disable a wrong edge, leave the group out, or add a scan that overlaps both grou
  {{ f.what }}: {{ fmt(f.value) }} &gt; {{ fmt(f.limit) }}</li>{% endfor %}</ul>{% endif %}
 {% if d.quality.checked %}<p>Pose uncertainty from the pose graph: each edge's information from its correspondences,
 propagated through the global solution with the reference scan fixed; positions at each scan's centroid
-({{ d.units }}). The correspondences are taken as independent, so on real scans these sigmas are a lower bound.</p>
+({{ d.units }}); scaled by the pose graph's a posteriori variance factor
+({% if d.quality.variance_factor is not none %}{{ fmt(d.quality.variance_factor) }} with {{ d.quality.variance_dof }}
+degrees of freedom{% else %}none: the graph has no loops, so these sigmas are a lower bound{% endif %}).</p>
 <table id="uncertainty">
 <tr><th>scan</th><th>rotation 1σ (°)</th><th>rotation 95 % (°)</th><th>position 1σ</th><th>position 95 %</th></tr>
 {% for row in uncertainty %}<tr>{% for v in row %}<td{% if loop.index > 1 %} class="num"{% endif %}>{{ v }}</td>{% endfor %}</tr>

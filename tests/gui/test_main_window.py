@@ -822,13 +822,14 @@ def test_a_run_with_flagged_joins_says_so(ran_window, qtbot) -> None:  # noqa: A
     s = w.session
     assert s.flagged_joins() == []  # the sample's scans form one well-connected group
     before = s.pipeline.config
-    # a demanding check: each scan is its own group, and only its own edges cross its joins
-    s.pipeline.set_config(before.model_copy(update={"joins": JoinCheckConfig(max_cut_edges=10)}))
+    # a demanding check on a sparse graph: 60 % of the edges held out as check links leave a spanning tree,
+    # and each of its bridges must be confirmed by ten other pairs across it
+    s.pipeline.set_config(before.model_copy(update={"check_links": 0.6, "joins": JoinCheckConfig(min_support=10)}))
     try:
         reports = []
         w.controller.error_reported.connect(reports.append)
         with qtbot.waitSignal(w.controller.run_finished, timeout=300_000) as blocker:
-            w.controller.run("run_one", "translation_averaging")
+            w.controller.run("run_all")
         assert blocker.args[0].ok
         joins = s.flagged_joins()
         assert joins and all(j.verdict == "unverified" for j in joins)
@@ -838,6 +839,9 @@ def test_a_run_with_flagged_joins_says_so(ran_window, qtbot) -> None:  # noqa: A
     finally:
         w.controller.error_reported.disconnect(reports.append)
         s.pipeline.set_config(before)
+        with qtbot.waitSignal(w.controller.run_finished, timeout=300_000):  # every edge back in the averaging
+            w.controller.run("run_all")
+    assert s.flagged_joins() == [] and not any(e.check_link for e in s.pipeline.graph.edges)
 
 
 def test_scan_list_shows_pose_uncertainty_and_tolerances_fail_in_the_status_bar(ran_window, qtbot) -> None:  # noqa: ANN001
