@@ -103,6 +103,9 @@ def test_groups_and_joins_find_the_few_edges_between_groups():
     leaf = groups_and_joins([*names, "x"], [*edges, *three, ("x", "s00")], max_cut_edges=2)
     assert leaf == [(["x"], names, [("x", "s00")])]
     assert groups_and_joins([*names, "x"], [*edges, *three, ("x", "s00"), ("x", "s01")], max_cut_edges=2) == []
+    assert groups_and_joins(["a", "b"], [("a", "b")], max_cut_edges=3) == []  # the pair is the whole alignment
+    assert groups_and_joins(["a", "b", "c"], [("a", "b"), ("b", "c")], max_cut_edges=3) == [
+        (["a"], ["b", "c"], [("a", "b")]), (["c"], ["a", "b"], [("b", "c")])]
 
 
 def test_a_right_join_is_supported_by_other_overlapping_pairs():

@@ -118,8 +118,13 @@ def groups_and_joins(names: Sequence[str], edges: Sequence[EdgeKey], max_cut_edg
       smaller side as the group: a scan or a chain of scans that hangs on that one edge.
 
     A single scan held by two or three edges is no join: its edges close loops through the rest, which the
-    spanning tree and the averaging check. The joins come largest group first."""
+    spanning tree and the averaging check. Two scans alone are no join either: their one edge is the whole
+    alignment, and its pairwise verification all the evidence there can be. The joins come largest group
+    first."""
     import networkx as nx
+
+    if len(names) <= 2:
+        return []
 
     G = nx.Graph()
     G.add_nodes_from(names)
