@@ -146,6 +146,20 @@ def test_describe_pose_reports_sigmas_at_the_anchor_and_the_95_percent_bound():
     assert far.position_sigma == pytest.approx(np.sqrt(0.01 + 1e-4), rel=1e-6)
 
 
+def test_the_ellipsoid_moves_with_the_point_it_is_judged_at():
+    """A pose's uncertainty at another point (the scanner's origin, for the 3D view) comes from the same
+    covariance: at the anchor it is the anchor's ellipsoid, 100 m away a 1 mrad rotation adds 0.1 across."""
+    cov = np.diag([1e-6, 1e-6, 1e-6, 4e-4, 1e-4, 1e-4])
+    u = describe_pose(cov, np.array([3.0, -2.0, 1.0]))
+    axes, dirs = u.ellipsoid_at(np.array([3.0, -2.0, 1.0]))
+    np.testing.assert_allclose(axes, u.position_axes, rtol=1e-12)
+    np.testing.assert_allclose(np.abs(dirs), np.abs(np.asarray(u.position_directions)), atol=1e-9)
+    axes, dirs = u.ellipsoid_at(np.array([100.0, 0.0, 0.0]))
+    np.testing.assert_allclose(axes, [np.sqrt(0.01 + 1e-4)] * 2 + [0.02], rtol=1e-6)
+    assert abs(dirs[0, 2]) > 0.999  # the long axes are across the lever arm, the short one along it
+    assert "covariance" in u.to_dict() and np.asarray(u.to_dict()["covariance"]).shape == (6, 6)
+
+
 def test_adjoint_moves_twists_between_frames():
     rng = np.random.default_rng(3)
     T = make_transform(so3_exp(rng.normal(size=3)), rng.normal(size=3))

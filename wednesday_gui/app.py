@@ -39,6 +39,9 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--config", "-c", type=Path, help="pipeline configuration (YAML, see `wednesday dump-config`)")
     p.add_argument("--color", choices=["scan", "residual", "intensity", "rgb"],
                    help="colour the points by this (default: as last time, or by scan)")
+    p.add_argument("--quality", action="store_true",
+                   help="--screenshot: show the pose uncertainty ellipsoids and the Loops list with its worst loop "
+                        "selected, instead of the worst edge")
     p.add_argument("--size", default="1600x1000", help="window size for --screenshot (default 1600x1000)")
     p.add_argument("--timeout", type=float, default=3600.0, help="--screenshot: give up after this many seconds")
     p.add_argument("--verbose", "-v", action="store_true")
@@ -61,10 +64,11 @@ def _setup_logging(verbose: bool) -> None:
 class ScreenshotTaker:
     """Waits for the run to finish and the view to render, then saves the window and quits."""
 
-    def __init__(self, window: MainWindow, path: Path, timeout: float):
+    def __init__(self, window: MainWindow, path: Path, timeout: float, quality: bool = False):
         from PySide6 import QtCore
 
         self.window = window
+        self.quality = quality
         self.path = path
         self.code: int | None = None
         self.failed_reason = ""
@@ -90,6 +94,12 @@ class ScreenshotTaker:
         ok = getattr(outcome, "ok", False)
         if not ok:
             self.failed_reason = f"the run did not finish: {getattr(outcome, 'error', None) or 'cancelled'}"
+        elif self.quality:
+            w = self.window
+            w.actions["ellipsoids"].trigger()
+            w.docks["loops"].raise_()
+            if w.loop_list.tree.topLevelItemCount():
+                w.loop_list.select_loop(0)
         else:
             self.window.controller.select_worst_edge()
         QtCore.QTimer.singleShot(300, lambda: self._later(0 if ok else 1))
@@ -181,7 +191,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.screenshot is not None:
         w, _, h = args.size.partition("x")
         window.resize(int(w), int(h))
-        taker = ScreenshotTaker(window, args.screenshot, args.timeout)
+        taker = ScreenshotTaker(window, args.screenshot, args.timeout, args.quality)
     window.show()
     if args.folder is not None:
         window.open_folder(args.folder, run=args.run or args.screenshot is not None)

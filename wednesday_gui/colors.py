@@ -54,3 +54,6 @@ def residual_qcolor(value: float | None, voxel: float | None) -> QtGui.QColor:
 def residual_rgb(value: float | None, voxel: float | None) -> tuple[float, float, float]:
     c = residual_qcolor(value, voxel)
     return (c.redF(), c.greenF(), c.blueF())
+
+#: the edges of the loop selected in the loop list, in the 3D view and the pose graph
+LOOP_COLOR = "#ff4fd8"

@@ -747,6 +747,9 @@ class Controller(QtCore.QObject):
     def select_scan(self, name: str | None) -> None:
         self._guard(lambda: self.session.select_scan(name))
 
+    def select_loop(self, edges: Sequence[EdgeKey] | None) -> None:
+        self._guard(lambda: self.session.select_loop(edges))
+
     def select_worst_edge(self) -> EdgeKey | None:
         worst = self.session.worst_edges(1)
         if not worst:

@@ -14,6 +14,7 @@ from engine.app.session import EdgeRow
 from engine.core.graph import EdgeKey
 from wednesday_gui import fmt
 from wednesday_gui.colors import (
+    LOOP_COLOR,
     RESIDUAL_GOOD,
     RESIDUAL_SPAN,
     cmap_rgb,
@@ -324,6 +325,7 @@ class PoseGraphView(QtWidgets.QWidget):
         rows = {r.key: r for r in self.rows}
         by_overlap = self.width_box.currentIndex() == 1
         sel = self.session.selected_edge
+        loop = set(self.session.selected_loop or ())
         units = self.session.units
         for key, it in self.edges.items():
             r = rows.get(key, it.row)
@@ -350,9 +352,12 @@ class PoseGraphView(QtWidgets.QWidget):
                 pen.setWidthF(2.0)
             elif not r.used:
                 pen.setStyle(QtCore.Qt.PenStyle.DashLine)
+            if key in loop:  # an edge of the loop selected in the loop list
+                pen.setColor(QtGui.QColor(LOOP_COLOR))
+                pen.setWidthF(max(pen.widthF(), 4.0))
             it.setPen(pen)
             it.selected = key == sel
-            it.setZValue(5 if it.selected else (2 if r.used else 1))
+            it.setZValue(5 if it.selected else (4 if key in loop else (2 if r.used else 1)))
             it.setToolTip(
                 f"{r.source} – {r.target}\n{r.state}" + (f" ({r.why})" if r.why else "")
                 + f"\nglobal RMSE {fmt.length(r.global_rmse, units)} · fit RMSE {fmt.length(r.fit_rmse, units)}"
@@ -383,7 +388,8 @@ class PoseGraphView(QtWidgets.QWidget):
         width = "overlap" if self.width_box.currentIndex() == 1 else "weight"
         self.legend.setText(
             f"<small>colour: global RMSE {scale} · width: {width} · dashed: disabled (orange: automatically)"
-            f"{' · dotted: rejected' if self.rejected_box.isChecked() else ''} · gold ring: reference</small>"
+            f"{' · dotted: rejected' if self.rejected_box.isChecked() else ''} · gold ring: reference"
+            f"{' · magenta: the selected loop' if self.session.selected_loop else ''}</small>"
         )
 
     # ------------------------------------------------------------------------------------------ user

@@ -26,6 +26,7 @@ from wednesday_gui.georef_dialog import GeorefDialog
 from wednesday_gui.graph_view import PoseGraphView
 from wednesday_gui.hand_align import HandAlignDialog
 from wednesday_gui.log_view import LogView
+from wednesday_gui.loop_list import LoopList
 from wednesday_gui.scan_list import ScanList
 from wednesday_gui.settings import (
     clear_recent_folders,
@@ -95,6 +96,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.graph_view = PoseGraphView(self.controller)
         self.inspector = EdgeInspector(self.controller)
         self.edge_table = EdgeTable(self.controller)
+        self.loop_list = LoopList(self.controller)
         self.log_view = LogView()
 
         self.docks: dict[str, QtWidgets.QDockWidget] = {}
@@ -104,8 +106,11 @@ class MainWindow(QtWidgets.QMainWindow):
         self._dock("graph", "Pose graph", self.graph_view, area.RightDockWidgetArea)
         self._dock("edge", "Selected edge", self.inspector, area.RightDockWidgetArea)
         self._dock("edges", "Edges", self.edge_table, area.BottomDockWidgetArea)
+        self._dock("loops", "Loops", self.loop_list, area.BottomDockWidgetArea)
         self._dock("log", "Log", self.log_view, area.BottomDockWidgetArea)
-        self.tabifyDockWidget(self.docks["edges"], self.docks["log"])
+        self.tabifyDockWidget(self.docks["edges"], self.docks["loops"])
+        self.tabifyDockWidget(self.docks["loops"], self.docks["log"])
+        self.docks["edges"].raise_()
         self.docks["edges"].raise_()
         self.setCorner(QtCore.Qt.Corner.BottomLeftCorner, area.LeftDockWidgetArea)
         self.setCorner(QtCore.Qt.Corner.BottomRightCorner, area.RightDockWidgetArea)
@@ -234,6 +239,9 @@ class MainWindow(QtWidgets.QMainWindow):
         a = self._action("graph3d", "Pose graph in 3D", lambda on: self.scene.set_graph_visible(on), "G",
                          "Show the pose graph at the scan positions in the 3D view", checkable=True)
         a.setChecked(True)
+        self._action("ellipsoids", "Pose uncertainty ellipsoids", lambda on: self.scene.set_ellipsoids_visible(on),
+                     "U", "Show each scan's 95 % position uncertainty at its origin in the 3D view (magnified to "
+                     "be seen: the view says by how much)", checkable=True)
         self._action("camera", "Reset camera", lambda: self.scene.reset_camera(), "R", "Overview of all scans")
         self._action("shortcuts", "Keyboard shortcuts", self.show_shortcuts, "F1")
         self._action("about", "About Wednesday", self.show_about)
@@ -288,7 +296,7 @@ class MainWindow(QtWidgets.QMainWindow):
         for mode in COLOR_MODES:
             v.addAction(a[f"color_{mode}"])
         v.addSeparator()
-        for k in ("bigger", "smaller", "graph3d", "camera"):
+        for k in ("bigger", "smaller", "graph3d", "ellipsoids", "camera"):
             v.addAction(a[k])
         budget = v.addMenu("Display points")
         budget.setToolTip("How many points the 3D view shows at most (scans are decimated to fit)")

@@ -20,7 +20,7 @@ from engine.app.session import EdgeRow
 from engine.core.geometry import transform_points
 from engine.core.graph import EdgeKey
 from wednesday_gui import fmt
-from wednesday_gui.colors import RESIDUAL_CMAP, residual_rgb, scan_rgb
+from wednesday_gui.colors import LOOP_COLOR, RESIDUAL_CMAP, residual_rgb, scan_rgb
 from wednesday_gui.controller import Controller
 
 log = logging.getLogger(__name__)
@@ -72,6 +72,18 @@ def foreground_fraction(img: np.ndarray, background: tuple[int, int, int] | None
     return float(np.mean((diff > tol) & (diff_row > tol)))
 
 
+def ellipsoid_magnification(largest: float, wanted: float) -> float:
+    """The round factor (1, 2 or 5 times a power of ten, at least 1) that draws an ellipsoid of semi-axis
+    ``largest`` at most about ``wanted`` long: uncertainties are far smaller than a survey."""
+    import math
+
+    if largest <= 0 or wanted <= largest:
+        return 1.0
+    raw = wanted / largest
+    p = 10.0 ** math.floor(math.log10(raw))
+    return float(max(m * p for m in (1, 2, 5) if m * p <= raw))
+
+
 class SceneView(QtWidgets.QWidget):
     edge_picked = QtCore.Signal(object)
     scan_picked = QtCore.Signal(str)
@@ -96,6 +108,11 @@ class SceneView(QtWidgets.QWidget):
         self.point_size = 2.0
         self.show_graph = True
         self.show_labels = True
+        self.show_ellipsoids = False
+        self.ellipsoid_actor: Any = None
+        #: how much the ellipsoids are magnified (None: none drawn), and the note saying so
+        self.ellipsoid_scale: float | None = None
+        self.ellipsoid_note = ""
         self.visible: dict[str, bool] = {}
         self.scan_actors: dict[str, Any] = {}
         self.scan_meshes: dict[str, pv.PolyData] = {}
@@ -345,6 +362,12 @@ class SceneView(QtWidgets.QWidget):
         self.show_graph = visible
         self.update_graph()
 
+    def set_ellipsoids_visible(self, visible: bool) -> None:
+        self.show_ellipsoids = visible
+        self.update_graph()
+        if visible and self.ellipsoid_scale is None:
+            self.controller.message.emit("No pose uncertainty yet: run the alignment first (F5).", 6000)
+
     # ---------------------------------------------------------------------------------- graph overlay
     def _sync_overlay(self, *_: Any) -> None:
         cam = self.plotter.renderer.GetActiveCamera()
@@ -384,6 +407,11 @@ class SceneView(QtWidgets.QWidget):
             self.overlay.RemoveActor(self.node_actor)
         self.edge_actors.clear()
         self._actor_edge.clear()
+        if self.ellipsoid_actor is not None:
+            self.overlay.RemoveActor(self.ellipsoid_actor)
+            self.ellipsoid_actor = None
+        self.plotter.remove_actor("ellipsoid_note", render=False)
+        self.ellipsoid_scale = None
         if self.label_actor is not None:
             self.overlay.RemoveViewProp(self.label_actor)
             self.label_actor = None
@@ -396,6 +424,7 @@ class SceneView(QtWidgets.QWidget):
         pos = {n: self.poses.get(n, np.eye(4))[:3, 3] for n in names}
         voxel = self.session.voxel
         sel = self.session.selected_edge
+        loop = set(self.session.selected_loop or ())
         for r in self.rows:
             if not r.accepted and not r.enabled:
                 continue
@@ -405,6 +434,8 @@ class SceneView(QtWidgets.QWidget):
             selected = r.key == sel
             if selected:
                 color, width, opacity = SELECTED, 7.0, 1.0
+            elif r.key in loop:  # an edge of the loop selected in the loop list
+                color, width, opacity = LOOP_COLOR, 6.0, 1.0
             elif r.used:
                 val = r.global_rmse if r.global_rmse is not None else r.fit_rmse
                 color, width, opacity = residual_rgb(val, voxel), 2.0 + 4.0 * float(np.clip(r.weight, 0, 1)), 0.95
@@ -419,6 +450,8 @@ class SceneView(QtWidgets.QWidget):
         nodes = pv.PolyData(pts)
         nodes["color"] = np.array([np.array(scan_rgb(i)) * 255 for i in range(len(names))], np.uint8)
         self.node_actor = self._overlay_actor(nodes, point_size=max(10.0, 3 * self.point_size))
+        if self.show_ellipsoids:
+            self._add_ellipsoids(names, pos)
         if self.show_labels:
             ref = self.session.reference
             crowded = self._crowded(pts)
@@ -437,6 +470,46 @@ class SceneView(QtWidgets.QWidget):
                 self.label_actor = label_actor
         if render:
             self.plotter.render()
+
+    def _add_ellipsoids(self, names: list[str], pos: dict[str, np.ndarray]) -> None:
+        """Each scan's 95 % position ellipsoid at its origin, in its colour, magnified by one factor for all
+        (a round number that makes the largest about 4 % of the survey's size) and said in the view."""
+        from engine.app.uncertainty import CHI3_95
+
+        if self.session.busy:
+            return
+        unc = {r.name: r.uncertainty for r in self.session.scan_rows() if r.uncertainty is not None}
+        shapes = []
+        for i, n in enumerate(names):
+            u = unc.get(n)
+            if u is None or u.reference or n not in self.poses:
+                continue
+            axes, dirs = u.ellipsoid_at(pos[n])
+            if np.all(np.isfinite(axes)) and axes[0] > 0:
+                shapes.append((i, pos[n], CHI3_95 * axes, dirs))
+        if not shapes:
+            return
+        pts = np.array([pos[n] for n in names])
+        size = max(float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0))), 50.0 * self.session.length_scale())
+        largest = max(float(a[0]) for _, _, a, _ in shapes)
+        scale = ellipsoid_magnification(largest, 0.04 * size)
+        blobs = []
+        for i, centre, axes, dirs in shapes:
+            sphere = pv.Sphere(radius=1.0, theta_resolution=24, phi_resolution=12)
+            M = np.eye(4)
+            M[:3, :3] = dirs @ np.diag(np.maximum(axes * scale, 1e-6 * size))
+            M[:3, 3] = centre
+            sphere = sphere.transform(M, inplace=False)
+            sphere["color"] = np.tile(np.array(scan_rgb(i)) * 255, (sphere.n_points, 1)).astype(np.uint8)
+            blobs.append(sphere)
+        mesh = blobs[0].merge(blobs[1:]) if len(blobs) > 1 else blobs[0]
+        self.ellipsoid_actor = self._overlay_actor(mesh, opacity=0.55)
+        self.ellipsoid_actor.prop.lighting = True
+        self.ellipsoid_scale = scale
+        self.ellipsoid_note = (f"95 % position ellipsoids at the scan origins, drawn ×{scale:g}"
+                               f" (largest {fmt.length(largest, self.session.units)})")
+        self.plotter.add_text(self.ellipsoid_note, position="lower_left", font_size=9, color="#d0d0d0",
+                              name="ellipsoid_note", render=False)
 
     def _crowded(self, pts: np.ndarray) -> bool:
         """Whether the scan positions are too close together (relative to the scans' size) for a label each."""

@@ -73,7 +73,7 @@ def poses_document(graph: PoseGraph, units: str = "m", site_from_world: np.ndarr
             if u is not None:
                 # in site coordinates only the sizes: the directions and the anchor are world coordinates
                 entry["uncertainty"] = _clean({k: v for k, v in u.to_dict().items()
-                                               if k not in ("position_directions", "anchor")}
+                                               if k not in ("position_directions", "anchor", "covariance")}
                                               if site_from_world is not None else u.to_dict())
     return doc
 

@@ -594,6 +594,8 @@ class Session:
         self.pipeline: Any = None  # engine.app.pipeline.Pipeline (imported lazily: it pulls in open3d)
         self.selected_edge: EdgeKey | None = None
         self.selected_scan: str | None = None
+        #: the edges of the loop the user selected (highlighted in the views), or None
+        self.selected_loop: tuple[EdgeKey, ...] | None = None
         self._listeners: list[Listener] = []
         #: the open project file (None: the work lives in memory only)
         self.project: Project | None = None
@@ -769,6 +771,7 @@ class Session:
         self.folder = None
         self.read_result = None
         self.selected_edge = self.selected_scan = None
+        self.selected_loop = None
         self._undo.clear()
         self._redo.clear()
         self._history_cache = None
@@ -804,6 +807,13 @@ class Session:
         if self.pipeline is None:
             return {"checked": False, "passed": None, "failures": [], "text": "no folder open"}
         return quality_document(self.pipeline)
+
+    def loops(self) -> list[Any]:
+        """The loops of a cycle basis of the used edges with their misclosures, worst first
+        (:meth:`engine.app.pipeline.Pipeline.loops`); empty until the alignment has finished."""
+        if self.pipeline is None or self.pipeline.unfinished() is not None:
+            return []
+        return list(self.pipeline.loops())
 
     def flagged_joins(self) -> list[Any]:
         """The joins of the alignment that nothing but their own edges supports (:mod:`engine.app.joins`),
@@ -1052,6 +1062,9 @@ class Session:
             if self.selected_edge is not None and not graph.has_edge(*self.selected_edge):
                 self.selected_edge = None
                 self._emit("selection", edge=None, scan=self.selected_scan)
+            if self.selected_loop is not None and not all(graph.has_edge(*k) for k in self.selected_loop):
+                self.selected_loop = None
+                self._emit("selection", edge=self.selected_edge, scan=self.selected_scan, loop=None)
             self._pose_changed()
             self._emit("graph", rows=self.edge_rows(), poses=self.poses())
         elif event == "edges" and self._busy is not None:
@@ -1524,6 +1537,14 @@ class Session:
             return
         self.selected_edge = key
         self._emit("selection", edge=key, scan=self.selected_scan)
+
+    def select_loop(self, edges: Sequence[EdgeKey] | None) -> None:
+        """Highlight the edges of a loop (:meth:`loops`) in the views; ``None`` clears it."""
+        keys = None if not edges else tuple(self._edge(k).key for k in edges)
+        if keys == self.selected_loop:
+            return
+        self.selected_loop = keys
+        self._emit("selection", edge=self.selected_edge, scan=self.selected_scan, loop=keys)
 
     def select_scan(self, name: str | None) -> None:
         if name is not None and name not in self._require("select a scan").info:

@@ -114,14 +114,23 @@ class PoseUncertainty:
     position_directions: list[list[float]] = field(default_factory=list)
     anchor: list[float] = field(default_factory=list)
     reference: bool = False
+    #: the 6x6 world-frame covariance (rotation in radians, translation; ``T' = Exp(x) T``) the sigmas come from
+    covariance: list[list[float]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "rotation_sigma_deg": self.rotation_sigma_deg, "position_sigma": self.position_sigma,
             "rotation_95_deg": self.rotation_95_deg, "position_95": self.position_95,
             "position_axes": self.position_axes, "position_directions": self.position_directions,
-            "anchor": self.anchor, "reference": self.reference,
+            "anchor": self.anchor, "reference": self.reference, "covariance": self.covariance,
         }
+
+    def ellipsoid_at(self, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The 1-sigma position ellipsoid of the world point ``point`` carried by this scan (for example its
+        origin, the scanner's position): semi-axes (largest first) and their directions (columns)."""
+        if not self.covariance:
+            return np.zeros(3), np.eye(3)
+        return position_ellipsoid(np.asarray(self.covariance, dtype=np.float64), np.asarray(point, dtype=np.float64))
 
 
 def _ridge(X: np.ndarray) -> float:
@@ -235,18 +244,24 @@ def variance_factor(names: Sequence[str], reference: str, poses: Mapping[str, np
     return max(chi2_min, 0.0) / dof, dof
 
 
+def position_ellipsoid(cov: np.ndarray, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The 1-sigma ellipsoid of the world point ``point`` moved by a pose with the 6x6 world-frame covariance
+    ``cov``: its semi-axes (largest first) and their directions (columns)."""
+    J = np.hstack([-_skew(point), np.eye(3)])  # d(point) = w x point + v
+    Sp = J @ cov @ J.T
+    wp, V = np.linalg.eigh(0.5 * (Sp + Sp.T))
+    order = np.argsort(wp)[::-1]
+    return np.sqrt(np.maximum(wp[order], 0.0)), V[:, order]
+
+
 def describe_pose(cov: np.ndarray, anchor: np.ndarray, reference: bool = False) -> PoseUncertainty:
     """Rotation and position sigmas (at ``anchor``, world coordinates) of a 6x6 pose covariance."""
     Sw = cov[:3, :3]
-    J = np.hstack([-_skew(anchor), np.eye(3)])  # d(anchor) = w x anchor + v
-    Sp = J @ cov @ J.T
     wr = np.linalg.eigvalsh(0.5 * (Sw + Sw.T))
-    wp, V = np.linalg.eigh(0.5 * (Sp + Sp.T))
-    order = np.argsort(wp)[::-1]
-    axes = np.sqrt(np.maximum(wp[order], 0.0))
+    axes, V = position_ellipsoid(cov, anchor)
     rot = math.degrees(math.sqrt(max(float(wr[-1]), 0.0)))
     return PoseUncertainty(rot, float(axes[0]), CHI3_95 * rot, CHI3_95 * float(axes[0]), axes.tolist(),
-                           V[:, order].tolist(), anchor.tolist(), reference)
+                           V.tolist(), anchor.tolist(), reference, np.asarray(cov, dtype=np.float64).tolist())
 
 
 @dataclass
@@ -313,4 +328,4 @@ def _cycle_order(sub: Any, nodes: list[str]) -> list[str]:
 
 
 __all__ = ["variance_factor", "CHI3_95", "EdgeInformation", "Loop", "PoseUncertainty", "adjoint", "describe_pose", "edge_information",
-           "loop_misclosures", "pose_covariances"]
+           "loop_misclosures", "pose_covariances", "position_ellipsoid"]

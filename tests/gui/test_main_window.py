@@ -867,3 +867,64 @@ def test_scan_list_shows_pose_uncertainty_and_tolerances_fail_in_the_status_bar(
     finally:
         w.controller.error_reported.disconnect(reports.append)
         s.pipeline.set_config(before)
+
+
+def test_loops_list_worst_first_and_selecting_one_highlights_its_edges(ran_window, qtbot) -> None:  # noqa: ANN001
+    from wednesday_gui.colors import LOOP_COLOR
+
+    w = ran_window
+    s = w.session
+    loops = s.loops()
+    tree = w.loop_list.tree
+    assert loops and tree.topLevelItemCount() == len(loops)
+    rot = [lp.rotation_deg for lp in loops]
+    assert rot == sorted(rot, reverse=True)
+    assert tree.topLevelItem(0).text(1) == f"{loops[0].rotation_deg:.3f}°"
+    w.loop_list.select_loop(0)
+    qtbot.waitUntil(lambda: s.selected_loop == tuple(loops[0].edges), timeout=5000)
+    keys = set(loops[0].edges)
+    # the 3D view draws the loop's edges in the loop colour, and no other edge
+    import pyvista as pv
+
+    def rgb(c: pv.Color) -> tuple[float, ...]:
+        return tuple(round(v, 3) for v in c.float_rgb)
+
+    coloured = {k for k, a in w.scene.edge_actors.items() if rgb(a.prop.color) == rgb(pv.Color(LOOP_COLOR))}
+    assert coloured == keys - {s.selected_edge}
+    # so does the pose graph
+    magenta = {k for k, it in w.graph_view.edges.items() if it.pen().color().name() == LOOP_COLOR}
+    assert magenta == keys
+    # clearing the selection restores the colours
+    w.loop_list.tree.clearSelection()
+    qtbot.waitUntil(lambda: s.selected_loop is None, timeout=5000)
+    assert not any(it.pen().color().name() == LOOP_COLOR for it in w.graph_view.edges.values())
+
+
+def test_pose_uncertainty_ellipsoids_at_the_scan_origins(ran_window, qtbot) -> None:  # noqa: ANN001
+    from engine.app.uncertainty import CHI3_95
+
+    w = ran_window
+    s = w.session
+    w.actions["ellipsoids"].trigger()  # View > Pose uncertainty ellipsoids (U)
+    assert w.actions["ellipsoids"].isChecked()
+    try:
+        scene = w.scene
+        assert scene.ellipsoid_actor is not None and scene.ellipsoid_scale is not None
+        free = [r for r in s.scan_rows() if r.included and not r.uncertainty.reference]
+        mesh = scene.ellipsoid_actor.mapper.dataset
+        sphere_points = mesh.n_points // len(free)
+        assert mesh.n_points == sphere_points * len(free)  # one ellipsoid per scan but the reference
+        assert "drawn ×" in scene.ellipsoid_note
+        # the first one sits at its scan's origin, with the 95 % semi-axis magnified by the stated factor
+        names = s.scan_names
+        first = free[0]
+        origin = s.poses()[first.name][:3, 3]
+        blob = mesh.points[:sphere_points].astype(np.float64)
+        np.testing.assert_allclose(blob.mean(axis=0), origin, atol=1e-3 * s.length_scale())
+        axes, _ = first.uncertainty.ellipsoid_at(origin)
+        radius = np.linalg.norm(blob - origin, axis=1).max()
+        assert radius == pytest.approx(CHI3_95 * axes[0] * scene.ellipsoid_scale, rel=0.02)
+        assert names  # the session still has its scans
+    finally:
+        w.actions["ellipsoids"].trigger()
+    assert w.scene.ellipsoid_actor is None and not w.actions["ellipsoids"].isChecked()
