@@ -45,6 +45,7 @@ nav:
   - Pipeline and settings: pipeline.md
   - Quality and tolerances: quality.md
   - Formats and units: formats.md
+  - Terrestrial laser surveys: tls.md
   - Projects: projects.md
   - Exports and the report: exports.md
   - Georeferencing: georeferencing.md

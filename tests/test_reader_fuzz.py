@@ -28,11 +28,12 @@ from engine.io.e57 import write_e57
 from engine.io.las import write_las
 from engine.io.pcd import write_pcd
 from engine.io.ply import write_ply
+from engine.io.ptx import PtxSetup, write_ptx
 from engine.io.registry import _READERS, _ensure_builtin_readers
 from engine.io.xyz import write_xyz
 
 SEED = 20240613
-#: Mutated files per seed file (14 seeds -> 3500 cases).
+#: Mutated files per seed file (16 seeds -> 4000 cases).
 CASES_PER_SEED = 250
 #: Wall-clock limit of one read.
 CASE_LIMIT_S = 5.0
@@ -129,6 +130,12 @@ def _make_seeds(folder: Path) -> dict[str, Path]:
     pose = np.eye(4)
     pose[:3, 3] = [10.0, 20.0, 30.0]
     add("e57_invalid", ".e57", lambda p: write_e57(p, [(pts, pose, None, inten, "inv", invalid)]))
+    grid = pts.reshape(6, 10, 3).copy()
+    grid[2, 3] = grid[4, 7] = np.nan  # missing returns
+    pose[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+    add("ptx", ".ptx", lambda p: write_ptx(p, [PtxSetup(grid, (inten / 100).reshape(6, 10), None, pose, pose),
+                                               PtxSetup(grid[:, :4], None, None, None, None)]))
+    add("ptx_rgb", ".ptx", lambda p: write_ptx(p, [PtxSetup(grid, None, col.reshape(6, 10, 3))]))
     return seeds
 
 
@@ -311,6 +318,7 @@ def _check_scans(scans: object) -> None:
             assert a is None or a.shape == shape
         assert s.colors is None or s.colors.dtype == np.uint8
         assert s.intensity is None or np.isfinite(s.intensity).all()
+        assert s.grid is None or (s.grid.shape == (n, 2) and s.grid.dtype == np.int32)
         assert isinstance(s.metadata.get("dropped_invalid_points"), int)
 
 

@@ -68,7 +68,7 @@ def _f32(a: np.ndarray) -> np.ndarray:
 
 def test_all_formats_registered() -> None:
     exts = set(registered_extensions())
-    assert {".ply", ".pcd", ".xyz", ".txt", ".csv", ".pts", ".las", ".laz", ".e57"} <= exts
+    assert {".ply", ".pcd", ".xyz", ".txt", ".csv", ".pts", ".las", ".laz", ".e57", ".ptx"} <= exts
 
 
 # --------------------------------------------------------------------------------------------- PLY

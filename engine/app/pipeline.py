@@ -52,6 +52,7 @@ from engine.stages.base import GlobalState, StageResult, StageStatus, reference_
 if TYPE_CHECKING:
     from engine.app.joins import Join
     from engine.app.uncertainty import Loop, PoseUncertainty
+    from engine.matching.level import LevelDecision
 
 log = logging.getLogger(__name__)
 
@@ -229,6 +230,9 @@ def _check_excluded(config: PipelineConfig, names: list[str]) -> None:
     unknown = [n for n in config.excluded_scans if n not in names]
     if unknown:
         raise ConfigError(f"excluded_scans: {', '.join(map(repr, unknown))} is not a scan of this folder")
+    unknown = [n for n in config.sensor_origins if n not in names]
+    if unknown:
+        raise ConfigError(f"sensor_origins: {', '.join(map(repr, unknown))} is not a scan of this folder")
     left = len(set(names) - set(config.excluded_scans))
     if left < 2:
         raise ConfigError(f"excluded_scans leaves {left} scan(s) to align; at least two are needed")
@@ -303,6 +307,8 @@ class Pipeline:
         self._joins: tuple[str, list[Join]] | None = None
         #: the a posteriori variance factor of the last :meth:`pose_uncertainty` and its degrees of freedom
         self.variance_factor: tuple[float | None, int] = (None, 0)
+        #: whether the last pairwise run registered in 4 DoF, and why (:meth:`level_decision`)
+        self.level: LevelDecision | None = None
         #: the last pose uncertainty (:meth:`pose_uncertainty`), with the digest of what it read
         self._uncertainty: tuple[str, dict[str, PoseUncertainty]] | None = None
         #: the file holding each working copy (the worker processes load them from there)
@@ -463,8 +469,9 @@ class Pipeline:
         """
         old = self.config
         exclusion_changed = set(config.excluded_scans) != self.graph.excluded
-        if exclusion_changed:
+        if exclusion_changed or old.sensor_origins != config.sensor_origins:
             _check_excluded(config, list(self.info))
+        if exclusion_changed:
             ref = self._reference()
             if ref in config.excluded_scans:
                 log.info("%s is left out: the frame is now fixed by the first scan in the alignment", ref)
@@ -476,7 +483,8 @@ class Pipeline:
             if exclusion_changed:
                 self.project.save_graph(self.graph)  # the included flags
         first: str | None = None
-        if old.resolution != config.resolution or old.seed != config.seed:
+        if (old.resolution != config.resolution or old.seed != config.seed
+                or old.sensor_origins != config.sensor_origins or old.levelled != config.levelled):
             first = "pairwise"
         else:
             graph_level = ((old.reference_scan, old.disconnected, sorted(old.excluded_scans), old.check_links)
@@ -488,6 +496,11 @@ class Pipeline:
                     break
         if old.resolution != config.resolution:
             self.working, self.working_files, self.resolution = {}, {}, None
+        elif old.sensor_origins != config.sensor_origins:  # those scans are prepared again, seen from there
+            for n in {k for k in {*old.sensor_origins, *config.sensor_origins}
+                      if old.sensor_origins.get(k) != config.sensor_origins.get(k)}:
+                self.working.pop(n, None)
+                self.working_files.pop(n, None)
         self._apply_skips()
         if first is not None:
             self.mark_stale(first)
@@ -890,6 +903,15 @@ class Pipeline:
             for h in handles:
                 h.scan = None  # released: read again from the file when needed
 
+    def sensor_origin(self, name: str) -> np.ndarray:
+        """Scan ``name``'s sensor position in its own frame: the config's ``sensor_origins`` entry, else its
+        file's (a PTX header's scanner position, ...), else the frame origin."""
+        o = self.config.sensor_origins.get(name)
+        if o is not None:
+            return np.asarray(o, dtype=np.float64)
+        a = np.asarray(self.info[name].metadata.get("sensor_origin", [0.0, 0.0, 0.0]), dtype=np.float64).reshape(-1)
+        return a if a.shape == (3,) and np.isfinite(a).all() else np.zeros(3)
+
     def _prepared(self, h: ScanHandle, folder: Path, scan_dir: Path) -> tuple[WorkingScan, Path | None]:
         """The working copy of one scan, and the file that holds it for the worker processes: from the cache
         of prepared scans when one was made from the same points, pose prior, resolution and settings, else
@@ -898,8 +920,10 @@ class Pipeline:
         by the same key, so pipelines sharing a work folder never load each other's copies; None when even
         that cannot be written (the workers then get the copies in memory)."""
         assert self.resolution is not None
+        origin = self.sensor_origin(h.name)
         key = config_key(kind="prepared", code=_prepare_code_version(), fingerprint=h.fingerprint,
                          prior=None if h.prior is None else np.asarray(h.prior).tolist(),
+                         sensor_origin=origin.tolist(),
                          voxel=self.resolution.voxel, fine_voxel=self.resolution.fine_voxel,
                          classical=self.config.pairwise.classical.model_dump(mode="json"),
                          max_layering=self.config.pairwise.verification.max_layering)
@@ -916,7 +940,7 @@ class Pipeline:
         if self.project is not None and not self._preview_store.path(h).is_file():
             self._preview_store.put(h, preview_of(scan))  # read now: a reopen need not read it for display
         ws = prepare_scan(scan, self.resolution, self.config.pairwise.classical,
-                          max_layering=self.config.pairwise.verification.max_layering)
+                          max_layering=self.config.pairwise.verification.max_layering, sensor_origin=origin)
         del scan
         if use_cache:
             try:
@@ -1028,6 +1052,7 @@ class Pipeline:
         ordered = [self.working[n] for n in self.info]
         pairs, desc = select_pairs(ordered, self.config.pairwise.candidates)
         log.info("candidate pairs: %s", desc)
+        level = self.level_decision()
         inputs = pairwise.PairwiseInputs(
             scans=self.working,
             pairs=pairs,
@@ -1039,8 +1064,10 @@ class Pipeline:
             # the files, when they hold every working copy (else the copies go to the workers in memory)
             scan_files=self.working_files if set(self.working_files) >= set(self.working) else None,
             pair_description=desc,
+            levelled=level.levelled,
         )
         result = pairwise.run(inputs, self.config.pairwise, progress)
+        result.summary["levelled"] = level.why
         # keep the user's edge decisions across re-runs (disabled edges, and rejected pairs enabled by hand)
         user = {e.key: (e.enabled, e.disabled_reason) for e in self.graph.edges if e.user_set}
         from engine.matching.manual import result_of
@@ -1067,6 +1094,29 @@ class Pipeline:
         self.graph = graph
         self._emit("graph", graph=graph)
         return result
+
+    def level_decision(self) -> LevelDecision:
+        """Whether pairs are registered in 4 DoF (heading and translation: :mod:`engine.matching.level`), from
+        ``config.levelled``, each scan's pose prior and each working copy's up axis (``ConfigError`` naming the
+        scans off level under ``on``)."""
+        from engine.matching.level import LevelDecision, decide_levelled, estimate_up
+
+        mode = self.config.levelled
+        d: LevelDecision
+        if mode != "off" and self.config.pairwise.matcher != "classical":
+            if mode == "on":
+                raise ConfigError("levelled: on needs pairwise.matcher: classical (ODIN registers in 6 DoF)")
+            d = LevelDecision(False, "auto: 6 DoF, the ODIN matcher registers in 6 DoF")
+        elif mode == "off":
+            d = LevelDecision(False, "off (config)")
+        else:
+            names = [n for n in self.graph.included_names() if n in self.working]
+            ups = {n: estimate_up(self.working[n].fine, self.working[n].fine_normals,
+                                  self.working[n].sensor_origin, self.working[n].range_image) for n in names}
+            d = decide_levelled(mode, names, {n: self.info[n].prior for n in names}, ups)
+        log.info("levelled: %s", d.why)
+        self.level = d
+        return d
 
     def _check_connected(self) -> None:
         self.left_out = self.graph.check_connectivity(context="after pairwise registration")
@@ -1175,6 +1225,8 @@ class Pipeline:
             initial=base,
             reference=ref,
             noise_deg=self._triangle_noise(),
+            # edges registered in 4 DoF keep every scan's tilt: rotations about the vertical only
+            levelled=bool(edges) and all(e.metrics.get("levelled") is True for e in edges),
         )
         result = ra.run(inputs, self.config.rotation_averaging, progress)
         for e in edges:

@@ -299,6 +299,17 @@ class PipelineConfig(_Section):
         description="scans left out of the alignment by the user (kept in the project, their pairs unused)",
     )
     units_check: bool = Field(True, description="refuse a scan whose size is off by a units-like factor")
+    levelled: Literal["auto", "on", "off"] = Field(
+        "auto", description="register heading and translation only (4 DoF), for setups levelled by the "
+        "scanner's compensator: on refuses a scan off level, naming it; auto is on when every scan's pose or "
+        "data says it is levelled (engine.matching.level), else 6 DoF with the reason logged",
+    )
+    sensor_origins: dict[str, tuple[float, float, float]] = Field(
+        default_factory=dict,
+        description="per scan, the sensor's position in the scan's own frame (scan units), for the free-space "
+        "check and the normals; overrides the file's (PTX header, E57 pose); a scan not listed uses the file's, "
+        "else its frame origin",
+    )
     check_links: float = Field(
         0.0, ge=0, lt=1, description="share of the enabled edges held out of the global stages (seeded, never a "
         "bridge the graph needs), whose residuals under the final poses check the result independently",

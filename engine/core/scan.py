@@ -45,7 +45,11 @@ class Scan:
     index_in_file:
         Position of the scan inside a multi-scan file (0 for single-scan files).
     metadata:
-        Free-form reader metadata (format, header fields, dropped invalid point count, ...).
+        Free-form reader metadata (format, header fields, dropped invalid point count, ...). A scanner
+        setup's sensor position, where the file gives it, is ``metadata['sensor_origin']`` (scan frame).
+    grid:
+        Optional ``(N, 2)`` int32 (row, column) of each point in the scanner's measurement grid (PTX,
+        structured E57); ``metadata['grid_shape']`` is (rows, columns). Missing returns have no point.
     """
 
     name: str
@@ -57,6 +61,7 @@ class Scan:
     world_from_scan_prior: np.ndarray | None = None
     index_in_file: int = 0
     metadata: dict[str, Any] = field(default_factory=dict)
+    grid: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.source_path = Path(self.source_path)
@@ -83,6 +88,11 @@ class Scan:
             self.intensity = np.asarray(self.intensity, dtype=np.float32).reshape(-1)
             if self.intensity.shape != (n,):
                 raise InvalidScanError(self.name, f"intensity shape {self.intensity.shape} != ({n},)")
+        if self.grid is not None:
+            g = np.asarray(self.grid)
+            if g.shape != (n, 2) or not np.issubdtype(g.dtype, np.integer):
+                raise InvalidScanError(self.name, f"grid indices shape {g.shape} ({g.dtype}) != ({n}, 2) integers")
+            self.grid = g.astype(np.int32, copy=False)
         if self.world_from_scan_prior is not None:
             self.world_from_scan_prior = validate_transform(
                 self.world_from_scan_prior, name=f"pose prior of scan {self.name!r}"
@@ -132,6 +142,7 @@ class Scan:
             world_from_scan_prior=self.world_from_scan_prior,
             index_in_file=self.index_in_file,
             metadata=dict(self.metadata),
+            grid=pick(self.grid),
         )
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:

@@ -253,7 +253,8 @@ def run_export(
             progress.check()
             scan = first if k == 0 else loader.load(item, dest0)
             first = None  # type: ignore[assignment]  # the loop owns the scan now
-            start = ScanStart(item.name, item.scan_id, item.world_from_scan, _intensity_factor(scan))
+            start = ScanStart(item.name, item.scan_id, item.world_from_scan, _intensity_factor(scan),
+                              _grid_shape(scan))
             own: list[Writer] = []
             if request.per_scan:
                 stem = per_scan_filename(item.name, used)
@@ -276,7 +277,8 @@ def run_export(
                 world = transform_chunk(T, local)
                 col = scan.colors[s:e] if colors and scan.colors is not None else None
                 inten = scan.intensity[s:e] if intensity and scan.intensity is not None else None
-                full = Chunk(item.scan_id, world, local, col, inten)
+                grid = scan.grid[s:e] if start.grid_shape is not None and scan.grid is not None else None
+                full = Chunk(item.scan_id, world, local, col, inten, grid)
                 if merged:
                     part = _subset(full, merged_dec.select(world) if merged_dec is not None else None)
                     for w in merged:
@@ -398,7 +400,19 @@ def _subset(chunk: Chunk, idx: np.ndarray | None) -> Chunk:
         chunk.local[idx],
         None if chunk.colors is None else chunk.colors[idx],
         None if chunk.intensity is None else chunk.intensity[idx],
+        None if chunk.grid is None else chunk.grid[idx],
     )
+
+
+def _grid_shape(scan: Any) -> tuple[int, int] | None:
+    """A structured scan's (rows, columns), for the E57 ``rowIndex``/``columnIndex`` of its own ``data3D``."""
+    if scan.grid is None or not len(scan.grid):
+        return None
+    shape = scan.metadata.get("grid_shape")
+    lo = scan.grid.max(axis=0) + 1
+    if shape is None or len(shape) != 2:
+        return int(lo[0]), int(lo[1])
+    return max(int(shape[0]), int(lo[0])), max(int(shape[1]), int(lo[1]))
 
 
 def _units_note(unit: LengthUnit, formats: Sequence[str]) -> str:

@@ -161,8 +161,10 @@ def load_results_pipeline(results_dir: str | Path, scan_folder: str | Path) -> A
             continue
         if resolution is None:
             resolution = choose_resolution([scan.points], config.resolution, config.seed)
+        origin = config.sensor_origins.get(name)
         ws = prepare_scan(scan, resolution, config.pairwise.classical,
-                          max_layering=config.pairwise.verification.max_layering, with_features=False)
+                          max_layering=config.pairwise.verification.max_layering, with_features=False,
+                          sensor_origin=None if origin is None else np.asarray(origin, dtype=np.float64))
         # described, then released: an export reads the scan again
         handles.append(ScanHandle.of(scan, rel, hold=False, preview_points=0))
         working[name] = ws

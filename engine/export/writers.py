@@ -49,6 +49,8 @@ class Chunk:
     local: np.ndarray  # (n, 3) float64
     colors: np.ndarray | None  # (n, 3) uint8
     intensity: np.ndarray | None  # (n,) float32
+    #: (n, 2) row and column in the scanner's grid (structured scans), or None
+    grid: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.world.shape[0])
@@ -63,6 +65,8 @@ class ScanStart:
     world_from_scan: np.ndarray
     #: LAS intensity = round(intensity * factor), clipped to 0..65535 (65535 for scans with values in 0..1)
     intensity_factor: float = 1.0
+    #: (rows, columns) of a structured scan's grid (its chunks carry each point's cell), or None
+    grid_shape: tuple[int, int] | None = None
 
 
 class Staging:
@@ -450,6 +454,7 @@ class LasWriter(Writer):
 # ----------------------------------------------------------------------------------------------- E57
 _XYZ = ("cartesianX", "cartesianY", "cartesianZ")
 _RGB = ("colorRed", "colorGreen", "colorBlue")
+_GRID = ("rowIndex", "columnIndex")
 _SPOOL = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("r", "u1"), ("g", "u1"), ("b", "u1"), ("i", "<f4")])
 
 
@@ -465,7 +470,7 @@ class _Data3D:
 
     def __init__(
         self, imf: Any, libe57: Any, name: str, pose: np.ndarray | None, colors: bool, intensity: bool, cap: int,
-        description: str = f"exported by {SOFTWARE}",
+        description: str = f"exported by {SOFTWARE}", grid_shape: tuple[int, int] | None = None,
     ):
         self.imf, self.lib = imf, libe57
         node = libe57.StructureNode(imf)
@@ -497,6 +502,16 @@ class _Data3D:
                 "intensity", libe57.FloatNode(imf, 0.0, libe57.E57_SINGLE, libe57.E57_FLOAT_MIN, libe57.E57_FLOAT_MAX)
             )
             self.arrays["intensity"] = np.empty(cap, dtype="f")
+        self.grid_shape = grid_shape
+        if grid_shape is not None:  # a structured scan: each point's row and column, and the grid's bounds
+            for c, size in zip(_GRID, grid_shape, strict=True):
+                proto.set(c, libe57.IntegerNode(imf, 0, 0, max(int(size) - 1, 0)))
+                self.arrays[c] = np.empty(cap, dtype="q")
+            ib = libe57.StructureNode(imf)
+            for k, size in (("row", grid_shape[0]), ("column", grid_shape[1])):
+                ib.set(f"{k}Minimum", libe57.IntegerNode(imf, 0))
+                ib.set(f"{k}Maximum", libe57.IntegerNode(imf, max(int(size) - 1, 0)))
+            node.set("indexBounds", ib)
         points = libe57.CompressedVectorNode(imf, proto, libe57.VectorNode(imf, True))
         node.set("points", points)
         imf.root()["data3D"].append(node)
@@ -512,7 +527,8 @@ class _Data3D:
         self.imin, self.imax = np.inf, -np.inf
         self.count = 0
 
-    def write(self, xyz: np.ndarray, colors: np.ndarray | None, intensity: np.ndarray | None) -> None:
+    def write(self, xyz: np.ndarray, colors: np.ndarray | None, intensity: np.ndarray | None,
+              grid: np.ndarray | None = None) -> None:
         n = len(xyz)
         if n == 0:
             return
@@ -531,6 +547,9 @@ class _Data3D:
                     self.arrays[c][:m] = colors[s:e, j] if colors is not None else 0
             if self.intensity:
                 self.arrays["intensity"][:m] = intensity[s:e] if intensity is not None else 0.0
+            if self.grid_shape is not None:
+                for j, c in enumerate(_GRID):
+                    self.arrays[c][:m] = grid[s:e, j] if grid is not None else 0
             self.writer.write(m)
         self.count += n
 
@@ -660,7 +679,7 @@ class E57Writer(Writer):
         try:
             self._current = _Data3D(
                 self.imf, self.lib, start.name, pose, self.colors, self.intensity,
-                max(1, min(self.cap, scan_points)), self._description,
+                max(1, min(self.cap, scan_points)), self._description, start.grid_shape,
             )
         except Exception as exc:
             raise self._fail(exc) from exc
@@ -670,7 +689,8 @@ class E57Writer(Writer):
         f = self.to_metres
         try:
             if self._current is not None:
-                self._current.write(chunk.local * f if f != 1.0 else chunk.local, chunk.colors, chunk.intensity)
+                self._current.write(chunk.local * f if f != 1.0 else chunk.local, chunk.colors, chunk.intensity,
+                                    chunk.grid)
             world = chunk.world
             if f != 1.0 and (self._merged is not None or self._spool_fh is not None):
                 world = world * f

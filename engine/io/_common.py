@@ -136,6 +136,7 @@ def build_scan(
     index_in_file: int = 0,
     metadata: dict[str, Any] | None = None,
     already_dropped: int = 0,
+    grid: np.ndarray | None = None,
 ) -> Scan:
     """Make a :class:`Scan` from decoded arrays, dropping the points with NaN/inf coordinates.
 
@@ -157,6 +158,8 @@ def build_scan(
     already_dropped:
         Points the reader already dropped for format-specific reasons (E57 invalid state), added to
         the count.
+    grid:
+        Optional ``(N, 2)`` (row, column) of each point in the scanner's grid, kept in step.
 
     Returns
     -------
@@ -178,6 +181,7 @@ def build_scan(
         "normals": None if normals is None else np.asarray(normals, dtype=np.float64).reshape(n, 3),
         "colors": colors_to_uint8(None if colors is None else np.asarray(colors).reshape(n, 3)),
         "intensity": None if intensity is None else np.asarray(intensity, dtype=np.float64).reshape(n),
+        "grid": None if grid is None else np.asarray(grid).reshape(n, 2),
     }
     arrays, dropped = drop_invalid_points(name, arrays)
     md["dropped_invalid_points"] = int(dropped + already_dropped)
@@ -203,6 +207,7 @@ def build_scan(
         world_from_scan_prior=world_from_scan_prior,
         index_in_file=index_in_file,
         metadata=md,
+        grid=arrays["grid"],
     )
 
 

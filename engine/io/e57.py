@@ -45,7 +45,10 @@ _BUFFER_TYPES = {
     **dict.fromkeys(_COLORS, "d"),  # integer (8/16-bit) or float (0..1) nodes alike
     "cartesianInvalidState": "b",
     "sphericalInvalidState": "b",
+    "rowIndex": "q",  # int64 (pye57 reads integers into b, B, h, H, l, L or q buffers; q holds any index)
+    "columnIndex": "q",
 }
+_GRID = ("rowIndex", "columnIndex")
 
 
 def _pye57() -> tuple[Any, Any]:
@@ -204,6 +207,9 @@ def _read_one(path: Path, scan_name: str, index: int, e57: Any, libe57: Any, fsi
         wanted += list(_COLORS)
     if invalid_field in fields:
         wanted.append(invalid_field)
+    gridded = set(_GRID) <= fields
+    if gridded:
+        wanted += list(_GRID)
     data: dict[str, np.ndarray] = {}
     if n:
         buffers = libe57.VectorSourceDestBuffer()
@@ -241,6 +247,21 @@ def _read_one(path: Path, scan_name: str, index: int, e57: Any, libe57: Any, fsi
             cmax = 1.0 if vmax <= 1.0 else (255.0 if vmax <= 255.0 else 65535.0)
         colors = np.clip(np.rint(c * (255.0 / cmax)), 0, 255).astype(np.uint8)
     prior, pose_md = _read_pose(node, f"{path} scan {index} pose")
+    grid = None
+    grid_md: dict[str, Any] = {}
+    if gridded:
+        grid = np.stack([data["rowIndex"], data["columnIndex"]], axis=1)
+        if grid.size and (grid.min() < 0 or grid.max() > 10_000_000):
+            log.warning("%s scan %d: row/column indices out of range; grid ignored", path, index)
+            grid = None
+        elif grid.size:
+            shape = [int(grid[:, 0].max()) + 1, int(grid[:, 1].max()) + 1]
+            bounds = node["indexBounds"] if node.isDefined("indexBounds") else None
+            for j, k in enumerate(("rowMaximum", "columnMaximum")):
+                v = None if bounds is None else _scalar(bounds, k)
+                if v is not None and shape[j] <= v + 1 <= 10_000_001:
+                    shape[j] = int(v) + 1  # the grid's size, with its empty rows and columns
+            grid_md["grid_shape"] = shape
     metadata: dict[str, Any] = {
         "format": "e57",
         "header_point_count": n,
@@ -248,6 +269,7 @@ def _read_one(path: Path, scan_name: str, index: int, e57: Any, libe57: Any, fsi
         "coordinates": "cartesian" if coords is _CARTESIAN else "spherical",
         "e57_invalid_state_points": invalid_count,
         **pose_md,
+        **grid_md,
     }
     for key in ("name", "guid", "description"):
         try:
@@ -264,6 +286,7 @@ def _read_one(path: Path, scan_name: str, index: int, e57: Any, libe57: Any, fsi
         world_from_scan_prior=prior,
         index_in_file=index,
         metadata=metadata,
+        grid=grid,
     )
     # build_scan counted the invalid-state points among the NaN ones.
     log.debug("read %s scan %d: %d of %d points", path, index, scan.num_points, n)
@@ -283,7 +306,8 @@ def write_e57(path: str | Path, scans: Sequence[Sequence[Any]]) -> Path:
         One entry per scan: ``(points_local, world_from_scan, colors, intensity, name)``; trailing items
         may be omitted and any of the last four may be ``None`` (identity pose, no colours, no intensity,
         ``"scan <i>"``). An optional sixth item, a boolean ``(N,)`` mask, marks invalid points (written
-        with ``cartesianInvalidState = 2``).
+        with ``cartesianInvalidState = 2``); an optional seventh, ``(N, 2)`` (row, column) indices, makes the
+        scan structured (``rowIndex``/``columnIndex``, with its ``indexBounds``).
 
     Returns
     -------
@@ -301,8 +325,8 @@ def write_e57(path: str | Path, scans: Sequence[Sequence[Any]]) -> Path:
         raise ExportError(path, "no scans to write")
     prepared = []
     for i, entry in enumerate(scans):
-        items = list(entry) + [None] * (6 - len(entry))
-        pts_in, pose, colors, intensity, scan_name, invalid = items[:6]
+        items = list(entry) + [None] * (7 - len(entry))
+        pts_in, pose, colors, intensity, scan_name, invalid, grid = items[:7]
         pts = as_points(pts_in, path)
         n = pts.shape[0]
         if n == 0:
@@ -329,6 +353,11 @@ def write_e57(path: str | Path, scans: Sequence[Sequence[Any]]) -> Path:
             data["intensity"] = inten
         if mask is not None:
             data["cartesianInvalidState"] = np.where(mask, 2, 0).astype(np.int8)
+        if grid is not None:
+            g = np.asarray(grid)
+            if g.shape != (n, 2) or not np.issubdtype(g.dtype, np.integer) or (g.size and (g.min() < 0 or g.max() > 65535)):
+                raise ExportError(path, f"scan {i}: grid indices must be ({n}, 2) integers in 0..65535")
+            data["rowIndex"], data["columnIndex"] = (g[:, j].astype(np.uint16) for j in range(2))
         if pose is None:
             q, t = np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3)
         else:

@@ -39,7 +39,7 @@ def register_reader(*extensions: str) -> Callable[[ReaderFn], ReaderFn]:
 
 def _ensure_builtin_readers() -> None:
     # Importing the modules registers their readers.
-    from engine.io import e57, las, pcd, ply, xyz  # noqa: F401
+    from engine.io import e57, las, pcd, ply, ptx, xyz  # noqa: F401
 
 
 def registered_extensions() -> list[str]:
@@ -116,18 +116,20 @@ _IGNORED_SUFFIXES = {".txt.info", ".json", ".yaml", ".yml", ".md", ".log", ".con
 
 def iter_scan_file(path: str | Path, name: str | None = None, index: int | None = None) -> Iterator[Scan]:
     """The scans of one file, as :func:`read_scan_file` reads and checks them, one at a time where the format
-    allows it (an E57 file's scans are read one by one), else all read at once. ``index``: only the scan
+    allows it (an E57 or PTX file's scans are read one by one), else all read at once. ``index``: only the scan
     at that position in the file."""
     path = Path(path)
-    if path.suffix.lower() != ".e57":
+    if path.suffix.lower() not in (".e57", ".ptx"):
         for s in read_scan_file(path, name):
             if index is None or s.index_in_file == index:
                 yield s
         return
     _check_is_file(path)
     from engine.io.e57 import iter_e57
+    from engine.io.ptx import iter_ptx
 
-    scans = iter_e57(path, name if name is not None else path.name, index)
+    it = iter_e57 if path.suffix.lower() == ".e57" else iter_ptx
+    scans = it(path, name if name is not None else path.name, index)
     found = 0
     while True:
         with _as_read_error(path):

@@ -97,6 +97,7 @@ def save_working_scan(ws: WorkingScan, path: str | Path) -> None:
         "range_image": ws.range_image,
         "layering": ws.layering,
         "prior": None if ws.prior is None else ws.prior.tolist(),
+        "sensor_origin": np.asarray(ws.sensor_origin, dtype=np.float64).tolist(),
     }
     if ws.depth_map is not None:
         arrays["depth_ranges"] = ws.depth_map.ranges
@@ -112,7 +113,8 @@ def load_working_scan(path: str | Path) -> WorkingScan:
         meta = json.loads(z["meta"].tobytes().decode())
         dm = None
         if "depth_ranges" in z.files:
-            dm = DepthMap(meta["depth_resolution"], meta["depth_width"], z["depth_ranges"])
+            dm = DepthMap(meta["depth_resolution"], meta["depth_width"], z["depth_ranges"],
+                          np.asarray(meta.get("sensor_origin", [0.0, 0.0, 0.0]), dtype=np.float64))
         return WorkingScan(
             name=meta["name"],
             num_points=meta["num_points"],
@@ -125,4 +127,5 @@ def load_working_scan(path: str | Path) -> WorkingScan:
             layering=meta["layering"],
             depth_map=dm,
             prior=None if meta["prior"] is None else np.array(meta["prior"]),
+            sensor_origin=np.asarray(meta.get("sensor_origin", [0.0, 0.0, 0.0]), dtype=np.float64),
         )

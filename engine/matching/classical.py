@@ -25,6 +25,7 @@ from scipy.spatial.distance import cdist
 from engine.core.config import ClassicalMatcherConfig, VerificationConfig
 from engine.core.geometry import far_anchor, invert, pose_errors, transform_points
 from engine.matching.decision import Candidate, judge
+from engine.matching.level import kabsch_yaw, point_to_plane_icp_yaw
 from engine.matching.preprocess import WorkingScan
 from engine.matching.resolution import Resolution
 from engine.matching.result import PairResult
@@ -88,14 +89,21 @@ def feature_matches(source: WorkingScan, target: WorkingScan, k_max: int) -> Fea
 
 
 def sc2_hypotheses(
-    S: np.ndarray, T: np.ndarray, thr: float, n_seeds: int = 100, k: int = 30, inlier_thr: float | None = None
+    S: np.ndarray, T: np.ndarray, thr: float, n_seeds: int = 100, k: int = 30, inlier_thr: float | None = None,
+    levelled: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Hypotheses ``(h, 4, 4)`` (target_from_source) and their inlier counts, from correspondences S->T."""
+    """Hypotheses ``(h, 4, 4)`` (target_from_source) and their inlier counts, from correspondences S->T.
+    ``levelled``: heading and translation only (:mod:`engine.matching.level`): two correspondences are also
+    compatible only if their height difference is kept, and each hypothesis is a 4-DoF fit."""
     inlier_thr = inlier_thr or thr
     n = len(S)
     if n < 3:
         return np.zeros((0, 4, 4)), np.zeros(0, np.int64)
-    C = (np.abs(cdist(S, S) - cdist(T, T)) < thr).astype(np.float32)
+    C = np.abs(cdist(S, S) - cdist(T, T)) < thr
+    if levelled:
+        C &= np.abs((S[:, None, 2] - S[None, :, 2]) - (T[:, None, 2] - T[None, :, 2])) < thr
+    C = C.astype(np.float32)
+    fit = kabsch_yaw if levelled else kabsch
     np.fill_diagonal(C, 0.0)
     SC2 = C * (C @ C)
     score = SC2.sum(axis=1)
@@ -105,14 +113,14 @@ def sc2_hypotheses(
     nb = np.concatenate([seeds[:, None], nb], axis=1)
     w = np.concatenate([np.ones((len(seeds), 1)), SC2[seeds[:, None], nb[:, 1:]]], axis=1)
     w = np.maximum(w, 1e-6)
-    R, t = kabsch(S[nb], T[nb], w)
+    R, t = fit(S[nb], T[nb], w)
     # refine each hypothesis once on its inliers among all correspondences
     res = np.linalg.norm(np.einsum("hij,kj->hki", R, S) + t[:, None, :] - T[None], axis=2)
     inl = res < inlier_thr
     ok = inl.sum(axis=1) >= 3
     if ok.any():
         wi = inl[ok].astype(np.float64) + 1e-9
-        R2, t2 = kabsch(np.broadcast_to(S, (int(ok.sum()),) + S.shape), np.broadcast_to(T, (int(ok.sum()),) + T.shape), wi)
+        R2, t2 = fit(np.broadcast_to(S, (int(ok.sum()),) + S.shape), np.broadcast_to(T, (int(ok.sum()),) + T.shape), wi)
         R[ok], t[ok] = R2, t2
         res = np.linalg.norm(np.einsum("hij,kj->hki", R, S) + t[:, None, :] - T[None], axis=2)
     counts = (res < inlier_thr).sum(axis=1)
@@ -187,9 +195,17 @@ def point_to_plane_icp(source_pts: np.ndarray, target_pts: np.ndarray, target_no
 
 
 def refine_fine(source: WorkingScan, target: WorkingScan, T: np.ndarray, voxel: float,
-                config: ClassicalMatcherConfig) -> np.ndarray:
+                config: ClassicalMatcherConfig, levelled: bool = False) -> np.ndarray:
     """The matcher's fine refinement of ``T`` (target_from_source) on the fine working copies: point-to-plane
-    ICP at ``icp_fine_distance_factor`` voxels, then with a Tukey kernel at ``icp_final_distance_factor``."""
+    ICP at ``icp_fine_distance_factor`` voxels, then with a Tukey kernel at ``icp_final_distance_factor``
+    (``levelled``: over heading and translation only)."""
+    if levelled:
+        tree = target.tree("fine")
+        T = point_to_plane_icp_yaw(source.fine, target.fine, target.fine_normals, T,
+                                   config.icp_fine_distance_factor * voxel, config.icp_iterations, tree=tree)
+        return point_to_plane_icp_yaw(source.fine, target.fine, target.fine_normals, T,
+                                      config.icp_final_distance_factor * voxel, config.icp_iterations, robust=True,
+                                      tree=tree)
     T = point_to_plane_icp(source.fine, target.fine, target.fine_normals, T,
                            config.icp_fine_distance_factor * voxel, config.icp_iterations)
     return point_to_plane_icp(source.fine, target.fine, target.fine_normals, T,
@@ -234,6 +250,15 @@ def polish(source: WorkingScan, target: WorkingScan, T: np.ndarray, voxel: float
     return out
 
 
+def polish_levelled(source: WorkingScan, target: WorkingScan, T: np.ndarray, voxel: float,
+                    config: ClassicalMatcherConfig) -> np.ndarray:
+    """:func:`polish` for levelled scans: the symmetric (plane-to-plane) objective over heading and translation
+    at ``icp_final_distance_factor`` voxels, with a Tukey kernel, so the polish never tilts a scan."""
+    return point_to_plane_icp_yaw(source.fine, target.fine, target.fine_normals, T,
+                                  config.icp_final_distance_factor * voxel, config.icp_iterations, robust=True,
+                                  tree=target.tree("fine"), source_normals=source.fine_normals)
+
+
 def edge_correspondences(
     source: WorkingScan, target: WorkingScan, T: np.ndarray, max_dist: float, limit: int, seed: int
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -268,8 +293,13 @@ def register_pair(
     verification: VerificationConfig,
     seed: int = 0,
     timings: dict[str, float] | None = None,
+    levelled: bool = False,
 ) -> PairResult:
     """Register ``source`` into ``target``; returns the verified best hypothesis as a PairResult.
+
+    ``levelled``: both scans are levelled (:mod:`engine.matching.level`): the hypotheses, both ICPs and the
+    result are rotations about z and translations (4 DoF); the generalized-ICP polish, which would tilt, is
+    not run.
 
     Two choices are kept: the best hypothesis scored *with* the free-space check (the result) and, if it
     differs, the best scored by overlap alone (``alternatives[0]`` with ``"selection": "overlap"``), so the
@@ -292,18 +322,23 @@ def register_pair(
     S, T = source.coarse[fm.ranked_source], target.coarse[fm.ranked_target]
     clock.lap("features")
     radius = config.ransac_distance_factor * v
-    Hs, counts = sc2_hypotheses(S, T, thr=2.0 * v, inlier_thr=radius)
+    Hs, counts = sc2_hypotheses(S, T, thr=2.0 * v, inlier_thr=radius, levelled=levelled)
     cand = _distinct(Hs, counts, config.hypotheses, rot_deg=10.0, trans=3.0 * v)
     clock.lap("hypotheses")
     coarse: list[Candidate] = []
     for h in cand:
-        Tc = point_to_plane_icp(source.coarse, target.coarse, target.coarse_normals, Hs[h],
-                                config.icp_distance_factor * v, max(5, config.icp_iterations // 3))
+        if levelled:
+            Tc = point_to_plane_icp_yaw(source.coarse, target.coarse, target.coarse_normals, Hs[h],
+                                        config.icp_distance_factor * v, max(5, config.icp_iterations // 3),
+                                        tree=target.tree("coarse"))
+        else:
+            Tc = point_to_plane_icp(source.coarse, target.coarse, target.coarse_normals, Hs[h],
+                                    config.icp_distance_factor * v, max(5, config.icp_iterations // 3))
         clock.lap("coarse_icp")
         vd = verify(source, target, Tc, v, fv, verification, level="coarse")
         coarse.append(Candidate(Tc, vd, fm.support(source, target, Tc, radius), "coarse"))
         clock.lap("coarse_verify")
-    base_metrics = {"feature_correspondences": len(S), "hypotheses": len(cand)}
+    base_metrics = {"feature_correspondences": len(S), "hypotheses": len(cand), "levelled": levelled}
     if not coarse:
         return PairResult(
             source.name, target.name, METHOD, np.eye(4), False, "no consistent feature correspondences",
@@ -323,7 +358,7 @@ def register_pair(
     by_ov = sorted(range(len(coarse)), key=lambda i: -coarse[i].score(False))[:1]
     finals: dict[int, Candidate] = {}
     for i in dict.fromkeys(by_vis + by_ov):
-        Tf = refine_fine(source, target, coarse[i].T, v, config)
+        Tf = refine_fine(source, target, coarse[i].T, v, config, levelled)
         clock.lap("fine_icp")
         vd = verify(source, target, Tf, v, fv, verification, level="fine")
         finals[i] = Candidate(Tf, vd, fm.support(source, target, Tf, radius), "fine")
@@ -334,7 +369,16 @@ def register_pair(
     primary = j.primary
     T_final = primary.T
     polish_metrics: dict[str, float] = {}
-    if config.polish != "none":  # every pose that can become an accepted edge, with or without free space
+    if config.polish != "none" and levelled:  # the levelled polish: symmetric point-to-plane, 4 DoF
+        for alt in [None, *j.alternatives]:
+            if alt is None and (j.accepted or j.metrics.get("accepted_without_free_space")):
+                T_final = polish_levelled(source, target, primary.T, v, config)
+                rot, trans = pose_errors(T_final, primary.T)
+                polish_metrics = {"polish_rotation_deg": rot, "polish_translation": trans}
+            elif alt is not None and alt.get("selection") == "overlap" and alt.get("accepted"):
+                alt["target_from_source"] = polish_levelled(source, target, np.asarray(alt["target_from_source"]),
+                                                            v, config).tolist()
+    if config.polish != "none" and not levelled:  # every pose that can become an edge, with or without free space
         if j.accepted or j.metrics.get("accepted_without_free_space"):
             T_final = polish(source, target, primary.T, v, config)
             rot, trans = pose_errors(T_final, primary.T)

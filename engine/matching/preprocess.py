@@ -26,13 +26,16 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class DepthMap:
-    """Spherical min-range map of a scan around its origin (its visible surface)."""
+    """Spherical min-range map of a scan around its sensor origin (its visible surface)."""
 
     resolution: float  # radians per bin
     width: int
     ranges: np.ndarray  # (H*W,) min range per bin, inf where empty
+    #: the sensor's position in the scan frame (the map's centre)
+    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def bins(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p = p - self.origin
         r = np.linalg.norm(p, axis=1)
         az = np.arctan2(p[:, 0], p[:, 2])
         el = np.arcsin(np.clip(p[:, 1] / np.maximum(r, 1e-12), -1.0, 1.0))
@@ -44,10 +47,10 @@ class DepthMap:
         return ie * self.width + ia, r
 
     @classmethod
-    def build(cls, points: np.ndarray, resolution: float) -> DepthMap:
+    def build(cls, points: np.ndarray, resolution: float, origin: np.ndarray | None = None) -> DepthMap:
         w = int(np.ceil(2 * np.pi / resolution)) + 1
         h = int(np.ceil(np.pi / resolution)) + 1
-        dm = cls(resolution, w, np.full(w * h, np.inf))
+        dm = cls(resolution, w, np.full(w * h, np.inf), np.zeros(3) if origin is None else np.asarray(origin, float))
         idx, r = dm.bins(points)
         np.minimum.at(dm.ranges, idx, r)
         return dm
@@ -73,6 +76,8 @@ class WorkingScan:
     layering: float
     depth_map: DepthMap | None
     prior: np.ndarray | None = None
+    #: the sensor's position in the scan frame (the file's, a config override, else the frame origin)
+    sensor_origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
     _trees: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def tree(self, which: str) -> cKDTree:
@@ -99,11 +104,11 @@ def _normals(points: np.ndarray, radius: float, max_nn: int = 30) -> Any:
     return pc
 
 
-def _orient(pc: Any, range_image: bool, centre: np.ndarray) -> np.ndarray:
+def _orient(pc: Any, range_image: bool, centre: np.ndarray, origin: np.ndarray) -> np.ndarray:
     n = np.asarray(pc.normals).copy()
     p = np.asarray(pc.points)
     if range_image:
-        flip = ((-p) * n).sum(axis=1) < 0  # towards the sensor at the origin
+        flip = ((origin - p) * n).sum(axis=1) < 0  # towards the sensor
     else:
         flip = ((p - centre) * n).sum(axis=1) < 0  # away from the centroid (object scans)
     n[flip] *= -1.0
@@ -112,29 +117,31 @@ def _orient(pc: Any, range_image: bool, centre: np.ndarray) -> np.ndarray:
 
 def prepare_scan(
     scan: Scan, resolution: Resolution, config: ClassicalMatcherConfig, *, max_layering: float = 0.3,
-    with_features: bool = True,
+    with_features: bool = True, sensor_origin: np.ndarray | None = None,
 ) -> WorkingScan:
-    """Downsample, estimate normals and FPFH features, and build the visibility model of one scan."""
+    """Downsample, estimate normals and FPFH features, and build the visibility model of one scan, seen from
+    ``sensor_origin`` (scan frame; default: the scan's ``metadata['sensor_origin']``, else its frame origin)."""
     from engine.core.o3dutil import open3d
 
     o3d = open3d()
 
     v, fv = resolution.voxel, resolution.fine_voxel
+    origin = sensor_origin_of(scan) if sensor_origin is None else np.asarray(sensor_origin, dtype=np.float64)
     pts = scan.points
     (fine,) = voxel_downsample(pts, fv)
     (coarse,) = voxel_downsample(fine, v)
     # visibility model: angular bins half a voxel wide at the median range
-    rng_med = float(np.median(np.linalg.norm(fine, axis=1))) if len(fine) else 1.0
+    rng_med = float(np.median(np.linalg.norm(fine - origin, axis=1))) if len(fine) else 1.0
     ang = float(np.clip(0.5 * v / max(rng_med, 1e-12), np.radians(0.05), np.radians(3.0)))
-    dm = DepthMap.build(fine, ang)
+    dm = DepthMap.build(fine, ang, origin)
     lay = dm.layering(fine, margin=2.0 * v)
     range_image = lay <= max_layering
     centre = coarse.mean(axis=0)
     pc_c = _normals(coarse, config.normal_radius_factor * v)
-    n_c = _orient(pc_c, range_image, centre)
+    n_c = _orient(pc_c, range_image, centre, origin)
     pc_c.normals = o3d.utility.Vector3dVector(n_c)
     pc_f = _normals(fine, config.normal_radius_factor * fv)
-    n_f = _orient(pc_f, range_image, centre)
+    n_f = _orient(pc_f, range_image, centre, origin)
     if with_features:
         feat = o3d.pipelines.registration.compute_fpfh_feature(  # type: ignore[call-arg]
             pc_c, o3d.geometry.KDTreeSearchParamHybrid(radius=config.feature_radius_factor * v, max_nn=100)
@@ -158,4 +165,15 @@ def prepare_scan(
         layering=lay,
         depth_map=dm if range_image else None,
         prior=scan.world_from_scan_prior,
+        sensor_origin=origin,
     )
+
+
+def sensor_origin_of(scan: Scan) -> np.ndarray:
+    """The sensor's position in ``scan``'s frame that its file gives (``metadata['sensor_origin']``: a PTX
+    header's scanner position, ...), else the frame origin."""
+    o = scan.metadata.get("sensor_origin")
+    if o is None:
+        return np.zeros(3)
+    a = np.asarray(o, dtype=np.float64).reshape(-1)
+    return a if a.shape == (3,) and np.isfinite(a).all() else np.zeros(3)

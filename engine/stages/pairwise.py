@@ -47,6 +47,8 @@ class PairwiseInputs:
     #: a store with ``get(key)``/``put(key, result)`` (an engine.app.project.Project) used before the
     #: folder cache, so results land in the project file as they are computed
     store: Any | None = None
+    #: register heading and translation only (the scans are levelled: engine.matching.level)
+    levelled: bool = False
 
 
 @dataclass
@@ -65,6 +67,7 @@ def _init_worker(
     resolution: Resolution,
     config: PairwiseConfig,
     seed: int,
+    levelled: bool = False,
 ) -> None:
     from engine.core.o3dutil import open3d
 
@@ -73,7 +76,8 @@ def _init_worker(
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     _WORKER.clear()
     _WORKER.update(
-        scans=scans, files=scan_files, resolution=resolution, config=config, seed=seed, lru=OrderedDict()
+        scans=scans, files=scan_files, resolution=resolution, config=config, seed=seed, lru=OrderedDict(),
+        levelled=levelled,
     )
 
 
@@ -92,9 +96,10 @@ def _dask_executor(address: str, inputs: PairwiseInputs, config: PairwiseConfig)
     if inputs.scan_files is not None:
         files = {n: str(Path(inputs.scan_files[n]).resolve()) for n in inputs.scans}
     return DaskExecutor(
-        address, _init_worker, (None, files, inputs.resolution, config, inputs.seed),
+        address, _init_worker, (None, files, inputs.resolution, config, inputs.seed, inputs.levelled),
         files=files, objects=inputs.scans, needs=lambda pair: pair,  # a pair's task reads its two scans
-        ship_initargs=(Shipped(), None, inputs.resolution, config, inputs.seed), ship=config.ship_scans,
+        ship_initargs=(Shipped(), None, inputs.resolution, config, inputs.seed, inputs.levelled),
+        ship=config.ship_scans,
         finalizer=_release_worker,
     )
 
@@ -128,7 +133,8 @@ def _register_task(pair: tuple[str, str]) -> PairResult:
     if cfg.matcher == "classical":
         from engine.matching.classical import register_pair
 
-        return register_pair(src, tgt, _WORKER["resolution"], cfg.classical, cfg.verification, seed)
+        return register_pair(src, tgt, _WORKER["resolution"], cfg.classical, cfg.verification, seed,
+                             levelled=bool(_WORKER.get("levelled", False)))
     from engine.matching.odin_matcher import register_pair as odin_register
 
     return odin_register(src, tgt, _WORKER["resolution"], cfg, seed)
@@ -147,9 +153,10 @@ def _overlap_only_choice(r: PairResult) -> tuple[np.ndarray, dict[str, Any], boo
 def decide_free_space(results: list[PairResult], config: PairwiseConfig, voxel: float) -> tuple[bool, str]:
     """Whether the free-space check fits this data set.
 
-    The check assumes each scan's origin is its sensor position. That holds for laser stations and RGB-D
-    data and fails for scans stored in some other frame (e.g. object scans whose origin is inside the
-    object), where it would reject true edges. Evidence that does not depend on the check decides:
+    The check assumes each scan's sensor origin (the file's scanner position, a ``sensor_origins`` override,
+    else the frame origin) is where it was seen from. That holds for laser stations and RGB-D data and fails
+    for scans stored in some other frame without their sensor position (e.g. object scans whose origin is
+    inside the object), where it would reject true edges. Evidence that does not depend on the check decides:
     the edges accepted without it that have large overlap and close a consistent triangle are almost
     surely true; if their median violation is low, the model fits.
     """
@@ -176,7 +183,8 @@ def decide_free_space(results: list[PairResult], config: PairwiseConfig, voxel: 
         return True, f"on (median violation {med:.3f} of {len(vals)} cycle-consistent edges <= {limit:.3f})"
     return False, (
         f"off (median violation {med:.3f} of {len(vals)} cycle-consistent edges > {limit:.3f}: "
-        "scan origins are not sensor positions)"
+        "the scans' origins are not where they were seen from; a PTX or E57 header's scanner position, or "
+        "config sensor_origins, gives the sensor positions)"
     )
 
 
@@ -221,9 +229,9 @@ def _register_batch(
         return
     if inputs.scan_files is not None:
         files = {n: str(inputs.scan_files[n]) for n in inputs.scans}
-        initargs: tuple = (None, files, inputs.resolution, config, inputs.seed)
+        initargs: tuple = (None, files, inputs.resolution, config, inputs.seed, inputs.levelled)
     else:
-        initargs = (inputs.scans, None, inputs.resolution, config, inputs.seed)
+        initargs = (inputs.scans, None, inputs.resolution, config, inputs.seed, inputs.levelled)
     # always worker processes (single-threaded native code): results are bit-identical whatever the number
     # of workers or the order in which pairs finish
     workers = min(config.workers or (os.cpu_count() or 1), len(todo))
@@ -306,6 +314,14 @@ def pair_key(inputs: PairwiseInputs, config: PairwiseConfig, source: str, target
         from engine.odin.weights import weights_digest
 
         matcher_cfg = {**config.odin.model_dump(), "weights_digest": weights_digest(config.odin.weights)}
+    # the working copies are seen from their sensors, and levelled pairs are registered in 4 DoF (keys of
+    # scans seen from their frame origins, registered in 6 DoF, are those from before either existed)
+    extra: dict[str, Any] = {}
+    origins = [_origin(inputs, source), _origin(inputs, target)]
+    if any(o is not None for o in origins):
+        extra["sensor_origins"] = origins
+    if inputs.levelled:
+        extra["levelled"] = True
     return config_key(
         source=inputs.fingerprints[source],
         target=inputs.fingerprints[target],
@@ -314,7 +330,14 @@ def pair_key(inputs: PairwiseInputs, config: PairwiseConfig, source: str, target
         verification=config.verification.model_dump(),
         resolution=inputs.resolution.to_dict(),
         seed=inputs.seed,
+        **extra,
     )
+
+
+def _origin(inputs: PairwiseInputs, name: str) -> list[float] | None:
+    ws = inputs.scans.get(name)
+    o = None if ws is None else getattr(ws, "sensor_origin", None)
+    return None if o is None or not np.any(o) else np.asarray(o, dtype=np.float64).tolist()
 
 
 class _StoreThenCache:

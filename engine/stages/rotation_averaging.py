@@ -20,7 +20,7 @@ held fixed (gauge). The final IRLS weights, in ``[0, 1]``, are the per-edge trus
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -49,6 +49,15 @@ class RotationInputs:
     #: measured noise level of the edges (e.g. the median closure error of consistent triangles, degrees);
     #: sets the adaptive kernel scale when given
     noise_deg: float | None = None
+    #: the edges are rotations about the vertical (levelled setups): every scan keeps the reference's tilt and
+    #: only its heading is averaged (engine.matching.level)
+    levelled: bool = False
+
+
+def _with_rotation(T: np.ndarray, R: np.ndarray) -> np.ndarray:
+    out = np.array(T, dtype=np.float64, copy=True)
+    out[:3, :3] = R
+    return out
 
 
 @dataclass
@@ -174,6 +183,14 @@ def run(
     progress = progress or NullProgress()
     with timed() as t:
         names = inputs.names
+        edges = inputs.edges
+        R_ref = inputs.initial[inputs.reference][:3, :3]
+        if inputs.levelled:  # headings only: R_n = R_ref Rz(yaw_n), edges Rz(yaw_s - yaw_t)
+            from engine.matching.level import nearest_yaw
+
+            edges = [(s, t, nearest_yaw(Rst)) for s, t, Rst in edges]
+            inputs = replace(inputs, edges=edges, initial={
+                n: _with_rotation(T, R_ref @ nearest_yaw(R_ref.T @ T[:3, :3])) for n, T in inputs.initial.items()})
         sys_ = _System(names, inputs.edges, inputs.reference)
         R = np.stack([inputs.initial[n][:3, :3] for n in names])
         prior = np.ones(len(inputs.edges)) if inputs.prior_weights is None else np.asarray(inputs.prior_weights)
@@ -216,6 +233,10 @@ def run(
                 at_target = c <= _scale(rn, config, inputs.noise_deg) * (1 + 1e-9)
                 if np.abs(x).max() < config.tolerance and at_target:
                     break
+        if inputs.levelled:  # rounding never tilts a scan
+            from engine.matching.level import nearest_yaw
+
+            R = np.stack([R_ref @ nearest_yaw(R_ref.T @ Ri) for Ri in R])
         r_final = np.linalg.norm(sys_.residuals(R), axis=1) if inputs.edges else np.zeros(0)
         c_final = _scale(r_final, config, inputs.noise_deg)
         w_final = _kernel_weights(r_final, config.kernel, c_final) if len(r_final) else r_final
@@ -237,6 +258,7 @@ def run(
         "edges_weight_below_0.5": int((w_final < 0.5).sum()),
         "l1_iterations": l1_done,
         "irls_iterations": irls_done,
+        "levelled": inputs.levelled,
     }
     log.info(
         "rotation averaging: %d edges, median residual %.3f deg, %d edges down-weighted below 0.5 (%.3f s)",

@@ -58,6 +58,10 @@ class SensorScan:
     colors: np.ndarray | None
     origin: np.ndarray
     sensor: str
+    #: terrestrial scans: each point's ray in the scanner's grid (row = elevation step, column = azimuth step)
+    #: and the grid's (rows, columns); mixed pixels take their ray's cell, flying points a random beam's
+    grid: np.ndarray | None = None
+    grid_shape: tuple[int, int] | None = None
 
     @property
     def num_points(self) -> int:
@@ -76,6 +80,8 @@ class SensorScan:
             None if self.colors is None else self.colors[idx],
             self.origin,
             self.sensor,
+            None if self.grid is None else self.grid[idx],
+            self.grid_shape,
         )
 
     def to_scan(self, name: str, source_path: str | Path | None = None) -> Scan:
@@ -240,6 +246,7 @@ def scan_terrestrial(
     inten_in = inten[idx]
 
     pts_out, inten_out = np.zeros((0, 3)), np.zeros(0)
+    rays_out = np.zeros(0, dtype=np.int64)
     if n_out > 0:
         # mixed pixels at range jumps between azimuth neighbours
         T = np.where(hit, t, np.inf).reshape(n_el, n_az)
@@ -249,7 +256,7 @@ def scan_terrestrial(
             jump = both & (np.abs(T - Tn) > np.maximum(0.2, 0.05 * np.minimum(T, Tn)))
         cand = np.nonzero(jump.ravel())[0]
         n_mix = min(n_out // 2, cand.size)
-        parts_p, parts_i = [], []
+        parts_p, parts_i, parts_k = [], [], []
         if n_mix > 0:
             k = rng.choice(cand, n_mix, replace=cand.size < n_mix)
             kn = (k // n_az) * n_az + (k % n_az + 1) % n_az
@@ -259,6 +266,7 @@ def scan_terrestrial(
             rr = lo + rng.uniform(0.1, 0.9, n_mix) * (hi - lo)
             parts_p.append(d * rr[:, None])
             parts_i.append(0.5 * (inten[k] + inten[kn]) * rng.uniform(0.3, 0.8, n_mix))
+            parts_k.append(k)
         n_fly = n_out - n_mix
         hidx = np.nonzero(hit)[0]
         if n_fly > 0:
@@ -273,20 +281,42 @@ def scan_terrestrial(
             rr = rng.uniform(min_range, np.maximum(far, min_range + 1e-3))
             parts_p.append(d_s[k] * rr[:, None])
             parts_i.append(rng.uniform(0.0, 0.2, n_fly))
+            parts_k.append(k)
         if parts_p:
             pts_out, inten_out = np.concatenate(parts_p), np.concatenate(parts_i)
+            rays_out = np.concatenate(parts_k)
 
     pts = np.concatenate([pts_in, pts_out])
     is_out = np.concatenate([np.zeros(len(pts_in), bool), np.ones(len(pts_out), bool)])
     sigma = np.concatenate([sig, np.zeros(len(pts_out))])
     inten_all = np.concatenate([inten_in, inten_out]).astype(np.float32)
+    rays = np.concatenate([idx, rays_out]).astype(np.int64)
+    grid = np.stack([rays // n_az, rays % n_az], axis=1).astype(np.int32)
     perm = rng.permutation(len(pts))
     pts_scan, world_from_scan, o_scan = _apply_frame(
         rng, world_from_sensor, pts[perm], random_frame, frame_translation
     )
     return SensorScan(
-        pts_scan, world_from_scan, is_out[perm], sigma[perm], inten_all[perm], None, o_scan, "terrestrial"
+        pts_scan, world_from_scan, is_out[perm], sigma[perm], inten_all[perm], None, o_scan, "terrestrial",
+        grid[perm], (n_el, n_az),
     )
+
+
+def gridded(scan: SensorScan) -> tuple[np.ndarray, np.ndarray]:
+    """A terrestrial scan as its scanner's grid: ``(rows, columns, 3)`` points (NaN: no return) and
+    ``(rows, columns)`` intensity, one return per cell (an outlier in a cell replaces the surface's return,
+    as a mixed pixel does in a real scanner)."""
+    if scan.grid is None or scan.grid_shape is None:
+        raise ValueError("not a gridded scan (terrestrial scans of scan_terrestrial are)")
+    rows, cols = scan.grid_shape
+    P = np.full((rows, cols, 3), np.nan)
+    inten = np.zeros((rows, cols), dtype=np.float32)
+    order = np.argsort(scan.is_outlier, kind="stable")  # outliers last: they win their cell
+    r, c = scan.grid[order, 0], scan.grid[order, 1]
+    P[r, c] = scan.points[order]
+    if scan.intensity is not None:
+        inten[r, c] = scan.intensity[order]
+    return P, inten
 
 
 def _kinect_sigma(z: np.ndarray, depth_noise: tuple[float, float, float]) -> np.ndarray:

@@ -1,0 +1,161 @@
+"""Levelled setups (engine/matching/level.py): the 4-DoF estimators, the up axis from a scan's data, the
+decision for auto/on/off, and a levelled survey aligned end to end in heading and translation only."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from engine.app.pipeline import Pipeline
+from engine.core.config import ClassicalMatcherConfig, PipelineConfig, ResolutionConfig
+from engine.core.errors import ConfigError
+from engine.core.geometry import invert, make_transform, pose_errors, so3_exp, transform_points
+from engine.core.scan import Scan
+from engine.matching.level import (
+    LEVEL_TOLERANCE_DEG,
+    MEASURED_UP_ERROR_DEG,
+    decide_levelled,
+    estimate_up,
+    kabsch_yaw,
+    nearest_yaw,
+    point_to_plane_icp_yaw,
+    rot_z,
+    tilt_deg,
+)
+from engine.matching.preprocess import prepare_scan
+from engine.matching.resolution import choose_resolution
+from engine.synthetic import make_dataset
+from engine.synthetic.scenes import make_room_scene, make_site_scene
+from engine.synthetic.sensors import scan_rgbd, scan_terrestrial
+
+
+def test_kabsch_yaw_recovers_heading_and_translation() -> None:
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(2, 40, 3)) * 5
+    R, t = rot_z(np.array([0.7, -2.9])), np.array([[1.0, -2.0, 0.3], [10.0, 4.0, -1.0]])
+    B = np.einsum("hij,hkj->hki", R, A) + t[:, None]
+    R2, t2 = kabsch_yaw(A, B + rng.normal(scale=1e-3, size=B.shape))
+    np.testing.assert_allclose(R2, R, atol=1e-3)
+    np.testing.assert_allclose(t2, t, atol=5e-3)
+    assert tilt_deg(R2[0]) == 0.0  # a rotation about z, exactly
+
+
+def test_nearest_yaw_drops_the_tilt() -> None:
+    R = rot_z(1.2) @ so3_exp(np.array([0.01, -0.02, 0.0]))
+    Y = nearest_yaw(R)
+    assert tilt_deg(Y) == 0.0 and tilt_deg(R) > 1.0
+    assert math.isclose(math.atan2(Y[1, 0], Y[0, 0]), 1.2, abs_tol=1e-3)
+
+
+@pytest.fixture(scope="module")
+def site():  # noqa: ANN201
+    return make_site_scene(4, extent=50.0)
+
+
+def _prepared(sensor_scan, name: str = "x", tilt: float = 0.0):  # noqa: ANN001, ANN202
+    sc = sensor_scan.to_scan(name)
+    if tilt:  # the scanner stood tilted by ``tilt`` degrees about its x axis
+        R = so3_exp(np.array([math.radians(tilt), 0.0, 0.0]))
+        sc = Scan(sc.name, sc.source_path, sc.points @ R.T)
+    res = choose_resolution([sc.points], ResolutionConfig())
+    return prepare_scan(sc, res, ClassicalMatcherConfig(), with_features=False), res
+
+
+def test_yaw_icp_converges_from_a_rough_start(site) -> None:  # noqa: ANN001
+    a = scan_terrestrial(site, [0.0, 0.0, 1.6], 1, h_res_deg=0.4, v_res_deg=0.4, heading_deg=0.0)
+    b = scan_terrestrial(site, [3.0, 1.0, 1.7], 2, h_res_deg=0.4, v_res_deg=0.4, heading_deg=40.0)
+    wa, res = _prepared(a, "a")
+    wb, _ = _prepared(b, "b")
+    true = invert(b.world_from_scan) @ a.world_from_scan
+    assert tilt_deg(true[:3, :3]) < 1e-9
+    start = make_transform(rot_z(math.radians(2.0)) @ true[:3, :3], true[:3, 3] + [0.2, -0.15, 0.05])
+    T = point_to_plane_icp_yaw(wa.fine, wb.fine, wb.fine_normals, start, 3 * res.voxel, 60)
+    T = point_to_plane_icp_yaw(wa.fine, wb.fine, wb.fine_normals, T, res.voxel, 60, robust=True,
+                               source_normals=wa.fine_normals)
+    rot, trans = pose_errors(T, true)
+    assert tilt_deg(T[:3, :3]) == 0.0
+    assert rot < 0.02 and trans < 0.3 * res.voxel, (rot, trans, res.voxel)
+
+
+def test_up_from_the_data_levelled_tilted_and_rgbd(site) -> None:  # noqa: ANN001
+    room = make_room_scene(3)
+    for mesh, pos in ((site, [2.0, -3.0, 1.6]), (room, [2.5, 2.0, 1.5])):
+        w, _ = _prepared(scan_terrestrial(mesh, pos, 3, h_res_deg=0.3, v_res_deg=0.3, v_fov=(-60.0, 90.0)))
+        u = estimate_up(w.fine, w.fine_normals, w.sensor_origin, w.range_image)
+        assert u.deviation_deg is not None and u.deviation_deg <= MEASURED_UP_ERROR_DEG, u.why
+    for tilt in (1.0, 3.0):
+        w, _ = _prepared(scan_terrestrial(site, [2.0, -3.0, 1.6], 5, h_res_deg=0.3, v_res_deg=0.3), tilt=tilt)
+        u = estimate_up(w.fine, w.fine_normals, w.sensor_origin, w.range_image)
+        assert u.deviation_deg == pytest.approx(tilt, abs=MEASURED_UP_ERROR_DEG), u.why
+        assert u.deviation_deg > LEVEL_TOLERANCE_DEG
+    # an RGB-D frame looks along z: nothing below its sensor along z, so the data cannot call it levelled
+    from engine.synthetic.mesh import _look_rotation
+
+    cam = make_transform(_look_rotation(np.array([1.0, 0.2, -0.2])), np.array([1.0, 1.0, 1.4]))
+    w, _ = _prepared(scan_rgbd(room, cam, 0))
+    u = estimate_up(w.fine, w.fine_normals, w.sensor_origin, w.range_image)
+    assert u.up is None and "ground" in u.why
+
+
+def test_the_decision_for_each_mode() -> None:
+    from engine.matching.level import UpEstimate
+
+    good = UpEstimate(np.array([0.0, 0.0, 1.0]), 0.05, 500, 500, "up 0.050° from z")
+    tilted = UpEstimate(np.array([0.0, 0.05, 1.0]), 2.9, 500, 500, "up 2.900° from z")
+    blind = UpEstimate(None, None, 0, 0, "0 ground points below the sensor facing it (too few to tell up)")
+    levelled_pose = make_transform(rot_z(0.3), np.array([5.0, 1.0, 0.0]))
+    tilted_pose = make_transform(so3_exp(np.array([0.02, 0.0, 0.3])), np.zeros(3))
+    ups = {"a": good, "b": good, "c": tilted, "d": blind}
+    priors = {"a": None, "b": levelled_pose, "c": None, "d": None}
+    assert decide_levelled("auto", ["a", "b"], priors, ups).levelled
+    d = decide_levelled("auto", ["a", "b", "c"], priors, ups)
+    assert not d.levelled and "c is not levelled" in d.why and "2.900°" in d.why
+    d = decide_levelled("auto", ["a", "d"], priors, ups)
+    assert not d.levelled and "d cannot be checked" in d.why
+    # the file's word counts: a levelled pose levels a scan the data cannot judge, a tilted one refuses it
+    assert decide_levelled("auto", ["a", "d"], {**priors, "d": levelled_pose}, ups).levelled
+    with pytest.raises(ConfigError, match=r"a: its pose is tilted 1\.14\d°"):
+        decide_levelled("on", ["a", "b"], {**priors, "a": tilted_pose}, ups)
+    assert decide_levelled("on", ["a", "d"], priors, ups).levelled  # on: trusted where it cannot be checked
+    assert not decide_levelled("off", ["a", "c"], priors, ups).levelled
+
+
+@pytest.fixture(scope="module")
+def survey():  # noqa: ANN201
+    """Four levelled terrestrial setups on a synthetic site (the scanners' z along gravity)."""
+    return make_dataset("site", 4, seed=13, points_per_scan=15000, overlap="chain")
+
+
+def test_a_levelled_survey_is_aligned_in_heading_and_translation(survey, tmp_path) -> None:  # noqa: ANN001
+    pl = Pipeline(survey.scans, PipelineConfig(), work_dir=tmp_path)  # levelled: auto
+    pl.run()
+    assert pl.level is not None and pl.level.levelled, pl.level
+    assert pl.results["pairwise"].summary["levelled"].startswith("auto: all 4 scans levelled")
+    used = [e for e in pl.graph.edges if pl.graph.is_used(e)]
+    assert len(used) >= 3 and all(e.metrics["levelled"] is True for e in used)
+    assert all(tilt_deg(e.target_from_source[:3, :3]) < 1e-9 for e in used)
+    ref = pl.graph.pose(survey.scans[0].name)
+    for s in survey.scans:
+        R = ref[:3, :3].T @ pl.graph.pose(s.name)[:3, :3]
+        assert tilt_deg(R) < 1e-9  # rotation averaging kept every tilt
+    gt = survey.gt_world_from_scan
+    names = [s.name for s in survey.scans]
+    for a in names[1:]:
+        est = invert(pl.graph.pose(names[0])) @ pl.graph.pose(a)
+        rot, trans = pose_errors(est, invert(gt[names[0]]) @ gt[a])
+        assert rot < 0.05 and trans < 0.02, (a, rot, trans)
+
+
+def test_a_tilted_setup_is_named_refused_under_on_and_6dof_under_auto(survey, tmp_path) -> None:  # noqa: ANN001
+    s = survey.scans[2]
+    R = so3_exp(np.array([math.radians(2.0), 0.0, 0.0]))
+    tilted = Scan(s.name, s.source_path, transform_points(make_transform(R, np.zeros(3)), s.points))
+    scans = [*survey.scans[:2], tilted, *survey.scans[3:]]
+    with pytest.raises(ConfigError, match=rf"{s.name}: its data put up (1\.8|1\.9|2\.0|2\.1)\d*° from its z axis"):
+        Pipeline(scans, PipelineConfig(levelled="on"), work_dir=tmp_path / "on").run()
+    pl = Pipeline(scans, PipelineConfig(), work_dir=tmp_path / "auto")
+    pl.run_stage("pairwise")
+    assert not pl.level.levelled and f"{s.name} is not levelled" in pl.level.why
+    assert not any(e.metrics.get("levelled") for e in pl.graph.edges)
