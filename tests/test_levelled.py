@@ -159,3 +159,51 @@ def test_a_tilted_setup_is_named_refused_under_on_and_6dof_under_auto(survey, tm
     pl.run_stage("pairwise")
     assert not pl.level.levelled and f"{s.name} is not levelled" in pl.level.why
     assert not any(e.metrics.get("levelled") for e in pl.graph.edges)
+
+
+@pytest.mark.slow
+def test_a_ptx_survey_through_the_cli_levelled_with_its_sensor_origins(tmp_path) -> None:  # noqa: ANN001
+    """Three PTX setups exported in the registered frame (the scanners at their header positions), aligned
+    by ``wednesday align --levelled on --export e57``: every edge in 4 DoF, the poses as the synthetic truth
+    says, and the structured E57 export."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from helpers import REPO
+
+    from engine.io import read_scan_file
+    from engine.io.ptx import PtxSetup, write_ptx
+    from engine.synthetic.sensors import gridded
+
+    ds = make_dataset("site", 3, seed=13, points_per_scan=3000, overlap="chain")  # where three setups overlap
+    mesh, spots = ds.mesh, [np.asarray(ds.sensor_origins[n]) for n in ds.gt_world_from_scan]
+    folder = tmp_path / "survey"
+    folder.mkdir()
+    truth = {}
+    for i, (pos, heading) in enumerate(zip(spots, (0.0, 70.0, 200.0), strict=True)):
+        s = scan_terrestrial(mesh, pos, i, h_res_deg=0.4, v_res_deg=0.4, heading_deg=heading, max_range=30.0)
+        P, inten = gridded(s)
+        world = transform_points(s.world_from_scan, P.reshape(-1, 3)).reshape(P.shape)
+        write_ptx(folder / f"st{i}.ptx", [PtxSetup(world, inten, None, s.world_from_scan, np.eye(4))])
+        truth[f"st{i}.ptx"] = s.world_from_scan
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "engine.cli", "align", str(folder), "-o", str(out), "-q", "--workers",
+                        "1", "--levelled", "on", "--export", "e57", "--per-scan"], capture_output=True, text=True,
+                       timeout=900, cwd=REPO, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["levelled"]["levelled"] is True and summary["levelled"]["why"].startswith("on (config)")
+    graph = json.loads((out / "graph.json").read_text())
+    used = [e for e in graph["edges"] if e["used"]]
+    assert len(used) >= 2 and all(e["metrics"]["levelled"] is True for e in used)
+    poses = {p["name"]: np.asarray(p["world_from_scan"]) for p in json.loads((out / "poses.json").read_text())["scans"]}
+    # the points are in the registered frame already: every relative pose is the identity
+    for n in truth:
+        rot, trans = pose_errors(invert(poses["st0.ptx"]) @ poses[n], np.eye(4))
+        assert rot < 0.05 and trans < 0.02, (n, rot, trans)
+    per_scan = sorted((out / "per_scan").glob("*.e57"))
+    assert len(per_scan) == 3
+    back = read_scan_file(per_scan[0])[0]
+    assert back.grid is not None and back.intensity is not None

@@ -61,6 +61,21 @@ def test_points_already_in_the_registered_frame(setup_scan, tmp_path: Path) -> N
     np.testing.assert_allclose(scan.points, Pw[scan.grid[:, 0], scan.grid[:, 1]], atol=6e-6)
 
 
+def test_a_scanner_straight_above_the_origin_is_told_by_its_rows(tmp_path: Path) -> None:
+    """A shift along the scanner's vertical axis leaves every azimuth as it was, so the column fans cannot
+    tell the two frames apart; the rows can (a scanner steps its vertical angle evenly)."""
+    s = scan_terrestrial(make_site_scene(3, extent=40.0), [0.0, 0.0, 1.6], 5, h_res_deg=1.0, v_res_deg=1.0,
+                         heading_deg=0.0)
+    P, inten = gridded(s)
+    T = s.world_from_scan
+    Pw = transform_points(T, P.reshape(-1, 3)).reshape(P.shape)
+    (reg,) = read_scan_file(write_ptx(tmp_path / "reg.ptx", [PtxSetup(Pw, inten, None, T, np.eye(4))]))
+    assert reg.metadata["ptx_points"] == "registered frame", reg.metadata["ptx_points_why"]
+    np.testing.assert_allclose(reg.metadata["sensor_origin"], [0.0, 0.0, 1.6], atol=1e-9)
+    (loc,) = read_scan_file(write_ptx(tmp_path / "loc.ptx", [PtxSetup(P, inten, None, T, T)]))
+    assert loc.metadata["ptx_points"] == "scanner frame", loc.metadata["ptx_points_why"]
+
+
 def test_the_published_example_transform(tmp_path: Path) -> None:
     """The matrix is applied to row vectors ([x y z 1] @ M): the first point of the small example in the
     LAStools PTX notes lands at (2.156, 10.553, 2.685), as CloudCompare and Cyclone put it."""

@@ -110,6 +110,8 @@ class SceneView(QtWidgets.QWidget):
         self.show_labels = True
         self.show_ellipsoids = False
         self.ellipsoid_actor: Any = None
+        #: the scanner symbols at the setups' sensor positions (None: no scan has one)
+        self.scanner_actor: Any = None
         #: how much the ellipsoids are magnified (None: none drawn), and the note saying so
         self.ellipsoid_scale: float | None = None
         self.ellipsoid_note = ""
@@ -410,6 +412,9 @@ class SceneView(QtWidgets.QWidget):
         if self.ellipsoid_actor is not None:
             self.overlay.RemoveActor(self.ellipsoid_actor)
             self.ellipsoid_actor = None
+        if self.scanner_actor is not None:
+            self.overlay.RemoveActor(self.scanner_actor)
+            self.scanner_actor = None
         self.plotter.remove_actor("ellipsoid_note", render=False)
         self.ellipsoid_scale = None
         if self.label_actor is not None:
@@ -450,6 +455,7 @@ class SceneView(QtWidgets.QWidget):
         nodes = pv.PolyData(pts)
         nodes["color"] = np.array([np.array(scan_rgb(i)) * 255 for i in range(len(names))], np.uint8)
         self.node_actor = self._overlay_actor(nodes, point_size=max(10.0, 3 * self.point_size))
+        self._add_scanners(names)
         if self.show_ellipsoids:
             self._add_ellipsoids(names, pos)
         if self.show_labels:
@@ -470,6 +476,33 @@ class SceneView(QtWidgets.QWidget):
                 self.label_actor = label_actor
         if render:
             self.plotter.render()
+
+    def _add_scanners(self, names: list[str]) -> None:
+        """A scanner symbol (a head on a tripod cone, along the setup's own z axis) at each setup's sensor
+        position, for the scans whose file or config gives it, in the scan's colour."""
+        known = self.session.scanner_positions()
+        if not known:
+            return
+        size = 0.6 * 50.0 * self.session.length_scale() / 20.0  # a few percent of a scan's extent
+        parts = []
+        for i, n in enumerate(names):
+            if n not in known:
+                continue
+            T = self.poses.get(n, np.eye(4))
+            o = T[:3, :3] @ known[n] + T[:3, 3]
+            up = T[:3, 2]
+            head = pv.Cylinder(center=o + 0.25 * size * up, direction=up, radius=0.3 * size, height=0.5 * size,
+                               resolution=16)
+            legs = pv.Cone(center=o - 0.5 * size * up, direction=up, height=size, radius=0.45 * size,
+                           resolution=3)
+            for m in (head, legs):
+                m = m.triangulate()
+                m["color"] = np.tile(np.array(scan_rgb(i)) * 255, (m.n_points, 1)).astype(np.uint8)
+                parts.append(m)
+        if parts:
+            mesh = parts[0].merge(parts[1:]) if len(parts) > 1 else parts[0]
+            self.scanner_actor = self._overlay_actor(mesh, opacity=0.9)
+            self.scanner_actor.prop.lighting = True
 
     def _add_ellipsoids(self, names: list[str], pos: dict[str, np.ndarray]) -> None:
         """Each scan's 95 % position ellipsoid at its origin, in its colour, magnified by one factor for all

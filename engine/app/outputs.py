@@ -315,6 +315,8 @@ def summary_document(pipeline: Any, rows: list[dict[str, Any]] | None = None) ->
         "unread_files": list(pipeline.unread_files),
         "notices": list(pipeline.notices),
         "excluded_scans": list(pipeline.config.excluded_scans),
+        # whether the pairs were registered in 4 DoF (levelled setups), and the evidence per scan
+        "levelled": None if getattr(pipeline, "level", None) is None else pipeline.level.to_dict(),
         "edges": {
             "candidates": len(pipeline.graph.edges),
             "accepted": sum(e.accepted for e in pipeline.graph.edges),

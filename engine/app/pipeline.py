@@ -912,6 +912,13 @@ class Pipeline:
         a = np.asarray(self.info[name].metadata.get("sensor_origin", [0.0, 0.0, 0.0]), dtype=np.float64).reshape(-1)
         return a if a.shape == (3,) and np.isfinite(a).all() else np.zeros(3)
 
+    def scanner_positions(self) -> dict[str, np.ndarray]:
+        """The sensor position (scan frame) of every scan whose file or config gives one (a PTX header's
+        scanner position, an E57 setup's origin, ``sensor_origins``): the setups a viewer draws."""
+        return {n: self.sensor_origin(n) for n, i in self.info.items()
+                if n in self.config.sensor_origins or "sensor_origin" in i.metadata
+                or i.metadata.get("format") == "e57" and i.prior is not None}
+
     def _prepared(self, h: ScanHandle, folder: Path, scan_dir: Path) -> tuple[WorkingScan, Path | None]:
         """The working copy of one scan, and the file that holds it for the worker processes: from the cache
         of prepared scans when one was made from the same points, pose prior, resolution and settings, else

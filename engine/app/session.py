@@ -808,6 +808,11 @@ class Session:
             return {"checked": False, "passed": None, "failures": [], "text": "no folder open"}
         return quality_document(self.pipeline)
 
+    def scanner_positions(self) -> dict[str, np.ndarray]:
+        """Scan-frame sensor positions of the setups whose files or config give them
+        (:meth:`engine.app.pipeline.Pipeline.scanner_positions`); empty without a folder."""
+        return {} if self.pipeline is None else self.pipeline.scanner_positions()
+
     def loops(self) -> list[Any]:
         """The loops of a cycle basis of the used edges with their misclosures, worst first
         (:meth:`engine.app.pipeline.Pipeline.loops`); empty until the alignment has finished."""

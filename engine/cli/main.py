@@ -133,7 +133,7 @@ def _with_dispatch(cfg, scheduler: str | None, ship_scans: bool):  # type: ignor
 
 @app.command()
 def align(
-    scan_folder: Annotated[Path, typer.Argument(help="Folder of scans (PLY, PCD, XYZ/TXT/CSV/PTS, LAS/LAZ, E57).", metavar="SCAN_FOLDER")],
+    scan_folder: Annotated[Path, typer.Argument(help="Folder of scans (PLY, PCD, XYZ/TXT/CSV/PTS, LAS/LAZ, E57, PTX).", metavar="SCAN_FOLDER")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Results folder (created).")],
     config: Annotated[Path | None, typer.Option("--config", "-c", help="YAML config (see dump-config).")] = None,
     skip: Annotated[list[str] | None, typer.Option("--skip", help="Stage to skip (repeatable).")] = None,
@@ -155,6 +155,12 @@ def align(
         float | None, typer.Option("--check-links", min=0.0, max=0.99, metavar="FRACTION",
                                    help="Hold this share of the enabled edges out of the global stages (seeded, "
                                    "never a bridge) and report their residuals as an independent check.")
+    ] = None,
+    levelled: Annotated[
+        str | None, typer.Option("--levelled", metavar="auto|on|off",
+                                 help="Register heading and translation only (4 DoF) for setups levelled by the "
+                                 "scanner's compensator: on refuses a scan off level, auto decides from the "
+                                 "poses and the data (default: the config's, auto).")
     ] = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug messages on the console (the log file always has them).", metavar="")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.", metavar="")] = False,
@@ -197,6 +203,10 @@ def align(
             updates["disconnected"] = "largest_component"
         if check_links is not None:
             updates["check_links"] = check_links
+        if levelled is not None:
+            if levelled not in ("auto", "on", "off"):
+                raise UsageError(f"--levelled {levelled}: use auto, on or off")
+            updates["levelled"] = levelled
         if units is not None:
             updates["units"] = units
         if exclude:

@@ -243,6 +243,25 @@ def _column_fan_spread(points: np.ndarray, grid: np.ndarray, columns: int, origi
     return float(np.median(out)) if out else float("nan")
 
 
+def _row_elevation_spread(points: np.ndarray, grid: np.ndarray, columns: int, origin: np.ndarray,
+                          axes: np.ndarray, samples: int = 200) -> float:
+    """How far the elevations of a column's points, seen from ``origin``, are from a straight line in the row
+    index (a scanner steps its vertical angle evenly): the median over some columns of the RMS residual of
+    that line (radians). It tells a shift along the scanner's vertical axis, which leaves azimuths alone."""
+    q = (points - origin) @ axes
+    out = []
+    for c in np.unique(np.linspace(0, columns - 1, min(samples, columns)).astype(np.int64)):
+        sel = grid[:, 1] == c
+        if sel.sum() < 5:
+            continue
+        qc, rows = q[sel], grid[sel, 0].astype(np.float64)
+        el = np.arctan2(qc[:, 2], np.hypot(qc[:, 0], qc[:, 1]))
+        A = np.stack([np.ones_like(rows), rows], axis=1)
+        coef, *_ = np.linalg.lstsq(A, el, rcond=None)
+        out.append(float(np.sqrt(np.mean((A @ coef - el) ** 2))))
+    return float(np.median(out)) if out else float("nan")
+
+
 def _decide_convention(h: PtxHeader, points: np.ndarray, grid: np.ndarray) -> dict[str, Any]:
     """Which frame the points are in (see the module docstring), with the evidence."""
     S = h.scanner_pose
@@ -254,7 +273,14 @@ def _decide_convention(h: PtxHeader, points: np.ndarray, grid: np.ndarray) -> di
     why = f"column fan spread {local:.3g} from the origin, {registered:.3g} from the header's scanner pose"
     if np.isfinite(registered) and registered * FAN_MARGIN < local:
         return {"ptx_points": "registered frame", "ptx_points_why": why}
-    if not (np.isfinite(local) and local * FAN_MARGIN < registered):
+    if not (np.isfinite(local) and local * FAN_MARGIN < registered):  # the fans cannot tell: the rows can
+        el_local = _row_elevation_spread(points, grid, h.columns, np.zeros(3), np.eye(3))
+        el_reg = _row_elevation_spread(points, grid, h.columns, S[:3, 3], S[:3, :3])
+        why += f"; row elevation spread {el_local:.3g} from the origin, {el_reg:.3g} from the header's pose"
+        if np.isfinite(el_reg) and el_reg * FAN_MARGIN < el_local:
+            return {"ptx_points": "registered frame", "ptx_points_why": why}
+        if np.isfinite(el_local) and el_local * FAN_MARGIN < el_reg:
+            return {"ptx_points": "scanner frame", "ptx_points_why": why}
         log.warning("PTX setup at line %d: cannot tell which frame the points are in (%s); assuming the "
                     "scanner's", h.line, why)
         why += "; no clear winner, scanner frame assumed"

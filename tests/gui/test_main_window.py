@@ -928,3 +928,35 @@ def test_pose_uncertainty_ellipsoids_at_the_scan_origins(ran_window, qtbot) -> N
     finally:
         w.actions["ellipsoids"].trigger()
     assert w.scene.ellipsoid_actor is None and not w.actions["ellipsoids"].isChecked()
+
+
+def test_laser_setups_are_drawn_as_scanners_at_their_sensor_positions(qapp, qtbot, tmp_path) -> None:  # noqa: ANN001
+    """PTX setups exported in the registered frame: each scanner sits at its header's position, not at the
+    frame origin, and the 3D view draws it there."""
+    from engine.core.geometry import make_transform, transform_points
+    from engine.io.ptx import PtxSetup, write_ptx
+    from engine.synthetic.scenes import make_site_scene
+    from engine.synthetic.sensors import gridded, scan_terrestrial
+
+    site = make_site_scene(2, extent=40.0)
+    spots = [[0.0, 0.0, 1.6], [6.0, 3.0, 1.7]]
+    for i, p in enumerate(spots):
+        s = scan_terrestrial(site, p, i, h_res_deg=1.0, v_res_deg=1.0, heading_deg=20.0 * i)
+        P, inten = gridded(s)
+        world = transform_points(s.world_from_scan, P.reshape(-1, 3)).reshape(P.shape)
+        write_ptx(tmp_path / f"setup{i}.ptx", [PtxSetup(world, inten, None, s.world_from_scan, np.eye(4))])
+    w = make_window(qapp)
+    try:
+        with qtbot.waitSignal(w.controller.opened, timeout=120_000):
+            assert w.open_folder(tmp_path)
+        qtbot.waitUntil(lambda: not w.controller.busy, timeout=30_000)
+        w.scene.update_graph()
+        actor = w.scene.scanner_actor
+        assert actor is not None
+        pts = np.asarray(actor.mapper.dataset.points, dtype=np.float64)
+        for p in spots:  # a symbol within half a metre of each scanner (the poses are the identity here)
+            assert np.linalg.norm(pts - np.asarray(p), axis=1).min() < 0.5
+        assert np.linalg.norm(pts, axis=1).min() > 0.2 or np.allclose(spots[0], 0)  # not at a frame origin
+        assert make_transform(np.eye(3), np.zeros(3)).shape == (4, 4)
+    finally:
+        close_window(qapp, w)
