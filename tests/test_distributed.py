@@ -290,3 +290,26 @@ def test_executor_cancels_its_pending_tasks(cluster) -> None:
             progress.token.cancel()
     assert got == [0.2]
     assert ex.stats["cancelled"] == 3 and ex.stats["tasks"] == 1  # the other three submitted (at most 4 pending)
+
+
+def test_the_scans_are_prepared_on_the_cluster(scans: Path, cluster, pool_run: Pipeline, tmp_path: Path,
+                                               caplog: pytest.LogCaptureFixture) -> None:
+    """With a scheduler, the workers read the scan files and prepare the working copies (into the shared
+    cache): the same copies as prepared here, bit for bit, and the same result."""
+    caplog.set_level(logging.INFO)
+    pipe = _pipeline(scans, tmp_path / "remote", scheduler=cluster.scheduler_address)
+    pipe.prepare()
+    assert "preparing 4 scans on the Dask scheduler" in caplog.text
+    assert "workers read the 4 scan files from shared storage" in caplog.text
+    for n, ws in pipe.working.items():
+        ref = pool_run.working[n]
+        for a in ("coarse", "coarse_normals", "features", "fine", "fine_normals"):
+            assert np.array_equal(getattr(ws, a), getattr(ref, a)), (n, a)
+        assert Path(pipe.working_files[n]).is_file()
+    pipe.run()
+    _same(pool_run, pipe)
+    # a second pipeline over the same work folder finds every copy in the cache: nothing goes to the cluster
+    caplog.clear()
+    again = _pipeline(scans, tmp_path / "remote", scheduler=cluster.scheduler_address)
+    again.prepare()
+    assert "preparing" not in caplog.text or "on the Dask scheduler" not in caplog.text

@@ -224,6 +224,37 @@ def _results_config(config: PipelineConfig, stage: str) -> Any:
     return section.model_dump(exclude=set(DISPATCH_FIELDS)) if stage == "pairwise" else section
 
 
+# ------------------------------------------------------------------ preparing on a Dask cluster
+_PREPARE: dict[str, Any] = {}
+
+
+def _init_prepare_worker(resolution: Resolution, classical: Any, max_layering: float) -> None:
+    _PREPARE.update(resolution=resolution, classical=classical, max_layering=max_layering)
+
+
+def _release_prepare_worker() -> None:
+    _PREPARE.clear()
+
+
+def _prepare_task(item: tuple) -> str | WorkingScan:
+    """A worker's preparation of one scan: read it from its file, prepare it, write it into the cache; the
+    path, or the working copy itself when the cache cannot be written from this worker."""
+    from engine.io import iter_scan_file
+
+    path, file_name, index, name, num_points, origin, out = item
+    scan = next(iter(iter_scan_file(path, file_name, index)))
+    if scan.name != name or scan.num_points != num_points:
+        raise ScanReadError(path, f"holds {scan.name} with {scan.num_points} points, not the {num_points} of {name} "
+                                  "(the file changed since it was read)")
+    ws = prepare_scan(scan, _PREPARE["resolution"], _PREPARE["classical"], max_layering=_PREPARE["max_layering"],
+                      sensor_origin=np.asarray(origin, dtype=np.float64))
+    try:
+        save_working_scan(ws, out)
+    except OSError:
+        return ws
+    return out
+
+
 def _check_excluded(config: PipelineConfig, names: list[str]) -> None:
     """``ConfigError`` when ``excluded_scans`` names a scan that is not in the folder, or leaves fewer than
     two scans to align."""
@@ -889,15 +920,17 @@ class Pipeline:
         scan_dir = self.work_dir / "scans"  # made when a copy is not cached (see _prepared)
         prepared = self.work_dir / "cache" / "prepared"
         prepared.mkdir(parents=True, exist_ok=True)
+        remote = self._prepare_on_cluster(handles, prepared, progress)
         for h in handles:
             progress.check()
-            ws, file = self._prepared(h, prepared, scan_dir)
+            ws, file = remote[h.name] if h.name in remote else self._prepared(h, prepared, scan_dir)
             self.working[h.name] = ws
             if file is not None:
                 self.working_files[h.name] = file
             else:
                 self.working_files.pop(h.name, None)
-            progress.advance()
+            if h.name not in remote:  # the cluster's were counted as they came back
+                progress.advance()
         progress.finish()
         if not self._keep_scans:
             for h in handles:
@@ -919,6 +952,60 @@ class Pipeline:
                 if n in self.config.sensor_origins or "sensor_origin" in i.metadata
                 or i.metadata.get("format") == "e57" and i.prior is not None}
 
+    def _prepared_key(self, h: ScanHandle) -> str:
+        """The cache key of a scan's working copy: its points, pose prior, sensor origin, the resolution, the
+        matcher's settings and the preparation code."""
+        assert self.resolution is not None
+        return config_key(kind="prepared", code=_prepare_code_version(), fingerprint=h.fingerprint,
+                          prior=None if h.prior is None else np.asarray(h.prior).tolist(),
+                          sensor_origin=self.sensor_origin(h.name).tolist(),
+                          voxel=self.resolution.voxel, fine_voxel=self.resolution.fine_voxel,
+                          classical=self.config.pairwise.classical.model_dump(mode="json"),
+                          max_layering=self.config.pairwise.verification.max_layering)
+
+    def _prepare_on_cluster(self, handles: list[ScanHandle], folder: Path,
+                            progress: Progress) -> dict[str, tuple[WorkingScan, Path]]:
+        """With a Dask scheduler (``pairwise.scheduler`` or ``$WEDNESDAY_SCHEDULER``) and the folder cache on:
+        the scans whose working copies are not cached yet, prepared on the cluster. Each worker reads its scan
+        from the scan file (shared storage, at the path this process reads it from) and writes the copy into
+        the cache (also shared), where this process loads it; the copy comes back in the task's result when
+        the worker cannot write there. When the workers cannot read the scan files they are prepared here, as
+        without a scheduler (logged). The copies are the same as those prepared here."""
+        from engine.core.distributed import DaskExecutor, resolve_scheduler
+        from engine.core.errors import SchedulerError
+
+        address, source = resolve_scheduler(self.config.pairwise.scheduler)
+        if address is None or not self.config.pairwise.cache:
+            return {}
+        todo = []
+        for h in handles:
+            path = folder / f"{self._prepared_key(h)}.npz"
+            if not path.is_file() and Path(h.source_path).is_file():
+                todo.append((h, path))
+        if not todo:
+            return {}
+        files = {h.name: str(Path(h.source_path).resolve()) for h, _ in todo}
+        cfg = self.config.pairwise
+        executor = DaskExecutor(address, _init_prepare_worker,
+                                (self.resolution, cfg.classical, cfg.verification.max_layering), files=files,
+                                finalizer=_release_prepare_worker, what="scan files")
+        items = [(files[h.name], h.file_name, h.index_in_file, h.name, h.num_points,
+                  self.sensor_origin(h.name).tolist(), str(path.resolve())) for h, path in todo]
+        log.info("preparing %d scans on the Dask scheduler %s (%s)", len(items), address, source)
+        out: dict[str, tuple[WorkingScan, Path]] = {}
+        try:
+            for item, result in executor.map_unordered(_prepare_task, items, progress):
+                ws = load_working_scan(result) if isinstance(result, str) else result
+                if not isinstance(result, str):  # the worker could not write the cache: written here
+                    save_working_scan(ws, item[6])
+                out[item[3]] = (ws, Path(item[6]))
+                progress.advance()
+        except SchedulerError as exc:
+            if "cannot read" not in exc.reason:
+                raise
+            log.warning("Dask: %s; the scans are prepared here", exc.reason)
+        return out
+
     def _prepared(self, h: ScanHandle, folder: Path, scan_dir: Path) -> tuple[WorkingScan, Path | None]:
         """The working copy of one scan, and the file that holds it for the worker processes: from the cache
         of prepared scans when one was made from the same points, pose prior, resolution and settings, else
@@ -928,13 +1015,7 @@ class Pipeline:
         that cannot be written (the workers then get the copies in memory)."""
         assert self.resolution is not None
         origin = self.sensor_origin(h.name)
-        key = config_key(kind="prepared", code=_prepare_code_version(), fingerprint=h.fingerprint,
-                         prior=None if h.prior is None else np.asarray(h.prior).tolist(),
-                         sensor_origin=origin.tolist(),
-                         voxel=self.resolution.voxel, fine_voxel=self.resolution.fine_voxel,
-                         classical=self.config.pairwise.classical.model_dump(mode="json"),
-                         max_layering=self.config.pairwise.verification.max_layering)
-        path = folder / f"{key}.npz"
+        path = folder / f"{self._prepared_key(h)}.npz"
         use_cache = self.config.pairwise.cache
         if use_cache and path.is_file():
             try:

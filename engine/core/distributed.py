@@ -312,8 +312,11 @@ class DaskExecutor:
         retries: int = 2,
         max_pending: int | None = None,
         timeout: float | None = None,
+        what: str = "working-copy files",
     ):
         self.scheduler = scheduler
+        #: what ``files`` are, for the log
+        self.what = what
         self.initializer = initializer
         self.initargs = initargs
         self.files = dict(files) if files is not None else None
@@ -363,8 +366,7 @@ class DaskExecutor:
             return "ship"
         blind = {a: r for a, r in reports.items() if r["unreadable"]}
         if not blind:
-            log.info("Dask: %d workers read the %d working-copy files from shared storage", len(reports),
-                     len(paths))
+            log.info("Dask: %d workers read the %d %s from shared storage", len(reports), len(paths), self.what)
             return "shared"
         a, r = next(iter(blind.items()))
         if not can_ship:
