@@ -206,7 +206,10 @@ def test_the_hand_alignment_dialog_closes_with_its_scans(qapp, qtbot, sample_fol
         with qtbot.waitSignal(w.controller.opened, timeout=60_000):
             w.open_folder(sample_folder)  # the unsaved work is discarded (the tests' answer)
         assert w.hand_dialog is None
-        qtbot.waitUntil(lambda: not dlg.isVisible(), timeout=5_000)
+        import shiboken6
+
+        # closed: hidden, or already deleted (it deletes itself on close, sometimes before the first look)
+        qtbot.waitUntil(lambda: not shiboken6.isValid(dlg) or not dlg.isVisible(), timeout=5_000)
     finally:
         close_window(qapp, w)
 
