@@ -88,7 +88,7 @@ def read_scans(source: PathLike | Sequence[PathLike], *, recursive: bool = False
     progress.start("reading scans", len(paths))
     for p in paths:
         progress.check()
-        scans.add_file(iter_scan_file(p, p.name), p.name)
+        scans.add_file(iter_scan_file(p, p.name, progress=progress), p.name)
         progress.advance()
     progress.finish()
     scans.unread = []

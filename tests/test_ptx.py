@@ -176,6 +176,47 @@ def test_big_setups_are_parsed_in_blocks(setup_scan, tmp_path: Path, monkeypatch
         np.testing.assert_array_equal(a.grid, b.grid)
 
 
+def test_a_big_file_reports_its_progress_and_can_be_cancelled_inside(setup_scan, tmp_path: Path,  # noqa: ANN001
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """The progress bar's text follows a big PTX file's read, and a cancel stops it between blocks with
+    ``Cancelled`` (not as a read error of the file)."""
+    import engine.io.ptx as ptx
+    from engine.core.errors import Cancelled
+    from engine.core.progress import RecordingProgress
+    from engine.io import iter_scan_file, read_folder
+    from engine.io.scan_source import ScanSet
+
+    P, inten = gridded(setup_scan)
+    (tmp_path / "big").mkdir()
+    path = write_ptx(tmp_path / "big" / "site.ptx", [PtxSetup(P, inten)])
+    monkeypatch.setattr(ptx, "BLOCK_BYTES", path.stat().st_size // 20)
+    monkeypatch.setattr(ptx, "PROGRESS_BYTES", 1)
+    texts: list[str] = []
+    progress = RecordingProgress()
+    monkeypatch.setattr(progress, "message", texts.append)
+    (scan,) = iter_scan_file(path, progress=progress)
+    shown = [int(t.split(": ")[1].rstrip(" %")) for t in texts]
+    assert texts[0].startswith("site.ptx: ") and len(shown) >= 10 and shown == sorted(shown) and shown[-1] == 100
+    # a cancel half-way through the file stops the read there
+    halfway = RecordingProgress()
+
+    def cancel_at_half(text: str) -> None:
+        texts.append(text)
+        if int(text.split(": ")[1].rstrip(" %")) >= 50:
+            halfway.token.cancel()
+
+    monkeypatch.setattr(halfway, "message", cancel_at_half)
+    texts.clear()
+    with pytest.raises(Cancelled):
+        next(iter(iter_scan_file(path, progress=halfway)))
+    assert 50 <= int(texts[-1].split(": ")[1].rstrip(" %")) < 100
+    progress.token.cancel()
+    # through the folder reader (the CLI's and the GUI's way in) too
+    with pytest.raises(Cancelled):
+        read_folder(path.parent, into=ScanSet.start(0, None), progress=progress)
+    assert scan.num_points > 0
+
+
 def test_grid_intensity_and_pose_round_trip_through_the_e57_export(setup_scan, tmp_path: Path) -> None:  # noqa: ANN001
     """PTX setups in, per-scan E57 data3D out: structured (rowIndex/columnIndex and indexBounds), with their
     intensity and their pose; our own reader gives back the same grid cells, values and pose. A decimated

@@ -47,7 +47,7 @@ import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -55,6 +55,9 @@ from engine.core.errors import ExportError, ScanReadError
 from engine.core.scan import Scan
 from engine.io._common import atomic_write, build_scan, scan_reader
 from engine.io.registry import register_reader
+
+if TYPE_CHECKING:
+    from engine.core.progress import Progress
 
 log = logging.getLogger(__name__)
 
@@ -85,12 +88,14 @@ class PtxHeader:
 class _Reader:
     """Lines of a PTX file with their numbers, in blocks."""
 
-    def __init__(self, f: IO[bytes], path: Path, size: int):
+    def __init__(self, f: IO[bytes], path: Path, size: int, progress: Progress | None = None):
         self.f, self.path, self.size = f, path, size
+        self.progress = progress
         self.buf = b""
         self.line = 0  # lines consumed so far
         self.eof = False
         self._logged = 0
+        self._shown = 0
 
     def _fill(self) -> bool:
         if self.eof:
@@ -106,6 +111,11 @@ class _Reader:
         if self.size >= PROGRESS_BYTES and done * 10 // self.size > self._logged:
             self._logged = int(done * 10 // self.size)
             log.info("reading %s: %d %%", self.path.name, 100 * done // self.size)
+        if self.progress is not None:  # the bar's text for big files; a cancel stops the read at the next block
+            self.progress.check()
+            if self.size >= PROGRESS_BYTES and 100 * done // self.size > self._shown:
+                self._shown = int(100 * done // self.size)
+                self.progress.message(f"{self.path.name}: {self._shown} %")
         return True
 
     def next_nonblank(self) -> bytes | None:
@@ -357,12 +367,15 @@ def _read_setup(r: _Reader, h: PtxHeader, name: str, index: int) -> Scan:
     return scan
 
 
-def iter_ptx(path: str | Path, name: str, index: int | None = None) -> Iterator[Scan]:
-    """The setups of a PTX file one at a time (``index``: only that one; the others are parsed past)."""
+def iter_ptx(path: str | Path, name: str, index: int | None = None,
+             progress: Progress | None = None) -> Iterator[Scan]:
+    """The setups of a PTX file one at a time (``index``: only that one; the others are parsed past).
+    ``progress``: told how far into a big file the read is (its message), and checked for a cancel at
+    every block."""
     path = Path(path)
     size = os.path.getsize(path)
     with open(path, "rb") as f:
-        r = _Reader(f, path, size)
+        r = _Reader(f, path, size, progress)
         i = 0
         while True:
             h = _header(r)

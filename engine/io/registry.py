@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from engine.core.errors import InvalidScanError, ScanReadError, UnsupportedFormatError
+from engine.core.errors import Cancelled, InvalidScanError, ScanReadError, UnsupportedFormatError
 from engine.core.scan import Scan
 
 if TYPE_CHECKING:
@@ -52,7 +52,7 @@ def _as_read_error(path: Path) -> Iterator[None]:
     """A parser failing on ``path`` (corrupt input, a huge bogus count) as a ``ScanReadError`` naming it."""
     try:
         yield
-    except ScanReadError:
+    except (ScanReadError, Cancelled):
         raise
     except MemoryError:
         raise ScanReadError(path, "not enough memory to read the file (header counts may be corrupt)") from None
@@ -114,10 +114,12 @@ class FolderReadResult:
 _IGNORED_SUFFIXES = {".txt.info", ".json", ".yaml", ".yml", ".md", ".log", ".conf", ".sha256", ".db", ".png"}
 
 
-def iter_scan_file(path: str | Path, name: str | None = None, index: int | None = None) -> Iterator[Scan]:
+def iter_scan_file(path: str | Path, name: str | None = None, index: int | None = None,
+                   progress: Progress | None = None) -> Iterator[Scan]:
     """The scans of one file, as :func:`read_scan_file` reads and checks them, one at a time where the format
     allows it (an E57 or PTX file's scans are read one by one), else all read at once. ``index``: only the scan
-    at that position in the file."""
+    at that position in the file. ``progress``: a PTX file's read reports how far it is and can be cancelled
+    between its blocks."""
     path = Path(path)
     if path.suffix.lower() not in (".e57", ".ptx"):
         for s in read_scan_file(path, name):
@@ -128,8 +130,8 @@ def iter_scan_file(path: str | Path, name: str | None = None, index: int | None 
     from engine.io.e57 import iter_e57
     from engine.io.ptx import iter_ptx
 
-    it = iter_e57 if path.suffix.lower() == ".e57" else iter_ptx
-    scans = it(path, name if name is not None else path.name, index)
+    label = name if name is not None else path.name
+    scans = iter_e57(path, label, index) if path.suffix.lower() == ".e57" else iter_ptx(path, label, index, progress)
     found = 0
     while True:
         with _as_read_error(path):
@@ -255,7 +257,8 @@ def read_folder(folder: str | Path, recursive: bool = False, strict: bool = Fals
             if into is None:
                 result.scans.extend(_registrable(read_scan_file(p, rel), p, rel, result, strict))
             else:  # one scan at a time (an E57 file's scans too), a cancel checked between them
-                into.add_file(_checked(_registrable(iter_scan_file(p, rel), p, rel, result, strict), progress), rel)
+                scans = _registrable(iter_scan_file(p, rel, progress=progress), p, rel, result, strict)
+                into.add_file(_checked(scans, progress), rel)
         except ScanReadError as exc:
             if strict:
                 raise
