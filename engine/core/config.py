@@ -120,6 +120,10 @@ class ClassicalMatcherConfig(_Section):
         "voxels on the fine clouds (none: keep the point-to-plane result)",
     )
     max_correspondences: int = Field(4000, ge=10, description="correspondences stored per edge")
+    fine_support_fraction: float = Field(
+        0.5, ge=0, le=1, description="a hypothesis goes on to the fine ICP (and to its second, robust pass) only "
+        "with a feature support of at least this fraction of verification.min_inliers (0: every hypothesis)",
+    )
 
 
 class OdinMatcherConfig(_Section):

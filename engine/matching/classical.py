@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -144,6 +145,18 @@ def _distinct(Hs: np.ndarray, counts: np.ndarray, limit: int, rot_deg: float, tr
     return keep
 
 
+def _distinct_poses(poses: list[np.ndarray], keys: list[int], fine_voxel: float) -> list[int]:
+    """``keys`` without those whose pose repeats an earlier one (within 0.1 deg and a tenth of the fine voxel):
+    coarse ICP often takes several hypotheses to the same pose, and refining it twice gives the same result."""
+    keep: list[int] = []
+    kept: list[np.ndarray] = []
+    for k, T in zip(keys, poses):
+        if all((lambda e: e[0] > 0.1 or e[1] > 0.1 * fine_voxel)(pose_errors(T, U)) for U in kept):
+            keep.append(k)
+            kept.append(T)
+    return keep
+
+
 def origin_shift(points: np.ndarray) -> np.ndarray:
     """The translation ICP subtracts from a cloud: its centroid when the cloud lies far from its frame's origin
     (:func:`engine.core.geometry.far_anchor`, radius the RMS distance from the centroid), else zero. ICP's rotation
@@ -195,19 +208,25 @@ def point_to_plane_icp(source_pts: np.ndarray, target_pts: np.ndarray, target_no
 
 
 def refine_fine(source: WorkingScan, target: WorkingScan, T: np.ndarray, voxel: float,
-                config: ClassicalMatcherConfig, levelled: bool = False) -> np.ndarray:
+                config: ClassicalMatcherConfig, levelled: bool = False,
+                proceed: Callable[[np.ndarray], bool] | None = None) -> np.ndarray:
     """The matcher's fine refinement of ``T`` (target_from_source) on the fine working copies: point-to-plane
     ICP at ``icp_fine_distance_factor`` voxels, then with a Tukey kernel at ``icp_final_distance_factor``
-    (``levelled``: over heading and translation only)."""
+    (``levelled``: over heading and translation only). ``proceed``: asked with the first pass's pose whether
+    the second pass is worth running (when not, that pose is the result)."""
     if levelled:
         tree = target.tree("fine")
         T = point_to_plane_icp_yaw(source.fine, target.fine, target.fine_normals, T,
                                    config.icp_fine_distance_factor * voxel, config.icp_iterations, tree=tree)
+        if proceed is not None and not proceed(T):
+            return T
         return point_to_plane_icp_yaw(source.fine, target.fine, target.fine_normals, T,
                                       config.icp_final_distance_factor * voxel, config.icp_iterations, robust=True,
                                       tree=tree)
     T = point_to_plane_icp(source.fine, target.fine, target.fine_normals, T,
                            config.icp_fine_distance_factor * voxel, config.icp_iterations)
+    if proceed is not None and not proceed(T):
+        return T
     return point_to_plane_icp(source.fine, target.fine, target.fine_normals, T,
                               config.icp_final_distance_factor * voxel, config.icp_iterations, robust=True)
 
@@ -353,12 +372,27 @@ def register_pair(
             metrics={**best_ov.verdict.as_metrics(), **base_metrics, "feature_support": best_ov.support},
             seconds=time.perf_counter() - t0,
         )
-    # fine ICP + fine verification: the best two with the free-space check and the best by overlap alone
-    by_vis = sorted(range(len(coarse)), key=lambda i: -coarse[i].score(True))[:2]
-    by_ov = sorted(range(len(coarse)), key=lambda i: -coarse[i].score(False))[:1]
+    # fine ICP + fine verification: the best two with the free-space check and the best by overlap alone, among
+    # the hypotheses whose feature support can still reach the acceptance floor (the fine refinement moves a
+    # pose by about a voxel: it does not multiply its support), each pose refined once
+    floor = config.fine_support_fraction * verification.min_inliers
+    hopeful = [i for i, c in enumerate(coarse) if c.support >= floor]
+    if not hopeful:
+        best = max(coarse, key=lambda c: (c.support, c.verdict.overlap))
+        return PairResult(
+            source.name, target.name, METHOD, best.T, False,
+            f"feature support {best.support} < {config.fine_support_fraction:g} x {verification.min_inliers} "
+            "for every hypothesis (coarse)",
+            metrics={**best.verdict.as_metrics(), **base_metrics, "feature_support": best.support},
+            seconds=time.perf_counter() - t0,
+        )
+    by_vis = sorted(hopeful, key=lambda i: -coarse[i].score(True))[:2]
+    by_ov = sorted(hopeful, key=lambda i: -coarse[i].score(False))[:1]
     finals: dict[int, Candidate] = {}
-    for i in dict.fromkeys(by_vis + by_ov):
-        Tf = refine_fine(source, target, coarse[i].T, v, config, levelled)
+    for i in _distinct_poses([coarse[k].T for k in dict.fromkeys(by_vis + by_ov)], list(dict.fromkeys(by_vis + by_ov)),
+                             fv):
+        Tf = refine_fine(source, target, coarse[i].T, v, config, levelled,
+                         proceed=lambda T: fm.support(source, target, T, radius) >= floor)
         clock.lap("fine_icp")
         vd = verify(source, target, Tf, v, fv, verification, level="fine")
         finals[i] = Candidate(Tf, vd, fm.support(source, target, Tf, radius), "fine")
