@@ -207,3 +207,39 @@ def test_a_ptx_survey_through_the_cli_levelled_with_its_sensor_origins(tmp_path)
     assert len(per_scan) == 3
     back = read_scan_file(per_scan[0])[0]
     assert back.grid is not None and back.intensity is not None
+
+
+def test_a_tilted_decoy_wins_in_6dof_and_loses_in_4dof(survey) -> None:  # noqa: ANN001
+    """Repeated structure seen tilted (a copy of an object on a slope, a mirror-like facade) gives feature
+    matches that agree with each other on a *tilted* pose. Here they outnumber the true matches of two
+    levelled setups of the synthetic site 5:3, among random ones: the 6-DoF hypotheses follow the decoy;
+    the 4-DoF ones cannot tilt, so the decoy's matches stop agreeing with each other and the true pose wins."""
+    from engine.matching.classical import sc2_hypotheses
+
+    rng = np.random.default_rng(7)
+    a, b = survey.scans[0], survey.scans[1]
+    gt = survey.gt_world_from_scan
+    T_gt = invert(gt[a.name]) @ gt[b.name]  # target a from source b
+    voxel = 0.25
+    src = b.points[rng.choice(len(b.points), 700, replace=False)]
+    true_s = src[:150]
+    decoy_s = src[150:400]
+    centre = decoy_s.mean(axis=0)
+    tilt = make_transform(so3_exp(np.array([math.radians(12.0), 0.0, 0.0])), np.zeros(3))
+    about = make_transform(np.eye(3), centre) @ tilt @ make_transform(np.eye(3), -centre)
+    T_decoy = T_gt @ about
+    noise = lambda n: rng.normal(scale=0.2 * voxel, size=(n, 3))  # noqa: E731
+    S = np.concatenate([true_s, decoy_s, src[400:]])
+    T = np.concatenate([transform_points(T_gt, true_s) + noise(150), transform_points(T_decoy, decoy_s) + noise(250),
+                        a.points[rng.choice(len(a.points), 300, replace=False)]])
+    order = rng.permutation(len(S))
+    S, T = S[order], T[order]
+    best = {}
+    for levelled in (False, True):
+        Hs, counts = sc2_hypotheses(S, T, thr=2.0 * voxel, inlier_thr=1.5 * voxel, levelled=levelled)
+        best[levelled] = Hs[int(np.argmax(counts))]
+    rot6, _ = pose_errors(best[False], T_gt)
+    rot6_decoy, trans6_decoy = pose_errors(best[False], T_decoy)
+    rot4, trans4 = pose_errors(best[True], T_gt)
+    assert rot6 > 10.0 and rot6_decoy < 1.0 and trans6_decoy < voxel  # 6 DoF: the decoy
+    assert rot4 < 1.0 and trans4 < voxel and tilt_deg(best[True][:3, :3]) < 1e-9  # 4 DoF: the truth
