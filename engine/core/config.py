@@ -115,11 +115,6 @@ class ClassicalMatcherConfig(_Section):
         0.5, gt=0, description="last, robust (Tukey) ICP pass distance / voxel (on the fine cloud)"
     )
     icp_iterations: int = Field(40, ge=1)
-    icp_final_iterations: int = Field(
-        10, ge=1, description="iterations of the last, robust ICP pass: it creeps rather than converges, and the "
-        "polish that follows an accepted pair reaches the same pose from 10 as from 40 iterations (3DMatch hotel3 "
-        "benchmark pairs: at most 0.03 deg apart, median 0.003 deg); raise it with polish: none",
-    )
     polish: Literal["gicp", "none"] = Field(
         "gicp", description="last refinement of an accepted pair: generalized ICP at icp_final_distance_factor "
         "voxels on the fine clouds (none: keep the point-to-plane result)",

@@ -211,8 +211,8 @@ def refine_fine(source: WorkingScan, target: WorkingScan, T: np.ndarray, voxel: 
                 config: ClassicalMatcherConfig, levelled: bool = False,
                 proceed: Callable[[np.ndarray], bool] | None = None) -> np.ndarray:
     """The matcher's fine refinement of ``T`` (target_from_source) on the fine working copies: point-to-plane
-    ICP at ``icp_fine_distance_factor`` voxels, then with a Tukey kernel at ``icp_final_distance_factor`` for
-    ``icp_final_iterations`` (``levelled``: over heading and translation only). ``proceed``: asked with the first pass's pose whether
+    ICP at ``icp_fine_distance_factor`` voxels, then with a Tukey kernel at ``icp_final_distance_factor``
+    (``levelled``: over heading and translation only). ``proceed``: asked with the first pass's pose whether
     the second pass is worth running (when not, that pose is the result)."""
     if levelled:
         tree = target.tree("fine")
@@ -221,14 +221,14 @@ def refine_fine(source: WorkingScan, target: WorkingScan, T: np.ndarray, voxel: 
         if proceed is not None and not proceed(T):
             return T
         return point_to_plane_icp_yaw(source.fine, target.fine, target.fine_normals, T,
-                                      config.icp_final_distance_factor * voxel, config.icp_final_iterations,
-                                      robust=True, tree=tree)
+                                      config.icp_final_distance_factor * voxel, config.icp_iterations, robust=True,
+                                      tree=tree)
     T = point_to_plane_icp(source.fine, target.fine, target.fine_normals, T,
                            config.icp_fine_distance_factor * voxel, config.icp_iterations)
     if proceed is not None and not proceed(T):
         return T
     return point_to_plane_icp(source.fine, target.fine, target.fine_normals, T,
-                              config.icp_final_distance_factor * voxel, config.icp_final_iterations, robust=True)
+                              config.icp_final_distance_factor * voxel, config.icp_iterations, robust=True)
 
 
 def polish(source: WorkingScan, target: WorkingScan, T: np.ndarray, voxel: float,
