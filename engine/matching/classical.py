@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -150,7 +150,7 @@ def _distinct_poses(poses: list[np.ndarray], keys: list[int], fine_voxel: float)
     coarse ICP often takes several hypotheses to the same pose, and refining it twice gives the same result."""
     keep: list[int] = []
     kept: list[np.ndarray] = []
-    for k, T in zip(keys, poses):
+    for k, T in zip(keys, poses, strict=True):
         if all((lambda e: e[0] > 0.1 or e[1] > 0.1 * fine_voxel)(pose_errors(T, U)) for U in kept):
             keep.append(k)
             kept.append(T)
