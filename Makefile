@@ -102,6 +102,7 @@ docs: setup
 	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --site-dir build/site
 
 bench: setup
+	$(PIP) install -r requirements/bench.txt
 	@if [ -z "$(strip $(BENCH))" ]; then echo "no benchmark scripts yet (bench/bench_*.py)"; fi
 	@for b in $(BENCH); do echo "== $$b $(BENCH_ARGS)"; $(PY) "$$b" $(BENCH_ARGS); done
 
