@@ -257,9 +257,10 @@ def open_project(path: PathLike, *, read_only: bool = False, work_dir: PathLike 
 
 def evaluate(poses: Mapping[str, np.ndarray] | PathLike | Alignment, ground_truth: Mapping[str, np.ndarray] | PathLike,
              *, rotation_threshold_deg: float = 5.0, translation_threshold: str = "0.3",
-             scene_size: float | None = None) -> Any:
+             scene_size: float | None = None, points: Mapping[str, np.ndarray] | None = None) -> Any:
     """Score poses against a ground truth over all pairs of scans (relative poses, so the frames need not
-    agree): rotation error (degrees), translation error and recall at the thresholds.
+    agree): rotation error (degrees), translation error and recall at the thresholds, and with ``points``
+    the point error.
 
     Parameters
     ----------
@@ -269,6 +270,10 @@ def evaluate(poses: Mapping[str, np.ndarray] | PathLike | Alignment, ground_trut
         ``world_from_scan`` by name, or a ``gt_world_from_scan.json`` file.
     rotation_threshold_deg, translation_threshold
         The recall thresholds; the translation one in scan units, or ``"2%"`` of ``scene_size``.
+    points
+        Scan-local points by name (``Scan.points`` of :func:`read_scans`): adds the point error, the RMS
+        displacement of both scans' points under the estimated against the true relative pose, which does
+        not depend on where the scans' frame origins lie (``point_rms_mean`` and the pairs' ``point_rms``).
 
     Returns
     -------
@@ -287,4 +292,5 @@ def evaluate(poses: Mapping[str, np.ndarray] | PathLike | Alignment, ground_trut
     else:
         est = dict(poses)
     gt = load_poses(ground_truth)[0] if isinstance(ground_truth, (str, Path)) else dict(ground_truth)
-    return _evaluate(est, gt, [rotation_threshold_deg], [translation_threshold], scene_size=scene_size, units=units)
+    return _evaluate(est, gt, [rotation_threshold_deg], [translation_threshold], scene_size=scene_size, units=units,
+                     points=dict(points) if points is not None else None)

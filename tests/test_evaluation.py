@@ -13,7 +13,7 @@ import pytest
 
 from engine.app.evaluation import evaluate, evaluate_benchmark_pairs, load_poses, read_poses
 from engine.core.errors import ConfigError, InvalidTransformError, UsageError, WednesdayError
-from engine.core.geometry import invert, make_transform, so3_exp
+from engine.core.geometry import invert, make_transform, so3_exp, transform_points
 
 
 def _poses(n: int, seed: int) -> dict[str, np.ndarray]:
@@ -211,3 +211,35 @@ def test_wrong_edges_names_the_used_edges_the_truth_contradicts_and_the_checks_t
     assert not wrong[0]["flagged_join"]
     assert wrong[0]["passed"] == ["verification (overlap 0.40, score 0.80)", "2 consistent triangle(s)",
                                   "rotation-averaging weight 0.97"]
+
+
+def test_point_error_is_the_rms_displacement_of_both_scans_points() -> None:
+    rng = np.random.default_rng(4)
+    gt = _poses(3, 2)
+    pts = {n: rng.normal(size=(500, 3)) * [2.0, 1.0, 0.5] + rng.normal(size=3) for n in gt}
+    est = dict(gt)
+    off = make_transform(so3_exp(np.radians([1.0, -0.5, 2.0])), np.array([0.03, -0.01, 0.02]))
+    est["cloud_bin_1.ply"] = gt["cloud_bin_1.ply"] @ off
+    rep = evaluate(est, gt, points=pts)
+    by_pair = {(e.a, e.b): e for e in rep.errors}
+    a, b = "cloud_bin_0.ply", "cloud_bin_1.ply"
+    e_ab, g_ab = invert(est[a]) @ est[b], invert(gt[a]) @ gt[b]
+    d_b = transform_points(e_ab, pts[b]) - transform_points(g_ab, pts[b])
+    d_a = transform_points(invert(e_ab), pts[a]) - transform_points(invert(g_ab), pts[a])
+    brute = np.sqrt(np.mean(np.concatenate([(d_b**2).sum(1), (d_a**2).sum(1)])))
+    assert by_pair[(a, b)].point_rms == pytest.approx(brute, rel=1e-9)
+    assert by_pair[(a, "cloud_bin_2.ply")].point_rms == pytest.approx(0.0, abs=1e-9)
+    assert rep.point_rms_max == pytest.approx(max(e.point_rms for e in rep.errors))
+    assert any("point error" in line for line in rep.lines())
+    # frame independence: moving scan 1's frame origin 100 units from its points (points re-expressed in
+    # the new frame, both poses moved with it) changes the translation error, not the point error
+    shift = make_transform(np.eye(3), np.array([100.0, 0.0, 0.0]))
+    gt2, est2, pts2 = dict(gt), dict(est), dict(pts)
+    gt2[b], est2[b] = gt[b] @ shift, est[b] @ shift
+    pts2[b] = transform_points(invert(shift), pts[b])
+    rep2 = evaluate(est2, gt2, points=pts2)
+    e2 = {(e.a, e.b): e for e in rep2.errors}[(a, b)]
+    assert e2.point_rms == pytest.approx(by_pair[(a, b)].point_rms, rel=1e-6)
+    assert e2.translation > 10 * by_pair[(a, b)].translation
+    # without points: no point error
+    assert evaluate(est, gt).point_rms_mean is None

@@ -4,6 +4,12 @@ For every pair of scans ``(a, b)`` present in both files, the relative pose deri
 poses, ``inv(T_a) @ T_b``, is compared with the ground truth one: rotation error (degrees, angle of the
 difference) and translation error (scan units). Registration recall at a threshold pair is the fraction of
 pairs within both thresholds. Gauge and world frame do not matter.
+
+The translation error depends on where each scan's frame origin lies: a scan whose origin is far from its
+points turns a small rotation error into a large one. Given the scans' points, :func:`evaluate` also gives a
+frame-independent **point error** per pair: the RMS displacement of both scans' points under the estimated
+against the true relative pose (each scan's points moved into the other's frame), computed exactly from
+each scan's point mean and second moment.
 """
 
 from __future__ import annotations
@@ -26,6 +32,9 @@ class PairError:
     b: str
     rotation_deg: float
     translation: float
+    #: RMS displacement of both scans' points under the estimated against the true relative pose (scan
+    #: units); None when the scans' points were not given
+    point_rms: float | None = None
 
 
 @dataclass
@@ -48,6 +57,10 @@ class EvalReport:
     not_in_gt: list[str] = field(default_factory=list)
     #: why the run that wrote the estimate did not finish (its poses.json says ``"complete": false``), or None
     unfinished: str | None = None
+    #: the point error over the pairs (:attr:`PairError.point_rms`): mean, median, max; None without points
+    point_rms_mean: float | None = None
+    point_rms_median: float | None = None
+    point_rms_max: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -75,6 +88,9 @@ class EvalReport:
             f"translation error mean {self.translation_mean:8.4f} {u}     median {self.translation_median:8.4f} {u}"
             f"     max {self.translation_max:8.4f} {u}",
         ]
+        if self.point_rms_mean is not None:
+            out.append(f"point error       mean {self.point_rms_mean:8.4f} {u}     median {self.point_rms_median:8.4f} {u}"
+                       f"     max {self.point_rms_max:8.4f} {u}   (RMS displacement of the scans' points)")
         if self.scene_size:
             out.append(f"scene size (bounding-box diagonal): {self.scene_size:.4f} {u}")
         for k, v in self.recall.items():
@@ -225,10 +241,13 @@ def evaluate(
     scene_size: float | None = None,
     units: str = "m",
     unfinished: str | None = None,
+    points: dict[str, np.ndarray] | None = None,
 ) -> EvalReport:
     """Compare all pairwise relative poses; recall for every (rotation, translation) threshold pair. Scans of
     only one side are not scored and the report names them (``missing``, ``not_in_gt``); ``unfinished``
-    (:attr:`PosesFile.unfinished` of the estimate) is carried into the report, which warns about it."""
+    (:attr:`PosesFile.unfinished` of the estimate) is carried into the report, which warns about it.
+    ``points`` (scan name -> (N, 3) scan-local points, a subsample will do) adds the point error of every
+    pair whose two scans it has."""
     rotation_thresholds = rotation_thresholds or [5.0]
     translation_thresholds = translation_thresholds or (["2%"] if scene_size else ["0.1"])
     bad = [r for r in rotation_thresholds if not (math.isfinite(r) and r > 0)]
@@ -242,11 +261,14 @@ def evaluate(
             f"the estimate and the ground truth share {len(names)} scan name(s) ({', '.join(names) or 'none'}), so "
             f"there is no pair to compare; ground truth names: {', '.join(list(gt)[:4])}"
             f"{'...' if len(gt) > 4 else ''}; estimate: {', '.join(list(estimate)[:4])}{'...' if len(estimate) > 4 else ''}")
+    moments = {n: point_moments(points[n]) for n in names if n in points} if points else {}
     errs: list[PairError] = []
     for i, a in enumerate(names):
         for b in names[i + 1 :]:
-            r, t = pose_errors(invert(estimate[a]) @ estimate[b], invert(gt[a]) @ gt[b])
-            errs.append(PairError(a, b, r, t))
+            est_ab, gt_ab = invert(estimate[a]) @ estimate[b], invert(gt[a]) @ gt[b]
+            r, t = pose_errors(est_ab, gt_ab)
+            pe = point_displacement_rms(est_ab, gt_ab, moments[b], moments[a]) if a in moments and b in moments else None
+            errs.append(PairError(a, b, r, t, pe))
     R = np.array([e.rotation_deg for e in errs]) if errs else np.zeros(1)
     Tr = np.array([e.translation for e in errs]) if errs else np.zeros(1)
     recall: dict[str, float] = {}
@@ -259,12 +281,52 @@ def evaluate(
             label = f"{rt:g} deg / {tt}" + (f" ({thr:.4g} {units})" if rel else f" {units}")
             ok = (R <= rt) & (Tr <= thr)
             recall[label] = float(ok.mean()) if errs else 0.0
+    P = np.array([e.point_rms for e in errs if e.point_rms is not None])
+    pstats = (float(P.mean()), float(np.median(P)), float(P.max())) if P.size else (None, None, None)
     return EvalReport(
+        point_rms_mean=pstats[0], point_rms_median=pstats[1], point_rms_max=pstats[2],
         pairs=len(errs), scans=len(names), missing=missing,
         rotation_mean_deg=float(R.mean()), rotation_median_deg=float(np.median(R)), rotation_max_deg=float(R.max()),
         translation_mean=float(Tr.mean()), translation_median=float(np.median(Tr)), translation_max=float(Tr.max()),
         scene_size=scene_size, recall=recall, units=units, errors=errs, not_in_gt=not_in_gt, unfinished=unfinished,
     )
+
+
+@dataclass(frozen=True)
+class PointMoments:
+    """What the point error needs of a scan's points: their count, mean and second moment (scan frame)."""
+
+    count: int
+    mean: np.ndarray  # (3,)
+    second: np.ndarray  # (3, 3): mean of p p^T
+
+
+def point_moments(points: np.ndarray) -> PointMoments:
+    """The moments of a scan's finite points (an empty or all-NaN scan has count 0)."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    p = p[np.isfinite(p).all(axis=1)]
+    if len(p) == 0:
+        return PointMoments(0, np.zeros(3), np.zeros((3, 3)))
+    return PointMoments(len(p), p.mean(axis=0), p.T @ p / len(p))
+
+
+def _mean_square_displacement(delta: np.ndarray, m: PointMoments) -> float:
+    """Mean of |dR p + dt|^2 over points with moments ``m`` (dR, dt: the blocks of ``delta``)."""
+    dR, dt = delta[:3, :3], delta[:3, 3]
+    return float(np.trace(dR @ m.second @ dR.T) + 2.0 * dt @ (dR @ m.mean) + dt @ dt)
+
+
+def point_displacement_rms(est_a_from_b: np.ndarray, gt_a_from_b: np.ndarray, b: PointMoments,
+                           a: PointMoments) -> float | None:
+    """RMS displacement of both scans' points between the estimated and the true relative pose: b's
+    points moved into a's frame by each pose, and a's into b's by their inverses; weighted by point count.
+    Independent of where the scans' frame origins lie. None when neither scan has a point."""
+    n = a.count + b.count
+    if n == 0:
+        return None
+    ms_b = _mean_square_displacement(est_a_from_b - gt_a_from_b, b) if b.count else 0.0
+    ms_a = _mean_square_displacement(invert(est_a_from_b) - invert(gt_a_from_b), a) if a.count else 0.0
+    return math.sqrt(max(0.0, (b.count * ms_b + a.count * ms_a) / n))
 
 
 def scene_size_of(points_world: list[np.ndarray]) -> float:

@@ -363,7 +363,8 @@ def eval_cmd(
     poses: Annotated[Path, typer.Argument(help="poses.json written by `wednesday align`.", metavar="POSES")],
     gt: Annotated[Path, typer.Option("--gt", help="Ground truth (gt_world_from_scan.json layout).")],
     scans: Annotated[
-        Path | None, typer.Option("--scans", help="Scan folder: scene size from the scans under the GT poses.")
+        Path | None, typer.Option("--scans", help="Scan folder: scene size from the scans under the GT poses, "
+                                  "and the point error (RMS displacement of the scans' points) of every pair.")
     ] = None,
     scene_size: Annotated[float | None, typer.Option("--scene-size", help="Scene size for relative thresholds.")] = None,
     rot: Annotated[list[float] | None, typer.Option("--rot", help="Rotation threshold(s), degrees.")] = None,
@@ -398,12 +399,15 @@ def eval_cmd(
         est, units = estimate.poses, estimate.units
         ref, _ = load_poses(gt)
         size = scene_size
-        if size is None and scans is not None:
+        local_points = None
+        if scans is not None:
             from engine.io import read_folder
 
             folder = read_folder(scans)
-            pts = [transform_points(ref[s.name], s.points) for s in folder.scans if s.name in ref]
-            size = scene_size_of(pts) if pts else None
+            local_points = {s.name: s.points for s in folder.scans}
+            if size is None:
+                pts = [transform_points(ref[s.name], s.points) for s in folder.scans if s.name in ref]
+                size = scene_size_of(pts) if pts else None
         if size is None:
             summary = poses.parent / "summary.json"
             if summary.is_file():
@@ -415,7 +419,8 @@ def eval_cmd(
                     size = None
                 if size:
                     log.info("scene size %.4g from %s (the estimate); pass --scans for the GT one", size, summary)
-        report = evaluate(est, ref, rot or [5.0], trans, size, units, unfinished=estimate.unfinished)
+        report = evaluate(est, ref, rot or [5.0], trans, size, units, unfinished=estimate.unfinished,
+                          points=local_points)
         bench = [evaluate_benchmark_pairs(est, p) for p in benchmark_log or []]
         edges_doc = _wrong_edges(poses.parent, ref, (rot or [5.0])[0], trans or [])
     except WednesdayError as exc:
