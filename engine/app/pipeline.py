@@ -45,7 +45,7 @@ from engine.core.scan import Scan
 from engine.io.scan_source import PreviewStore, ScanHandle, ScanSet, preview_of
 from engine.matching.cache import config_key, load_working_scan, save_working_scan
 from engine.matching.pairs import select_pairs
-from engine.matching.preprocess import WorkingScan, prepare_scan
+from engine.matching.preprocess import WorkingScan, prepare_scan, sensor_origin_of
 from engine.matching.resolution import Resolution
 from engine.stages.base import GlobalState, StageResult, StageStatus, reference_name
 
@@ -940,10 +940,7 @@ class Pipeline:
         """Scan ``name``'s sensor position in its own frame: the config's ``sensor_origins`` entry, else its
         file's (a PTX header's scanner position, ...), else the frame origin."""
         o = self.config.sensor_origins.get(name)
-        if o is not None:
-            return np.asarray(o, dtype=np.float64)
-        a = np.asarray(self.info[name].metadata.get("sensor_origin", [0.0, 0.0, 0.0]), dtype=np.float64).reshape(-1)
-        return a if a.shape == (3,) and np.isfinite(a).all() else np.zeros(3)
+        return np.asarray(o, dtype=np.float64) if o is not None else sensor_origin_of(self.info[name])
 
     def scanner_positions(self) -> dict[str, np.ndarray]:
         """The sensor position (scan frame) of every scan whose file or config gives one (a PTX header's

@@ -84,6 +84,17 @@ def far_anchor(centre: np.ndarray, radius: float) -> np.ndarray:
     return c.copy() if float(np.linalg.norm(c)) > FAR_FROM_ORIGIN * max(float(radius), 1e-300) else np.zeros(3)
 
 
+def weighted_centroids(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Normalised weights and the weighted centroids of two corresponding point sets, batched over leading
+    axes (``(..., k, 3)``; ``w`` ``(..., k)``, uniform when None): what every least-squares rigid fit
+    starts from. Returns ``(w, centroid_A, centroid_B)``."""
+    if w is None:
+        w = np.ones(A.shape[:-1])
+    w = w / np.maximum(w.sum(axis=-1, keepdims=True), 1e-300)
+    return w, (w[..., None] * A).sum(axis=-2), (w[..., None] * B).sum(axis=-2)
+
+
 def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Assemble a 4x4 transform from a rotation ``(3, 3)`` and a translation ``(3,)``."""
     T = np.eye(4)

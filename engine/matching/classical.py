@@ -24,7 +24,7 @@ import numpy as np
 from scipy.spatial.distance import cdist
 
 from engine.core.config import ClassicalMatcherConfig, VerificationConfig
-from engine.core.geometry import far_anchor, invert, pose_errors, transform_points
+from engine.core.geometry import far_anchor, invert, pose_errors, transform_points, weighted_centroids
 from engine.matching.decision import Candidate, judge
 from engine.matching.level import kabsch_yaw, point_to_plane_icp_yaw
 from engine.matching.preprocess import WorkingScan
@@ -39,11 +39,7 @@ METHOD = "classical-fpfh-sc2-icp"
 
 def kabsch(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Weighted least-squares rigid fit ``R A + t ~ B``, batched over leading axes (``(..., k, 3)``)."""
-    if w is None:
-        w = np.ones(A.shape[:-1])
-    w = w / np.maximum(w.sum(axis=-1, keepdims=True), 1e-300)
-    ca = (w[..., None] * A).sum(axis=-2)
-    cb = (w[..., None] * B).sum(axis=-2)
+    w, ca, cb = weighted_centroids(A, B, w)
     H = np.einsum("...ki,...kj->...ij", (A - ca[..., None, :]) * w[..., None], B - cb[..., None, :])
     U, _, Vt = np.linalg.svd(H)
     V = np.swapaxes(Vt, -1, -2)
@@ -363,15 +359,17 @@ def register_pair(
             source.name, target.name, METHOD, np.eye(4), False, "no consistent feature correspondences",
             metrics=base_metrics, seconds=time.perf_counter() - t0,
         )
+
+    def rejected(c: Candidate, reason: str) -> PairResult:
+        """A pair refused before the fine stage, with its best coarse candidate's pose and metrics."""
+        return PairResult(source.name, target.name, METHOD, c.T, False, reason,
+                          metrics={**c.verdict.as_metrics(), **base_metrics, "feature_support": c.support},
+                          seconds=time.perf_counter() - t0)
+
     best_ov = max(coarse, key=lambda c: c.verdict.overlap)
     if best_ov.verdict.overlap < 0.5 * verification.min_overlap:
         # not even the lenient coarse overlap is there: no fine stage
-        return PairResult(
-            source.name, target.name, METHOD, best_ov.T, False,
-            f"coarse overlap {best_ov.verdict.overlap:.3f} too low",
-            metrics={**best_ov.verdict.as_metrics(), **base_metrics, "feature_support": best_ov.support},
-            seconds=time.perf_counter() - t0,
-        )
+        return rejected(best_ov, f"coarse overlap {best_ov.verdict.overlap:.3f} too low")
     # fine ICP + fine verification: the best two with the free-space check and the best by overlap alone, among
     # the hypotheses whose feature support can still reach the acceptance floor (the fine refinement moves a
     # pose by about a voxel: it does not multiply its support), each pose refined once
@@ -379,18 +377,13 @@ def register_pair(
     hopeful = [i for i, c in enumerate(coarse) if c.support >= floor]
     if not hopeful:
         best = max(coarse, key=lambda c: (c.support, c.verdict.overlap))
-        return PairResult(
-            source.name, target.name, METHOD, best.T, False,
-            f"feature support {best.support} < {config.fine_support_fraction:g} x {verification.min_inliers} "
-            "for every hypothesis (coarse)",
-            metrics={**best.verdict.as_metrics(), **base_metrics, "feature_support": best.support},
-            seconds=time.perf_counter() - t0,
-        )
+        return rejected(best, f"feature support {best.support} < {config.fine_support_fraction:g} x "
+                        f"{verification.min_inliers} for every hypothesis (coarse)")
     by_vis = sorted(hopeful, key=lambda i: -coarse[i].score(True))[:2]
     by_ov = sorted(hopeful, key=lambda i: -coarse[i].score(False))[:1]
     finals: dict[int, Candidate] = {}
-    for i in _distinct_poses([coarse[k].T for k in dict.fromkeys(by_vis + by_ov)], list(dict.fromkeys(by_vis + by_ov)),
-                             fv):
+    chosen = list(dict.fromkeys(by_vis + by_ov))
+    for i in _distinct_poses([coarse[k].T for k in chosen], chosen, fv):
         Tf = refine_fine(source, target, coarse[i].T, v, config, levelled,
                          proceed=lambda T: fm.support(source, target, T, radius) >= floor)
         clock.lap("fine_icp")

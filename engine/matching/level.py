@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from engine.core.errors import ConfigError
+from engine.core.geometry import weighted_centroids
 
 log = logging.getLogger(__name__)
 
@@ -67,11 +68,7 @@ def tilt_deg(R: np.ndarray) -> float:
 def kabsch_yaw(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Weighted least-squares ``Rz(yaw) A + t ~ B`` (heading and translation only), batched over leading axes
     (``(..., k, 3)``), as :func:`engine.matching.classical.kabsch` is for six degrees of freedom."""
-    if w is None:
-        w = np.ones(A.shape[:-1])
-    w = w / np.maximum(w.sum(axis=-1, keepdims=True), 1e-300)
-    ca = (w[..., None] * A).sum(axis=-2)
-    cb = (w[..., None] * B).sum(axis=-2)
+    w, ca, cb = weighted_centroids(A, B, w)
     a, b = A - ca[..., None, :], B - cb[..., None, :]
     sxx = (w * (a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1])).sum(axis=-1)
     sxy = (w * (a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0])).sum(axis=-1)

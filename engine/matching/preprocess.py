@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -20,6 +20,9 @@ from scipy.spatial import cKDTree
 from engine.core.config import ClassicalMatcherConfig
 from engine.core.scan import Scan
 from engine.matching.resolution import Resolution, voxel_downsample
+
+if TYPE_CHECKING:
+    from engine.io.scan_source import ScanHandle
 
 log = logging.getLogger(__name__)
 
@@ -169,9 +172,9 @@ def prepare_scan(
     )
 
 
-def sensor_origin_of(scan: Scan) -> np.ndarray:
+def sensor_origin_of(scan: Scan | ScanHandle) -> np.ndarray:
     """The sensor's position in ``scan``'s frame that its file gives (``metadata['sensor_origin']``: a PTX
-    header's scanner position, ...), else the frame origin."""
+    header's scanner position, ...), else the frame origin. A scan or its handle (the same metadata)."""
     o = scan.metadata.get("sensor_origin")
     if o is None:
         return np.zeros(3)
