@@ -28,3 +28,14 @@ def sample_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
     folder = tmp_path_factory.mktemp("synthetic")
     save_dataset(make_dataset(kind="room", n_scans=4, seed=3, points_per_scan=8000), folder)
     return folder
+
+
+@pytest.fixture(scope="session")
+def fragment_room(tmp_path_factory: pytest.TempPathFactory):
+    """Six RGB-D fragments of a synthetic room (noise, outliers, random frames), written and read back as a
+    user would: ``(folder, dataset)``."""
+    d = tmp_path_factory.mktemp("room") / "scans"
+    ds = make_dataset(kind="room", n_scans=6, seed=21, points_per_scan=8000, overlap="random",
+                      overlap_range=(0.4, 0.8), outlier_fraction=0.01, random_frames=True)
+    save_dataset(ds, d)
+    return d, ds

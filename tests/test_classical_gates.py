@@ -13,15 +13,11 @@ from engine.matching import classical
 from engine.matching.classical import _distinct_poses, register_pair
 from engine.matching.preprocess import prepare_scan
 from engine.matching.resolution import choose_resolution
-from engine.synthetic import make_dataset, save_dataset
 
 
 @pytest.fixture(scope="module")
-def prepared(tmp_path_factory):
-    d = tmp_path_factory.mktemp("gates") / "scans"
-    ds = make_dataset(kind="room", n_scans=6, seed=21, points_per_scan=8000, overlap="random",
-                      overlap_range=(0.4, 0.8), outlier_fraction=0.01, random_frames=True)
-    save_dataset(ds, d)
+def prepared(fragment_room):
+    d, ds = fragment_room
     scans = {s.name: s for s in read_folder(d).scans}
     cfg = PipelineConfig()
     res = choose_resolution([s.points for s in scans.values()], cfg.resolution)

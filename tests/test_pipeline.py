@@ -22,7 +22,6 @@ from engine.matching.classical import register_pair
 from engine.matching.preprocess import prepare_scan
 from engine.matching.resolution import choose_resolution
 from engine.stages.base import StageStatus
-from engine.synthetic import make_dataset, save_dataset
 
 
 def _cfg(**kw) -> PipelineConfig:
@@ -32,25 +31,15 @@ def _cfg(**kw) -> PipelineConfig:
 
 
 @pytest.fixture(scope="module")
-def room(tmp_path_factory):
-    """Six RGB-D fragments of a synthetic room (noise, outliers), written and read back as a user would."""
-    d = tmp_path_factory.mktemp("room") / "scans"
-    ds = make_dataset(kind="room", n_scans=6, seed=21, points_per_scan=8000, overlap="random",
-                      overlap_range=(0.4, 0.8), outlier_fraction=0.01, random_frames=True)
-    save_dataset(ds, d)
-    return d, ds
-
-
-@pytest.fixture(scope="module")
-def room_run(room, tmp_path_factory):
-    folder, ds = room
+def room_run(fragment_room, tmp_path_factory):
+    folder, ds = fragment_room
     pipe = Pipeline(read_folder(folder).scans, _cfg(), work_dir=tmp_path_factory.mktemp("work"))
     pipe.run()
     return pipe
 
 
-def test_room_poses_within_tolerance(room, room_run) -> None:
-    _, ds = room
+def test_room_poses_within_tolerance(fragment_room, room_run) -> None:
+    _, ds = fragment_room
     rep = evaluate(room_run.poses(), ds.gt_world_from_scan, [2.0], ["0.05"])
     # measured: mean rotation error ~0.1-0.3 deg, translation ~5-10 mm on this set
     assert rep.rotation_mean_deg < 1.0
@@ -80,8 +69,8 @@ def test_outputs_have_the_documented_shape(room_run, tmp_path: Path) -> None:
     assert (tmp_path / "stages" / "rotation_averaging.json").is_file()
 
 
-def test_same_inputs_same_poses(room, room_run, tmp_path: Path) -> None:
-    folder, _ = room
+def test_same_inputs_same_poses(fragment_room, room_run, tmp_path: Path) -> None:
+    folder, _ = fragment_room
     again = Pipeline(read_folder(folder).scans, _cfg(), work_dir=tmp_path)
     again.run()
     # the same to rounding: open3d's multi-threaded normal estimation in this process can differ in the
@@ -115,8 +104,8 @@ def test_skip_passes_poses_through_and_edits_mark_stale(room_run) -> None:
     assert all(r.status[s] == StageStatus.DONE for s in r.stages)
 
 
-def test_pairwise_cache_and_cancel(room, tmp_path: Path) -> None:
-    folder, _ = room
+def test_pairwise_cache_and_cancel(fragment_room, tmp_path: Path) -> None:
+    folder, _ = fragment_room
     scans = read_folder(folder).scans
     pipe = Pipeline(scans, _cfg(), work_dir=tmp_path)
     with pytest.raises(Cancelled):
@@ -131,12 +120,12 @@ def test_pairwise_cache_and_cancel(room, tmp_path: Path) -> None:
     assert any(ev[0] == "advance" and ev[1] == "pairwise" for ev in rec.events)
 
 
-def test_a_run_with_a_project_reuses_the_folder_cache_and_fills_it(room, tmp_path: Path) -> None:
+def test_a_run_with_a_project_reuses_the_folder_cache_and_fills_it(fragment_room, tmp_path: Path) -> None:
     """`align --project` on a results folder that a run without a project filled registers no pair again
     (it did all of them), and a project's pairs land in the folder cache too."""
     from engine.app.project import new_project
 
-    folder, _ = room
+    folder, _ = fragment_room
     scans = read_folder(folder).scans
     first = Pipeline(scans, _cfg(), work_dir=tmp_path / "a")
     first.run_stage("pairwise")
@@ -155,8 +144,8 @@ def test_a_run_with_a_project_reuses_the_folder_cache_and_fills_it(room, tmp_pat
     other.project.close()
 
 
-def test_classical_matcher_on_a_synthetic_pair(room) -> None:
-    folder, ds = room
+def test_classical_matcher_on_a_synthetic_pair(fragment_room) -> None:
+    folder, ds = fragment_room
     scans = {s.name: s for s in read_folder(folder).scans}
     cfg = _cfg()
     res = choose_resolution([s.points for s in scans.values()], cfg.resolution)
@@ -177,13 +166,13 @@ def test_classical_matcher_on_a_synthetic_pair(room) -> None:
     assert r2.accepted == r.accepted and r2.reason == r.reason
 
 
-def test_gicp_polish_converges_to_the_truth_and_can_be_turned_off(room) -> None:
+def test_gicp_polish_converges_to_the_truth_and_can_be_turned_off(fragment_room) -> None:
     """The matcher's last step, generalized ICP on the fine clouds: from a start off by about 1 deg and half a
     voxel on a pair with exact ground truth it lands close to the truth; ``polish: none`` keeps the pose."""
     from engine.core.geometry import pose_errors
     from engine.matching.classical import polish
 
-    folder, ds = room
+    folder, ds = fragment_room
     scans = {s.name: s for s in read_folder(folder).scans}
     cfg = _cfg()
     res = choose_resolution([s.points for s in scans.values()], cfg.resolution)
@@ -222,7 +211,7 @@ def test_gicp_polish_converges_to_the_truth_and_can_be_turned_off(room) -> None:
     assert d.max() <= r.metrics["inlier_threshold"] + 1e-12
 
 
-def test_scans_in_georeferenced_coordinates_register(room, tmp_path: Path) -> None:
+def test_scans_in_georeferenced_coordinates_register(fragment_room, tmp_path: Path) -> None:
     """Scans already in one site frame kilometres from its origin (UTM-like coordinates, the pairs' true
     relative pose near the identity): every pair that registers in the scans' own frames registers there,
     to the same accuracy. ICP turns about the frame's origin, so the matcher moves such clouds next to it."""
@@ -231,7 +220,7 @@ def test_scans_in_georeferenced_coordinates_register(room, tmp_path: Path) -> No
     from engine.core.geometry import pose_errors, transform_points
     from engine.matching.classical import origin_shift
 
-    folder, ds = room
+    folder, ds = fragment_room
     scans = {s.name: s for s in read_folder(folder).scans}
     utm = np.array([512345.0, 4123456.0, 210.0])
     site = {n: dataclasses.replace(s, points=transform_points(ds.gt_world_from_scan[n], s.points) + utm)
@@ -285,14 +274,14 @@ def _georeferenced(ds, scans: list[Scan], offset: np.ndarray, seed: int = 3) -> 
     return out, truth
 
 
-def test_a_georeferenced_survey_aligns_as_next_to_its_origin(room, tmp_path: Path) -> None:
+def test_a_georeferenced_survey_aligns_as_next_to_its_origin(fragment_room, tmp_path: Path) -> None:
     """The whole pipeline on the room in a rough site frame, once around the frame's origin and once at UTM
     coordinates: both reach the truth alike. The translation stages and the tree's tolerances measure at each
     scan's centre there, not at an origin kilometres away. (The two runs differ a little: the voxel grid
     falls differently on the points, so a pair near the matcher's thresholds can go either way.)"""
     from engine.core.geometry import pose_errors, transform_points
 
-    folder, ds = room
+    folder, ds = fragment_room
     scans = read_folder(folder).scans
     errors = []  # per run: the largest rotation error (deg) and the farthest a point is put from the truth
     for offset in (np.zeros(3), np.array([512345.0, 4123456.0, 210.0])):
@@ -320,8 +309,8 @@ def _blob(name: str, rng, centre, n=3000) -> Scan:
     return Scan(name, Path(name), pts)
 
 
-def test_disconnected_scans_are_named_and_largest_component_continues(room, tmp_path: Path) -> None:
-    folder, _ = room
+def test_disconnected_scans_are_named_and_largest_component_continues(fragment_room, tmp_path: Path) -> None:
+    folder, _ = fragment_room
     scans = read_folder(folder).scans
     rng = np.random.default_rng(0)
     stranger = Scan("stranger.ply", Path("stranger.ply"), rng.uniform(-2, 2, size=(6000, 3)))
@@ -361,8 +350,8 @@ def test_two_scans_without_overlap(tmp_path: Path) -> None:
     assert not e.accepted and e.reason
 
 
-def test_mixed_units_are_refused_with_the_scan_named(room) -> None:
-    folder, _ = room
+def test_mixed_units_are_refused_with_the_scan_named(fragment_room) -> None:
+    folder, _ = fragment_room
     scans = read_folder(folder).scans
     mm = Scan("in_mm.ply", Path("in_mm.ply"), scans[0].points * 1000.0)
     with pytest.raises(InvalidScanError, match="in_mm.ply.*mm vs m"):
@@ -374,8 +363,8 @@ def test_mixed_units_are_refused_with_the_scan_named(room) -> None:
     Pipeline(scans[:2], _cfg())  # two scans in one unit pass
 
 
-def test_bad_scans_in_a_folder(tmp_path: Path, room) -> None:
-    folder, _ = room
+def test_bad_scans_in_a_folder(tmp_path: Path, fragment_room) -> None:
+    folder, _ = fragment_room
     import shutil
 
     d = tmp_path / "scans"
@@ -403,9 +392,9 @@ def test_config_errors_are_typed(tmp_path: Path) -> None:
         PipelineConfig.load(p)
 
 
-def test_prior_poses_fix_the_frame(room, tmp_path: Path) -> None:
+def test_prior_poses_fix_the_frame(fragment_room, tmp_path: Path) -> None:
     """With priors (e.g. from an E57), the result is expressed in the reference scan's prior frame."""
-    folder, ds = room
+    folder, ds = fragment_room
     scans = read_folder(folder).scans
     rng = np.random.default_rng(5)
     G = make_transform(random_rotation(rng), rng.normal(size=3) * 100)  # a site frame
