@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -198,6 +199,32 @@ def open3d_full_recipe(
     )
 
 
+def open3d_features(points: np.ndarray, voxel: float, fpfh: bool = True) -> tuple[Any, Any]:
+    """Open3D's per-scan preparation in its pipelines and tutorials: a voxel-downsampled cloud with normals
+    (radius 2 v, 30 neighbours) and its FPFH features (radius 5 v, 100 neighbours; None when not ``fpfh``)."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(voxel)
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
+    feat = reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)) if fpfh else None
+    return pc, feat
+
+
+def open3d_ransac(source: Any, target: Any, source_fpfh: Any, target_fpfh: Any, voxel: float) -> Any:
+    """Open3D's global registration at its documented settings: FPFH matches with the mutual filter,
+    RANSAC on 3 points within 1.5 v, edge-length (0.9) and distance checkers, 100,000 iterations / 0.999."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    return reg.registration_ransac_based_on_feature_matching(
+        source, target, source_fpfh, target_fpfh, True, 1.5 * voxel,
+        reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+        reg.RANSACConvergenceCriteria(100000, 0.999),
+    )
+
+
 def _open3d_pairs(
     scans: dict[str, np.ndarray], voxel: float, cache: str | None
 ) -> tuple[list[str], dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]], list[int], float, bool]:
@@ -220,21 +247,15 @@ def _open3d_pairs(
     t0 = time.perf_counter()
     pcs, feats = [], []
     for nm in names:
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scans[nm])).voxel_down_sample(voxel)
-        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
+        pc, feat = open3d_features(scans[nm], voxel)
         pcs.append(pc)
-        feats.append(reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)))
+        feats.append(feat)
     o3d.utility.random.seed(0)
     pairs = {}
     for i in range(n):
         for j in range(i + 1, n):
             # source j into target i
-            res = reg.registration_ransac_based_on_feature_matching(
-                pcs[j], pcs[i], feats[j], feats[i], True, 1.5 * voxel,
-                reg.TransformationEstimationPointToPoint(False), 3,
-                [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
-                reg.RANSACConvergenceCriteria(100000, 0.999),
-            )
+            res = open3d_ransac(pcs[j], pcs[i], feats[j], feats[i], voxel)
             info_ransac = reg.get_information_matrix_from_point_clouds(pcs[j], pcs[i], 1.4 * voxel, res.transformation)
             icp = reg.registration_icp(pcs[j], pcs[i], 1.5 * voxel, res.transformation,
                                        reg.TransformationEstimationPointToPlane())

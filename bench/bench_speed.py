@@ -47,6 +47,7 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -54,9 +55,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.baselines import open3d_features, open3d_ransac  # noqa: E402
 from bench.common import REPO, results_path, setup_logging, shared_data, table, write_results  # noqa: E402
 
-MATCHERS = ("wednesday", "open3d", "kiss")
+MATCHERS = ("wednesday", "open3d", "kiss")  # the order of the report; PREPARE below builds each
 LABELS = {"wednesday": "Wednesday classical", "open3d": "Open3D FPFH+RANSAC+ICP", "kiss": "KISS-Matcher + ICP"}
 BUNNY = "stanford_bunny_scans"
 REFERENCE = REPO / "bench" / "speed_reference.json"
@@ -120,15 +122,85 @@ def _pin_one_core() -> None:
         pass
 
 
+#: a matcher: ``prepare(scans by name, resolution, voxel, seed)`` builds its per-scan structures (the time
+#: that counts as preparation) and returns ``register(source, target) -> (target_from_source, accepted)``
+Register = Callable[[str, str], tuple[np.ndarray, bool]]
+
+
+def wednesday_matcher(scans: dict[str, Any], res: Any, voxel: float, seed: int) -> Register:
+    """Wednesday's classical matcher at its defaults, on working copies prepared once per scan."""
+    from engine.core.config import ClassicalMatcherConfig, PipelineConfig, VerificationConfig
+    from engine.matching.classical import register_pair
+    from engine.matching.preprocess import prepare_scan
+
+    cfg = PipelineConfig().pairwise
+    prepared = {n: prepare_scan(s, res, ClassicalMatcherConfig(), max_layering=VerificationConfig().max_layering)
+                for n, s in scans.items()}
+
+    def register(b: str, a: str) -> tuple[np.ndarray, bool]:
+        r = register_pair(prepared[b], prepared[a], res, cfg.classical, cfg.verification, seed)
+        return r.target_from_source, bool(r.accepted)
+
+    return register
+
+
+def _open3d_icp(source: Any, target: Any, start: np.ndarray, voxel: float) -> np.ndarray:
+    """The refinement both peers get: Open3D point-to-plane ICP within 0.4 v from their coarse pose."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    return np.asarray(reg.registration_icp(source, target, 0.4 * voxel, start,
+                                           reg.TransformationEstimationPointToPlane()).transformation)
+
+
+def open3d_matcher(scans: dict[str, Any], res: Any, voxel: float, seed: int) -> Register:
+    """Open3D FPFH + RANSAC (bench.baselines, the documented settings) + point-to-plane ICP."""
+    import open3d as o3d
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    prepared = {n: open3d_features(s.points, voxel) for n, s in scans.items()}
+    o3d.utility.random.seed(seed)
+
+    def register(b: str, a: str) -> tuple[np.ndarray, bool]:
+        (ps, fs), (pt, ft) = prepared[b], prepared[a]
+        coarse = np.asarray(open3d_ransac(ps, pt, fs, ft, voxel).transformation)
+        return _open3d_icp(ps, pt, coarse, voxel), True
+
+    return register
+
+
+def kiss_matcher(scans: dict[str, Any], res: Any, voxel: float, seed: int) -> Register:
+    """KISS-Matcher (pip ``kiss-matcher``, ``KISSMatcherConfig(voxel)`` + ``estimate`` on the raw points),
+    then the same point-to-plane ICP; accepted is its own ``valid`` flag."""
+    import open3d as o3d
+    from kiss_matcher import KISSMatcher, KISSMatcherConfig
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    points = {n: s.points for n, s in scans.items()}
+    prepared = {n: open3d_features(p, voxel, fpfh=False)[0] for n, p in points.items()}
+    # KISS-Matcher refuses voxels below a few centimetres (it is made for metre-scale scenes): small objects
+    # are scaled to a 5 cm voxel and its translation scaled back
+    scale = max(1.0, 0.05 / voxel)
+
+    def register(b: str, a: str) -> tuple[np.ndarray, bool]:
+        km = KISSMatcher(KISSMatcherConfig(voxel * scale))
+        sol = km.estimate((points[b] * scale).astype(np.float32), (points[a] * scale).astype(np.float32))
+        coarse = np.eye(4)
+        coarse[:3, :3] = np.asarray(sol.rotation)
+        coarse[:3, 3] = np.asarray(sol.translation).ravel() / scale
+        return _open3d_icp(prepared[b], prepared[a], coarse, voxel), bool(sol.valid)
+
+    return register
+
+
+PREPARE: dict[str, Callable[[dict[str, Any], Any, float, int], Register]] = {
+    "wednesday": wednesday_matcher, "open3d": open3d_matcher, "kiss": kiss_matcher}
+
+
 def run_worker(matcher: str, folder: Path, limit: int, seed: int) -> dict[str, Any]:
     import resource
 
-    from engine.core.config import (
-        ClassicalMatcherConfig,
-        PipelineConfig,
-        ResolutionConfig,
-        VerificationConfig,
-    )
+    from engine.core.config import ResolutionConfig
     from engine.core.geometry import pose_errors, transform_points
     from engine.io import read_scan_file
     from engine.matching.resolution import choose_resolution
@@ -143,59 +215,12 @@ def run_worker(matcher: str, folder: Path, limit: int, seed: int) -> dict[str, A
     threshold = 4 * res.voxel if is_bunny else 0.2
     needed = sorted({n for a, b, _, _ in pairs for n in (a, b)})
     t0 = time.perf_counter()
-    prepared: dict[str, Any] = {}
-    if matcher == "wednesday":
-        from engine.matching.classical import register_pair
-        from engine.matching.preprocess import prepare_scan
-
-        cfg = PipelineConfig().pairwise
-        for n in needed:
-            prepared[n] = prepare_scan(scans[n], res, ClassicalMatcherConfig(),
-                                       max_layering=VerificationConfig().max_layering)
-    else:
-        import open3d as o3d
-
-        o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
-        reg = o3d.pipelines.registration
-        for n in needed:
-            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scans[n].points)).voxel_down_sample(voxel)
-            pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
-            fp = (reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
-                  if matcher == "open3d" else None)
-            prepared[n] = (pc, fp)
-        o3d.utility.random.seed(seed)
-        if matcher == "kiss":
-            from kiss_matcher import KISSMatcher, KISSMatcherConfig
+    register = PREPARE[matcher]({n: scans[n] for n in needed}, res, voxel, seed)
     prep_s = time.perf_counter() - t0
     rows = []
     for a, b, T_gt, counts in pairs:  # source b into target a
         t1 = time.perf_counter()
-        if matcher == "wednesday":
-            r = register_pair(prepared[b], prepared[a], res, cfg.classical, cfg.verification, seed)
-            T, accepted = r.target_from_source, bool(r.accepted)
-        else:
-            (ps, fs), (pt, ft) = prepared[b], prepared[a]
-            if matcher == "open3d":
-                coarse = reg.registration_ransac_based_on_feature_matching(
-                    ps, pt, fs, ft, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(False), 3,
-                    [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-                     reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
-                    reg.RANSACConvergenceCriteria(100000, 0.999),
-                ).transformation
-                accepted = True
-            else:
-                # KISS-Matcher refuses voxels below a few centimetres (it is made for metre-scale scenes):
-                # small objects are scaled to a 5 cm voxel and its translation scaled back
-                scale = max(1.0, 0.05 / voxel)
-                km = KISSMatcher(KISSMatcherConfig(voxel * scale))
-                sol = km.estimate((scans[b].points * scale).astype(np.float32),
-                                  (scans[a].points * scale).astype(np.float32))
-                coarse = np.eye(4)
-                coarse[:3, :3] = np.asarray(sol.rotation)
-                coarse[:3, 3] = np.asarray(sol.translation).ravel() / scale
-                accepted = bool(sol.valid)
-            T = np.asarray(reg.registration_icp(ps, pt, 0.4 * voxel, coarse,
-                                                reg.TransformationEstimationPointToPlane()).transformation)
+        T, accepted = register(b, a)
         sec = time.perf_counter() - t1
         pts = scans[b].points
         d = transform_points(T, pts) - transform_points(T_gt, pts)
