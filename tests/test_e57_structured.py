@@ -60,3 +60,46 @@ def test_images2d_are_ignored_without_error(tmp_path: Path) -> None:
     (s,) = read_scan_file(path)
     assert s.num_points == 100 and s.grid is None
     np.testing.assert_allclose(s.points, pts, atol=1e-6)
+
+
+def test_a_big_e57_reads_in_chunks_with_progress_and_can_be_cancelled(tmp_path: Path,
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """An E57 scan is read a chunk of point records at a time: the same points, grid and intensity as one
+    read, the progress bar's text follows each scan, and a cancel stops the read between chunks with
+    ``Cancelled`` (not as a read error of the file)."""
+    import engine.io.e57 as e57
+    from engine.core.errors import Cancelled
+    from engine.core.progress import RecordingProgress
+    from engine.io import iter_scan_file
+
+    rng = np.random.default_rng(1)
+    n = 5000
+    pts = rng.normal(size=(n, 3))
+    grid = np.stack([np.arange(n) % 50, np.arange(n) // 50], axis=1)
+    inten = rng.uniform(size=n)
+    path = write_e57(tmp_path / "site.e57", [(pts, np.eye(4), None, inten, "a", None, grid),
+                                             (pts[::-1].copy(), np.eye(4), None, inten[::-1].copy(), "b", None, grid)])
+    whole = list(iter_scan_file(path))
+    monkeypatch.setattr(e57, "CHUNK_RECORDS", 333)  # 16 chunks, the last one short
+    monkeypatch.setattr(e57, "PROGRESS_BYTES", 1)
+    texts: list[str] = []
+    progress = RecordingProgress()
+    monkeypatch.setattr(progress, "message", texts.append)
+    chunked = list(iter_scan_file(path, progress=progress))
+    for a, b in zip(whole, chunked, strict=True):
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.grid, b.grid)
+        np.testing.assert_array_equal(a.intensity, b.intensity)
+    first = [int(t.rsplit(" ", 2)[1]) for t in texts if t.startswith("site.e57: site.e57 ")]
+    second = [int(t.rsplit(" ", 2)[1]) for t in texts if t.startswith("site.e57: site.e57#1 ")]
+    assert len(first) >= 10 and first == sorted(first) and first[-1] == 100
+    assert second and second[-1] == 100
+    halfway = RecordingProgress()
+
+    def cancel_at_half(text: str) -> None:
+        if int(text.rsplit(" ", 2)[1]) >= 50:
+            halfway.token.cancel()
+
+    monkeypatch.setattr(halfway, "message", cancel_at_half)
+    with pytest.raises(Cancelled):
+        list(iter_scan_file(path, progress=halfway))

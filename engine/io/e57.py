@@ -14,7 +14,7 @@ import logging
 import math
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -31,6 +31,9 @@ from engine.io._common import (
     scan_reader,
 )
 from engine.io.registry import register_reader
+
+if TYPE_CHECKING:
+    from engine.core.progress import Progress
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +52,10 @@ _BUFFER_TYPES = {
     "columnIndex": "q",
 }
 _GRID = ("rowIndex", "columnIndex")
+#: point records read per call into libE57's buffers (a chunk's copy is the memory beyond the scan's arrays)
+CHUNK_RECORDS = 1 << 20
+#: files from this size on show the progress of each scan's read
+PROGRESS_BYTES = 64 << 20
 
 
 def _pye57() -> tuple[Any, Any]:
@@ -148,9 +155,10 @@ def read_e57(path: Path, name: str) -> list[Scan]:
     return scans
 
 
-def iter_e57(path: Path, name: str, index: int | None = None) -> Iterator[Scan]:
+def iter_e57(path: Path, name: str, index: int | None = None, progress: Progress | None = None) -> Iterator[Scan]:
     """The scans of an E57 file one at a time, as :func:`read_e57` names and checks them (only the scan at
     position ``index`` when given), so that a file of many large scans never needs to fit in memory.
+    ``progress``: the read of a big file reports each scan's progress and can be cancelled between chunks.
     Exceptions other than ``ScanReadError`` are the caller's to wrap (``engine.io.iter_scan_file``)."""
     pye57, libe57 = _pye57()
     fsize = file_size(path)
@@ -171,7 +179,7 @@ def iter_e57(path: Path, name: str, index: int | None = None) -> Iterator[Scan]:
             raise ScanReadError(path, f"the file holds {count} scans, none at position {index}")
         for i in range(count) if index is None else [index]:
             scan_name = name if i == 0 else f"{name}#{i}"
-            scan = _read_one(path, scan_name, i, e57, libe57, fsize)
+            scan = _read_one(path, scan_name, i, e57, libe57, fsize, progress)
             if scan.num_points == 0:
                 log.warning("%s: scan %d (%s) has no valid points; skipped", path, i, scan_name)
                 continue
@@ -180,7 +188,42 @@ def iter_e57(path: Path, name: str, index: int | None = None) -> Iterator[Scan]:
         e57.close()
 
 
-def _read_one(path: Path, scan_name: str, index: int, e57: Any, libe57: Any, fsize: int) -> Scan:
+def _read_records(path: Path, index: int, scan_name: str, e57: Any, libe57: Any, header: Any, wanted: list[str],
+                  n: int, progress: Progress | None, fsize: int) -> dict[str, np.ndarray]:
+    """The ``wanted`` fields of a scan's ``n`` point records, read :data:`CHUNK_RECORDS` at a time: a file of
+    at least :data:`PROGRESS_BYTES` shows how far the scan's read is, and a cancel stops it between chunks."""
+    chunk = min(n, CHUNK_RECORDS)
+    data = {fld: np.empty(n, dtype=_BUFFER_TYPES[fld]) for fld in wanted}
+    bufs = {fld: np.empty(chunk, dtype=_BUFFER_TYPES[fld]) for fld in wanted}
+    buffers = libe57.VectorSourceDestBuffer()
+    for fld in wanted:
+        buffers.append(libe57.SourceDestBuffer(e57.image_file, fld, bufs[fld], chunk, True, True))
+    reader = header.points.reader(buffers)
+    done, shown = 0, -1
+    try:
+        while done < n:
+            got = int(reader.read())
+            if got <= 0:
+                break
+            if done + got > n:
+                raise ScanReadError(path, f"scan {index} declares {n} points but holds more (corrupt)")
+            for fld in wanted:
+                data[fld][done:done + got] = bufs[fld][:got]
+            done += got
+            if progress is not None:
+                progress.check()
+                if fsize >= PROGRESS_BYTES and 100 * done // n > shown:
+                    shown = int(100 * done // n)
+                    progress.message(f"{path.name}: {scan_name} {shown} %")
+    finally:
+        reader.close()
+    if done != n:
+        raise ScanReadError(path, f"truncated: scan {index} declares {n} points, file holds {done}")
+    return data
+
+
+def _read_one(path: Path, scan_name: str, index: int, e57: Any, libe57: Any, fsize: int,
+              progress: Progress | None = None) -> Scan:
     header = e57.get_header(index)
     node = header.node
     fields = set(header.point_fields)
@@ -212,18 +255,7 @@ def _read_one(path: Path, scan_name: str, index: int, e57: Any, libe57: Any, fsi
         wanted += list(_GRID)
     data: dict[str, np.ndarray] = {}
     if n:
-        buffers = libe57.VectorSourceDestBuffer()
-        for fld in wanted:
-            arr = np.empty(n, dtype=_BUFFER_TYPES[fld])
-            data[fld] = arr
-            buffers.append(libe57.SourceDestBuffer(e57.image_file, fld, arr, n, True, True))
-        reader = header.points.reader(buffers)
-        try:
-            got = int(reader.read())
-        finally:
-            reader.close()
-        if got != n:
-            raise ScanReadError(path, f"truncated: scan {index} declares {n} points, file holds {got}")
+        data = _read_records(path, index, scan_name, e57, libe57, header, wanted, n, progress, fsize)
     else:
         data = {fld: np.empty(0, dtype=_BUFFER_TYPES[fld]) for fld in wanted}
     if coords is _CARTESIAN:

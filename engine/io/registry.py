@@ -118,8 +118,8 @@ def iter_scan_file(path: str | Path, name: str | None = None, index: int | None 
                    progress: Progress | None = None) -> Iterator[Scan]:
     """The scans of one file, as :func:`read_scan_file` reads and checks them, one at a time where the format
     allows it (an E57 or PTX file's scans are read one by one), else all read at once. ``index``: only the scan
-    at that position in the file. ``progress``: a PTX file's read reports how far it is and can be cancelled
-    between its blocks."""
+    at that position in the file. ``progress``: a PTX or E57 file's read reports how far it is and can be
+    cancelled between its blocks (PTX) or chunks of point records (E57)."""
     path = Path(path)
     if path.suffix.lower() not in (".e57", ".ptx"):
         for s in read_scan_file(path, name):
@@ -131,7 +131,8 @@ def iter_scan_file(path: str | Path, name: str | None = None, index: int | None 
     from engine.io.ptx import iter_ptx
 
     label = name if name is not None else path.name
-    scans = iter_e57(path, label, index) if path.suffix.lower() == ".e57" else iter_ptx(path, label, index, progress)
+    scans = (iter_e57(path, label, index, progress) if path.suffix.lower() == ".e57" else
+             iter_ptx(path, label, index, progress))
     found = 0
     while True:
         with _as_read_error(path):
