@@ -234,17 +234,23 @@ def _parse(block: bytes, lines: int, first: int, ncol: int, path: Path) -> np.nd
     return vals.reshape(lines, ncol)
 
 
+def _sampled_columns(points: np.ndarray, grid: np.ndarray, columns: int, origin: np.ndarray, axes: np.ndarray,
+                     samples: int) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Up to ``samples`` evenly spread columns of at least 5 points: each column's points in the scanner
+    coordinates of ``origin`` and ``axes``, with their row indices."""
+    q = (points - origin) @ axes
+    for c in np.unique(np.linspace(0, columns - 1, min(samples, columns)).astype(np.int64)):
+        sel = grid[:, 1] == c
+        if sel.sum() >= 5:
+            yield q[sel], grid[sel, 0]
+
+
 def _column_fan_spread(points: np.ndarray, grid: np.ndarray, columns: int, origin: np.ndarray,
                        axes: np.ndarray, samples: int = 200) -> float:
     """How far the points of a column are from one azimuth about ``axes``' Z through ``origin``: the median
     over some columns of the axial circular variance (``1 - |mean exp(2i az)|``, 0 for a perfect fan)."""
-    q = (points - origin) @ axes  # scanner coordinates
     out = []
-    for c in np.unique(np.linspace(0, columns - 1, min(samples, columns)).astype(np.int64)):
-        sel = grid[:, 1] == c
-        if sel.sum() < 5:
-            continue
-        qc = q[sel]
+    for qc, _ in _sampled_columns(points, grid, columns, origin, axes, samples):
         keep = np.hypot(qc[:, 0], qc[:, 1]) > 1e-6 * (np.linalg.norm(qc, axis=1).max() + 1e-12)
         if keep.sum() < 5:
             continue
@@ -258,13 +264,9 @@ def _row_elevation_spread(points: np.ndarray, grid: np.ndarray, columns: int, or
     """How far the elevations of a column's points, seen from ``origin``, are from a straight line in the row
     index (a scanner steps its vertical angle evenly): the median over some columns of the RMS residual of
     that line (radians). It tells a shift along the scanner's vertical axis, which leaves azimuths alone."""
-    q = (points - origin) @ axes
     out = []
-    for c in np.unique(np.linspace(0, columns - 1, min(samples, columns)).astype(np.int64)):
-        sel = grid[:, 1] == c
-        if sel.sum() < 5:
-            continue
-        qc, rows = q[sel], grid[sel, 0].astype(np.float64)
+    for qc, row_index in _sampled_columns(points, grid, columns, origin, axes, samples):
+        rows = row_index.astype(np.float64)
         el = np.arctan2(qc[:, 2], np.hypot(qc[:, 0], qc[:, 1]))
         A = np.stack([np.ones_like(rows), rows], axis=1)
         coef, *_ = np.linalg.lstsq(A, el, rcond=None)
