@@ -265,31 +265,21 @@ def run_pipeline(folder: Path, seed: int) -> list[dict[str, Any]]:
 
     import engine
     from bench.baselines import FULL_RECIPE_VARIANTS, open3d_full_recipe
-    from engine.core.geometry import invert, pose_errors
-
-    gt = {k: np.asarray(v) for k, v in json.loads((folder / "gt_world_from_scan.json").read_text())
-          ["world_from_scan"].items()}
-    names = sorted(gt)
-
+    from engine.app.evaluation import evaluate, load_poses
     from engine.io import read_folder
 
+    gt, _ = load_poses(folder / "gt_world_from_scan.json")
     scans = {s.name: s.points for s in read_folder(folder).scans}
 
     def score(poses: dict[str, np.ndarray]) -> dict[str, float]:
-        pts = {n: p[:: max(1, len(p) // 20000)] for n, p in scans.items()}
-        rre, rte, pe = [], [], []
-        for k, a in enumerate(names):
-            for b in names[k + 1:]:
-                T, Tg = invert(poses[a]) @ poses[b], invert(gt[a]) @ gt[b]
-                r, t = pose_errors(T, Tg)
-                d = (pts[b] @ T[:3, :3].T + T[:3, 3]) - (pts[b] @ Tg[:3, :3].T + Tg[:3, 3])
-                rre.append(r), rte.append(t), pe.append(float(np.sqrt((d * d).sum(axis=1).mean())))
-        return {"RE_mean": float(np.mean(rre)), "TE_mean": float(np.mean(rte)), "point_err": float(np.mean(pe))}
+        rep = evaluate(poses, gt, [5.0], ["0.3"], points=scans)
+        return {"RE_mean": rep.rotation_mean_deg, "TE_mean": rep.translation_mean, "point_err": rep.point_rms_mean}
 
     rows = []
     with tempfile.TemporaryDirectory() as work:
         t0 = time.perf_counter()
-        al = engine.align(folder, {"seed": seed}, work_dir=work)
+        # a scan that joins nothing is left out, as `--largest-component` does (it scores at its last pose)
+        al = engine.align(folder, {"seed": seed, "disconnected": "largest_component"}, work_dir=work)
         sec = time.perf_counter() - t0
         rows.append({"method": "wednesday align", "seconds": sec, **score(al.poses)})
         t0 = time.perf_counter()
