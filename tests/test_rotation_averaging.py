@@ -419,3 +419,22 @@ def test_disconnected_graph_policies():
     )
     assert set(res.rotations) == set(a.names)
     assert _errors_ref_gauge(a, res.rotations, included[0]).max() < 1e-6
+
+
+def test_the_overlap_edge_prior_weighs_edges_by_their_verified_overlap() -> None:
+    from types import SimpleNamespace
+
+    from engine.app.pipeline import Pipeline
+    from engine.core.config import PipelineConfig
+    from engine.core.graph import Edge
+
+    def edge(overlap: float | None) -> Edge:
+        return Edge(source="a", target="b", target_from_source=np.eye(4),
+                    metrics={} if overlap is None else {"overlap": overlap})
+
+    edges = [edge(0.8), edge(0.25), edge(0.01), edge(None)]
+    cfg = PipelineConfig()
+    assert Pipeline._edge_priors(SimpleNamespace(config=cfg), edges) is None  # uniform: no prior
+    cfg.rotation_averaging.edge_prior = "overlap"
+    w = Pipeline._edge_priors(SimpleNamespace(config=cfg), edges)
+    assert w == pytest.approx([1.0, 0.5, 0.1, 1.0])  # full from 0.5, floor 0.1, a hand-made edge weighs 1

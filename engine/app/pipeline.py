@@ -1297,6 +1297,20 @@ class Pipeline:
             return float(e.metrics.get("overlap", 0.0))
         return float(e.metrics.get("score", e.metrics.get("overlap", 0.0))) + 1e-6
 
+    def _edge_priors(self, edges: list[Any]) -> list[float] | None:
+        """The prior weight of each edge in the averaging (``rotation_averaging.edge_prior``): None for
+        uniform; under ``overlap``, the edge's verified overlap over ``overlap_prior_full``, clipped to
+        ``[overlap_prior_floor, 1]`` (an edge without an overlap, a hand-made one say, weighs 1)."""
+        cfg = self.config.rotation_averaging
+        if cfg.edge_prior == "uniform":
+            return None
+        out = []
+        for e in edges:
+            ov = e.metrics.get("overlap")
+            out.append(1.0 if ov is None else float(np.clip(float(ov) / cfg.overlap_prior_full,
+                                                            cfg.overlap_prior_floor, 1.0)))
+        return out
+
     def _run_rotation_averaging(self, progress: Progress) -> StageResult:
         from engine.stages import rotation_averaging as ra
 
@@ -1310,6 +1324,7 @@ class Pipeline:
             initial=base,
             reference=ref,
             noise_deg=self._triangle_noise(),
+            prior_weights=self._edge_priors(edges),
             # edges registered in 4 DoF keep every scan's tilt: rotations about the vertical only
             levelled=bool(edges) and all(e.metrics.get("levelled") is True for e in edges),
         )
@@ -1426,7 +1441,8 @@ class Pipeline:
             reference=ref,
             scale=self.config.translation_averaging.loss_scale_factor * v,
             truncation=self.config.translation_averaging.truncation_factor * v,
-            prior_weights=[max(w.get(e.key, 1.0), 1e-3) for e in edges],
+            prior_weights=[max(w.get(e.key, 1.0), 1e-3) * p
+                           for e, p in zip(edges, self._edge_priors(edges) or [1.0] * len(edges), strict=True)],
         )
         result = ta.run(inputs, self.config.translation_averaging, progress)
         poses = {n: make_transform(R[n], result.positions[n] - R[n] @ c[n]) for n in names}

@@ -164,6 +164,11 @@ class PairwiseConfig(_Section):
         "the files (automatic when a worker cannot read them)",
     )
     cache: bool = Field(True, description="reuse pair results cached under the output folder")
+    reconnect_without_free_space: bool = Field(
+        True, description="when the accepted pairs leave groups of scans unconnected, join each group by its "
+        "strongest pair that only the free-space check refused (a range image's free space is an approximation "
+        "for fused RGB-D fragments); such a join is a weak join: checked, flagged and named like any other",
+    )
 
     @field_validator("scheduler")
     @classmethod
@@ -202,6 +207,12 @@ class RotationAveragingConfig(_Section):
     )
     gnc_decay: float = Field(0.7, gt=0, le=1, description="scale factor per IRLS iteration until the target")
     tolerance: float = Field(1e-9, gt=0)
+    edge_prior: Literal["uniform", "overlap"] = Field(
+        "uniform", description="prior weight of each edge in rotation and translation averaging: uniform, or "
+        "overlap (the pair's verified overlap over overlap_prior_full, at least overlap_prior_floor: edges of "
+        "small overlap are the noisy ones)")
+    overlap_prior_full: float = Field(0.5, gt=0, le=1, description="overlap from which an edge has full prior weight")
+    overlap_prior_floor: float = Field(0.1, gt=0, le=1, description="smallest prior weight under edge_prior overlap")
 
 
 class TranslationReestimationConfig(_Section):

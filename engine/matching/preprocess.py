@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -21,8 +21,11 @@ from engine.core.config import ClassicalMatcherConfig
 from engine.core.scan import Scan
 from engine.matching.resolution import Resolution, voxel_downsample
 
-if TYPE_CHECKING:
-    from engine.io.scan_source import ScanHandle
+
+class HasMetadata(Protocol):
+    """A scan, its handle or its info: whatever carries the file's ``metadata``."""
+
+    metadata: dict[str, Any]
 
 log = logging.getLogger(__name__)
 
@@ -172,9 +175,9 @@ def prepare_scan(
     )
 
 
-def sensor_origin_of(scan: Scan | ScanHandle) -> np.ndarray:
+def sensor_origin_of(scan: HasMetadata) -> np.ndarray:
     """The sensor's position in ``scan``'s frame that its file gives (``metadata['sensor_origin']``: a PTX
-    header's scanner position, ...), else the frame origin. A scan or its handle (the same metadata)."""
+    header's scanner position, ...), else the frame origin. A scan, its handle or its info (the same metadata)."""
     o = scan.metadata.get("sensor_origin")
     if o is None:
         return np.zeros(3)
