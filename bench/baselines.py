@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -159,7 +161,8 @@ def open3d_full_recipe(
     if overlap_info not in ("icp", "ransac"):
         raise ValueError(f"unknown overlap_info {overlap_info!r}")
     reg = o3d.pipelines.registration
-    names, pairs, points, t_pairs, cached = _open3d_pairs(scans, voxel, cache)
+    with open3d_all_threads():
+        names, pairs, points, t_pairs, cached = _open3d_pairs(scans, voxel, cache)
     n = len(names)
     t1 = time.perf_counter()
     certain = {(i, i + 1) for i in range(n - 1)} if odometry == "name-order" else set()
@@ -187,7 +190,7 @@ def open3d_full_recipe(
         max_correspondence_distance=max_correspondence_factor * voxel, edge_prune_threshold=edge_prune_threshold,
         preference_loop_closure=preference_loop_closure, reference_node=0,
     )
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error), open3d_all_threads():
         reg.global_optimization(pg, reg.GlobalOptimizationLevenbergMarquardt(),
                                 reg.GlobalOptimizationConvergenceCriteria(), option)
     poses = {nm: np.asarray(pg.nodes[k].pose).copy() for k, nm in enumerate(names)}
@@ -197,6 +200,23 @@ def open3d_full_recipe(
         edges=[(names[i], names[j]) for i, j in kept], dropped=dropped, edges_after_pruning=len(pg.edges),
         unreached=[names[k] for k in range(n) if k not in reached], cached=cached,
     )
+
+
+@contextmanager
+def open3d_all_threads() -> Iterator[None]:
+    """Open3D on every core for a baseline's own run. The engine limits open3d to one thread per process
+    (``engine.core.o3dutil``, for bit-identical poses), and the limit is process-wide: a baseline run in the
+    same process after the engine would otherwise be held to one thread while Wednesday runs its worker
+    processes on all cores. The engine's limit is set again afterwards."""
+    import open3d as o3d
+
+    from engine.core.o3dutil import threads
+
+    o3d.utility.set_max_threads(os.cpu_count() or 1)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(threads())
 
 
 def open3d_features(points: np.ndarray, voxel: float, fpfh: bool = True) -> tuple[Any, Any]:
