@@ -228,7 +228,6 @@ def run_dataset(ds: Dataset, workers: int, full_recipe: bool = True,
             "t_pairwise": t_pair_compute if t_pairwise is None else t_pairwise, "times": stage_times, "note": note,
         })
 
-    stage_times = _stage_times
     ran: dict[str, Pipeline] = {}
     for method, cfg in variants(base).items():
         q = pipe.branch(cfg)
@@ -237,7 +236,7 @@ def run_dataset(ds: Dataset, workers: int, full_recipe: bool = True,
         except WednesdayError as exc:
             rows.append({"dataset": ds.name, "method": method, "note": f"failed: {exc}"[:120]})
             continue
-        record(method, q.poses(), stage_times(q))
+        record(method, q.poses(), _stage_times(q))
         ran[method] = q
         if method == WEDNESDAY:
             rows[-1].update(join_and_edge_note(q, gt, 0.02 * size))

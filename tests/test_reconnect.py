@@ -32,8 +32,7 @@ def test_two_groups_are_joined_by_their_strongest_waived_pair_only() -> None:
         _pair("a", "c", False),  # refused for another reason: never waived
         _pair("e", "a", False, waivable=False),  # e stays alone: nothing waivable joins it
     ]
-    pairs = [(r.source, r.target) for r in results]
-    out = reconnect_without_free_space(results, pairs, {}, RES, PairwiseConfig(), seed=0)
+    out = reconnect_without_free_space(results, {}, RES, PairwiseConfig(), seed=0)
     accepted = {(r.source, r.target) for r in out if r.accepted}
     assert accepted == {("a", "b"), ("c", "d"), ("b", "c")}
     bc = out[2]
@@ -46,6 +45,5 @@ def test_two_groups_are_joined_by_their_strongest_waived_pair_only() -> None:
 
 def test_a_connected_graph_is_left_as_it_is() -> None:
     results = [_pair("a", "b", True), _pair("b", "c", True), _pair("a", "c", False, waivable=True)]
-    pairs = [(r.source, r.target) for r in results]
-    out = reconnect_without_free_space(results, pairs, {}, RES, PairwiseConfig(), seed=0)
+    out = reconnect_without_free_space(results, {}, RES, PairwiseConfig(), seed=0)
     assert [r.accepted for r in out] == [True, True, False]

@@ -38,6 +38,8 @@ ReaderImpl = Callable[[Path, str], list[Scan]]
 
 #: Largest header/preamble the text-header formats (PLY, PCD) may have before the data starts.
 MAX_HEADER_BYTES = 1 << 20
+#: Files from this size on show how far their read is (the streaming readers: PTX, E57).
+PROGRESS_BYTES = 64 << 20
 
 
 def _is_foreign_panic(exc: BaseException) -> bool:

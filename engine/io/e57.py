@@ -21,6 +21,7 @@ import numpy as np
 from engine.core.errors import ExportError, ScanReadError
 from engine.core.scan import Scan
 from engine.io._common import (
+    PROGRESS_BYTES,
     as_attribute,
     as_points,
     atomic_write,
@@ -54,8 +55,7 @@ _BUFFER_TYPES = {
 _GRID = ("rowIndex", "columnIndex")
 #: point records read per call into libE57's buffers (a chunk's copy is the memory beyond the scan's arrays)
 CHUNK_RECORDS = 1 << 20
-#: files from this size on show the progress of each scan's read
-PROGRESS_BYTES = 64 << 20
+
 
 
 def _pye57() -> tuple[Any, Any]:

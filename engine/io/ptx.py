@@ -53,7 +53,7 @@ import numpy as np
 
 from engine.core.errors import ExportError, ScanReadError
 from engine.core.scan import Scan
-from engine.io._common import atomic_write, build_scan, scan_reader
+from engine.io._common import PROGRESS_BYTES, atomic_write, build_scan, scan_reader
 from engine.io.registry import register_reader
 
 if TYPE_CHECKING:
@@ -63,8 +63,6 @@ log = logging.getLogger(__name__)
 
 #: bytes parsed at a time
 BLOCK_BYTES = 16 << 20
-#: files above this size log their progress
-PROGRESS_BYTES = 64 << 20
 #: a setup larger than this many grid cells is refused as a corrupt header (a 50 M point scan is 5e7)
 MAX_CELLS = 2_000_000_000
 #: the shortest point line ("0 0 0 0" and its newline)

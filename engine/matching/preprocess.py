@@ -21,13 +21,13 @@ from engine.core.config import ClassicalMatcherConfig
 from engine.core.scan import Scan
 from engine.matching.resolution import Resolution, voxel_downsample
 
+log = logging.getLogger(__name__)
+
 
 class HasMetadata(Protocol):
     """A scan, its handle or its info: whatever carries the file's ``metadata``."""
 
     metadata: dict[str, Any]
-
-log = logging.getLogger(__name__)
 
 
 @dataclass

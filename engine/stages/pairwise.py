@@ -211,8 +211,8 @@ def without_free_space(
 
 
 def reconnect_without_free_space(
-    results: list[PairResult], pairs: list[tuple[str, str]], scans: dict[str, WorkingScan], resolution: Resolution,
-    config: PairwiseConfig, seed: int,
+    results: list[PairResult], scans: dict[str, WorkingScan], resolution: Resolution, config: PairwiseConfig,
+    seed: int,
 ) -> list[PairResult]:
     """Join the groups of scans that the accepted pairs leave unconnected, each by its strongest pair (largest
     overlap) that would be accepted without the free-space check, greedily as a maximum spanning forest over
@@ -220,42 +220,31 @@ def reconnect_without_free_space(
     (each seen from many camera poses) it can refuse true pairs, and a scan left out is lost to the user. Such
     pairs come back re-decided without the check and marked ``free_space_waived``; the join check then treats
     the join like any other (checked by independent pairs, flagged when unsupported)."""
-    parent: dict[str, str] = {}
+    from scipy.cluster.hierarchy import DisjointSet
 
-    def find(x: str) -> str:
-        parent.setdefault(x, x)
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    def union(a: str, b: str) -> None:
-        parent[find(a)] = find(b)
-
+    groups = DisjointSet(sorted({n for r in results for n in (r.source, r.target)}))
     for r in results:
         if r.accepted:
-            union(r.source, r.target)
+            groups.merge(r.source, r.target)
     waivable = []
     for k, r in enumerate(results):
-        if r.accepted or find(r.source) == find(r.target):
+        if r.accepted or groups.connected(r.source, r.target):
             continue
         _, m, acc, _ = _overlap_only_choice(r)
         if acc:
             waivable.append((-float(m.get("overlap", 0.0)), r.source, r.target, k))
     out = list(results)
     for _, s, t, k in sorted(waivable):
-        if find(s) == find(t):
+        if not groups.merge(s, t):  # already joined by a stronger pair
             continue
         r = results[k]
         viol = r.metrics.get("free_space_violation")
-        w = without_free_space(r, scans, resolution, config, _pair_seed(seed, *pairs[k]))
+        w = without_free_space(r, scans, resolution, config, _pair_seed(seed, s, t))
         w.metrics["free_space_check"] = True
         w.metrics["free_space_waived"] = True
-        w.reason = (f"accepted to join groups of scans that no other pair joins; the free-space check refused it "
-                    f"(violation {float(viol):.3f})" if viol is not None else
-                    "accepted to join groups of scans that no other pair joins; the free-space check refused it")
+        w.reason = ("accepted to join groups of scans that no other pair joins; the free-space check refused it"
+                    + (f" (violation {float(viol):.3f})" if viol is not None else ""))
         out[k] = w
-        union(s, t)
         log.warning("%s -> %s: %s", s, t, w.reason)
     return out
 
@@ -453,8 +442,7 @@ def run(inputs: PairwiseInputs, config: PairwiseConfig, progress: Progress | Non
             for r in results:
                 r.metrics["free_space_check"] = True
             if config.reconnect_without_free_space:
-                results = reconnect_without_free_space(results, pairs, inputs.scans, inputs.resolution, config,
-                                                       inputs.seed)
+                results = reconnect_without_free_space(results, inputs.scans, inputs.resolution, config, inputs.seed)
     res = PairwiseResult(stage=NAME, seconds=t["seconds"], results=results, from_cache=from_cache)
     times = [r.seconds for r in results if r.seconds]
     res.summary = {
