@@ -136,7 +136,8 @@ def join_and_edge_note(q: Pipeline, gt: dict, translation: float) -> dict:
         if r > 5.0 or t > translation:
             wrong.append((e.source, e.target, r, t))
     unflagged = [w for w in wrong if (w[0], w[1]) not in in_flagged and (w[1], w[0]) not in in_flagged]
-    return {"joins": len(joins), "flagged_joins": len(flagged), "used_edges": len(q.graph.enabled_edges()),
+    return {"joins": len(joins), "flagged_joins": len(flagged),
+            "contested_joins": sum(j.verdict == "contested" for j in flagged), "used_edges": len(q.graph.enabled_edges()),
             "wrong_edges": len(wrong), "wrong_unflagged": len(unflagged),
             "wrong_list": [f"{a}->{b} {r:.1f} deg/{t:.3g}" for a, b, r, t in sorted(wrong, key=lambda w: -w[2])][:8]}
 
@@ -415,7 +416,7 @@ def main() -> int:
              ("te_mean", "TE mean", ".4f"), ("te_med", "TE med", ".4f")]
     etext = table(edges, ecols)
     wcols = [("dataset", "dataset", ""), ("left_out", "scans left out", "d"), ("joins", "joins", "d"),
-             ("flagged_joins", "flagged", "d"), ("used_edges", "used edges", "d"), ("wrong_edges", "wrong", "d"),
+             ("flagged_joins", "flagged", "d"), ("contested_joins", "contested", "d"), ("used_edges", "used edges", "d"), ("wrong_edges", "wrong", "d"),
              ("wrong_unflagged", "wrong outside flagged joins", "d")]
     wrows = [r for r in rows if r.get("method") == WEDNESDAY and "joins" in r]
     wtext = table(wrows, wcols) + "\n" + "\n".join(
@@ -443,7 +444,8 @@ def main() -> int:
         + scene_mean_section(rows)
         + "## What Wednesday flagged, against the truth\n\nPer scene: scans the graph could not join (left out, "
         "scored at their last poses), joins between groups of scans checked and flagged (not supported by "
-        "independent evidence: log, report, GUI and exit code 3), the used edges, those wrong against the ground "
+        "independent evidence, or contested by a rival placement that overruled verified edges agree on: log, report, GUI "
+        "and exit code 3), the used edges, those wrong against the ground "
         "truth (beyond 5 deg or 2 % of the scene size), and how many of the wrong ones no flagged join holds "
         "(the silent ones).\n\n```\n" + wtext + "\n```\n\n"
         + "## Translation re-estimation vs exhaustive RANSAC (real edges, global rotations)\n\n```\n" + mtext + "\n```\n\n"

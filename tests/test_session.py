@@ -548,3 +548,29 @@ def test_an_undo_after_saving_the_work_as_a_project_and_reopening_it(folder: Pat
         assert [s.stage_row(st).status for st in GLOBAL] == [StageStatus.DONE] * 4
     finally:
         s.close()
+
+
+def test_taking_a_rival_placement_enables_its_edges_and_disables_the_cut_as_two_undoable_edits(
+        folder: Path, cache_dir: Path) -> None:
+    """A contested join's action (the GUI's "Try the rival placement"): its rival edges on as the user's
+    decision, the used edges that hold the group now off; undo brings both back."""
+    from engine.app.joins import Join
+
+    s = _fresh(folder, cache_dir)
+    off = []  # two edges a global stage might have overruled: off for the test
+    for _ in range(2):
+        off.append(removable_edge(s).key)
+        s.set_edge_enabled(off[-1], False)
+    cut = removable_edge(s).key  # a used edge that holds the "group" now
+    join = Join([cut[0]], [n for n in s.scan_names if n != cut[0]], [cut], "contested", rival_edges=off)
+    history = len(s.history)
+    s.take_rival_placement(join)
+    assert all(s.edge_row(k).enabled and s.edge_row(k).user_set for k in off)
+    assert not s.edge_row(cut).enabled
+    assert len(s.history) == history + 2
+    assert [s.stage_row(st).status for st in GLOBAL] == [StageStatus.STALE] * 4
+    s.undo()
+    s.undo()
+    assert s.edge_row(cut).enabled and not any(s.edge_row(k).enabled for k in off)
+    with pytest.raises(ValueError, match="contested"):
+        s.take_rival_placement(Join([cut[0]], [], [cut], "unverified"))

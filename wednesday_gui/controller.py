@@ -522,7 +522,10 @@ class Controller(QtCore.QObject):
             quality = self.session.quality()
             failed = quality.get("passed") is False
             if joins or failed:
-                said = [f"{len(joins)} weak join{'s' if len(joins) != 1 else ''}"] if joins else []
+                contested = sum(j.verdict == "contested" for j in joins)
+                weak = len(joins) - contested
+                said = [f"{weak} weak join{'s' if weak != 1 else ''}"] if weak else []
+                said += [f"{contested} contested join{'s' if contested != 1 else ''}"] if contested else []
                 said += ["tolerances FAIL"] if failed else []
                 self.message.emit(f"Done: {what}, but {' and '.join(said)} (see the message)", 0)
                 if joins:
@@ -555,20 +558,41 @@ class Controller(QtCore.QObject):
         lines = [f"  {j.verdict.upper()}: {j.describe()}" for j in joins[:8]]
         if len(joins) > 8:
             lines.append(f"  … {len(joins) - 8} more (summary.json, the report)")
+        contested = [j for j in joins if j.verdict == "contested"]
+        why = ("these groups of scans are held to the rest only by their own edges (no other overlapping pair "
+               "confirms them), or verified edges that the global stages overruled agree with each other on "
+               "another place for them" if contested and len(contested) < len(joins) else
+               "verified edges that the global stages overruled agree with each other on another place for these "
+               "groups of scans: one of the placements is wrong" if contested else
+               "these groups of scans are held to the rest only by their own edges: no other overlapping pair "
+               "confirms them")
         rep = Report(
-            f"{len(joins)} join{'s' if len(joins) != 1 else ''} not supported by independent evidence",
-            "The alignment finished, but these groups of scans are held to the rest only by their own edges: "
-            "no other overlapping pair confirms them.\n" + "\n".join(lines),
+            f"{len(joins)} join{'s' if len(joins) != 1 else ''} not supported by independent evidence"
+            if not contested else f"{len(joins)} join{'s' if len(joins) != 1 else ''} to check",
+            f"The alignment finished, but {why}.\n" + "\n".join(lines),
             "Look at each join in the 3D view. Disable a wrong edge, leave the group out, or add a scan that "
-            "overlaps both groups.",
+            "overlaps both groups." + (" For a contested join, try the rival placement: its edges are enabled and "
+                                       "the ones that hold the group now disabled (two edits, undoable); then run "
+                                       "again and compare." if contested else ""),
             "\n".join(j.describe() for j in joins),
             warning=True,
         )
         log.warning("%s", rep.text)
         self.error_reported.emit(rep)
         if self.interactive:
-            first = joins[0].edges[0]
-            self._box(rep, [("Select its edge", lambda: self.select_edge(first))])
+            first = joins[0]
+            edge = first.edges[0] if first.edges else first.rival_edges[0]
+            fixes: list[Fix] = [("Select its edge", lambda: self.select_edge(edge))]
+            if contested:
+                rival = contested[0]
+
+                def take() -> None:
+                    if self._guard(lambda: self.session.take_rival_placement(rival)):
+                        self.run("run_all")
+
+                fixes.insert(0, (f"Try the rival placement of {len(rival.group)} scan"
+                                 f"{'s' if len(rival.group) != 1 else ''}", take))
+            self._box(rep, fixes)
 
     def _fixes_for(self, exc: WednesdayError) -> list[Fix]:
         fixes: list[Fix] = []

@@ -40,7 +40,10 @@ from engine.core.graph import EdgeKey
 
 log = logging.getLogger(__name__)
 
-Verdict = Literal["supported", "unverified", "contradicted"]
+Verdict = Literal["supported", "unverified", "contradicted", "contested"]
+
+#: flagged joins are listed worst first: a placement evidence speaks against, a rival placement, no evidence
+JOIN_ORDER = {"contradicted": 0, "contested": 1, "unverified": 2, "supported": 3}
 
 #: exit code of ``wednesday align`` when a join is flagged (the alignment finished and was written)
 FLAGGED_EXIT_CODE = 3
@@ -72,6 +75,13 @@ class Join:
     contradictions: list[PairCheck] = field(default_factory=list)
     #: supporting pairs needed (``joins.min_support``)
     needed: int = 1
+    #: ``contested`` joins (:mod:`engine.app.rivals`): the overruled verified edges that agree on another place
+    #: for the group, and how far that place is (rotation, and the shift of the group's centroid)
+    rival_edges: list[EdgeKey] = field(default_factory=list)
+    rival_rotation_deg: float = 0.0
+    rival_shift: float = 0.0
+    #: further, weaker rival placements found for the same group
+    other_rivals: int = 0
 
     @property
     def flagged(self) -> bool:
@@ -80,9 +90,18 @@ class Join:
     def describe(self) -> str:
         g = _names(self.group)
         edges = ", ".join(f"{s} -> {t}" for s, t in self.edges)
-        what = "a lone bridge" if len(self.edges) == 1 else f"{len(self.edges)} edges"
+        what = ("a lone bridge" if len(self.edges) == 1 else f"{len(self.edges)} edges" if self.edges else
+                "no used edge")
         head = (f"{len(self.group)} scan{'s' if len(self.group) != 1 else ''} ({g}) held to the other "
                 f"{len(self.other)} by {what} ({edges})")
+        if self.verdict == "contested":
+            rivals = ", ".join(f"{s} -> {t}" for s, t in self.rival_edges[:6])
+            more = f" and {len(self.rival_edges) - 6} more" if len(self.rival_edges) > 6 else ""
+            return (f"{head}: contested: {len(self.rival_edges)} verified edges that the global stages overruled "
+                    f"({rivals}{more}) agree with each other on another place for this group, "
+                    f"{self.rival_rotation_deg:.1f} deg and {self.rival_shift:.3g} away"
+                    + (f" (and {self.other_rivals} weaker rival placement{'s' if self.other_rivals > 1 else ''})"
+                       if self.other_rivals else "") + "; one of the placements is wrong")
         if self.verdict == "contradicted":
             c = self.contradictions[0]
             return (f"{head}: contradicted: {len(self.contradictions)} of {self.pairs_checked} overlapping pairs "
@@ -99,6 +118,7 @@ class Join:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["edges"] = [list(k) for k in self.edges]
+        d["rival_edges"] = [list(k) for k in self.rival_edges]
         d["flagged"] = self.flagged
         d["text"] = self.describe()
         return d
@@ -264,14 +284,18 @@ def join_summary(joins: list[Join] | None) -> dict[str, Any]:
     if joins is None:
         return {"checked": False, "joins": 0, "flagged": [], "text": "joins not checked (the alignment did not "
                 "finish, the check is off, or the working copies are not loaded)"}
-    order = {"contradicted": 0, "unverified": 1, "supported": 2}
+    order = JOIN_ORDER
     flagged = sorted((j for j in joins if j.flagged), key=lambda j: (order[j.verdict], -len(j.group)))
-    text = (f"{len(flagged)} of {len(joins)} joins between groups of scans are not supported by independent "
-            "evidence" if flagged else
+    contested = sum(j.verdict == "contested" for j in flagged)
+    weak = len(flagged) - contested
+    said = ([f"{weak} not supported by independent evidence"] if weak else []) + (
+        [f"{contested} contested by a rival placement that overruled verified edges agree on"] if contested else [])
+    text = (f"{len(flagged)} of {len(joins)} joins between groups of scans are flagged: {'; '.join(said)}"
+            if flagged else
             f"every join between groups of scans is supported by independent evidence ({len(joins)} checked)"
             if joins else "the scans form one well-connected group: no weak join")
     return {"checked": True, "joins": len(joins), "flagged": [j.to_dict() for j in flagged], "text": text}
 
 
-__all__ = ["FLAGGED_EXIT_CODE", "Join", "PairCheck", "check_joins", "check_pair", "conditioning",
+__all__ = ["FLAGGED_EXIT_CODE", "JOIN_ORDER", "Join", "PairCheck", "check_joins", "check_pair", "conditioning",
            "groups_and_joins", "join_summary"]

@@ -1068,7 +1068,7 @@ class Pipeline:
         joins = self.check_joins(progress)
         for j in joins or []:
             if j.flagged:
-                log.warning("weak join: %s", j.describe())
+                log.warning("%s join: %s", j.verdict, j.describe())
         self.pose_uncertainty()  # here, in the run's thread: the GUI's scan list shows it
 
     def run_stage(self, stage: str, progress: Progress | None = None) -> StageResult:
@@ -1579,12 +1579,14 @@ class Pipeline:
 
     def check_joins(self, progress: Progress | None = None) -> list[Join] | None:
         """The joins between groups of scans that a few edges hold together, each with its verdict
-        (:mod:`engine.app.joins`), for the poses in the graph; ``None`` when they cannot be checked: the check
+        (:mod:`engine.app.joins`), and the rival placements as contested joins (:mod:`engine.app.rivals`), for
+        the poses in the graph; ``None`` when they cannot be checked: the check
         is off, the alignment did not finish, or the working copies are not loaded. Computed once per poses,
         used edges and check settings."""
         import hashlib
 
         from engine.app.joins import check_joins
+        from engine.app.rivals import Overruled, find_rivals
 
         cfg = self.config.joins
         if not cfg.enabled or self.unfinished() is not None or self.resolution is None:
@@ -1593,8 +1595,12 @@ class Pipeline:
         if any(n not in self.working for n in names):
             return None
         edges = sorted(e.key for e in self.graph.edges if self.graph.is_used(e))
+        # the verified edges a global stage disabled (not the user): the evidence for a rival placement
+        overruled = sorted((e for e in self.graph.edges if e.auto_disabled and not e.enabled and not e.user_set),
+                           key=lambda e: e.key)
         poses = {n: self.graph.pose(n) for n in names}
-        h = hashlib.sha256(cfg.model_dump_json().encode() + repr(edges).encode())
+        h = hashlib.sha256(cfg.model_dump_json().encode() + repr(edges).encode() + repr([e.key for e in overruled])
+                           .encode())
         for n in names:
             h.update(np.ascontiguousarray(poses[n]).tobytes())
         if self._joins is not None and self._joins[0] == h.hexdigest():
@@ -1604,5 +1610,8 @@ class Pipeline:
         joins = check_joins(names, edges, poses, self.working, self.resolution.voxel, cfg, free_space=free_space,
                             max_free_space_violation=self.config.pairwise.verification.max_free_space_violation,
                             check=(progress or NullProgress()).check)
+        centroids = {n: poses[n][:3, :3] @ self.working[n].coarse.mean(axis=0) + poses[n][:3, 3] for n in names}
+        joins += find_rivals(names, edges, [Overruled(e.source, e.target, e.target_from_source) for e in overruled],
+                             poses, centroids, self.resolution.voxel, cfg)
         self._joins = (h.hexdigest(), joins)
         return joins

@@ -825,9 +825,10 @@ class Session:
         worst first; empty when there are none or they cannot be checked."""
         if self.pipeline is None:
             return []
-        order = {"contradicted": 0, "unverified": 1}
+        from engine.app.joins import JOIN_ORDER
+
         joins = [j for j in self.pipeline.check_joins() or [] if j.flagged]
-        return sorted(joins, key=lambda j: (order[j.verdict], -len(j.group)))
+        return sorted(joins, key=lambda j: (JOIN_ORDER[j.verdict], -len(j.group)))
 
     @property
     def unsaved_work(self) -> bool:
@@ -1391,6 +1392,17 @@ class Session:
         self._emit_edges(change)
         self._edited()
         return list(p.left_out)
+
+    def take_rival_placement(self, join: Any) -> list[str]:
+        """Try a contested join's rival placement (:mod:`engine.app.rivals`): enable its rival edges as your
+        decision, then disable the used edges that hold the group where it is now. Two undoable edits; the global
+        stages become stale. Returns the scans left out."""
+        if getattr(join, "verdict", None) != "contested":
+            raise ValueError("only a contested join has a rival placement")
+        left = self.set_edges_enabled(join.rival_edges, True)
+        if join.edges:
+            left = self.set_edges_enabled(join.edges, False)
+        return left
 
     def toggle_edge(self, key: EdgeKey) -> bool:
         """Flip an edge; returns its new state."""

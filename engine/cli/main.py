@@ -526,12 +526,19 @@ def _flag_joins(pipe, code: int) -> int:  # type: ignore[no-untyped-def]
     if not flagged:
         return code
     typer.secho(f"warning: {len(flagged)} join(s) between groups of scans are not supported by independent "
-                "evidence:", fg=typer.colors.YELLOW, err=True)
+                "evidence, or are contested by a rival placement:", fg=typer.colors.YELLOW, err=True)
     for j in flagged:
         typer.secho(f"  {j.verdict}: {j.describe()}", fg=typer.colors.YELLOW, err=True)
     typer.secho(f"hint: the alignment is written, but check these joins in the GUI or the report; disable a "
                 f"wrong edge with `wednesday edit`, or leave the group out with --exclude (exit code "
                 f"{FLAGGED_EXIT_CODE})", fg=typer.colors.YELLOW, err=True)
+    rival = next((j for j in flagged if j.verdict == "contested"), None)
+    if rival is not None:
+        take = " ".join(f"{s} {t}" for s, t in rival.rival_edges)
+        drop = " ".join(f"{s} {t}" for s, t in rival.edges)
+        typer.secho(f"hint: to try the rival placement of {rival.group[0]}'s group in a project: `wednesday edit "
+                    f"enable PROJECT {take}`" + (f", then `wednesday edit disable PROJECT {drop}`" if drop else "")
+                    + ", then `wednesday resume PROJECT`", fg=typer.colors.YELLOW, err=True)
     return FLAGGED_EXIT_CODE
 
 

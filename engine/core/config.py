@@ -286,6 +286,14 @@ class JoinCheckConfig(_Section):
     )
     normal_angle_deg: float = Field(30.0, gt=0, le=90, description="normals of overlapping points agree within this")
     max_pairs: int = Field(60, ge=1, description="pairs verified per join, nearest first")
+    min_rival_edges: int | None = Field(
+        2, ge=2, description="overruled verified edges that must agree on another place for a group of scans to "
+        "flag its join as contested (engine.app.rivals); null: no rival check",
+    )
+    rival_angle_deg: float = Field(5.0, gt=0, le=90, description="overruled edges agree on a rival placement when "
+                                   "their corrections differ by less than this rotation")
+    rival_shift_voxels: float = Field(4.0, gt=0, description="... and move each other's scans to within this many "
+                                      "voxels")
 
 
 class TolerancesConfig(_Section):

@@ -844,6 +844,42 @@ def test_a_run_with_flagged_joins_says_so(ran_window, qtbot) -> None:  # noqa: A
     assert s.flagged_joins() == [] and not any(e.check_link for e in s.pipeline.graph.edges)
 
 
+def test_a_contested_join_offers_its_rival_placement(ran_window, qtbot) -> None:  # noqa: ANN001
+    """A contested join (engine.app.rivals) is shown with its rival edges and a fix that tries the rival
+    placement: its edges on, the edges that hold the group now off, and a run; undo brings it all back."""
+    from helpers import removable_edge
+
+    from engine.app.joins import Join
+
+    w = ran_window
+    s = w.session
+    off = [removable_edge(s).key]
+    s.set_edge_enabled(off[0], False)  # as a global stage would have overruled it
+    cut = removable_edge(s).key
+    join = Join([cut[0]], [n for n in s.scan_names if n != cut[0]], [cut], "contested", rival_edges=off,
+                rival_rotation_deg=90.0, rival_shift=1.5)
+    reports = []
+    w.controller.error_reported.connect(reports.append)
+    try:
+        w.controller._report_joins([join])
+    finally:
+        w.controller.error_reported.disconnect(reports.append)
+    assert reports and reports[0].title == "1 join to check" and "overruled" in reports[0].text
+    assert join.describe() in reports[0].text
+    box = w.controller.last_box
+    assert box.property("fixes") == ["Try the rival placement of 1 scan", "Select its edge"]
+    with qtbot.waitSignal(w.controller.run_finished, timeout=300_000) as blocker:
+        assert w.controller.trigger_fix("Try the rival placement of 1 scan")
+    assert blocker.args[0].ok
+    assert s.edge_row(off[0]).enabled and s.edge_row(off[0]).user_set and not s.edge_row(cut).enabled
+    for _ in range(3):  # the two edits of the fix and the one that stood for the overruling
+        s.undo()
+    assert s.edge_row(cut).enabled and s.edge_row(off[0]).enabled
+    with qtbot.waitSignal(w.controller.run_finished, timeout=300_000) as blocker:
+        w.controller.run("run_all")
+    assert blocker.args[0].ok
+
+
 def test_scan_list_shows_pose_uncertainty_and_tolerances_fail_in_the_status_bar(ran_window, qtbot) -> None:  # noqa: ANN001
     from engine.core.config import TolerancesConfig
 

@@ -1,0 +1,188 @@
+"""Rival placements: verified edges that the global stages overruled, agreeing with each other on another place
+for a group of scans.
+
+A wrong join need not be weak. On repeated structure (a symmetric room, corners alike at 90 degrees) a group of
+scans can be held to the rest by several mutually consistent wrong edges: they close their own loops, keep full
+weights, and the weak-join check (:mod:`engine.app.joins`) sees a well-connected graph. The right edges of that
+group are then the ones the spanning tree or the averaging disabled as contradicting the result. One overruled
+edge is noise; several that agree on one rigid correction are a second hypothesis with its own evidence.
+
+1. each overruled edge (disabled by a global stage, not by the user) says where its source should sit given its
+   target, and the reverse: two **hypotheses** ``(moving scan, fixed scan, world-frame correction C)``, with
+   ``C = world_from_target @ target_from_source @ inv(world_from_source)`` for the moving source;
+2. two hypotheses **agree** when their corrections differ by less than ``rival_angle_deg`` and move each of
+   their moving scans' centroids to within ``rival_shift_voxels`` voxels of each other; a correction that moves
+   its scan by less than that is no rival (the edge agrees with the result by now);
+3. greedily, the largest coherent set of agreeing hypotheses (no scan both moving and fixed: :func:`_coherent`)
+   with at least ``min_rival_edges`` distinct edges is a rival; its edges leave the pool, and the search
+   repeats (a weaker rival for a group already named is counted with it, not listed again);
+4. the **group** that would move is the moving scans' side of the smallest cut of used edges between them and
+   the fixed scans; the cut is what holds the group where it is now.
+
+Each rival becomes a :class:`~engine.app.joins.Join` with the verdict ``contested``, flagged like the weak joins
+(log, ``summary.json``, report, GUI, exit code 3). Nothing is changed: the user decides which placement holds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from engine.app.joins import Join
+from engine.core.config import JoinCheckConfig
+from engine.core.geometry import invert
+from engine.core.graph import EdgeKey
+
+#: hypotheses compared at once (rows of the agreement matrix)
+_CHUNK = 512
+
+
+@dataclass(frozen=True)
+class Overruled:
+    """A verified edge a global stage disabled: ``target_from_source`` maps source points into the target."""
+
+    source: str
+    target: str
+    target_from_source: np.ndarray
+
+    @property
+    def key(self) -> EdgeKey:
+        return (self.source, self.target)
+
+
+def _hypotheses(edges: Sequence[Overruled], poses: Mapping[str, np.ndarray], centroids: Mapping[str, np.ndarray],
+                min_angle_deg: float, min_shift: float) -> tuple[list[int], list[str], list[str], np.ndarray]:
+    """Both readings of each edge that disagrees with the poses by more than the agreement tolerances:
+    (edge index, moving scan, fixed scan) and the stacked 4x4 corrections."""
+    idx: list[int] = []
+    moving: list[str] = []
+    fixed: list[str] = []
+    corr: list[np.ndarray] = []
+    for i, e in enumerate(edges):
+        C = poses[e.target] @ e.target_from_source @ invert(poses[e.source])
+        c = centroids[e.source]
+        angle = np.degrees(np.arccos(np.clip((np.trace(C[:3, :3]) - 1) / 2, -1.0, 1.0)))
+        shift = float(np.linalg.norm(C[:3, :3] @ c + C[:3, 3] - c))
+        if angle < min_angle_deg and shift < min_shift:
+            continue
+        for mov, fix, M in ((e.source, e.target, C), (e.target, e.source, invert(C))):
+            idx.append(i)
+            moving.append(mov)
+            fixed.append(fix)
+            corr.append(M)
+    return idx, moving, fixed, np.array(corr).reshape(-1, 4, 4)
+
+
+def _agreement(corr: np.ndarray, cents: np.ndarray, max_angle_deg: float, max_shift: float) -> np.ndarray:
+    """``A[i, j]``: hypotheses i and j agree (rotation and the displacement of both moving centroids)."""
+    n = len(corr)
+    R, t = corr[:, :3, :3], corr[:, :3, 3]
+    cos_limit = 2 * np.cos(np.radians(max_angle_deg)) + 1  # trace(R_i R_j^T) above this: within the angle
+    moved = np.einsum("ikl,il->ik", R, cents) + t  # each hypothesis' own centroid under its own correction
+    A = np.zeros((n, n), dtype=bool)
+    for lo in range(0, n, _CHUNK):
+        hi = min(n, lo + _CHUNK)
+        tr = np.einsum("ikl,jkl->ij", R[lo:hi], R)
+        # centroid of i under correction j, against under correction i; and centroid of j under i against under j
+        ci_by_j = np.einsum("jkl,il->ijk", R, cents[lo:hi]) + t[None, :, :]
+        cj_by_i = np.einsum("ikl,jl->ijk", R[lo:hi], cents) + t[lo:hi, None, :]
+        d1 = np.linalg.norm(ci_by_j - moved[lo:hi, None, :], axis=2)
+        d2 = np.linalg.norm(cj_by_i - moved[None, :, :], axis=2)
+        A[lo:hi] = (tr > cos_limit) & (d1 < max_shift) & (d2 < max_shift)
+    return A
+
+
+def _coherent(seed: int, members: np.ndarray, moving: Sequence[str], fixed: Sequence[str]) -> np.ndarray:
+    """The agreeing hypotheses that move scans on the seed's side: a correction about a world point is the same
+    matrix whichever scans it moves, but moving a group by C is not moving the rest by C. Taken in order, each
+    joins when its moving scan is not fixed and its fixed scan not moving so far."""
+    mov, fix = {moving[seed]}, {fixed[seed]}
+    keep = [seed]
+    for k in members:
+        if k == seed or moving[k] in fix or fixed[k] in mov:
+            continue
+        mov.add(moving[k])
+        fix.add(fixed[k])
+        keep.append(int(k))
+    return np.array(sorted(keep))
+
+
+def _cut(names: Sequence[str], used: Sequence[EdgeKey], moving: set[str], fixed: set[str]
+         ) -> tuple[list[str], list[EdgeKey]]:
+    """The moving scans' side of the smallest cut of used edges between them and the fixed scans, and the cut."""
+    import networkx as nx
+
+    G = nx.Graph()
+    G.add_nodes_from(names)
+    G.add_edges_from(used, capacity=1.0)
+    src, snk = "\0moving", "\0fixed"
+    for n in moving:
+        G.add_edge(src, n, capacity=float("inf"))
+    for n in fixed:
+        G.add_edge(n, snk, capacity=float("inf"))
+    _, (side, _) = nx.minimum_cut(G, src, snk)
+    group = sorted(n for n in side if n != src)
+    inside = set(group)
+    cut = sorted((s, t) for s, t in used if (s in inside) != (t in inside))
+    return group, cut
+
+
+def find_rivals(
+    names: Sequence[str],
+    used: Sequence[EdgeKey],
+    overruled: Sequence[Overruled],
+    poses: Mapping[str, np.ndarray],
+    centroids: Mapping[str, np.ndarray],
+    voxel: float,
+    config: JoinCheckConfig,
+) -> list[Join]:
+    """The rival placements (see the module docstring) as ``contested`` joins, most rival edges first.
+    ``centroids``: each scan's point centroid in the world frame under ``poses``."""
+    if config.min_rival_edges is None:
+        return []
+    included = set(names)
+    edges = [e for e in overruled if e.source in included and e.target in included and e.source != e.target]
+    tol = config.rival_shift_voxels * voxel
+    idx, moving, fixed, corr = _hypotheses(edges, poses, centroids, config.rival_angle_deg, tol)
+    if len(idx) < 2 * config.min_rival_edges:
+        return []
+    cents = np.array([centroids[m] for m in moving])
+    A = _agreement(corr, cents, config.rival_angle_deg, tol)
+    edge_of = np.array(idx)
+    alive = np.ones(len(idx), dtype=bool)
+    rivals: list[Join] = []
+    while True:
+        best: tuple[int, int, np.ndarray] | None = None  # (distinct edges, seed, members)
+        for h in np.flatnonzero(alive):
+            members = _coherent(int(h), np.flatnonzero(A[h] & alive), moving, fixed)
+            n = len(set(edge_of[members].tolist()))
+            if best is None or n > best[0]:
+                best = (n, int(h), members)
+        if best is None or best[0] < config.min_rival_edges:
+            break
+        n, seed, members = best
+        mov = {moving[k] for k in members}
+        fix = {fixed[k] for k in members}
+        group, cut = _cut(names, used, mov, fix)
+        C = corr[seed]
+        if len(group) > len(included) - len(group):  # name the smaller side as the group that moves
+            group = sorted(included - set(group))
+            C = invert(C)
+        gc = np.mean([centroids[g] for g in group], axis=0)
+        angle = float(np.degrees(np.arccos(np.clip((np.trace(C[:3, :3]) - 1) / 2, -1.0, 1.0))))
+        shift = float(np.linalg.norm(C[:3, :3] @ gc + C[:3, 3] - gc))
+        rival_keys = sorted({edges[edge_of[k]].key for k in members})
+        dead = set(edge_of[members].tolist())
+        alive &= ~np.isin(edge_of, list(dead))
+        same = next((r for r in rivals if r.group == group), None)
+        if same is not None:  # a weaker rival for a group already named: counted, not listed again
+            same.other_rivals += 1
+            continue
+        rivals.append(Join(group, sorted(included - set(group)), cut, "contested", rival_edges=rival_keys,
+                           rival_rotation_deg=angle, rival_shift=shift))
+    return rivals
+
+
+__all__ = ["Overruled", "find_rivals"]
