@@ -202,3 +202,51 @@ def test_deterministic():
     assert a.residuals == b.residuals
     assert a.truncated == b.truncated
     assert a.iterations == b.iterations
+
+
+def _corridor(slid: float, information: bool) -> tuple[ta.PositionResult, np.ndarray]:
+    """Eight setups 2 m apart along a corridor (x); each pair of neighbours and next-but-one neighbours
+    observed exactly, and three pairs that overlap on the corridor's walls and floor only, slid ``slid`` m
+    along it. With ``information`` the slid pairs weigh x by 1 % (their walls and floor leave it free),
+    the others every direction alike."""
+    names = [f"s{i}" for i in range(8)]
+    truth = np.array([[2.0 * i, 0.3 * (i % 2), 0.0] for i in range(8)])
+    edges, info = [], []
+    for i in range(8):
+        for j in (i + 1, i + 2):
+            if j < 8:
+                edges.append((names[j], names[i], truth[j] - truth[i]))
+                info.append(np.eye(3))
+    for i, j in ((0, 3), (2, 5), (4, 7)):
+        edges.append((names[j], names[i], truth[j] - truth[i] + np.array([slid, 0.0, 0.0])))
+        info.append(np.diag([0.01, 1.0, 1.0]))
+    inputs = ta.PositionInputs(names=names, edges=edges, initial={n: np.zeros(3) for n in names}, reference="s0",
+                               scale=SCALE, truncation=3.0, information=info if information else None)
+    res = ta.run(inputs, TranslationAveragingConfig())
+    return res, np.stack([res.positions[n] for n in names]) - truth
+
+
+def test_an_edge_slid_along_a_corridor_does_not_pull_when_its_information_says_so():
+    iso, err_iso = _corridor(0.8, information=False)
+    aniso, err_aniso = _corridor(0.8, information=True)
+    worst_iso = float(np.abs(err_iso).max())
+    worst_aniso = float(np.abs(err_aniso).max())
+    assert worst_iso > 0.02  # every direction alike: the slid pairs pull the setups along the corridor
+    assert worst_aniso < 0.1 * worst_iso and worst_aniso < 0.02
+    assert aniso.summary["information"] == "correspondences" and iso.summary["information"] == "isotropic"
+    # residuals are measured in each edge's metric: the slide is 10x shorter along the free direction
+    slid = [aniso.residuals[(f"s{j}", f"s{i}")] for i, j in ((0, 3), (2, 5), (4, 7))]
+    assert all(0.05 < r < 0.1 for r in slid), slid
+
+
+def test_the_information_path_gives_the_laplacian_path_when_every_edge_weighs_all_directions_alike():
+    problem = make_pose_graph_problem(12, 40, 4, outlier_fraction=0.1)
+    a = _run(problem)
+    obs = _observations(problem)
+    inputs = ta.PositionInputs(
+        names=problem.names, edges=obs, initial={n: np.zeros(3) for n in problem.names}, reference=problem.names[0],
+        scale=SCALE, truncation=TAU, information=[np.eye(3)] * len(obs))
+    inputs.initial[problem.names[0]] = problem.gt_world_from_scan[problem.names[0]][:3, 3].copy()
+    b = ta.run(inputs, TranslationAveragingConfig())
+    for n in problem.names:
+        np.testing.assert_allclose(b.positions[n], a.positions[n], atol=1e-6 * max(1.0, np.abs(a.positions[n]).max()))

@@ -39,7 +39,7 @@ from engine.core.errors import (
 )
 from engine.core.fileio import code_digest
 from engine.core.geometry import far_anchor, invert, make_transform
-from engine.core.graph import PoseGraph
+from engine.core.graph import Edge, PoseGraph
 from engine.core.progress import NullProgress, Progress
 from engine.core.scan import Scan
 from engine.io.scan_source import PreviewStore, ScanHandle, ScanSet, preview_of
@@ -1443,12 +1443,38 @@ class Pipeline:
             truncation=self.config.translation_averaging.truncation_factor * v,
             prior_weights=[max(w.get(e.key, 1.0), 1e-3) * p
                            for e, p in zip(edges, self._edge_priors(edges) or [1.0] * len(edges), strict=True)],
+            information=(self._translation_information(edges, R)
+                         if self.config.translation_averaging.information == "correspondences" else None),
         )
         result = ta.run(inputs, self.config.translation_averaging, progress)
         poses = {n: make_transform(R[n], result.positions[n] - R[n] @ c[n]) for n in names}
         self.graph.set_solved_poses(poses, ref)
         self.graph.record_residuals("translation_averaging")
         return result
+
+    def _translation_information(self, edges: list[Edge], R: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """Each edge's translation information metric in the world frame (translation averaging): ``sum n n^T``
+        over its correspondences, with the target's normals at its target points, rotated by the target's
+        global rotation, scaled to a largest eigenvalue of 1 and floored at ``information_floor``. An edge
+        whose target is not loaded, or with too few correspondences, weighs every direction alike (logged)."""
+        floor = self.config.translation_averaging.information_floor
+        out: list[np.ndarray] = []
+        alike: list[str] = []
+        for e in edges:
+            w = self.working.get(e.target)
+            if w is None or len(e.target_points) < 7:
+                out.append(np.eye(3))
+                alike.append(f"{e.source} -> {e.target}")
+                continue
+            _, idx = w.tree("coarse").query(e.target_points)
+            n = w.coarse_normals[idx] @ R[e.target].T
+            vals, vecs = np.linalg.eigh(n.T @ n)
+            vals = np.maximum(vals / max(float(vals[-1]), 1e-300), floor)
+            out.append((vecs * vals) @ vecs.T)
+        if alike:
+            log.warning("translation averaging: %d edge(s) weigh every direction alike (no working copy of the "
+                        "target, or fewer than 7 correspondences): %s", len(alike), ", ".join(alike[:5]))
+        return out
 
     def _run_diffusion_refinement(self, progress: Progress) -> StageResult:
         from engine.stages import diffusion_refinement as dr

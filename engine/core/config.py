@@ -230,6 +230,13 @@ class TranslationAveragingConfig(_Section):
     loss_scale_factor: float = Field(2.0, gt=0, description="soft-L1 scale / voxel")
     truncation_factor: float = Field(20.0, gt=0, description="residuals beyond this many voxels add a constant")
     max_iterations: int = Field(200, ge=1)
+    information: Literal["isotropic", "correspondences"] = Field(
+        "correspondences", description="weigh each edge's residual alike in every direction, or by the translation "
+        "information of its correspondences (a pair that overlaps on a wall or a corridor is not trusted along it)",
+    )
+    information_floor: float = Field(
+        0.01, gt=0, le=1, description="smallest eigenvalue of an edge's information metric, relative to its largest",
+    )
 
 
 class DiffusionRefinementConfig(_Section):

@@ -7,7 +7,12 @@ world frame: the re-estimated one from translation re-estimation, or, when that 
     F(t) = sum_e  w_e * rho(||t_s - t_t - d_e||)
 
 with the truncated soft-L1 loss ``rho(r) = min(2 s^2 (sqrt(1 + r^2/s^2) - 1), rho(tau))``, by
-Levenberg-Marquardt. The solver is our own sparse LM rather than ``scipy.optimize.least_squares`` or gtsam:
+Levenberg-Marquardt. With ``information`` (``translation_averaging.information: correspondences``) the length
+of each residual is measured in the metric ``Omega_e`` of its edge's translation information (the
+point-to-plane information ``sum n n^T`` of its correspondences, rotated into the world and scaled to a
+largest eigenvalue of 1, its eigenvalues floored): an edge whose overlap is a wall, a floor or a corridor pins
+its displacement across them and leaves it free along them, so a pair slid along a corridor neither pulls
+the positions nor gets truncated for it; the normal equations are then 3x3 blocks per scan. The solver is our own sparse LM rather than ``scipy.optimize.least_squares`` or gtsam:
 the residuals are linear in the positions with one scalar robust weight per edge, so the normal equations
 are a weighted graph Laplacian shared by the x, y and z coordinates -- one sparse LU factorisation per
 iteration solves all three, which keeps 10,000 edges well under a second. scipy's ``lm`` method has no robust
@@ -48,6 +53,10 @@ class PositionInputs:
     scale: float  # soft-L1 scale s (scan units)
     truncation: float  # tau
     prior_weights: list[float] | None = None
+    #: per edge, a 3x3 weight of its residual's directions in the world frame (symmetric, largest eigenvalue 1):
+    #: the translation information of its correspondences, so that a direction they leave free (sliding along
+    #: a wall, a floor or a corridor) is not trusted; ``None``: every direction alike
+    information: list[np.ndarray] | None = None
 
 
 @dataclass
@@ -93,14 +102,47 @@ class _LM:
             (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(m, self.n - 1)
         )
 
+        self.omega = None if inputs.information is None else np.array(inputs.information, float).reshape(-1, 3, 3)
+        if self.omega is not None:  # the same incidence, one 3x3 block per entry: rows 3e+i, columns 3c+i
+            coo = self.A.tocoo()
+            i3 = np.arange(3)
+            self.B = sp.csr_matrix(
+                (np.repeat(coo.data, 3), (((3 * coo.row)[:, None] + i3).ravel(), ((3 * coo.col)[:, None] + i3).ravel())),
+                shape=(3 * m, 3 * (self.n - 1)))
+            e3 = np.arange(m)[:, None, None] * 3
+            self.w_rows = np.broadcast_to(e3 + i3[None, :, None], (m, 3, 3)).ravel()
+            self.w_cols = np.broadcast_to(e3 + i3[None, None, :], (m, 3, 3)).ravel()
+
     def residual(self, X: np.ndarray) -> np.ndarray:
         return X[self.src] - X[self.dst] - self.d
+
+    def norms(self, r: np.ndarray) -> np.ndarray:
+        """Each edge's residual length: Euclidean, or in the metric of its information."""
+        if self.omega is None:
+            return np.linalg.norm(r, axis=1)
+        return np.sqrt(np.maximum(np.einsum("ei,eij,ej->e", r, self.omega, r), 0.0))
+
+    def normal_equations(self, w: np.ndarray, r: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray]:
+        """H and g of the weighted least squares step, as (n-1) x (n-1) and (n-1, 3) for the shared Laplacian,
+        or 3(n-1) x 3(n-1) and (3(n-1), 1) with the edges' information."""
+        if self.omega is None:
+            W = sp.diags(w)
+            return (self.A.T @ W @ self.A).tocsc(), self.A.T @ (w[:, None] * r)
+        blocks = w[:, None, None] * self.omega
+        W = sp.csr_matrix((blocks.ravel(), (self.w_rows, self.w_cols)), shape=(3 * len(w), 3 * len(w)))
+        return (self.B.T @ W @ self.B).tocsc(), (self.B.T @ np.einsum("eij,ej->ei", blocks, r).ravel())[:, None]
+
+    def apply(self, X: np.ndarray, step: np.ndarray) -> np.ndarray:
+        Xn = X.copy()
+        mask = self.col >= 0
+        Xn[mask] += step[self.col[mask]] if self.omega is None else step.reshape(-1, 3)[self.col[mask]]
+        return Xn
 
     def solve(self, X0: np.ndarray, s: float, tau: float | None, iters: int, progress: Progress) -> tuple[np.ndarray, int]:
         X = X0.copy()
         lam = 1e-4
         r = self.residual(X)
-        rn = np.linalg.norm(r, axis=1)
+        rn = self.norms(r)
         cost = _cost(rn, self.prior, s, tau)
         it = 0
         for it in range(1, iters + 1):  # noqa: B007
@@ -108,19 +150,15 @@ class _LM:
             w = self.prior / np.sqrt(1.0 + (rn / s) ** 2)
             if tau is not None:
                 w = np.where(rn < tau, w, 0.0)
-            W = sp.diags(w)
-            H = (self.A.T @ W @ self.A).tocsc()
-            g = self.A.T @ (w[:, None] * r)
+            H, g = self.normal_equations(w, r)
             diag = H.diagonal()
             floor = 1e-9 * max(float(diag.max(initial=0.0)), 1.0)
             improved = False
             for _ in range(10):
                 M = H + sp.diags(lam * diag + floor, format="csc")
                 step = spla.splu(M.tocsc()).solve(-np.ascontiguousarray(g))
-                Xn = X.copy()
-                mask = self.col >= 0
-                Xn[mask] += step[self.col[mask]]
-                rn_new = np.linalg.norm(self.residual(Xn), axis=1)
+                Xn = self.apply(X, step)
+                rn_new = self.norms(self.residual(Xn))
                 c_new = _cost(rn_new, self.prior, s, tau)
                 if c_new <= cost:
                     improved = c_new < cost - 1e-12 * max(cost, 1.0)
@@ -149,7 +187,7 @@ def run(inputs: PositionInputs, config: TranslationAveragingConfig, progress: Pr
             X, i2 = lm.solve(X1, inputs.scale, inputs.truncation, config.max_iterations, progress)
             progress.advance()
             iters = i1 + i2
-            rn = np.linalg.norm(lm.residual(X), axis=1)
+            rn = lm.norms(lm.residual(X))
         else:
             X, rn = X0, np.zeros(0)
         progress.finish()
@@ -169,6 +207,7 @@ def run(inputs: PositionInputs, config: TranslationAveragingConfig, progress: Pr
         "iterations": iters,
         "loss_scale": inputs.scale,
         "truncation": inputs.truncation,
+        "information": "correspondences" if inputs.information is not None else "isotropic",
     }
     log.info(
         "translation averaging: %d edges, median residual %.4g, %d truncated, %d LM iterations (%.3f s)",
