@@ -424,3 +424,36 @@ def test_config_refuses_nan_and_inf() -> None:
             with pytest.raises((ConfigError, ValueError)) as info:
                 PipelineConfig.from_dict({section: value})
             assert leaf in str(info.value)
+
+
+def test_overruled_edges_that_agree_on_another_place_flag_a_contested_join(room_run, tmp_path: Path) -> None:
+    """The join check reads the edges a global stage disabled (engine.app.rivals): two of them that agree on
+    turning one scan by 90 degrees about the vertical through it make its join contested, in the pipeline's
+    check and in summary.json."""
+    from engine.core.geometry import so3_exp
+
+    q = room_run.branch()
+    q.run()  # its own stage state: done, with the same poses as the module's run
+    assert not [j for j in q.check_joins() if j.verdict == "contested"]
+    P = q.poses()
+    scan = next(n for n in q.graph.names if n != q._reference())
+    c = P[scan][:3, :3] @ q.working[scan].coarse.mean(axis=0) + P[scan][:3, 3]
+    turn = make_transform(np.eye(3), c) @ make_transform(so3_exp(np.array([0.0, 0.0, np.pi / 2])), np.zeros(3)) \
+        @ make_transform(np.eye(3), -c)
+    turned = {**P, scan: turn @ P[scan]}
+    rivals = [e for e in q.graph.edges if scan in (e.source, e.target)][:2]
+    assert len(rivals) == 2
+    for e in rivals:  # as the spanning tree would have left them: verified, overruled
+        e.target_from_source = invert(turned[e.target]) @ turned[e.source]
+        e.enabled, e.auto_disabled, e.disabled_reason = False, True, "contradicts the verified spanning tree"
+    q.graph.check_connectivity()
+    contested = [j for j in q.check_joins() if j.verdict == "contested"]
+    assert len(contested) == 1
+    j = contested[0]
+    assert j.group == [scan] and j.flagged and sorted(j.rival_edges) == sorted(e.key for e in rivals)
+    assert j.rival_rotation_deg == pytest.approx(90.0, abs=0.01) and j.rival_shift < q.resolution.voxel
+    assert j.edges and all(scan in k for k in j.edges)  # the used edges that hold it now
+    paths = write_results(q, tmp_path)
+    summary = json.loads(paths["summary"].read_text())
+    assert [f["verdict"] for f in summary["joins"]["flagged"]] == ["contested"]
+    assert "contested by a rival placement" in summary["joins"]["text"]
