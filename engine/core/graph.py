@@ -274,14 +274,10 @@ class PoseGraph:
         """Connected components of the scans the user did not leave out, over the given edges (default:
         enabled edges; with ``pending``, also the edges the automatic checks turned off, which the spanning
         tree decides again when it runs), largest first."""
-        parent = {n: n for n in self.nodes if n not in self.excluded}
+        from scipy.cluster.hierarchy import DisjointSet
 
-        def find(x: str) -> str:
-            while parent[x] != x:
-                parent[x] = parent[parent[x]]
-                x = parent[x]
-            return x
-
+        names = [n for n in self.nodes if n not in self.excluded]
+        groups = DisjointSet(names)
         if edges is None:
             # pending: a check link, like an edge the automatic checks turned off, is decided again by the tree
             use = [e for e in self._edges.values()
@@ -289,16 +285,10 @@ class PoseGraph:
         else:
             use = list(edges)
         for e in use:
-            if e.source not in parent or e.target not in parent:
-                continue
-            ra, rb = find(e.source), find(e.target)
-            if ra != rb:
-                parent[ra] = rb
-        groups: dict[str, list[str]] = {}
-        for n in parent:
-            groups.setdefault(find(n), []).append(n)
+            if e.source in groups and e.target in groups:
+                groups.merge(e.source, e.target)
         order = {n: i for i, n in enumerate(self.nodes)}
-        comps = [sorted(g, key=order.__getitem__) for g in groups.values()]
+        comps = [sorted(g, key=order.__getitem__) for g in groups.subsets()]
         comps.sort(key=lambda c: (-len(c), order[c[0]]))
         return comps
 
