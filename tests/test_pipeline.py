@@ -427,7 +427,7 @@ def test_config_refuses_nan_and_inf() -> None:
 
 
 def test_overruled_edges_that_agree_on_another_place_flag_a_contested_join(room_run, tmp_path: Path) -> None:
-    """The join check reads the edges a global stage disabled (engine.app.rivals): two of them that agree on
+    """The join check reads the edges the global stages disabled (engine.app.rivals): three of them that agree on
     turning one scan by 90 degrees about the vertical through it make its join contested, in the pipeline's
     check and in summary.json."""
     from engine.core.geometry import so3_exp
@@ -441,8 +441,9 @@ def test_overruled_edges_that_agree_on_another_place_flag_a_contested_join(room_
     turn = make_transform(np.eye(3), c) @ make_transform(so3_exp(np.array([0.0, 0.0, np.pi / 2])), np.zeros(3)) \
         @ make_transform(np.eye(3), -c)
     turned = {**P, scan: turn @ P[scan]}
-    rivals = [e for e in q.graph.edges if scan in (e.source, e.target)][:2]
-    assert len(rivals) == 2
+    # three of its five edges: more than the two used edges left to hold it where it is
+    rivals = [e for e in q.graph.edges if scan in (e.source, e.target)][:3]
+    assert len(rivals) == 3
     for e in rivals:  # as the spanning tree would have left them: verified, overruled
         e.target_from_source = invert(turned[e.target]) @ turned[e.source]
         e.enabled, e.auto_disabled, e.disabled_reason = False, True, "contradicts the verified spanning tree"

@@ -45,6 +45,9 @@ def _turned_room(seed: int = 0):
     chords = [(NAMES[i], NAMES[(i + 2) % 12]) for i in range(12)]
     rest = NAMES[:8]
     dense = [(rest[i], rest[j]) for i in range(8) for j in range(i + 3, 8)]  # the rest is well tied together
+    inside = set(GROUP)
+    # the group hangs on the rest by the two ring edges only (the chords across its ends are not matched)
+    chords = [(a, b) for a, b in chords if (a in inside) == (b in inside)]
     used = sorted(set(ring + chords + dense))
     # the cut between the group and the rest: edges consistent with the turned (wrong) placement
     centroids = {n: result[n][:3, 3] + np.array([0.0, 0.0, -0.5]) for n in NAMES}
@@ -87,6 +90,16 @@ def test_the_group_is_named_whichever_side_the_edges_move():
                         JoinCheckConfig())
     assert [j.group for j in found] == [sorted(GROUP)]
     assert found[0].rival_rotation_deg == pytest.approx(90.0, abs=1e-6)
+
+
+def test_a_rival_with_fewer_edges_than_hold_the_group_is_outvoted():
+    truth, result, used, cents = _turned_room()
+    assert len(_cut_of(used)) == 2
+    lone_pair = [Overruled(s, t, _rel(truth, s, t)) for s, t in [("s09", "s02"), ("s10", "s04")]]
+    assert len(find_rivals(NAMES, used, lone_pair, result, cents, VOXEL, JoinCheckConfig())) == 1  # 2 against 2
+    # a third used edge between the group and the rest: now more edges agree on the result than on the rival
+    held = sorted(set(used) | {("s08", "s06")})
+    assert find_rivals(NAMES, held, lone_pair, result, cents, VOXEL, JoinCheckConfig()) == []
 
 
 def test_overruled_edges_that_disagree_with_each_other_are_no_rival():

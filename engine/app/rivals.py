@@ -17,7 +17,10 @@ edge is noise; several that agree on one rigid correction are a second hypothesi
    with at least ``min_rival_edges`` distinct edges is a rival; its edges leave the pool, and the search
    repeats (a weaker rival for a group already named is counted with it, not listed again);
 4. the **group** that would move is the moving scans' side of the smallest cut of used edges between them and
-   the fixed scans; the cut is what holds the group where it is now.
+   the fixed scans; the cut is what holds the group where it is now;
+5. a rival with fewer edges than the cut is outvoted (logged): more used edges agree on the placement than on
+   the rival (on a symmetric room, two flipped matches against three right ones). One with at least as many
+   is as well supported as the result, and is flagged.
 
 Each rival becomes a :class:`~engine.app.joins.Join` with the verdict ``contested``, flagged like the weak joins
 (log, ``summary.json``, report, GUI, exit code 3). Nothing is changed: the user decides which placement holds.
@@ -25,6 +28,7 @@ Each rival becomes a :class:`~engine.app.joins.Join` with the verdict ``conteste
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -34,6 +38,8 @@ from engine.app.joins import Join
 from engine.core.config import JoinCheckConfig
 from engine.core.geometry import invert
 from engine.core.graph import EdgeKey
+
+log = logging.getLogger(__name__)
 
 #: hypotheses compared at once (rows of the agreement matrix)
 _CHUNK = 512
@@ -176,6 +182,10 @@ def find_rivals(
         rival_keys = sorted({edges[edge_of[k]].key for k in members})
         dead = set(edge_of[members].tolist())
         alive &= ~np.isin(edge_of, list(dead))
+        if len(rival_keys) < len(cut):  # more used edges agree on the placement than on the rival: outvoted
+            log.info("rival placement of %d scan(s) (%s) outvoted: %d overruled edges agree on it, %d used edges "
+                     "hold the group where it is", len(group), ", ".join(group[:4]), len(rival_keys), len(cut))
+            continue
         same = next((r for r in rivals if r.group == group), None)
         if same is not None:  # a weaker rival for a group already named: counted, not listed again
             same.other_rivals += 1
