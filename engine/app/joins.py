@@ -99,7 +99,7 @@ class Join:
             more = f" and {len(self.rival_edges) - 6} more" if len(self.rival_edges) > 6 else ""
             return (f"{head}: contested: {len(self.rival_edges)} verified edges that the global stages overruled "
                     f"({rivals}{more}) agree with each other on another place for this group, "
-                    f"{self.rival_rotation_deg:.1f} deg and {self.rival_shift:.3g} away"
+                    f"{self.rival_rotation_deg:.1f} deg and {self.rival_shift:.3g} (scan units) away"
                     + (f" (and {self.other_rivals} weaker rival placement{'s' if self.other_rivals > 1 else ''})"
                        if self.other_rivals else "") + "; one of the placements is wrong")
         if self.verdict == "contradicted":
