@@ -42,7 +42,7 @@ from engine.core.graph import EdgeKey
 log = logging.getLogger(__name__)
 
 #: hypotheses compared at once (rows of the agreement matrix)
-_CHUNK = 512
+_CHUNK = 256
 
 
 @dataclass(frozen=True)
@@ -81,23 +81,25 @@ def _hypotheses(edges: Sequence[Overruled], poses: Mapping[str, np.ndarray], cen
     return idx, moving, fixed, np.array(corr).reshape(-1, 4, 4)
 
 
-def _agreement(corr: np.ndarray, cents: np.ndarray, max_angle_deg: float, max_shift: float) -> np.ndarray:
-    """``A[i, j]``: hypotheses i and j agree (rotation and the displacement of both moving centroids)."""
+def _agreement(corr: np.ndarray, cents: np.ndarray, max_angle_deg: float, max_shift: float) -> list[np.ndarray]:
+    """For each hypothesis, the hypotheses that agree with it (itself included): rotation, and the displacement
+    of both moving centroids. Computed a block of rows at a time; kept as index lists (agreement is rare)."""
     n = len(corr)
     R, t = corr[:, :3, :3], corr[:, :3, 3]
     cos_limit = 2 * np.cos(np.radians(max_angle_deg)) + 1  # trace(R_i R_j^T) above this: within the angle
     moved = np.einsum("ikl,il->ik", R, cents) + t  # each hypothesis' own centroid under its own correction
-    A = np.zeros((n, n), dtype=bool)
+    R9 = R.reshape(n, 9)
+    out: list[np.ndarray] = []
     for lo in range(0, n, _CHUNK):
         hi = min(n, lo + _CHUNK)
-        tr = np.einsum("ikl,jkl->ij", R[lo:hi], R)
-        # centroid of i under correction j, against under correction i; and centroid of j under i against under j
-        ci_by_j = np.einsum("jkl,il->ijk", R, cents[lo:hi]) + t[None, :, :]
-        cj_by_i = np.einsum("ikl,jl->ijk", R[lo:hi], cents) + t[lo:hi, None, :]
-        d1 = np.linalg.norm(ci_by_j - moved[lo:hi, None, :], axis=2)
-        d2 = np.linalg.norm(cj_by_i - moved[None, :, :], axis=2)
-        A[lo:hi] = (tr > cos_limit) & (d1 < max_shift) & (d2 < max_shift)
-    return A
+        tr = R9[lo:hi] @ R9.T  # trace(R_i R_j^T) for the block's rows against every hypothesis
+        for i, row in zip(range(lo, hi), tr, strict=True):
+            j = np.flatnonzero(row > cos_limit)  # the rotations that agree: few; the centroids only for those
+            # centroid of i under correction j against under its own; centroid of j under i against under its own
+            d1 = np.linalg.norm(np.einsum("jkl,l->jk", R[j], cents[i]) + t[j] - moved[i], axis=1)
+            d2 = np.linalg.norm(cents[j] @ R[i].T + t[i] - moved[j], axis=1)
+            out.append(j[(d1 < max_shift) & (d2 < max_shift)])
+    return out
 
 
 def _coherent(seed: int, members: np.ndarray, moving: Sequence[str], fixed: Sequence[str]) -> np.ndarray:
@@ -155,14 +157,18 @@ def find_rivals(
     if len(idx) < 2 * config.min_rival_edges:
         return []
     cents = np.array([centroids[m] for m in moving])
-    A = _agreement(corr, cents, config.rival_angle_deg, tol)
+    agree = _agreement(corr, cents, config.rival_angle_deg, tol)
     edge_of = np.array(idx)
     alive = np.ones(len(idx), dtype=bool)
+    # a seed whose agreeing hypotheses span fewer edges than a rival needs can never lead one
+    seeds = [h for h in range(len(idx)) if len(set(edge_of[agree[h]].tolist())) >= config.min_rival_edges]
     rivals: list[Join] = []
     while True:
         best: tuple[int, int, np.ndarray] | None = None  # (distinct edges, seed, members)
-        for h in np.flatnonzero(alive):
-            members = _coherent(int(h), np.flatnonzero(A[h] & alive), moving, fixed)
+        for h in seeds:
+            if not alive[h]:
+                continue
+            members = _coherent(h, agree[h][alive[agree[h]]], moving, fixed)
             n = len(set(edge_of[members].tolist()))
             if best is None or n > best[0]:
                 best = (n, int(h), members)
