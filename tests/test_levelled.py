@@ -148,6 +148,38 @@ def test_a_levelled_survey_is_aligned_in_heading_and_translation(survey, tmp_pat
         assert rot < 0.05 and trans < 0.02, (a, rot, trans)
 
 
+def test_the_odin_matcher_registers_levelled_setups_in_heading_and_translation(survey, tmp_path) -> None:  # noqa: ANN001
+    """ODIN's hypotheses re-estimated in 4 DoF from the correspondences they explain and refined by the
+    4-DoF ICP: no tilt, and on this site every chained pair right, where in 6 DoF one pair ends 4 degrees
+    tilted and is rejected (measured: 3 -> 2, free-space violation 0.43)."""
+    from engine.core.config import PairwiseConfig
+    from engine.matching import odin_matcher
+
+    res = choose_resolution([s.points for s in survey.scans], ResolutionConfig())
+    ws = [prepare_scan(s, res, ClassicalMatcherConfig()) for s in survey.scans]
+    cfg = PairwiseConfig(matcher="odin")
+    six_dof_right = 0
+    for a, b in [(1, 0), (2, 1), (3, 2)]:
+        gt = survey.gt_target_from_source(ws[a].name, ws[b].name)
+        r = odin_matcher.register_pair(ws[a], ws[b], res, cfg, 0, levelled=True)
+        assert r.accepted, (a, b, r.reason)
+        assert r.metrics["levelled"] is True and tilt_deg(r.target_from_source[:3, :3]) < 1e-9
+        rot, trans = pose_errors(r.target_from_source, gt)
+        assert rot < 0.05 and trans < 0.01, (a, b, rot, trans)
+        six = odin_matcher.register_pair(ws[a], ws[b], res, cfg, 0)
+        e6 = pose_errors(six.target_from_source, gt)
+        six_dof_right += int(six.accepted and e6[0] < 0.05 and e6[1] < 0.01)
+    assert six_dof_right < 3
+    # in the pipeline, levelled: auto now holds for the ODIN matcher too
+    pl = Pipeline(survey.scans, PipelineConfig.from_dict({"pairwise": {"matcher": "odin", "workers": 1}}),
+                  work_dir=tmp_path)
+    pl.run_stage("pairwise")
+    assert pl.level.levelled, pl.level
+    used = [e for e in pl.graph.edges if e.accepted]
+    assert used and all(e.metrics["levelled"] is True and tilt_deg(e.target_from_source[:3, :3]) < 1e-9
+                        for e in used)
+
+
 def test_a_tilted_setup_is_named_refused_under_on_and_6dof_under_auto(survey, tmp_path) -> None:  # noqa: ANN001
     s = survey.scans[2]
     R = so3_exp(np.array([math.radians(2.0), 0.0, 0.0]))

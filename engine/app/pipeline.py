@@ -1188,11 +1188,7 @@ class Pipeline:
 
         mode = self.config.levelled
         d: LevelDecision
-        if mode != "off" and self.config.pairwise.matcher != "classical":
-            if mode == "on":
-                raise ConfigError("levelled: on needs pairwise.matcher: classical (ODIN registers in 6 DoF)")
-            d = LevelDecision(False, "auto: 6 DoF, the ODIN matcher registers in 6 DoF")
-        elif mode == "off":
+        if mode == "off":
             d = LevelDecision(False, "off (config)")
         else:
             names = [n for n in self.graph.included_names() if n in self.working]

@@ -40,6 +40,7 @@ from engine.core.config import VerificationConfig
 from engine.core.geometry import pose_errors, transform_points
 from engine.matching.classical import edge_correspondences, point_to_plane_icp
 from engine.matching.decision import Candidate, judge
+from engine.matching.level import kabsch_yaw, nearest_yaw, point_to_plane_icp_yaw
 from engine.matching.preprocess import WorkingScan
 from engine.matching.resolution import Resolution
 from engine.matching.result import PairResult
@@ -113,12 +114,27 @@ def _distinct(hyps: list[tuple[np.ndarray, int, int]], limit: int, rot_deg: floa
     return keep
 
 
+def _levelled(H: np.ndarray, cs: np.ndarray, ct: np.ndarray, radius: float) -> np.ndarray:
+    """The 4-DoF pose nearest a network hypothesis: heading and translation by least squares on the
+    correspondences ``cs -> ct`` that ``H`` explains within ``radius`` (its own rotation's heading and
+    translation when fewer than three do)."""
+    inl = np.linalg.norm(transform_points(H, cs) - ct, axis=1) < radius if len(cs) else np.zeros(0, bool)
+    if int(inl.sum()) >= 3:
+        R, t = kabsch_yaw(cs[inl], ct[inl])
+    else:
+        R, t = nearest_yaw(H[:3, :3]), H[:3, 3]
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
 def register_pair(
     source: WorkingScan,
     target: WorkingScan,
     resolution: Resolution,
     pairwise_config: Any,
     seed: int = 0,
+    levelled: bool = False,
 ) -> PairResult:
     """Register ``source`` into ``target`` with ODIN; the verified best hypothesis as a PairResult.
 
@@ -132,6 +148,10 @@ def register_pair(
         :class:`engine.core.config.PairwiseConfig` (its ``verification`` section and, if present, ``odin``).
     seed:
         Seed of the diffusion noise: the result is a deterministic function of the inputs and the seed.
+    levelled:
+        Both scans are levelled (:mod:`engine.matching.level`): each hypothesis is re-estimated in heading
+        and translation only from the network's correspondences it explains, and refined by the 4-DoF ICP,
+        so the result never tilts a scan.
 
     Raises
     ------
@@ -185,8 +205,12 @@ def register_pair(
 
     cands: list[Candidate] = []
     for H, _, it in cand:
-        T = H
-        if cfg.icp:
+        T = _levelled(H, cs, ct, radius) if levelled else H
+        if cfg.icp and levelled:
+            T = point_to_plane_icp_yaw(source.coarse, target.coarse, target.coarse_normals, T,
+                                       cfg.icp_distance_factor * v, cfg.icp_iterations, robust=True,
+                                       tree=target.tree("coarse"))
+        elif cfg.icp:
             T = point_to_plane_icp(source.coarse, target.coarse, target.coarse_normals, H,
                                    cfg.icp_distance_factor * v, cfg.icp_iterations, robust=True)
         vd = verify(source, target, T, v, fv, verification, level="fine")
@@ -219,6 +243,7 @@ def register_pair(
         "correspondence_confidence_min": float(conf.min()) if len(conf) else None,
         "correspondence_confidence_max": float(conf.max()) if len(conf) else None,
         "odin_selected_iteration": primary.iteration,
+        "levelled": levelled,
         **j.metrics,
     }
     log.debug("odin %s -> %s: %s (%s), %.2f s", source.name, target.name, j.accepted, j.reason, time.perf_counter() - t0)

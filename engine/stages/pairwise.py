@@ -137,7 +137,7 @@ def _register_task(pair: tuple[str, str]) -> PairResult:
                              levelled=bool(_WORKER.get("levelled", False)))
     from engine.matching.odin_matcher import register_pair as odin_register
 
-    return odin_register(src, tgt, _WORKER["resolution"], cfg, seed)
+    return odin_register(src, tgt, _WORKER["resolution"], cfg, seed, levelled=bool(_WORKER.get("levelled", False)))
 
 
 # --------------------------------------------------------------------------- free-space decision
