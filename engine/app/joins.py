@@ -278,14 +278,18 @@ def check_joins(
     return joins
 
 
+def flagged_worst_first(joins: Sequence[Join]) -> list[Join]:
+    """The flagged joins, by verdict (:data:`JOIN_ORDER`), then largest group first."""
+    return sorted((j for j in joins if j.flagged), key=lambda j: (JOIN_ORDER[j.verdict], -len(j.group)))
+
+
 def join_summary(joins: list[Join] | None) -> dict[str, Any]:
     """What ``summary.json`` and the report say of the join check: whether it ran, how many joins it checked,
     and the flagged ones (with their text), worst first."""
     if joins is None:
         return {"checked": False, "joins": 0, "flagged": [], "text": "joins not checked (the alignment did not "
                 "finish, the check is off, or the working copies are not loaded)"}
-    order = JOIN_ORDER
-    flagged = sorted((j for j in joins if j.flagged), key=lambda j: (order[j.verdict], -len(j.group)))
+    flagged = flagged_worst_first(joins)
     contested = sum(j.verdict == "contested" for j in flagged)
     weak = len(flagged) - contested
     said = ([f"{weak} not supported by independent evidence"] if weak else []) + (
@@ -298,4 +302,4 @@ def join_summary(joins: list[Join] | None) -> dict[str, Any]:
 
 
 __all__ = ["FLAGGED_EXIT_CODE", "JOIN_ORDER", "Join", "PairCheck", "check_joins", "check_pair", "conditioning",
-           "groups_and_joins", "join_summary"]
+           "flagged_worst_first", "groups_and_joins", "join_summary"]

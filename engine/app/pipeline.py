@@ -1448,6 +1448,15 @@ class Pipeline:
         self.graph.record_residuals("translation_averaging")
         return result
 
+    def _target_normals(self, e: Edge) -> np.ndarray | None:
+        """The target's working-copy normals at an edge's target points; ``None`` when the target is not loaded
+        or the edge has no correspondences."""
+        w = self.working.get(e.target)
+        if w is None or not len(e.target_points):
+            return None
+        _, idx = w.tree("coarse").query(e.target_points)
+        return w.coarse_normals[idx]
+
     def _translation_information(self, edges: list[Edge], R: dict[str, np.ndarray]) -> list[np.ndarray]:
         """Each edge's translation information metric in the world frame (translation averaging): ``sum n n^T``
         over its correspondences, with the target's normals at its target points, rotated by the target's
@@ -1457,13 +1466,12 @@ class Pipeline:
         out: list[np.ndarray] = []
         alike: list[str] = []
         for e in edges:
-            w = self.working.get(e.target)
-            if w is None or len(e.target_points) < 7:
+            normals = self._target_normals(e)
+            if normals is None or len(normals) < 7:
                 out.append(np.eye(3))
                 alike.append(f"{e.source} -> {e.target}")
                 continue
-            _, idx = w.tree("coarse").query(e.target_points)
-            n = w.coarse_normals[idx] @ R[e.target].T
+            n = normals @ R[e.target].T
             vals, vecs = np.linalg.eigh(n.T @ n)
             vals = np.maximum(vals / max(float(vals[-1]), 1e-300), floor)
             out.append((vecs * vals) @ vecs.T)
@@ -1571,11 +1579,7 @@ class Pipeline:
         for e in self.graph.edges:
             if not self.graph.is_used(e):
                 continue
-            w = self.working.get(e.target)
-            normals = None
-            if w is not None and len(e.target_points):
-                _, idx = w.tree("coarse").query(e.target_points)
-                normals = w.coarse_normals[idx]
+            normals = self._target_normals(e)
             ei = edge_information(e.source_points, e.target_points, e.target_from_source, normals, floor)
             if ei is not None:
                 infos.append((e.source, e.target, e.target_from_source, ei.information))

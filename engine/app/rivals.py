@@ -36,7 +36,7 @@ import numpy as np
 
 from engine.app.joins import Join
 from engine.core.config import JoinCheckConfig
-from engine.core.geometry import invert
+from engine.core.geometry import invert, rotation_angle
 from engine.core.graph import EdgeKey
 
 log = logging.getLogger(__name__)
@@ -58,6 +58,11 @@ class Overruled:
         return (self.source, self.target)
 
 
+def _shift(C: np.ndarray, c: np.ndarray) -> float:
+    """How far the correction ``C`` moves the point ``c``."""
+    return float(np.linalg.norm(C[:3, :3] @ c + C[:3, 3] - c))
+
+
 def _hypotheses(edges: Sequence[Overruled], poses: Mapping[str, np.ndarray], centroids: Mapping[str, np.ndarray],
                 min_angle_deg: float, min_shift: float) -> tuple[list[int], list[str], list[str], np.ndarray]:
     """Both readings of each edge that disagrees with the poses by more than the agreement tolerances:
@@ -68,10 +73,7 @@ def _hypotheses(edges: Sequence[Overruled], poses: Mapping[str, np.ndarray], cen
     corr: list[np.ndarray] = []
     for i, e in enumerate(edges):
         C = poses[e.target] @ e.target_from_source @ invert(poses[e.source])
-        c = centroids[e.source]
-        angle = np.degrees(np.arccos(np.clip((np.trace(C[:3, :3]) - 1) / 2, -1.0, 1.0)))
-        shift = float(np.linalg.norm(C[:3, :3] @ c + C[:3, 3] - c))
-        if angle < min_angle_deg and shift < min_shift:
+        if np.degrees(rotation_angle(C[:3, :3])) < min_angle_deg and _shift(C, centroids[e.source]) < min_shift:
             continue
         for mov, fix, M in ((e.source, e.target, C), (e.target, e.source, invert(C))):
             idx.append(i)
@@ -183,8 +185,7 @@ def find_rivals(
             group = sorted(included - set(group))
             C = invert(C)
         gc = np.mean([centroids[g] for g in group], axis=0)
-        angle = float(np.degrees(np.arccos(np.clip((np.trace(C[:3, :3]) - 1) / 2, -1.0, 1.0))))
-        shift = float(np.linalg.norm(C[:3, :3] @ gc + C[:3, 3] - gc))
+        angle, shift = float(np.degrees(rotation_angle(C[:3, :3]))), _shift(C, gc)
         rival_keys = sorted({edges[edge_of[k]].key for k in members})
         dead = set(edge_of[members].tolist())
         alive &= ~np.isin(edge_of, list(dead))

@@ -825,10 +825,9 @@ class Session:
         worst first; empty when there are none or they cannot be checked."""
         if self.pipeline is None:
             return []
-        from engine.app.joins import JOIN_ORDER
+        from engine.app.joins import flagged_worst_first
 
-        joins = [j for j in self.pipeline.check_joins() or [] if j.flagged]
-        return sorted(joins, key=lambda j: (JOIN_ORDER[j.verdict], -len(j.group)))
+        return flagged_worst_first(self.pipeline.check_joins() or [])
 
     @property
     def unsaved_work(self) -> bool:

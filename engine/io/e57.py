@@ -57,7 +57,6 @@ _GRID = ("rowIndex", "columnIndex")
 CHUNK_RECORDS = 1 << 20
 
 
-
 def _pye57() -> tuple[Any, Any]:
     import pye57
     from pye57 import libe57

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from engine.core.config import VerificationConfig
-from engine.core.geometry import pose_errors, transform_points
+from engine.core.geometry import make_transform, pose_errors, transform_points
 from engine.matching.classical import edge_correspondences, point_to_plane_icp
 from engine.matching.decision import Candidate, judge
 from engine.matching.level import kabsch_yaw, nearest_yaw, point_to_plane_icp_yaw
@@ -123,9 +123,7 @@ def _levelled(H: np.ndarray, cs: np.ndarray, ct: np.ndarray, radius: float) -> n
         R, t = kabsch_yaw(cs[inl], ct[inl])
     else:
         R, t = nearest_yaw(H[:3, :3]), H[:3, 3]
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    return T
+    return make_transform(R, t)
 
 
 def register_pair(
