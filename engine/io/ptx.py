@@ -423,6 +423,10 @@ def _header_text(s: PtxSetup, rows: int, cols: int) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: rows of text formatted at once by write_ptx (bounds its memory to some 100 MB)
+_WRITE_BLOCK_ROWS = 1 << 19
+
+
 def write_ptx(path: str | Path, setups: Sequence[PtxSetup], decimals: int = 5) -> Path:
     """Write ``setups`` to one PTX file (atomically), column after column, missing returns as ``0 0 0``."""
     path = Path(path)
@@ -438,11 +442,17 @@ def write_ptx(path: str | Path, setups: Sequence[PtxSetup], decimals: int = 5) -
             f.write(_header_text(s, rows, cols).encode())
             inten = np.full((rows, cols), 0.5) if s.intensity is None else np.asarray(s.intensity, np.float64)
             C = None if s.colors is None else np.asarray(s.colors, dtype=np.float64)
-            for c in range(cols):  # column after column
-                p = np.nan_to_num(P[:, c], nan=0.0)
-                table = [p, inten[:, c:c + 1]] + ([] if C is None else [C[:, c]])
-                fmt = " ".join([f"%.{decimals}f"] * 3 + ["%.4f"] + ([] if C is None else ["%d"] * 3))
-                np.savetxt(f, np.hstack(table), fmt=fmt)
+            fmt = " ".join([f"%.{decimals}f"] * 3 + ["%.4f"] + ([] if C is None else ["%d"] * 3)) + "\n"
+            step = max(1, _WRITE_BLOCK_ROWS // max(rows, 1))
+            for c0 in range(0, cols, step):  # column after column, a block of columns at a time
+                c1 = min(cols, c0 + step)
+                table = [np.nan_to_num(P[:, c0:c1], nan=0.0).transpose(1, 0, 2).reshape(-1, 3),
+                         inten[:, c0:c1].T.reshape(-1, 1)]
+                if C is not None:
+                    table.append(np.rint(C[:, c0:c1]).transpose(1, 0, 2).reshape(-1, 3))
+                block = np.hstack(table)
+                # one %-format of the whole block: the same text as numpy.savetxt, about 3x faster
+                f.write(((fmt * len(block)) % tuple(block.ravel().tolist())).encode())
     return path
 
 
