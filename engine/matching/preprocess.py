@@ -30,6 +30,10 @@ class HasMetadata(Protocol):
     metadata: dict[str, Any]
 
 
+#: the incidence beyond which a surface's depth spread within a bin is not allowed more (88.9 deg)
+_GRAZING_COS = 0.02
+
+
 @dataclass
 class DepthMap:
     """Spherical min-range map of a scan around its sensor origin (its visible surface)."""
@@ -61,10 +65,23 @@ class DepthMap:
         np.minimum.at(dm.ranges, idx, r)
         return dm
 
-    def layering(self, points: np.ndarray, margin: float) -> float:
-        """Fraction of points lying more than ``margin`` behind the first surface of their bin."""
+    def layering(self, points: np.ndarray, margin: float, normals: np.ndarray | None = None) -> float:
+        """Fraction of points lying more than ``margin`` behind the first surface of their bin.
+
+        ``normals`` (unoriented): a surface seen at incidence ``theta`` spans ``range * bin * tan(theta)`` in
+        depth within one bin, so that much more is allowed there. Without it the ground of a terrestrial
+        setup, seen at grazing angles, reads as layers: on a synthetic site survey (30 setups of 10 M points)
+        62-70 % of the lower half of each setup's points did, and every setup was refused as a range image."""
+        if not len(points):
+            return 0.0
         idx, r = self.bins(points)
-        return float(np.mean(r > self.ranges[idx] + margin)) if len(points) else 0.0
+        allowed = np.full(len(points), float(margin))
+        if normals is not None:
+            ray = (points - self.origin) / np.maximum(r, 1e-12)[:, None]
+            c = np.clip(np.abs(np.einsum("ij,ij->i", ray, normals)), _GRAZING_COS, 1.0)
+            spread = r * self.resolution * np.sqrt(1.0 - c * c) / c
+            allowed += np.where(np.einsum("ij,ij->i", normals, normals) > 0.25, spread, 0.0)  # no normal: none
+        return float(np.mean(r > self.ranges[idx] + allowed))
 
 
 @dataclass
@@ -140,13 +157,19 @@ def prepare_scan(
     rng_med = float(np.median(np.linalg.norm(fine - origin, axis=1))) if len(fine) else 1.0
     ang = float(np.clip(0.5 * v / max(rng_med, 1e-12), np.radians(0.05), np.radians(3.0)))
     dm = DepthMap.build(fine, ang, origin)
-    lay = dm.layering(fine, margin=2.0 * v)
-    range_image = lay <= max_layering
+    pc_f = _normals(fine, config.normal_radius_factor * fv)
+    lay = dm.layering(fine, margin=2.0 * v, normals=np.asarray(pc_f.normals))
+    # a scanner's measurement grid (PTX, structured E57) is a range image from its origin by construction
+    gridded = scan.grid is not None and len(scan.grid) == scan.num_points
+    range_image = lay <= max_layering or gridded
+    if gridded and lay > max_layering:
+        log.warning("%s: a measurement grid, yet %.0f %% of its points lie behind the first surface seen from its "
+                    "sensor origin %s: if that origin is not the scanner's position, set it in config "
+                    "sensor_origins", scan.name, 100 * lay, np.round(origin, 3).tolist())
     centre = coarse.mean(axis=0)
     pc_c = _normals(coarse, config.normal_radius_factor * v)
     n_c = _orient(pc_c, range_image, centre, origin)
     pc_c.normals = o3d.utility.Vector3dVector(n_c)
-    pc_f = _normals(fine, config.normal_radius_factor * fv)
     n_f = _orient(pc_f, range_image, centre, origin)
     if with_features:
         feat = o3d.pipelines.registration.compute_fpfh_feature(  # type: ignore[call-arg]
@@ -157,7 +180,8 @@ def prepare_scan(
         features = np.zeros((len(coarse), 33), np.float32)
     log.debug(
         "prepared %s: %d -> %d coarse / %d fine points, layering %.3f (%s)",
-        scan.name, scan.num_points, len(coarse), len(fine), lay, "range image" if range_image else "no viewpoint",
+        scan.name, scan.num_points, len(coarse), len(fine), lay,
+        ("range image (its grid)" if gridded else "range image") if range_image else "no viewpoint",
     )
     return WorkingScan(
         name=scan.name,
