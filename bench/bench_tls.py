@@ -15,7 +15,8 @@ Steps, each with its wall time and the peak resident memory of this process and 
 2. ``read E57``: the E57 folder, the same way (timing only; the alignment uses the PTX scans);
 3. ``prepare``: the working copies (each scan read again, downsampled, normals, features);
 4. ``align``: every stage (``levelled: auto``: the data say levelled, so 4 DoF);
-5. ``export``: merged and per-scan PLY, E57 and LAZ at full resolution;
+5. ``export``: the merged cloud as PLY and LAZ, and every setup as E57 (its own frame and pose), at full
+   resolution;
 6. ``Open3D``: the Open3D multiway recipe at its documented settings (FPFH + RANSAC + ICP on every pair,
    pose graph with line process; ``bench.baselines.open3d_full_recipe``) on the same downsampled scans
    (the working copies' fine clouds, at the same voxel).
@@ -220,9 +221,12 @@ def main() -> None:
         with step(rows, "align"):
             pipe.run()
         est = {n: pipe.graph.pose(n) for n in gt}
-        with step(rows, "export (PLY, E57, LAZ; merged and per scan)"):
-            paths = export_alignment(pipe, ExportRequest(formats=["ply", "e57", "laz"], out_dir=work / "export",
-                                                         per_scan=True))
+        # what a survey hands over: the merged cloud (PLY, LAZ) and an E57 of every setup in its own frame with
+        # its pose (all three for both would be some 45 GB at 30 x 10 M points)
+        with step(rows, "export (merged PLY + LAZ, per-setup E57 with poses)"):
+            paths = export_alignment(pipe, ExportRequest(formats=["ply", "laz"], out_dir=work / "export"))
+            paths += export_alignment(pipe, ExportRequest(formats=["e57"], out_dir=work / "export-setups", merged=False,
+                                                          per_scan=True))
         export_gb = sum(p.stat().st_size for p in paths if p.is_file()) / 2**30
         rows[-1]["files_gb"] = export_gb
         clouds = {n: pipe.working[n].coarse for n in gt}
