@@ -179,6 +179,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--keep", type=Path, help="generate into (and keep) this folder; an existing survey is reused")
     ap.add_argument("--no-open3d", action="store_true")
+    ap.add_argument("--voxel", type=float, help="fix the working voxel (config resolution.voxel_size; default: auto)")
     ap.add_argument("--verbose", "-v", action="store_true")
     args = ap.parse_args()
     setup_logging(args.verbose)
@@ -204,6 +205,7 @@ def main() -> None:
         sizes = {"PTX": sum(p.stat().st_size for p in (folder / "PTX").glob("*.ptx")),
                  "E57": sum(p.stat().st_size for p in (folder / "E57").glob("*.e57"))}
         cfg = PipelineConfig()
+        cfg.resolution.voxel_size = args.voxel
         scan_set = ScanSet.start(cfg.seed, None)
         with step(rows, "read PTX", files_gb=sizes["PTX"] / 2**30):
             read_folder(folder / "PTX", into=scan_set)
