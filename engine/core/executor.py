@@ -42,8 +42,26 @@ class SerialExecutor:
             yield it, fn(it)
 
 
-def _worker_init(env: dict[str, str], initializer: Callable[..., Any] | None, initargs: tuple) -> None:
+def _exit_with_parent(parent: int, every: float = 2.0) -> None:
+    """End this worker process when the process that started it is gone (killed, not shut down): a pool
+    worker would otherwise finish the tasks already queued to it with nobody to take the results."""
+    import threading
+    import time
+
+    def watch() -> None:
+        while True:
+            time.sleep(every)
+            if os.getppid() != parent:
+                os._exit(3)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def _worker_init(env: dict[str, str], initializer: Callable[..., Any] | None, initargs: tuple,
+                 parent: int | None = None) -> None:
     os.environ.update(env)
+    if parent is not None:
+        _exit_with_parent(parent)
     if initializer is not None:
         initializer(*initargs)
 
@@ -76,7 +94,7 @@ class ProcessExecutor:
             max_workers=self.workers,
             mp_context=mp.get_context("spawn"),
             initializer=_worker_init,
-            initargs=(env, self.initializer, self.initargs),
+            initargs=(env, self.initializer, self.initargs, os.getpid()),
         )
         it = iter(items)
         pending: dict[Future[R], T] = {}
