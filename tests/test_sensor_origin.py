@@ -92,38 +92,6 @@ def test_a_rigid_motion_of_the_frame_moves_the_origin_with_it(site, tmp_path: Pa
     assert va > 0.5 * len(probe) and abs(va - vb) <= 0.02 * len(probe)
 
 
-def _open_ground():  # noqa: ANN202
-    """A flat field 240 m wide with a few sheds: a terrestrial setup sees most of it at grazing angles."""
-    from engine.synthetic.mesh import _box, _heightfield, _material, _MeshBuilder
-
-    rng = np.random.default_rng(3)
-    b = _MeshBuilder()
-    xs = np.arange(-120.0, 121.0, 4.0)
-    g = b.add_vt(_heightfield(xs, xs, np.zeros((len(xs), len(xs)))), _material(rng, "ground"))
-    for x, y in ((8.0, 3.0), (-12.0, 9.0), (4.0, -15.0), (-20.0, -20.0)):
-        b.add_vt(_box((4.0, 3.0, 2.5), (x, y, 1.25)), _material(rng, "metal"))
-    return b.build({"kind": "site", "walkable_parts": [g], "obstacles": [],
-                    "bounds": (np.array([-120.0, -120.0, -1.0]), np.array([120.0, 120.0, 5.0]))})
-
-
-def test_ground_seen_at_grazing_angles_is_not_layering() -> None:
-    """A bin of the visibility model spans ``range * bin * tan(incidence)`` in depth on a surface seen at
-    incidence: far ground fills it without being a second layer. Measured without that allowance, this setup
-    reads as layered (and so would lose its free-space check); with it, it is a range image."""
-    from engine.matching.preprocess import DepthMap
-    from engine.matching.resolution import Resolution, voxel_downsample
-
-    s = scan_terrestrial(_open_ground(), [0.0, 0.0, 1.6], 2, h_res_deg=0.2, v_res_deg=0.2, v_fov=(-45.0, 90.0),
-                         max_range=80.0)
-    scan = s.to_scan("field")
-    res = Resolution(1.0, 0.5, 0.05, 100.0, "config")
-    w = prepare_scan(scan, res, ClassicalMatcherConfig(), with_features=False)
-    (fine,) = voxel_downsample(scan.points, res.fine_voxel)
-    dm = DepthMap(w.depth_map.resolution, w.depth_map.width, w.depth_map.ranges, w.depth_map.origin)
-    assert dm.layering(fine, margin=2.0 * res.voxel) > 0.3  # without the incidence allowance
-    assert w.range_image and w.layering < 0.05, w.layering
-
-
 def test_a_measurement_grid_is_a_range_image_and_a_contradicting_origin_is_named(site, caplog) -> None:  # noqa: ANN001
     """A scanner's grid (PTX, structured E57) is a range image from its scanner by construction; an origin that
     its points contradict (here 58 m to the side) is still taken, since the grid says so, but named in a

@@ -30,10 +30,6 @@ class HasMetadata(Protocol):
     metadata: dict[str, Any]
 
 
-#: the incidence beyond which a surface's depth spread within a bin is not allowed more (88.9 deg)
-_GRAZING_COS = 0.02
-
-
 @dataclass
 class DepthMap:
     """Spherical min-range map of a scan around its sensor origin (its visible surface)."""
@@ -65,23 +61,10 @@ class DepthMap:
         np.minimum.at(dm.ranges, idx, r)
         return dm
 
-    def layering(self, points: np.ndarray, margin: float, normals: np.ndarray | None = None) -> float:
-        """Fraction of points lying more than ``margin`` behind the first surface of their bin.
-
-        ``normals`` (unoriented): a surface seen at incidence ``theta`` spans ``range * bin * tan(theta)`` in
-        depth within one bin, so that much more is allowed there. Without it the ground of a terrestrial
-        setup, seen at grazing angles, reads as layers: on a synthetic site survey (30 setups of 10 M points)
-        62-70 % of the lower half of each setup's points did, and every setup was refused as a range image."""
-        if not len(points):
-            return 0.0
+    def layering(self, points: np.ndarray, margin: float) -> float:
+        """Fraction of points lying more than ``margin`` behind the first surface of their bin."""
         idx, r = self.bins(points)
-        allowed = np.full(len(points), float(margin))
-        if normals is not None:
-            ray = (points - self.origin) / np.maximum(r, 1e-12)[:, None]
-            c = np.clip(np.abs(np.einsum("ij,ij->i", ray, normals)), _GRAZING_COS, 1.0)
-            spread = r * self.resolution * np.sqrt(1.0 - c * c) / c
-            allowed += np.where(np.einsum("ij,ij->i", normals, normals) > 0.25, spread, 0.0)  # no normal: none
-        return float(np.mean(r > self.ranges[idx] + allowed))
+        return float(np.mean(r > self.ranges[idx] + margin)) if len(points) else 0.0
 
 
 @dataclass
@@ -158,7 +141,7 @@ def prepare_scan(
     ang = float(np.clip(0.5 * v / max(rng_med, 1e-12), np.radians(0.05), np.radians(3.0)))
     dm = DepthMap.build(fine, ang, origin)
     pc_f = _normals(fine, config.normal_radius_factor * fv)
-    lay = dm.layering(fine, margin=2.0 * v, normals=np.asarray(pc_f.normals))
+    lay = dm.layering(fine, margin=2.0 * v)
     # a scanner's measurement grid (PTX, structured E57) is a range image from its origin by construction
     gridded = scan.grid is not None and len(scan.grid) == scan.num_points
     range_image = lay <= max_layering or gridded
