@@ -104,6 +104,7 @@ def run_dataset(ds, workers: int) -> tuple[list[dict], list[dict]]:  # noqa: ANN
     cc, vc = cfg.pairwise.classical, cfg.pairwise.verification
     names = sorted(W)
     pairs = _pairs_of(ds, names, gt, W, res, vc)
+    points = {s.name: s.points for s in scans}
     rows = []
     t0 = time.perf_counter()
     for a, b, kind in pairs:
@@ -112,7 +113,7 @@ def run_dataset(ds, workers: int) -> tuple[list[dict], list[dict]]:  # noqa: ANN
         E = invert(est[b]) @ est[a]  # Wednesday's result
         vg = verify(W[a], W[b], G, res.voxel, res.fine_voxel, vc)
         vd = verify(W[a], W[b], D, res.voxel, res.fine_voxel, vc)
-        pts = next(s.points for s in scans if s.name == a)
+        pts = points[a]
         dr, dt = pose_errors(D, G)
         er, et = pose_errors(E, G)
         xr, xt = pose_errors(E, D)

@@ -140,7 +140,6 @@ def prepare_scan(
     rng_med = float(np.median(np.linalg.norm(fine - origin, axis=1))) if len(fine) else 1.0
     ang = float(np.clip(0.5 * v / max(rng_med, 1e-12), np.radians(0.05), np.radians(3.0)))
     dm = DepthMap.build(fine, ang, origin)
-    pc_f = _normals(fine, config.normal_radius_factor * fv)
     lay = dm.layering(fine, margin=2.0 * v)
     # a scanner's measurement grid (PTX, structured E57) is a range image from its origin by construction
     gridded = scan.grid is not None and len(scan.grid) == scan.num_points
@@ -153,6 +152,7 @@ def prepare_scan(
     pc_c = _normals(coarse, config.normal_radius_factor * v)
     n_c = _orient(pc_c, range_image, centre, origin)
     pc_c.normals = o3d.utility.Vector3dVector(n_c)
+    pc_f = _normals(fine, config.normal_radius_factor * fv)
     n_f = _orient(pc_f, range_image, centre, origin)
     if with_features:
         feat = o3d.pipelines.registration.compute_fpfh_feature(  # type: ignore[call-arg]
