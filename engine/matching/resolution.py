@@ -7,7 +7,6 @@ of the pairwise and global stages is a multiple of this voxel.
 
 from __future__ import annotations
 
-import copy
 import json
 import logging
 from collections.abc import Sequence
@@ -57,6 +56,22 @@ def voxel_downsample(points: np.ndarray, voxel: float, *extra: np.ndarray) -> tu
         np.add.at(acc, inv, arr)
         out.append(acc / counts[:, None])
     return tuple(out)
+
+
+def occupied_voxels(points: np.ndarray, voxel: float) -> int:
+    """How many voxels of side ``voxel`` hold at least one of ``points`` (the size of
+    :func:`voxel_downsample`'s output, without averaging anything: about 1 s for 10 M points)."""
+    if len(points) == 0:
+        return 0
+    lo = points.min(axis=0)
+    keys = np.floor((points - lo) / voxel).astype(np.int64)
+    dims = keys.max(axis=0) + 1
+    if float(dims[0]) * float(dims[1]) * float(dims[2]) >= 2.0**62:
+        return len(np.unique(keys, axis=0))
+    flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+    del keys
+    flat.sort()
+    return int(1 + np.count_nonzero(flat[1:] != flat[:-1]))
 
 
 def robust_extent(points: np.ndarray) -> float:
@@ -156,8 +171,8 @@ class ResolutionSurvey:
 
     def choose(self, config: ResolutionConfig, median_cloud: np.ndarray | None = None) -> Resolution:
         """The working resolution; ``median_cloud``: the points of :meth:`median_position`'s cloud (not needed
-        when :meth:`needs_points` says so). Repeatable: it draws from a copy of the shared random stream, and
-        keeps what it chose in :attr:`chosen`."""
+        when :meth:`needs_points` says so). Repeatable: it draws nothing at random, and keeps what it chose in
+        :attr:`chosen`."""
         if not self.counts:
             raise ValueError("no points to choose a resolution from")
         if median_cloud is not None and len(median_cloud) != self.counts[self.positions.index(self.median_position())]:
@@ -180,13 +195,11 @@ class ResolutionSurvey:
             if not v > 0:
                 raise ValueError("no working voxel: the median scan extent and point spacing are both 0 (scans "
                                  "whose points nearly all coincide)")
-            sample = median_cloud
-            if len(sample) > 400_000:
-                rng = copy.deepcopy(self._rng)
-                sample = sample[rng.choice(len(sample), 400_000, replace=False)]
-            # keep a median scan within [min_points, max_points] after downsampling
+            # keep a median scan within [min_points, max_points] after downsampling: counted on all its points
+            # (a subsample's count, scaled up by the sampling fraction, overstates it wherever voxels hold many
+            # points: 102,000 for the 8,200 voxels of a 10 M-point terrestrial setup at 0.93 m)
             for _ in range(12):
-                n = len(voxel_downsample(sample, v)[0]) * (len(median_cloud) / len(sample))
+                n = occupied_voxels(median_cloud, v)
                 if n < config.min_points and v > spacing:
                     v *= 0.8
                 elif n > config.max_points:
