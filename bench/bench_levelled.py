@@ -3,8 +3,9 @@ its up axis.
 
 In one run:
 
-1. ``measure-up``: :func:`engine.matching.level.estimate_up` on levelled synthetic setups (three per site on
-   six sites, two per room in six rooms; scanner noise, 0.5 % outliers on the sites) and on tilted ones
+1. ``measure-up``: the up estimate the pipeline uses (:func:`engine.matching.preprocess.up_of_scan`) on
+   levelled synthetic setups (three per site on six sites, two per room in six rooms; scanner noise, 0.5 %
+   outliers on the sites) and on tilted ones
    (0.25°, 0.5°, 1° and 3° about a random horizontal axis): the error of the estimated up axis on the
    levelled ones (the basis of ``LEVEL_TOLERANCE_DEG``) and the estimated against the true tilt.
 2. ``align``: synthetic levelled surveys (sites and rooms scanned by the virtual terrestrial scanner), each
@@ -36,7 +37,7 @@ from engine.app.pipeline import Pipeline  # noqa: E402
 from engine.core.config import ClassicalMatcherConfig, PipelineConfig, ResolutionConfig  # noqa: E402
 from engine.core.geometry import so3_exp  # noqa: E402
 from engine.core.scan import Scan  # noqa: E402
-from engine.matching.level import LEVEL_TOLERANCE_DEG, MEASURED_UP_ERROR_DEG, estimate_up  # noqa: E402
+from engine.matching.level import LEVEL_TOLERANCE_DEG, MEASURED_UP_ERROR_DEG  # noqa: E402
 from engine.matching.preprocess import prepare_scan  # noqa: E402
 from engine.matching.resolution import choose_resolution  # noqa: E402
 from engine.synthetic import make_dataset  # noqa: E402
@@ -49,7 +50,8 @@ PARTS = ("measure-up", "align")
 def _up_of(scan: Scan) -> tuple[float | None, str]:
     res = choose_resolution([scan.points], ResolutionConfig())
     ws = prepare_scan(scan, res, ClassicalMatcherConfig(), with_features=False)
-    u = estimate_up(ws.fine, ws.fine_normals, ws.sensor_origin, ws.range_image)
+    u = ws.up  # as the pipeline decides (engine.matching.preprocess.up_of_scan)
+    assert u is not None
     return u.deviation_deg, u.why
 
 

@@ -25,7 +25,7 @@ from engine.matching.level import (
     tilt_deg,
 )
 from engine.matching.preprocess import prepare_scan
-from engine.matching.resolution import choose_resolution
+from engine.matching.resolution import Resolution, choose_resolution
 from engine.synthetic import make_dataset
 from engine.synthetic.scenes import make_room_scene, make_site_scene
 from engine.synthetic.sensors import scan_rgbd, scan_terrestrial
@@ -83,12 +83,14 @@ def test_up_from_the_data_levelled_tilted_and_rgbd(site) -> None:  # noqa: ANN00
     room = make_room_scene(3)
     for mesh, pos in ((site, [2.0, -3.0, 1.6]), (room, [2.5, 2.0, 1.5])):
         w, _ = _prepared(scan_terrestrial(mesh, pos, 3, h_res_deg=0.3, v_res_deg=0.3, v_fov=(-60.0, 90.0)))
-        u = estimate_up(w.fine, w.fine_normals, w.sensor_origin, w.range_image)
-        assert u.deviation_deg is not None and u.deviation_deg <= MEASURED_UP_ERROR_DEG, u.why
+        u = w.up  # the estimate the pipeline decides by
+        assert u is not None and u.deviation_deg is not None and u.deviation_deg <= MEASURED_UP_ERROR_DEG, u
+        fine = estimate_up(w.fine, w.fine_normals, w.sensor_origin, w.range_image)  # the working copy agrees
+        assert fine.deviation_deg is not None and fine.deviation_deg <= LEVEL_TOLERANCE_DEG, fine.why
     for tilt in (1.0, 3.0):
         w, _ = _prepared(scan_terrestrial(site, [2.0, -3.0, 1.6], 5, h_res_deg=0.3, v_res_deg=0.3), tilt=tilt)
-        u = estimate_up(w.fine, w.fine_normals, w.sensor_origin, w.range_image)
-        assert u.deviation_deg == pytest.approx(tilt, abs=MEASURED_UP_ERROR_DEG), u.why
+        u = w.up
+        assert u is not None and u.deviation_deg == pytest.approx(tilt, abs=MEASURED_UP_ERROR_DEG), u
         assert u.deviation_deg > LEVEL_TOLERANCE_DEG
     # an RGB-D frame looks along z: nothing below its sensor along z, so the data cannot call it levelled
     from engine.synthetic.mesh import _look_rotation
@@ -97,6 +99,21 @@ def test_up_from_the_data_levelled_tilted_and_rgbd(site) -> None:  # noqa: ANN00
     w, _ = _prepared(scan_rgbd(room, cam, 0))
     u = estimate_up(w.fine, w.fine_normals, w.sensor_origin, w.range_image)
     assert u.up is None and "ground" in u.why
+    assert w.up is not None and w.up.up is None and "ground" in w.up.why
+
+
+def test_up_holds_at_the_coarse_voxel_of_a_large_setup(site) -> None:  # noqa: ANN001
+    """A setup of millions of points gets a working voxel of a metre or so: normals at that scale tilt where
+    walls meet the ground (0.09-0.16° off on these setups), so the up axis is read at a quarter of the fine
+    voxel from the full-resolution points, and stays within the measured error."""
+    for pos, seed in (([2.0, -3.0, 1.6], 3), ([-8.0, 5.0, 1.6], 7)):
+        sc = scan_terrestrial(site, pos, seed, h_res_deg=0.2, v_res_deg=0.2).to_scan("big")
+        auto = choose_resolution([sc.points], ResolutionConfig())
+        res = Resolution(voxel=1.0, fine_voxel=0.5, point_spacing=auto.point_spacing,
+                         median_extent=auto.median_extent, source="config")
+        w = prepare_scan(sc, res, ClassicalMatcherConfig(), with_features=False)
+        assert w.up is not None and w.up.deviation_deg is not None, w.up
+        assert w.up.deviation_deg <= MEASURED_UP_ERROR_DEG, (sc.num_points, w.up.why)
 
 
 def test_the_decision_for_each_mode() -> None:
@@ -275,3 +292,23 @@ def test_a_tilted_decoy_wins_in_6dof_and_loses_in_4dof(survey) -> None:  # noqa:
     rot4, trans4 = pose_errors(best[True], T_gt)
     assert rot6 > 10.0 and rot6_decoy < 1.0 and trans6_decoy < voxel  # 6 DoF: the decoy
     assert rot4 < 1.0 and trans4 < voxel and tilt_deg(best[True][:3, :3]) < 1e-9  # 4 DoF: the truth
+
+
+def test_the_up_estimate_round_trips_through_the_working_copy_cache(site, tmp_path) -> None:  # noqa: ANN001
+    from engine.matching.cache import load_working_scan, save_working_scan
+
+    w, _ = _prepared(scan_terrestrial(site, [2.0, -3.0, 1.6], 3, h_res_deg=0.5, v_res_deg=0.5))
+    assert w.up is not None and w.up.up is not None
+    save_working_scan(w, tmp_path / "w.npz")
+    back = load_working_scan(tmp_path / "w.npz")
+    assert back.up is not None and back.up.up is not None
+    np.testing.assert_array_equal(back.up.up, w.up.up)
+    assert (back.up.deviation_deg, back.up.walls, back.up.ground, back.up.why) == (
+        w.up.deviation_deg, w.up.walls, w.up.ground, w.up.why)
+    from engine.synthetic.mesh import _look_rotation
+
+    cam = make_transform(_look_rotation(np.array([1.0, 0.2, -0.2])), np.array([1.0, 1.0, 1.4]))
+    rgbd = _prepared(scan_rgbd(make_room_scene(3), cam, 0))[0]  # no estimate: None survives too
+    save_working_scan(rgbd, tmp_path / "r.npz")
+    r = load_working_scan(tmp_path / "r.npz").up
+    assert r is not None and r.up is None and r.deviation_deg is None and r.why == rgbd.up.why

@@ -1192,8 +1192,9 @@ class Pipeline:
             d = LevelDecision(False, "off (config)")
         else:
             names = [n for n in self.graph.included_names() if n in self.working]
-            ups = {n: estimate_up(self.working[n].fine, self.working[n].fine_normals,
-                                  self.working[n].sensor_origin, self.working[n].range_image) for n in names}
+            ups = {n: self.working[n].up or estimate_up(self.working[n].fine, self.working[n].fine_normals,
+                                                        self.working[n].sensor_origin, self.working[n].range_image)
+                   for n in names}
             d = decide_levelled(mode, names, {n: self.info[n].prior for n in names}, ups)
         log.info("levelled: %s", d.why)
         self.level = d

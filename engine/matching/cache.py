@@ -18,6 +18,7 @@ import numpy as np
 from engine import __version__
 from engine.core.fileio import atomic_open
 from engine.core.scan import Scan
+from engine.matching.level import UpEstimate
 from engine.matching.preprocess import DepthMap, WorkingScan
 from engine.matching.result import PairResult
 
@@ -98,6 +99,7 @@ def save_working_scan(ws: WorkingScan, path: str | Path) -> None:
         "layering": ws.layering,
         "prior": None if ws.prior is None else ws.prior.tolist(),
         "sensor_origin": np.asarray(ws.sensor_origin, dtype=np.float64).tolist(),
+        "up": None if ws.up is None else _up_to_json(ws.up),
     }
     if ws.depth_map is not None:
         arrays["depth_ranges"] = ws.depth_map.ranges
@@ -128,4 +130,16 @@ def load_working_scan(path: str | Path) -> WorkingScan:
             depth_map=dm,
             prior=None if meta["prior"] is None else np.array(meta["prior"]),
             sensor_origin=np.asarray(meta.get("sensor_origin", [0.0, 0.0, 0.0]), dtype=np.float64),
+            up=None if meta.get("up") is None else _up_from_json(meta["up"]),
         )
+
+
+def _up_to_json(u: UpEstimate) -> dict:
+    return {"up": None if u.up is None else np.asarray(u.up, dtype=np.float64).tolist(),
+            "deviation_deg": u.deviation_deg, "walls": u.walls, "ground": u.ground, "why": u.why}
+
+
+def _up_from_json(d: dict) -> UpEstimate:
+    return UpEstimate(None if d["up"] is None else np.asarray(d["up"], dtype=np.float64),
+                      None if d["deviation_deg"] is None else float(d["deviation_deg"]), int(d["walls"]),
+                      int(d["ground"]), str(d["why"]))

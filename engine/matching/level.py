@@ -16,9 +16,10 @@ This module says whether a survey is levelled and gives the 4-DoF tools the matc
   :func:`nearest_yaw` (the closest rotation about z) and :func:`point_to_plane_icp_yaw`.
 
 The data tolerance :data:`LEVEL_TOLERANCE_DEG` is measured (``bench/bench_levelled.py --measure-up``) on 30
-levelled synthetic setups, 18 on six sites and 12 in six rooms, with scanner noise and outliers: the
-estimate's error there is at most :data:`MEASURED_UP_ERROR_DEG` (median 0.06°); the tolerance is twice that,
-rounded up. The data can thus check level to about a third of a degree; a compensator levels to arcseconds,
+levelled synthetic setups, 18 on six sites and 12 in six rooms, with scanner noise and outliers, read as the
+pipeline reads them (:func:`engine.matching.preprocess.up_of_scan`: at a quarter of the fine voxel): the
+estimate's error there is at most :data:`MEASURED_UP_ERROR_DEG` (median 0.02°); on the 10 M-point setups of
+``bench/bench_tls.py`` up to 0.14°. The tolerance is about three times the first, twice the second. The data can thus check level to about a third of a degree; a compensator levels to arcseconds,
 so a scanner's own levelled pose (its file) is the better evidence.
 """
 
@@ -37,8 +38,8 @@ from engine.core.geometry import weighted_centroids
 
 log = logging.getLogger(__name__)
 
-#: largest error of :func:`estimate_up` on the levelled synthetic setups of tests/test_levelled.py (degrees)
-MEASURED_UP_ERROR_DEG = 0.17
+#: largest error of the up estimate on the levelled synthetic setups of bench_levelled --measure-up (0.106°)
+MEASURED_UP_ERROR_DEG = 0.11
 #: a scan whose up axis (file or data) is further than this from its z axis is not levelled (degrees)
 LEVEL_TOLERANCE_DEG = 0.35
 #: normals within this angle of horizontal count as walls, within this of vertical as ground (degrees)

@@ -19,6 +19,7 @@ from scipy.spatial import cKDTree
 
 from engine.core.config import ClassicalMatcherConfig
 from engine.core.scan import Scan
+from engine.matching.level import UpEstimate, estimate_up
 from engine.matching.resolution import Resolution, voxel_downsample
 
 log = logging.getLogger(__name__)
@@ -84,6 +85,8 @@ class WorkingScan:
     prior: np.ndarray | None = None
     #: the sensor's position in the scan frame (the file's, a config override, else the frame origin)
     sensor_origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    #: the up axis its data gives (:func:`up_of_scan`; None: not estimated, e.g. a copy made elsewhere)
+    up: UpEstimate | None = None
     _trees: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def tree(self, which: str) -> cKDTree:
@@ -121,6 +124,30 @@ def _orient(pc: Any, range_image: bool, centre: np.ndarray, origin: np.ndarray) 
     return n
 
 
+#: the up axis is estimated at this fraction of the fine voxel: its error grows about linearly with the voxel
+#: (wall-floor junctions averaged into tilted normals), e.g. on 10 M-point synthetic setups at 0.46 / 0.2 /
+#: 0.1 m voxels up to 0.61° / 0.44° / 0.08° off (bench/bench_levelled.py --measure-up measures it)
+UP_VOXEL_FRACTION = 0.25
+#: at most this many points for the up estimate (a random subset of the finer voxels beyond it)
+UP_MAX_POINTS = 300_000
+
+
+def up_of_scan(points: np.ndarray, resolution: Resolution, config: ClassicalMatcherConfig, origin: np.ndarray,
+               range_image: bool) -> UpEstimate:
+    """The up axis of one scan from its full-resolution ``points`` (:func:`engine.matching.level.estimate_up`),
+    downsampled to a quarter of the fine voxel (no finer than two point spacings), with normals at the same
+    radius factor as the working copies'. Deterministic."""
+    if not range_image:
+        return estimate_up(points[:0], points[:0], origin, False)
+    v = max(UP_VOXEL_FRACTION * resolution.fine_voxel, 2.0 * resolution.point_spacing)
+    (pts,) = voxel_downsample(points, v)
+    if len(pts) > UP_MAX_POINTS:
+        pts = pts[np.sort(np.random.default_rng(0).choice(len(pts), UP_MAX_POINTS, replace=False))]
+    pc = _normals(pts, config.normal_radius_factor * v)
+    n = _orient(pc, True, pts.mean(axis=0), origin)
+    return estimate_up(pts, n, origin, True)
+
+
 def prepare_scan(
     scan: Scan, resolution: Resolution, config: ClassicalMatcherConfig, *, max_layering: float = 0.3,
     with_features: bool = True, sensor_origin: np.ndarray | None = None,
@@ -154,6 +181,7 @@ def prepare_scan(
     pc_c.normals = o3d.utility.Vector3dVector(n_c)
     pc_f = _normals(fine, config.normal_radius_factor * fv)
     n_f = _orient(pc_f, range_image, centre, origin)
+    up = up_of_scan(pts, resolution, config, origin, range_image)
     if with_features:
         feat = o3d.pipelines.registration.compute_fpfh_feature(  # type: ignore[call-arg]
             pc_c, o3d.geometry.KDTreeSearchParamHybrid(radius=config.feature_radius_factor * v, max_nn=100)
@@ -179,6 +207,7 @@ def prepare_scan(
         depth_map=dm if range_image else None,
         prior=scan.world_from_scan_prior,
         sensor_origin=origin,
+        up=up,
     )
 
 
