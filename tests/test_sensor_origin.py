@@ -15,7 +15,7 @@ from engine.core.errors import ConfigError
 from engine.core.geometry import make_transform, transform_points
 from engine.io import read_scan_file
 from engine.io.ptx import PtxSetup, write_ptx
-from engine.matching.preprocess import prepare_scan
+from engine.matching.preprocess import GRID_STEP_SPREAD_MAX, grid_step_spread, prepare_scan
 from engine.matching.resolution import choose_resolution
 from engine.matching.verification import free_space_counts
 from engine.synthetic.scenes import make_site_scene
@@ -93,9 +93,10 @@ def test_a_rigid_motion_of_the_frame_moves_the_origin_with_it(site, tmp_path: Pa
 
 
 def test_a_measurement_grid_is_a_range_image_and_a_contradicting_origin_is_named(site, caplog) -> None:  # noqa: ANN001
-    """A scanner's grid (PTX, structured E57) is a range image from its scanner by construction; an origin that
-    its points contradict (here 58 m to the side) is still taken, since the grid says so, but named in a
-    warning. The same points without a grid are judged by their layering and refused."""
+    """A scanner's grid (PTX, structured E57) seen from its scanner is a range image by construction, whatever
+    its layering, and passes silently; an origin that the grid contradicts (here 58 m to the side: the angles
+    between neighbouring rows no longer constant) is named in a warning, and the scan is judged by its layering
+    (refused here), as the same points without a grid are, silently."""
     import logging
 
     from engine.core.scan import Scan
@@ -108,10 +109,15 @@ def test_a_measurement_grid_is_a_range_image_and_a_contradicting_origin_is_named
     grid_scan = Scan("grid.ptx", Path("grid.ptx"), P[ok], intensity=inten[ok], grid=np.stack([rows, cols], axis=1),
                      metadata=dict(wrong))
     loose = Scan("loose.ptx", Path("loose.ptx"), P[ok], metadata=dict(wrong))
+    right = Scan("right.ptx", Path("right.ptx"), P[ok], intensity=inten[ok], grid=np.stack([rows, cols], axis=1),
+                 metadata={"sensor_origin": np.asarray(s.origin, dtype=float).tolist()})
     res = choose_resolution([grid_scan.points], ResolutionConfig())
     with caplog.at_level(logging.WARNING, logger="engine.matching.preprocess"):
+        wr = prepare_scan(right, res, ClassicalMatcherConfig(), with_features=False)
         wg = prepare_scan(grid_scan, res, ClassicalMatcherConfig(), with_features=False)
         wl = prepare_scan(loose, res, ClassicalMatcherConfig(), with_features=False)
-    assert wg.layering > 0.3 and wg.range_image and not wl.range_image, wg.layering
-    assert any("grid.ptx: a measurement grid" in r.getMessage() for r in caplog.records)
-    assert not any("loose.ptx" in r.getMessage() for r in caplog.records)
+    assert wr.range_image and not wg.range_image and not wl.range_image, (wr.layering, wg.layering)
+    assert grid_step_spread(right.points, right.grid, np.asarray(s.origin, dtype=float)) < 0.01
+    assert grid_step_spread(grid_scan.points, grid_scan.grid, np.array(wrong["sensor_origin"])) > GRID_STEP_SPREAD_MAX
+    assert any("grid.ptx: its measurement grid does not fit" in r.getMessage() for r in caplog.records)
+    assert not any("loose.ptx" in r.getMessage() or "right.ptx" in r.getMessage() for r in caplog.records)

@@ -124,6 +124,38 @@ def _orient(pc: Any, range_image: bool, centre: np.ndarray, origin: np.ndarray) 
     return n
 
 
+#: a grid fits its sensor origin when the angles between vertically neighbouring cells, seen from it, vary by at
+#: most this (median absolute deviation / median). Measured on a 1 M-point synthetic setup: 0.0000 from the
+#: scanner, 0.004 / 0.018 / 0.10 / 0.17 / 0.45 from 2 cm / 10 cm / 50 cm / 1 m / 60 m beside it
+GRID_STEP_SPREAD_MAX = 0.05
+
+
+def grid_step_spread(points: np.ndarray, grid: np.ndarray, origin: np.ndarray, sample: int = 20_000) -> float | None:
+    """How much the angle between the directions to vertically neighbouring grid cells (next row, same column),
+    seen from ``origin``, varies: the median absolute deviation over the median, on a sample of cells
+    (deterministic). A scanner turns by constant steps, so from its position this is ~0 (range noise moves a
+    point along its ray, not across it); from anywhere else the steps shrink and grow with the range. Rotation
+    invariant. None when fewer than 100 sampled cells have a neighbour."""
+    g = np.asarray(grid, dtype=np.int64)
+    if len(g) < 2:
+        return None
+    ncol = int(g[:, 1].max()) + 1
+    key = g[:, 0] * ncol + g[:, 1]
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    i = np.random.default_rng(0).choice(len(g), min(sample, len(g)), replace=False)
+    want = key[i] + ncol
+    pos = np.minimum(np.searchsorted(ks, want), len(ks) - 1)
+    ok = ks[pos] == want
+    if ok.sum() < 100:
+        return None
+    a = points[i[ok]] - origin
+    b = points[order[pos[ok]]] - origin
+    ang = np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), (a * b).sum(axis=1))
+    m = float(np.median(ang))
+    return float(np.median(np.abs(ang - m)) / m) if m > 0 else None
+
+
 #: the up axis is estimated at this fraction of the fine voxel: its error grows about linearly with the voxel
 #: (wall-floor junctions averaged into tilted normals), e.g. on 10 M-point synthetic setups at 0.46 / 0.2 /
 #: 0.1 m voxels up to 0.61° / 0.44° / 0.08° off (bench/bench_levelled.py --measure-up measures it)
@@ -168,13 +200,19 @@ def prepare_scan(
     ang = float(np.clip(0.5 * v / max(rng_med, 1e-12), np.radians(0.05), np.radians(3.0)))
     dm = DepthMap.build(fine, ang, origin)
     lay = dm.layering(fine, margin=2.0 * v)
-    # a scanner's measurement grid (PTX, structured E57) is a range image from its origin by construction
+    # a scanner's measurement grid (PTX, structured E57) seen from the scanner's position is a range image by
+    # construction, whatever its layering (ground at grazing angles reads as layers)
     gridded = scan.grid is not None and len(scan.grid) == scan.num_points
-    range_image = lay <= max_layering or gridded
-    if gridded and lay > max_layering:
-        log.warning("%s: a measurement grid, yet %.0f %% of its points lie behind the first surface seen from its "
-                    "sensor origin %s: if that origin is not the scanner's position, set it in config "
-                    "sensor_origins", scan.name, 100 * lay, np.round(origin, 3).tolist())
+    spread = grid_step_spread(pts, scan.grid, origin) if gridded else None
+    grid_fits = spread is not None and spread <= GRID_STEP_SPREAD_MAX
+    range_image = lay <= max_layering or grid_fits
+    if gridded and not grid_fits:
+        what = "too few neighbouring cells to tell" if spread is None else f"they vary by {100 * spread:.0f} %"
+        log.warning("%s: its measurement grid does not fit its sensor origin %s (a scanner's angular steps between "
+                    "neighbouring rows are constant; %s): if that origin is not the scanner's position, set it in "
+                    "config sensor_origins. Judged by its layering instead (%.0f %% behind the first surface: %s)",
+                    scan.name, np.round(origin, 3).tolist(), what, 100 * lay,
+                    "a range image" if range_image else "no free-space check")
     centre = coarse.mean(axis=0)
     pc_c = _normals(coarse, config.normal_radius_factor * v)
     n_c = _orient(pc_c, range_image, centre, origin)
