@@ -203,7 +203,7 @@ def prepare_scan(
     # a scanner's measurement grid (PTX, structured E57) seen from the scanner's position is a range image by
     # construction, whatever its layering (ground at grazing angles reads as layers)
     gridded = scan.grid is not None and len(scan.grid) == scan.num_points
-    spread = grid_step_spread(pts, scan.grid, origin) if gridded else None
+    spread = grid_step_spread(pts, scan.grid, origin) if gridded and scan.grid is not None else None
     grid_fits = spread is not None and spread <= GRID_STEP_SPREAD_MAX
     range_image = lay <= max_layering or grid_fits
     if gridded and not grid_fits:
