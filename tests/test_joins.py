@@ -11,7 +11,14 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from engine.app.joins import check_joins, conditioning, groups_and_joins, join_summary
+from engine.app.joins import (
+    HOLDING_WEIGHT,
+    check_joins,
+    conditioning,
+    groups_and_joins,
+    holding_edges,
+    join_summary,
+)
 from engine.core.config import JoinCheckConfig
 from engine.core.geometry import invert, make_transform, so3_exp, transform_points
 
@@ -106,6 +113,30 @@ def test_groups_and_joins_find_the_few_edges_between_groups():
     assert groups_and_joins(["a", "b"], [("a", "b")], max_cut_edges=3) == []  # the pair is the whole alignment
     assert groups_and_joins(["a", "b", "c"], [("a", "b"), ("b", "c")], max_cut_edges=3) == [
         (["a"], ["b", "c"], [("a", "b")]), (["c"], ["a", "b"], [("b", "c")])]
+
+
+def test_an_edge_the_averaging_down_weighted_holds_nothing():
+    """Two scans that hang on the rest by one edge and one that rotation averaging down-weighted to 0 (as on
+    a synthetic 6-DoF survey: a wrong edge at weight 1.00 held the pair 82° off, a second wrong edge at 0.00
+    made the cut two edges, so no join was checked): the down-weighted edge does not count, the pair is a
+    group hanging on a lone edge, and it is checked."""
+    from engine.core.graph import Edge, PoseGraph
+
+    names = [f"s{i:02d}" for i in range(10)]
+    _, _, edges = _two_cliques(names)
+    g = PoseGraph([*names, "x", "y"])
+    for s, t in [*edges, ("s00", "s05"), ("s01", "s06"), ("s02", "s07"), ("s03", "s08"), ("x", "y"), ("x", "s00"),
+                 ("y", "s06")]:
+        g.add_edge(Edge(s, t, np.eye(4)))
+    everyone = sorted([*names, "x", "y"])
+    assert groups_and_joins(everyone, holding_edges(g), max_cut_edges=3) == []  # x and y close a loop
+    g.edge("y", "s06").weight = 0.0
+    assert groups_and_joins(everyone, holding_edges(g), max_cut_edges=3) == [
+        (["x", "y"], names, [("x", "s00")]), (["y"], sorted([*names, "x"]), [("x", "y")])]  # and y hangs on x
+    g.edge("y", "s06").weight = HOLDING_WEIGHT  # at the limit it holds again
+    assert groups_and_joins(everyone, holding_edges(g), max_cut_edges=3) == []
+    g.set_enabled("x", "s00", False)  # and a disabled edge never did
+    assert ("s00", "x") not in holding_edges(g) and ("x", "s00") not in holding_edges(g)
 
 
 def test_a_right_join_is_supported_by_other_overlapping_pairs():

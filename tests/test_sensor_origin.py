@@ -121,3 +121,30 @@ def test_a_measurement_grid_is_a_range_image_and_a_contradicting_origin_is_named
     assert grid_step_spread(grid_scan.points, grid_scan.grid, np.array(wrong["sensor_origin"])) > GRID_STEP_SPREAD_MAX
     assert any("grid.ptx: its measurement grid does not fit" in r.getMessage() for r in caplog.records)
     assert not any("loose.ptx" in r.getMessage() or "right.ptx" in r.getMessage() for r in caplog.records)
+
+
+def test_grids_that_fit_their_origins_settle_the_free_space_check() -> None:
+    """``free_space: auto`` tests its model on the cycle-consistent edges unless every scan's grid fits its
+    sensor origin: then the origins are the scanners' positions, whatever violations the (possibly wrong,
+    mutually consistent) edges show. A single scan without that proof leaves it to the data."""
+    from types import SimpleNamespace
+
+    from engine.core.config import PairwiseConfig
+    from engine.matching.result import PairResult
+    from engine.stages.pairwise import decide_free_space
+
+    T = make_transform(np.eye(3), np.array([1.0, 0.0, 0.0]))
+    results = [PairResult(s, t, "classical", T if (s, t) != ("a", "c") else T @ T, True, "",
+                          metrics={"overlap": 0.6, "free_space_violation": 0.3})
+               for s, t in (("a", "b"), ("b", "c"), ("a", "c"), ("c", "d"), ("b", "d"))]
+    results[-1].target_from_source = T @ T @ T  # not needed for the decision; keeps d in the triangles
+    cfg = PairwiseConfig()
+    verified = {n: SimpleNamespace(origin_verified=True) for n in "abcd"}
+    on, why = decide_free_space(results, cfg, 0.1, verified)  # type: ignore[arg-type]
+    assert on and "measurement grids of all 4 scans fit" in why
+    off, why_off = decide_free_space(results, cfg, 0.1, {**verified, "d": SimpleNamespace(origin_verified=False)})  # type: ignore[arg-type]
+    assert not off and "cycle-consistent edges" in why_off, why_off
+    assert decide_free_space(results, cfg, 0.1)[0] is False  # no scans given: the data decide
+    forced = cfg.model_copy(deep=True)
+    forced.verification.free_space = "off"
+    assert decide_free_space(results, forced, 0.1, verified) == (False, "off (config)")  # type: ignore[arg-type]

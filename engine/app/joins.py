@@ -8,7 +8,7 @@ triangles and keep full weights. This check finds those joins and looks for evid
 their own edges:
 
 1. the joins (:func:`groups_and_joins`): the groups of at least two scans that at most ``max_cut_edges`` used
-   edges hold to the rest (k-edge-connected components, ``k = max_cut_edges + 1``), and the bridges: a scan
+   edges (at a robust weight of at least :data:`HOLDING_WEIGHT`) hold to the rest (k-edge-connected components, ``k = max_cut_edges + 1``), and the bridges: a scan
    or a chain of scans hanging on one edge that no loop checks;
 2. for each join, the other pairs of scans across it that overlap under the final poses
    (their boxes meet), nearest first, at most ``max_pairs``: each is verified on the working copies (points
@@ -44,6 +44,10 @@ Verdict = Literal["supported", "unverified", "contradicted", "contested"]
 
 #: flagged joins are listed worst first: a placement evidence speaks against, a rival placement, no evidence
 JOIN_ORDER = {"contradicted": 0, "contested": 1, "unverified": 2, "supported": 3}
+
+#: an edge holds its scans together only at this robust weight or above (rotation averaging's IRLS weight; the
+#: stage reports the edges below it as down-weighted)
+HOLDING_WEIGHT = 0.5
 
 #: exit code of ``wednesday align`` when a join is flagged (the alignment finished and was written)
 FLAGGED_EXIT_CODE = 3
@@ -126,6 +130,14 @@ class Join:
 
 def _names(names: Sequence[str], most: int = 4) -> str:
     return ", ".join(names[:most]) + (f" and {len(names) - most} more" if len(names) > most else "")
+
+
+def holding_edges(graph: Any) -> list[EdgeKey]:
+    """The edges of ``graph`` (a :class:`engine.core.graph.PoseGraph`) that hold its scans where they are: used
+    by the global stages and not down-weighted below :data:`HOLDING_WEIGHT` by the averaging's robust kernel
+    (an edge at weight 0 pulls nothing; counted as holding, one hid a pair of scans that hung on one wrong
+    edge, 82° off on a 30-setup synthetic survey, behind a two-edge cut). Sorted."""
+    return sorted(e.key for e in graph.edges if graph.is_used(e) and e.weight >= HOLDING_WEIGHT)
 
 
 def groups_and_joins(names: Sequence[str], edges: Sequence[EdgeKey], max_cut_edges: int

@@ -1612,7 +1612,7 @@ class Pipeline:
         used edges and check settings."""
         import hashlib
 
-        from engine.app.joins import check_joins
+        from engine.app.joins import check_joins, holding_edges
         from engine.app.rivals import Overruled, find_rivals
 
         cfg = self.config.joins
@@ -1621,7 +1621,7 @@ class Pipeline:
         names = self.graph.included_names()
         if any(n not in self.working for n in names):
             return None
-        edges = sorted(e.key for e in self.graph.edges if self.graph.is_used(e))
+        edges = holding_edges(self.graph)  # used, and not down-weighted by the averaging
         # the verified edges a global stage disabled (not the user): the evidence for a rival placement
         overruled = sorted((e for e in self.graph.edges if e.auto_disabled and not e.enabled and not e.user_set),
                            key=lambda e: e.key)

@@ -100,6 +100,7 @@ def save_working_scan(ws: WorkingScan, path: str | Path) -> None:
         "prior": None if ws.prior is None else ws.prior.tolist(),
         "sensor_origin": np.asarray(ws.sensor_origin, dtype=np.float64).tolist(),
         "up": None if ws.up is None else _up_to_json(ws.up),
+        "origin_verified": bool(ws.origin_verified),
     }
     if ws.depth_map is not None:
         arrays["depth_ranges"] = ws.depth_map.ranges
@@ -131,6 +132,7 @@ def load_working_scan(path: str | Path) -> WorkingScan:
             prior=None if meta["prior"] is None else np.array(meta["prior"]),
             sensor_origin=np.asarray(meta.get("sensor_origin", [0.0, 0.0, 0.0]), dtype=np.float64),
             up=None if meta.get("up") is None else _up_from_json(meta["up"]),
+            origin_verified=bool(meta.get("origin_verified", False)),
         )
 
 

@@ -87,6 +87,8 @@ class WorkingScan:
     sensor_origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
     #: the up axis its data gives (:func:`up_of_scan`; None: not estimated, e.g. a copy made elsewhere)
     up: UpEstimate | None = None
+    #: its measurement grid fits its sensor origin (:func:`grid_step_spread`): the origin is the scanner's position
+    origin_verified: bool = False
     _trees: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def tree(self, which: str) -> cKDTree:
@@ -246,6 +248,7 @@ def prepare_scan(
         prior=scan.world_from_scan_prior,
         sensor_origin=origin,
         up=up,
+        origin_verified=grid_fits,
     )
 
 

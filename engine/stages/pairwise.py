@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import os
 from collections import OrderedDict
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -150,21 +151,30 @@ def _overlap_only_choice(r: PairResult) -> tuple[np.ndarray, dict[str, Any], boo
     return r.target_from_source, r.metrics, bool(acc), str(r.metrics.get("reason_without_free_space", r.reason))
 
 
-def decide_free_space(results: list[PairResult], config: PairwiseConfig, voxel: float) -> tuple[bool, str]:
+def decide_free_space(results: list[PairResult], config: PairwiseConfig, voxel: float,
+                      scans: Mapping[str, WorkingScan] | None = None) -> tuple[bool, str]:
     """Whether the free-space check fits this data set.
 
     The check assumes each scan's sensor origin (the file's scanner position, a ``sensor_origins`` override,
     else the frame origin) is where it was seen from. That holds for laser stations and RGB-D data and fails
     for scans stored in some other frame without their sensor position (e.g. object scans whose origin is
-    inside the object), where it would reject true edges. Evidence that does not depend on the check decides:
-    the edges accepted without it that have large overlap and close a consistent triangle are almost
-    surely true; if their median violation is low, the model fits.
+    inside the object), where it would reject true edges. When every scan's measurement grid fits its origin
+    (``WorkingScan.origin_verified``: laser setups read with their grid) that is settled. Otherwise evidence
+    that does not depend on the check decides: the edges accepted without it that have large overlap and
+    close a consistent triangle are almost surely true; if their median violation is low, the model fits.
+    (On a 30-setup synthetic survey registered in 6 DoF, that evidence was polluted: 106 of 234 accepted
+    edges were wrong and many closed triangles among themselves, so the check went off, though the scanner
+    positions were right and the check would have rejected every wrong edge.)
     """
     from engine.stages.spanning_tree import TreeEdge, triangle_consistency
 
     mode = config.verification.free_space
     if mode != "auto":
         return mode == "on", f"{mode} (config)"
+    involved = sorted({n for r in results for n in (r.source, r.target)})
+    if scans is not None and involved and all(n in scans and scans[n].origin_verified for n in involved):
+        return True, (f"on (the measurement grids of all {len(involved)} scans fit their sensor origins: "
+                      "scanner positions)")
     edges, viol = [], {}
     for r in results:
         T, m, acc, _ = _overlap_only_choice(r)
@@ -431,7 +441,7 @@ def run(inputs: PairwiseInputs, config: PairwiseConfig, progress: Progress | Non
         progress.finish()
         from_cache = stats["from_cache"]
         results = [out[p] for p in pairs]
-        use_fs, fs_reason = decide_free_space(results, config, inputs.resolution.voxel)
+        use_fs, fs_reason = decide_free_space(results, config, inputs.resolution.voxel, inputs.scans)
         log.info("free-space check: %s", fs_reason)
         if not use_fs:
             results = [
