@@ -18,6 +18,7 @@ from engine.app.joins import (
     groups_and_joins,
     holding_edges,
     join_summary,
+    join_verdict,
 )
 from engine.core.config import JoinCheckConfig
 from engine.core.geometry import invert, make_transform, so3_exp, transform_points
@@ -210,3 +211,40 @@ def test_pairs_checked_are_bounded(max_pairs):
     _, _, edges = _two_cliques(names)
     j = check_joins(names, [*edges, ("s04", "s05")], truth, working, 0.1, JoinCheckConfig(max_pairs=max_pairs))[0]
     assert 1 <= j.pairs_checked <= max_pairs
+
+
+def test_stray_contradictions_do_not_outvote_agreeing_pairs():
+    assert join_verdict(12, 1, 1) == "supported"  # one true pair over the free-space limit among twelve that agree
+    assert join_verdict(2, 2, 1) == "contradicted"  # as many against as for: flagged
+    assert join_verdict(0, 1, 1) == "contradicted"
+    assert join_verdict(0, 0, 1) == "unverified"
+    assert join_verdict(1, 0, 2) == "unverified"
+
+
+def test_ground_at_grazing_incidence_is_not_free_space_of_its_neighbouring_bins():
+    """Ground seen from a scanner 1.6 m above it, out to 60 m: its range changes by metres from one bin of the
+    depth map to the next, so points of a second sampling of the same ground fall in front of their own bin's
+    first surface; against the bins around them they do not. Ground lifted by a metre is in free space
+    either way."""
+    from types import SimpleNamespace
+
+    from engine.matching.preprocess import DepthMap
+    from engine.matching.resolution import voxel_downsample
+    from engine.matching.verification import free_space_counts
+
+    def ground(seed):
+        g = np.random.default_rng(seed)
+        r = np.exp(g.uniform(np.log(3.0), np.log(60.0), 400_000))
+        a = g.uniform(0.0, 2.0 * np.pi, 400_000)
+        return voxel_downsample(np.c_[r * np.cos(a), r * np.sin(a), np.full(len(r), -1.6)], 0.45)[0]
+
+    observer = SimpleNamespace(depth_map=DepthMap.build(ground(1), np.radians(1.0), np.zeros(3)))
+    other = ground(2)
+
+    def violation(pts, neighbourhood):
+        v, s = free_space_counts(observer, pts, 1.35, neighbourhood=neighbourhood)  # type: ignore[arg-type]
+        return v / (v + s)
+
+    assert violation(other, False) > 0.01
+    assert violation(other, True) < 0.2 * violation(other, False)
+    assert violation(other + [0.0, 0.0, 1.0], True) > 0.99 and violation(other + [0.0, 0.0, 1.0], False) > 0.99

@@ -17,8 +17,9 @@ their own edges:
    placement as well as the right one: its point-to-plane information is rank-deficient), or as a
    **contradiction** when the free-space check (range images only) finds points of one in the other's free
    space;
-3. the verdict: ``contradicted`` (any contradiction), ``supported`` (at least ``min_support`` supporting pairs),
-   else ``unverified``.
+3. the verdict: ``contradicted`` (at least as many contradictions as supporting pairs, and one or more),
+   ``supported`` (at least ``min_support`` supporting pairs), else ``unverified``. The free-space test here
+   looks at the bins around each point too (:func:`engine.matching.verification.free_space_counts`).
 
 Unverified and contradicted joins are flagged: the log warns, ``summary.json`` and the report list them, the
 GUI shows them, and ``wednesday align`` exits with code 3. Nothing is changed: the user decides (disable an
@@ -117,7 +118,8 @@ class Join:
         if self.verdict == "unverified":
             return (f"{head}: unverified: {len(self.support)} of the {self.pairs_checked} other overlapping pairs "
                     f"across it confirm it, {self.needed} needed")
-        return f"{head}: supported by {len(self.support)} of {self.pairs_checked} other overlapping pairs"
+        against = (f" ({len(self.contradictions)} break the free-space check)" if self.contradictions else "")
+        return f"{head}: supported by {len(self.support)} of {self.pairs_checked} other overlapping pairs{against}"
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -221,8 +223,10 @@ def check_pair(a: Any, b: Any, a_from_b: np.ndarray, voxel: float, free_space: b
     cond = conditioning(pb[agree], nb[agree]) if agree.sum() >= 6 else 0.0
     violation = None
     if free_space:
-        v1, s1 = free_space_counts(a, pb, 1.5 * voxel)
-        v2, s2 = free_space_counts(b, transform_points(invert(a_from_b), a.coarse), 1.5 * voxel)
+        # against the bins around each point too: on a correct 30-setup survey, ground seen at grazing
+        # incidence put 16-18 % of a true pair's points "in free space" of their own bin alone
+        v1, s1 = free_space_counts(a, pb, 1.5 * voxel, neighbourhood=True)
+        v2, s2 = free_space_counts(b, transform_points(invert(a_from_b), a.coarse), 1.5 * voxel, neighbourhood=True)
         ratios = [v / (v + s) for v, s in ((v1, s1), (v2, s2)) if v + s > 0]
         violation = max(ratios) if ratios else None
     if violation is not None and violation > margin_violation:
@@ -234,6 +238,16 @@ def check_pair(a: Any, b: Any, a_from_b: np.ndarray, voxel: float, free_space: b
     else:
         role = "none"
     return PairCheck(a.name, b.name, overlap, cond, violation, role)
+
+
+def join_verdict(supporting: int, contradicting: int, min_support: int) -> Verdict:
+    """``contradicted`` when the pairs across a join that break the free-space check are at least as many as
+    those that confirm it (a true pair breaks it now and then: 37 of 403 true pairs of a 30-setup synthetic
+    survey did, 99 % of wrong placements did, so one stray pair must not outvote many that agree), else
+    ``supported`` with at least ``min_support`` confirming pairs, else ``unverified``."""
+    if contradicting and contradicting >= supporting:
+        return "contradicted"
+    return "supported" if supporting >= min_support else "unverified"
 
 
 def check_joins(
@@ -284,8 +298,7 @@ def check_joins(
                                      max_free_space_violation))
         support = [c for c in checks if c.role == "support"]
         contra = [c for c in checks if c.role == "contradiction"]
-        verdict: Verdict = ("contradicted" if contra else
-                            "supported" if len(support) >= config.min_support else "unverified")
+        verdict = join_verdict(len(support), len(contra), config.min_support)
         joins.append(Join(small, big, list(join_edges), verdict, len(checks), support, contra, config.min_support))
     return joins
 

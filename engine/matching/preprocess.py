@@ -62,6 +62,18 @@ class DepthMap:
         np.minimum.at(dm.ranges, idx, r)
         return dm
 
+    def neighbourhood_ranges(self) -> np.ndarray:
+        """Per bin, the least range of it and its eight neighbours (azimuth wraps round), computed once."""
+        cached = getattr(self, "_neighbourhood", None)
+        if cached is None:
+            from scipy.ndimage import minimum_filter
+
+            grid = self.ranges.reshape(-1, self.width)
+            lo = minimum_filter(grid, size=3, mode=("nearest", "wrap"))
+            cached = lo.reshape(-1)
+            object.__setattr__(self, "_neighbourhood", cached)
+        return cached
+
     def layering(self, points: np.ndarray, margin: float) -> float:
         """Fraction of points lying more than ``margin`` behind the first surface of their bin."""
         idx, r = self.bins(points)

@@ -46,15 +46,23 @@ class Verdict:
         }
 
 
-def free_space_counts(observer: WorkingScan, pts: np.ndarray, margin: float) -> tuple[int, int]:
-    """(violating, supporting) counts of ``pts`` (in the observer's frame) against its depth map."""
+def free_space_counts(observer: WorkingScan, pts: np.ndarray, margin: float,
+                      neighbourhood: bool = False) -> tuple[int, int]:
+    """(violating, supporting) counts of ``pts`` (in the observer's frame) against its depth map.
+
+    ``neighbourhood``: a point is in free space only when it lies in front of the first surface of its bin and
+    of the eight bins around it (:meth:`DepthMap.neighbourhood_ranges`). Where a surface is seen at grazing
+    incidence its range changes by metres from one bin to the next (ground 50 m from a terrestrial setup, at
+    85-88°), so a point on that very surface can lie metres in front of its own bin's first surface, but not in
+    front of the nearer neighbour's."""
     dm = observer.depth_map
     if dm is None or len(pts) == 0:
         return 0, 0
     idx, r = dm.bins(pts)
     d = dm.ranges[idx]
     valid = np.isfinite(d)
-    viol = valid & (r < d - margin)
+    first = dm.neighbourhood_ranges()[idx] if neighbourhood else d
+    viol = valid & (r < first - margin)
     sup = valid & (np.abs(r - d) <= margin)
     return int(viol.sum()), int(sup.sum())
 
