@@ -16,7 +16,8 @@ their own edges:
    overlaps and the overlap constrains all six degrees of freedom (a shared floor or one wall fits a wrong
    placement as well as the right one: its point-to-plane information is rank-deficient), or as a
    **contradiction** when the free-space check (range images only) finds points of one in the other's free
-   space;
+   space, more than ``contradiction_factor`` times the pairwise limit (on a 30-setup synthetic survey, 1 of
+   403 true pairs and 97 % of wrong placements exceeded twice the limit; 9 % and 99 % the limit itself);
 3. the verdict: ``contradicted`` (at least as many contradictions as supporting pairs, and one or more),
    ``supported`` (at least ``min_support`` supporting pairs), else ``unverified``. The free-space test here
    looks at the bins around each point too (:func:`engine.matching.verification.free_space_counts`).
@@ -295,7 +296,7 @@ def check_joins(
                 check()
             a_from_b = invert(poses[a]) @ poses[b]
             checks.append(check_pair(working[a], working[b], a_from_b, voxel, free_space, config,
-                                     max_free_space_violation))
+                                     config.contradiction_factor * max_free_space_violation))
         support = [c for c in checks if c.role == "support"]
         contra = [c for c in checks if c.role == "contradiction"]
         verdict = join_verdict(len(support), len(contra), config.min_support)

@@ -292,6 +292,11 @@ class JoinCheckConfig(_Section):
         "information: a shared plane alone (floor, wall) constrains three of six motions and does not count",
     )
     normal_angle_deg: float = Field(30.0, gt=0, le=90, description="normals of overlapping points agree within this")
+    contradiction_factor: float = Field(
+        2.0, ge=1, description="a pair across a join contradicts it when its free-space violation exceeds this "
+        "multiple of verification.max_free_space_violation (pairs across joins overlap little, so their violation "
+        "is noisier than an edge's)",
+    )
     max_pairs: int = Field(60, ge=1, description="pairs verified per join, nearest first")
     min_rival_edges: int | None = Field(
         2, ge=2, description="overruled verified edges that must agree on another place for a group of scans to "
