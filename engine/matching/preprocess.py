@@ -40,6 +40,8 @@ class DepthMap:
     ranges: np.ndarray  # (H*W,) min range per bin, inf where empty
     #: the sensor's position in the scan frame (the map's centre)
     origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    #: :meth:`neighbourhood_ranges`, once computed (not part of the map's identity)
+    _neighbourhood: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
 
     def bins(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         p = p - self.origin
@@ -64,15 +66,12 @@ class DepthMap:
 
     def neighbourhood_ranges(self) -> np.ndarray:
         """Per bin, the least range of it and its eight neighbours (azimuth wraps round), computed once."""
-        cached = getattr(self, "_neighbourhood", None)
-        if cached is None:
+        if self._neighbourhood is None:
             from scipy.ndimage import minimum_filter
 
             grid = self.ranges.reshape(-1, self.width)
-            lo = minimum_filter(grid, size=3, mode=("nearest", "wrap"))
-            cached = lo.reshape(-1)
-            object.__setattr__(self, "_neighbourhood", cached)
-        return cached
+            self._neighbourhood = minimum_filter(grid, size=3, mode=("nearest", "wrap")).reshape(-1)
+        return self._neighbourhood
 
     def layering(self, points: np.ndarray, margin: float) -> float:
         """Fraction of points lying more than ``margin`` behind the first surface of their bin."""

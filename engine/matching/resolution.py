@@ -41,13 +41,8 @@ def voxel_downsample(points: np.ndarray, voxel: float, *extra: np.ndarray) -> tu
         raise ValueError(f"voxel size {voxel!r}: must be a positive number")
     if len(points) == 0:
         return (points, *extra)
-    keys = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
-    dims = keys.max(axis=0) + 1
-    if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0**62:
-        flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
-        _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
-    else:
-        _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    keys = _voxel_keys(points, voxel)
+    _, inv, counts = np.unique(keys, axis=0 if keys.ndim == 2 else None, return_inverse=True, return_counts=True)
     del keys
     inv = inv.reshape(-1)
     out = []
@@ -58,20 +53,26 @@ def voxel_downsample(points: np.ndarray, voxel: float, *extra: np.ndarray) -> tu
     return tuple(out)
 
 
+def _voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
+    """Each point's voxel as one int64 key (``(N,)``, ordered like the integer coordinates), or as ``(N, 3)``
+    integer coordinates where the grid is too large for one int64."""
+    keys = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
+    dims = keys.max(axis=0) + 1
+    if float(dims[0]) * float(dims[1]) * float(dims[2]) >= 2.0**62:
+        return keys
+    return (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+
+
 def occupied_voxels(points: np.ndarray, voxel: float) -> int:
     """How many voxels of side ``voxel`` hold at least one of ``points`` (the size of
     :func:`voxel_downsample`'s output, without averaging anything: about 1 s for 10 M points)."""
     if len(points) == 0:
         return 0
-    lo = points.min(axis=0)
-    keys = np.floor((points - lo) / voxel).astype(np.int64)
-    dims = keys.max(axis=0) + 1
-    if float(dims[0]) * float(dims[1]) * float(dims[2]) >= 2.0**62:
+    keys = _voxel_keys(points, voxel)
+    if keys.ndim == 2:
         return len(np.unique(keys, axis=0))
-    flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
-    del keys
-    flat.sort()
-    return int(1 + np.count_nonzero(flat[1:] != flat[:-1]))
+    keys.sort()
+    return int(1 + np.count_nonzero(keys[1:] != keys[:-1]))
 
 
 def robust_extent(points: np.ndarray) -> float:
